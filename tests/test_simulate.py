@@ -1,0 +1,78 @@
+"""The simulated Physion-style dataset: layout, balance, decodability, determinism, engine-true labels."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from thinkjepa_cache.datasets.physion import read_labels_csv
+from thinkjepa_cache.simulate.dataset import SimOptions, simulate_dataset
+from thinkjepa_cache.simulate.engine import run_trial
+from thinkjepa_cache.video import probe, read_frames
+
+
+def _digest(root):
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_layout_balance_and_decodable(sim_root):
+    labels = read_labels_csv(sim_root / "labels.csv")
+    assert len(labels) == 24
+    assert 0.35 <= np.mean(list(labels.values())) <= 0.65
+    for scen in ("Collide", "Roll", "Drop", "Dominoes", "Support", "Contain"):
+        vids = sorted((sim_root / scen / "mp4s-redyellow").glob("*.mp4"))
+        assert len(vids) == 4
+        scen_labels = [labels[v.stem] for v in vids]
+        assert sum(scen_labels) == 2  # balanced per scenario
+        for v in vids:
+            n, fps, h, w = probe(v)
+            assert (n, fps, h, w) == (48, 30.0, 64, 64)
+            assert read_frames(v, np.arange(48)).shape == (48, 64, 64, 3)
+
+
+def test_same_seed_gives_identical_files(sim_root, tmp_path):
+    again = tmp_path / "again"
+    simulate_dataset(again, SimOptions(per_scenario=4, seed=0), workers=1)
+    assert _digest(again) == _digest(sim_root)
+
+
+def test_different_seed_differs(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    simulate_dataset(a, SimOptions(scenarios=["collide"], per_scenario=2, seed=0))
+    simulate_dataset(b, SimOptions(scenarios=["collide"], per_scenario=2, seed=1))
+    assert _digest(a) != _digest(b)
+
+
+@pytest.mark.parametrize("scenario", ["Collide", "Roll", "Drop", "Dominoes", "Support", "Contain"])
+def test_labels_agree_with_the_engine(sim_root, scenario):
+    labels = read_labels_csv(sim_root / "labels.csv")
+    for side in sorted((sim_root / scenario / "contacts").glob("*.json")):
+        meta = json.loads(side.read_text())
+        res = run_trial(meta["params"], meta["frames"], meta["fps"])
+        assert res.label == meta["label"] == labels[meta["trial"]]
+        assert res.first_contact_frame == meta["first_contact_frame"]
+        assert res.contact_frames.astype(int).tolist() == meta["contact_frames"]
+        assert (meta["first_contact_frame"] >= 0) == meta["label"]
+
+
+def test_simulate_refuses_non_empty_folder(cache_cli, tmp_path):
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    code, _, err = cache_cli("simulate", "--out", out, "--per-scenario", "1", "--scenarios", "drop")
+    assert code == 2
+    assert "not empty" in err and "--overwrite" in err and len(err.strip().splitlines()) == 1
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]
+    assert not (tmp_path / "d.partial").exists()
+    code, out_text, _ = cache_cli("simulate", "--out", out, "--per-scenario", "2", "--scenarios", "drop", "--overwrite")
+    assert code == 0 and "wrote 2 trials" in out_text
+    assert not (out / "keep.txt").exists()
+
+
+def test_unknown_scenario_is_a_user_error(cache_cli, tmp_path):
+    code, _, err = cache_cli("simulate", "--out", tmp_path / "x", "--scenarios", "drop,fly")
+    assert code == 2 and "fly" in err
+    assert not (tmp_path / "x").exists() and not (tmp_path / "x.partial").exists()

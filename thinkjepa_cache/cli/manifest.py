@@ -1,0 +1,45 @@
+"""`thinkjepa-cache manifest`: walk a dataset folder and write a split manifest."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import typer
+
+from ..datasets import get_adapter
+from ..errors import UserError
+from ..manifest import assign_splits, write_manifest
+from ..pipeline import resolve_pipeline
+from . import app
+
+
+@app.command()
+def manifest(
+    dataset: str = typer.Option(..., help="Dataset name (a pipeline in pipelines/) or a pipeline .toml."),
+    root: Path = typer.Option(None, help="Dataset folder; default: the pipeline's data folder."),
+    out: Path = typer.Option(None, help="Manifest file (.parquet, .csv, .jsonl); default: <root>/manifest.parquet."),
+    train: float = typer.Option(None, help="Train ratio (default from the pipeline)."),
+    val: float = typer.Option(None, help="Val ratio."),
+    test: float = typer.Option(None, help="Test ratio."),
+    seed: int = typer.Option(None, help="Split seed (default from the pipeline)."),
+) -> None:
+    """Write a manifest with deterministic, seeded train/val/test splits."""
+    pipe = resolve_pipeline(dataset)
+    root = Path(root) if root else pipe.default_root()
+    if not root.is_dir():
+        raise UserError(f"dataset folder {root} not found; pass --root or set {pipe.root_env_var()} ({pipe.dataset.source})")
+    adapter = get_adapter(pipe.dataset.adapter)
+    rows = adapter.walk(root)
+    sp = pipe.split
+    ratios = {"train": sp.train if train is None else train, "val": sp.val if val is None else val,
+              "test": sp.test if test is None else test}
+    if min(ratios.values()) < 0 or abs(sum(ratios.values()) - 1) > 1e-6:
+        raise UserError(f"split ratios must be >= 0 and sum to 1, got {ratios}")
+    rows = assign_splits([dict(r, split="train") for r in rows], ratios, sp.seed if seed is None else seed, adapter.split_by)
+    out = Path(out) if out else root / "manifest.parquet"
+    write_manifest(rows, out)
+    c = Counter(r["split"] for r in rows)
+    pos = sum(1 for r in rows if r["label"] == 1)
+    typer.echo(f"wrote {len(rows)} samples to {out} (train {c['train']}, val {c['val']}, test {c['test']}; "
+               f"label=1: {pos})")

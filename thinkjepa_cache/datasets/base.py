@@ -1,0 +1,41 @@
+"""What a dataset adapter provides: a manifest walker, the video of a sample, and its targets.
+
+Adapters know nothing of models. Targets are numpy arrays with fixed per-sample shapes declared by
+`target_specs`, so the store can allocate them before any sample is read.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..pipeline import Pipeline
+from ..sampling import SampledClip
+from ..video import probe
+
+
+class DatasetAdapter:
+    """Base adapter: one video per manifest row, no targets."""
+
+    name = "base"
+    split_by = "stratify"  # or "group": whole groups go to one split
+
+    def walk(self, root: Path) -> list[dict]:
+        """Manifest rows (without split) for everything found under root."""
+        raise NotImplementedError
+
+    def video_path(self, row: dict, root: Path) -> Path:
+        return root / row["video"]
+
+    def num_frames(self, row: dict, root: Path) -> tuple[int, float]:
+        """(frames, fps) the sampling is computed over; by default the video's own count."""
+        n, fps, _, _ = probe(self.video_path(row, root))
+        return n, fps
+
+    def target_specs(self, pipe: Pipeline) -> dict[str, tuple[tuple[int, ...], str]]:
+        """name -> (per-sample shape, numpy dtype) of the arrays under targets/."""
+        return {}
+
+    def targets(self, row: dict, root: Path, clip: SampledClip, pipe: Pipeline) -> dict[str, np.ndarray]:
+        return {}

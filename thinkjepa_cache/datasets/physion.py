@@ -1,0 +1,81 @@
+"""Physion (v1) and the simulated Physion-style dataset: object-contact prediction (OCP).
+
+Layout: <root>/<Scenario>/mp4s-redyellow/<trial>.mp4 with <root>/labels.csv (columns "", "ground truth
+outcome", values True/False). Real stimulus videos may carry an "_img" suffix that labels.csv omits.
+Readout sets with per-trial HDF5 (label = OR of frames/*/labels/target_contacting_zone) are read too.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import SampleError, UserError
+from ..pipeline import Pipeline
+from ..sampling import SampledClip
+from .base import DatasetAdapter
+
+VIDEO_DIR = "mp4s-redyellow"
+
+
+def read_labels_csv(path: Path) -> dict[str, bool]:
+    """labels.csv -> {trial: outcome}; a bad file is a UserError naming the row."""
+    out: dict[str, bool] = {}
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows or len(rows[0]) < 2 or rows[0][1].strip() != "ground truth outcome":
+        raise UserError(f"{path}: expected Physion's header ',ground truth outcome'")
+    for i, r in enumerate(rows[1:], start=2):
+        if len(r) < 2 or r[1].strip() not in ("True", "False"):
+            raise UserError(f"{path}: line {i}: outcome must be True or False, got {r!r}")
+        out[r[0].strip()] = r[1].strip() == "True"
+    return out
+
+
+def hdf5_label(path: Path) -> bool:
+    """Readout-set label: any frame with labels/target_contacting_zone set."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            frames = f["frames"]
+            return any(bool(np.asarray(frames[k]["labels"]["target_contacting_zone"]).any()) for k in frames)
+    except (OSError, KeyError) as e:
+        raise SampleError(f"{path}: cannot read Physion label ({type(e).__name__}: {e})") from None
+
+
+class PhysionAdapter(DatasetAdapter):
+    name = "physion"
+    split_by = "stratify"
+
+    def walk(self, root: Path) -> list[dict]:
+        root = Path(root)
+        labels_file = root / "labels.csv"
+        labels = read_labels_csv(labels_file) if labels_file.is_file() else {}
+        rows = []
+        for scen in sorted(p for p in root.iterdir() if (p / VIDEO_DIR).is_dir()):
+            for mp4 in sorted((scen / VIDEO_DIR).glob("*.mp4")):
+                stem = mp4.stem[:-4] if mp4.stem.endswith("_img") else mp4.stem
+                h5 = next((c for c in (scen / "hdf5" / f"{stem}.hdf5", scen / f"{stem}.hdf5") if c.is_file()), None)
+                if stem in labels:
+                    label = int(labels[stem])
+                elif h5 is not None:
+                    label = int(hdf5_label(h5))
+                else:
+                    raise UserError(f"{mp4}: no label for trial '{stem}' in {labels_file} and no per-trial HDF5")
+                rows.append({"sample_id": f"{scen.name}/{stem}", "video": str(mp4.relative_to(root)),
+                             "group": scen.name.lower(), "label": label,
+                             "annotation": str(h5.relative_to(root)) if h5 else ""})
+        if not rows:
+            raise UserError(f"{root}: no <Scenario>/{VIDEO_DIR}/*.mp4 found (is this a Physion folder?)")
+        return rows
+
+    def target_specs(self, pipe: Pipeline):
+        return {"contact": ((), "int8")}
+
+    def targets(self, row: dict, root: Path, clip: SampledClip, pipe: Pipeline):
+        if row["label"] not in (0, 1):
+            raise SampleError(f"{row['sample_id']}: contact label must be 0 or 1, got {row['label']}")
+        return {"contact": np.asarray(row["label"], dtype=np.int8)}

@@ -1,0 +1,147 @@
+"""Split manifests: one row per sample, stored as Parquet (or CSV / JSONL), validated before any work.
+
+Schema (docs/manifests.md): sample_id (unique str), split (train|val|test), video (path relative to
+the dataset root), and optional group (str: scenario or task, used for stratified or grouped splits),
+label (int, -1 when unknown), annotation (path relative to root, or ""), extra (JSON object as str).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.csv as pacsv
+import pyarrow.json as pajson
+import pyarrow.parquet as pq
+
+from .errors import UserError
+
+SPLITS = ("train", "val", "test")
+REQUIRED = ("sample_id", "split", "video")
+OPTIONAL = {"group": "", "label": -1, "annotation": "", "extra": "{}"}
+SCHEMA = pa.schema([
+    ("sample_id", pa.string()), ("split", pa.string()), ("video", pa.string()),
+    ("group", pa.string()), ("label", pa.int64()), ("annotation", pa.string()), ("extra", pa.string()),
+])
+
+
+def read_table(path: Path) -> pa.Table:
+    """Read a manifest file by its extension (.parquet, .csv, .jsonl)."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: manifest not found")
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".parquet":
+            return pq.read_table(path)
+        if suffix == ".csv":
+            return pacsv.read_csv(path, convert_options=pacsv.ConvertOptions(
+                column_types={"sample_id": pa.string(), "split": pa.string(), "video": pa.string(),
+                              "group": pa.string(), "annotation": pa.string(), "extra": pa.string()},
+                strings_can_be_null=False))
+        if suffix in (".jsonl", ".json"):
+            return pajson.read_json(path)
+    except (pa.ArrowInvalid, OSError) as e:
+        raise UserError(f"{path}: cannot read manifest ({e})") from None
+    raise UserError(f"{path}: unknown manifest format '{suffix}' (use .parquet, .csv or .jsonl)")
+
+
+def validate_rows(rows: list[dict], source: str, root: Path | None) -> list[dict]:
+    """Check required columns, unique ids, known splits, files that exist under root; fill optional columns."""
+    if not rows:
+        raise UserError(f"{source}: manifest has no rows")
+    missing = [c for c in REQUIRED if c not in rows[0]]
+    if missing:
+        raise UserError(f"{source}: missing required column(s) {', '.join(missing)} (required: {', '.join(REQUIRED)})")
+    seen: dict[str, int] = {}
+    out = []
+    for i, r in enumerate(rows):
+        where = f"{source}: row {i}"
+        for c in REQUIRED:
+            if not isinstance(r.get(c), str) or not r[c]:
+                raise UserError(f"{where}: column '{c}' must be a non-empty string, got {r.get(c)!r}")
+        sid = r["sample_id"]
+        if sid in seen:
+            raise UserError(f"{where}: duplicate sample_id '{sid}' (first at row {seen[sid]})")
+        seen[sid] = i
+        if r["split"] not in SPLITS:
+            raise UserError(f"{where} ({sid}): unknown split '{r['split']}' (known: {', '.join(SPLITS)})")
+        row = {k: r.get(k) if r.get(k) is not None else v for k, v in OPTIONAL.items()}
+        row.update({c: r[c] for c in REQUIRED})
+        try:
+            row["label"] = int(row["label"])
+            json.loads(row["extra"])
+        except (TypeError, ValueError) as e:
+            raise UserError(f"{where} ({sid}): bad label or extra ({e})") from None
+        if root is not None:
+            for c in ("video", "annotation"):
+                if row[c] and not (root / row[c]).exists():
+                    raise UserError(f"{where} ({sid}): {c} file '{row[c]}' does not exist under {root}")
+        out.append(row)
+    return out
+
+
+def read_manifest(path: Path, root: Path | None) -> list[dict]:
+    """Read and validate a manifest; `root` is where its relative paths live (None skips file checks)."""
+    return validate_rows(read_table(path).to_pylist(), str(path), root)
+
+
+def write_manifest(rows: list[dict], path: Path) -> None:
+    """Write rows (validated, without file checks) atomically, by the file's extension."""
+    path = Path(path)
+    rows = validate_rows(rows, str(path), None)
+    table = pa.Table.from_pylist(rows, schema=SCHEMA)
+    tmp = path.with_name(path.name + ".part")
+    suffix = path.suffix.lower()
+    if suffix == ".parquet":
+        pq.write_table(table, tmp)
+    elif suffix == ".csv":
+        pacsv.write_csv(table, tmp)
+    elif suffix in (".jsonl", ".json"):
+        tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
+    else:
+        raise UserError(f"{path}: unknown manifest format '{suffix}' (use .parquet, .csv or .jsonl)")
+    os.replace(tmp, path)
+
+
+def assign_splits(rows: list[dict], ratios: dict[str, float], seed: int, by: str = "stratify") -> list[dict]:
+    """Deterministic seeded splits.
+
+    by="stratify": rows are shuffled within each (group, label) stratum, strata are laid end to end, and
+    splits are dealt along that order by largest deficit, so every stratum gets its share and totals
+    match the ratios even when strata are tiny. by="group": whole groups go to one split (EgoDex: by task).
+    """
+    rng = np.random.default_rng(seed)
+    names = [s for s in SPLITS if ratios[s] > 0]
+    weights = np.array([ratios[s] for s in names], dtype=float)
+
+    def deal(n: int) -> list[str]:
+        taken = np.zeros(len(names))
+        out = []
+        for k in range(n):
+            j = int(np.argmax(weights * (k + 1) - taken))
+            taken[j] += 1
+            out.append(names[j])
+        return out
+
+    out = [dict(r) for r in rows]
+    if by == "group":
+        groups = sorted({r["group"] for r in out})
+        order = [groups[j] for j in rng.permutation(len(groups))]
+        split_of = dict(zip(order, deal(len(order))))
+        for r in out:
+            r["split"] = split_of[r["group"]]
+        return out
+    strata: dict[tuple, list[int]] = {}
+    for i in sorted(range(len(out)), key=lambda i: out[i]["sample_id"]):
+        strata.setdefault((out[i]["group"], out[i]["label"]), []).append(i)
+    order = []
+    for key in sorted(strata):
+        idx = strata[key]
+        order += [idx[j] for j in rng.permutation(len(idx))]
+    for i, name in zip(order, deal(len(order))):
+        out[i]["split"] = name
+    return out

@@ -1,0 +1,243 @@
+"""Pipeline configs (one TOML per dataset): load, validate strictly, resolve by dataset name.
+
+An unknown key or a wrong type is a UserError naming the file and the key. The resolved config is
+written into every store, so a build can tell whether a store was made by the same pipeline.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from .errors import UserError
+
+PAPER_VJEPA = "facebook/vjepa2-vitl-fpc64-256"
+PAPER_VLM = "Qwen/Qwen3-VL-2B-Thinking"
+PAPER_LAYERS = [0, 4, 8, 12, 16, 20, 24, 27]
+
+
+@dataclass
+class DatasetSection:
+    """Which adapter reads the data, where it lives by default, and what task it serves."""
+
+    name: str = ""
+    adapter: str = "physion"
+    data_dir: str = ""  # default --root; env THINKJEPA_DATA_<NAME> overrides
+    task: str = "contact"
+    default_models: str = "paper"  # paper | tiny | DIR
+    simulate_if_missing: bool = False  # physion-sim: make the default dataset on first use
+    source: str = ""  # where to get the data, shown when the folder is missing
+
+
+@dataclass
+class SamplingSection:
+    """Dual-temporal sampling: dense V-JEPA windows around the observation boundary, uniform VLM frames.
+
+    mode "window": boundary b = floor(N * observation_ratio) (or observed_frames); the dense past window
+    is the past_frames frames ending at b (stride dense_stride), the future window the future_frames
+    frames from b on. mode "episode": clip_frames = past_frames + future_frames indices spread uniformly
+    (paper Eq. 1) over the whole episode; the first past_frames are observed.
+    """
+
+    mode: str = "window"
+    observation_ratio: float = 0.5
+    observed_frames: int = 0  # > 0 overrides observation_ratio
+    past_frames: int = 32
+    future_frames: int = 32
+    dense_stride: int = 1
+    vlm_frames: int = 16  # N_u, drawn only from observed frames
+
+
+@dataclass
+class VJEPASection:
+    """V-JEPA 2 encoder: hub id or folder, and the batch of clips per forward."""
+
+    model: str = PAPER_VJEPA
+    batch_size: int = 4
+
+
+@dataclass
+class VLMSection:
+    """Qwen3-VL thinker: model, pyramid layers, prompt, greedy generation, token budget, frame size."""
+
+    model: str = PAPER_VLM
+    layers: list[int] = field(default_factory=lambda: list(PAPER_LAYERS))
+    prompt: str = "Describe this video."
+    max_new_tokens: int = 16
+    max_enc_tokens: int = 1536  # padded length of vlm/enc; a longer prefill is a recorded failure
+    frame_size: int = 256  # frames are resized to this square before Qwen's own resize rule
+    min_pixels: int = 4096  # Qwen3-VL video processor size.shortest_edge
+    max_pixels: int = 25165824  # Qwen3-VL video processor size.longest_edge
+    batch_size: int = 2
+    keep_vision: bool = False  # also store the vision tower's merged tokens
+
+
+@dataclass
+class StoreSection:
+    """Store layout: dtype of features, samples per shard (one writer owns a shard), compression level."""
+
+    dtype: str = "bfloat16"  # bfloat16 | float16 | float32
+    shard_samples: int = 8
+    clevel: int = 3
+
+
+@dataclass
+class SimulateSection:
+    """Defaults for `thinkjepa-cache simulate` when this pipeline makes its own data."""
+
+    scenarios: list[str] = field(default_factory=lambda: ["collide", "roll", "drop", "dominoes", "support", "contain"])
+    per_scenario: int = 8
+    frames: int = 48
+    fps: int = 30
+    size: int = 64
+    seed: int = 0
+
+
+@dataclass
+class SplitSection:
+    """Deterministic, stratified train/val/test split ratios used by `thinkjepa-cache manifest`."""
+
+    train: float = 0.625
+    val: float = 0.125
+    test: float = 0.25
+    seed: int = 0
+
+
+@dataclass
+class Pipeline:
+    """A fully resolved pipeline config."""
+
+    dataset: DatasetSection = field(default_factory=DatasetSection)
+    sampling: SamplingSection = field(default_factory=SamplingSection)
+    vjepa: VJEPASection = field(default_factory=VJEPASection)
+    vlm: VLMSection = field(default_factory=VLMSection)
+    store: StoreSection = field(default_factory=StoreSection)
+    split: SplitSection = field(default_factory=SplitSection)
+    simulate: SimulateSection = field(default_factory=SimulateSection)
+    source_file: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        """The config as plain data (what the store records), without the file it came from."""
+        d = dataclasses.asdict(self)
+        d.pop("source_file")
+        return d
+
+    def default_root(self) -> Path:
+        """Where the data is expected: env THINKJEPA_DATA_<NAME>, else the pipeline's data_dir."""
+        env = "THINKJEPA_DATA_" + self.dataset.name.upper().replace("-", "_")
+        return Path(os.environ.get(env) or self.dataset.data_dir or f"data/{self.dataset.name}")
+
+    def root_env_var(self) -> str:
+        return "THINKJEPA_DATA_" + self.dataset.name.upper().replace("-", "_")
+
+
+def _check_type(value: Any, hint: Any) -> bool:
+    origin = typing.get_origin(hint)
+    if origin is list:
+        (item,) = typing.get_args(hint)
+        return isinstance(value, list) and all(_check_type(v, item) for v in value)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, hint)
+
+
+def _build_section(cls, data: Any, where: str, file: str):
+    if not isinstance(data, dict):
+        raise UserError(f"{file}: [{where}] must be a table, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    for key, value in data.items():
+        if key not in known:
+            raise UserError(f"{file}: unknown key '{where}.{key}' (known: {', '.join(sorted(known))})")
+        if not _check_type(value, hints[key]):
+            raise UserError(
+                f"{file}: '{where}.{key}' must be {getattr(hints[key], '__name__', hints[key])}, got {value!r}"
+            )
+    return cls(**data)
+
+
+def validate(p: Pipeline, file: str) -> Pipeline:
+    """Cross-field checks that a type check cannot make."""
+    s = p.sampling
+    if s.mode not in ("window", "episode"):
+        raise UserError(f"{file}: 'sampling.mode' must be 'window' or 'episode', got {s.mode!r}")
+    if not 0.0 < s.observation_ratio < 1.0:
+        raise UserError(f"{file}: 'sampling.observation_ratio' must be in (0, 1), got {s.observation_ratio}")
+    for key in ("past_frames", "future_frames", "dense_stride", "vlm_frames"):
+        if getattr(s, key) < 1:
+            raise UserError(f"{file}: 'sampling.{key}' must be >= 1")
+    for key in ("past_frames", "future_frames"):
+        if getattr(s, key) % 2:
+            raise UserError(f"{file}: 'sampling.{key}' must be even (V-JEPA tubelets are 2 frames)")
+    if s.vlm_frames < 2:
+        raise UserError(f"{file}: 'sampling.vlm_frames' must be >= 2 (Eq. 1 needs two frames; Qwen's temporal patch is 2)")
+    v = p.vlm
+    if not v.layers or len(set(v.layers)) != len(v.layers) or min(v.layers) < 0:
+        raise UserError(f"{file}: 'vlm.layers' must be distinct non-negative decoder layer indices, got {v.layers}")
+    if v.max_new_tokens < 1 or v.max_enc_tokens < 1:
+        raise UserError(f"{file}: 'vlm.max_new_tokens' and 'vlm.max_enc_tokens' must be >= 1")
+    if p.store.dtype not in ("bfloat16", "float16", "float32"):
+        raise UserError(f"{file}: 'store.dtype' must be bfloat16, float16 or float32, got {p.store.dtype!r}")
+    if p.store.shard_samples < 1:
+        raise UserError(f"{file}: 'store.shard_samples' must be >= 1")
+    sp = p.split
+    if min(sp.train, sp.val, sp.test) < 0 or abs(sp.train + sp.val + sp.test - 1.0) > 1e-6:
+        raise UserError(f"{file}: split ratios must be >= 0 and sum to 1, got {sp.train}/{sp.val}/{sp.test}")
+    return p
+
+
+def load_pipeline_file(path: Path) -> Pipeline:
+    """Parse and validate one pipeline TOML."""
+    file = str(path)
+    try:
+        raw = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise UserError(f"{file}: pipeline file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise UserError(f"{file}: not valid TOML ({e})") from None
+    sections = {f.name: f.type for f in dataclasses.fields(Pipeline) if f.name != "source_file"}
+    hints = typing.get_type_hints(Pipeline)
+    kwargs = {}
+    for key, value in raw.items():
+        if key not in sections:
+            raise UserError(f"{file}: unknown section [{key}] (known: {', '.join(sections)})")
+        kwargs[key] = _build_section(hints[key], value, key, file)
+    p = Pipeline(**kwargs, source_file=file)
+    if not p.dataset.name:
+        raise UserError(f"{file}: 'dataset.name' is required")
+    return validate(p, file)
+
+
+def pipeline_dir():
+    """The shipped pipelines: `thinkjepa_cache.pipelines` in a wheel, the repo's pipelines/ in a checkout.
+
+    A wheel maps the top-level pipelines/ folder into the package (pyproject package-dir); an editable
+    install or a source checkout has no such package, and reads the folder beside the package instead.
+    """
+    try:
+        return resources.files("thinkjepa_cache.pipelines")
+    except ModuleNotFoundError:
+        return Path(__file__).resolve().parent.parent / "pipelines"
+
+
+def available_datasets() -> list[str]:
+    return sorted(p.name[:-5] for p in pipeline_dir().iterdir() if p.name.endswith(".toml"))
+
+
+def resolve_pipeline(dataset: str) -> Pipeline:
+    """`--dataset NAME` -> the shipped pipelines/NAME.toml; a path to a .toml file also works."""
+    if dataset.endswith(".toml"):
+        return load_pipeline_file(Path(dataset))
+    entry = pipeline_dir() / f"{dataset}.toml"
+    if not entry.is_file():
+        raise UserError(f"unknown dataset '{dataset}' (known: {', '.join(available_datasets())}; or pass a pipeline .toml)")
+    with resources.as_file(entry) as path:
+        return load_pipeline_file(path)

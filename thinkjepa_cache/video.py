@@ -1,0 +1,88 @@
+"""Video I/O with PyAV (it bundles FFmpeg): decode only the frames a sample needs, write test/sim mp4s.
+
+Frame index k means the k-th decoded frame in presentation order; a variable-frame-rate video is
+indexed the same way and its timestamps are reported in errors, not used for sampling.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import av
+import numpy as np
+
+from .errors import SampleError
+
+
+def probe(path: str | os.PathLike) -> tuple[int, float, int, int]:
+    """(num_frames, fps, height, width) without decoding; counts packets when the header has no count."""
+    try:
+        with av.open(str(path)) as c:
+            if not c.streams.video:
+                raise SampleError(f"{path}: no video stream")
+            s = c.streams.video[0]
+            fps = float(s.average_rate or s.guessed_rate or 0.0)
+            n = s.frames
+            if n <= 0:
+                n = sum(1 for p in c.demux(s) if p.size)
+            return int(n), fps, int(s.codec_context.height), int(s.codec_context.width)
+    except SampleError:
+        raise
+    except FileNotFoundError:
+        raise SampleError(f"{path}: file not found") from None
+    except (av.error.FFmpegError, ValueError, OSError) as e:
+        raise SampleError(f"{path}: cannot open video ({type(e).__name__}: {e})") from None
+
+
+def read_frames(path: str | os.PathLike, indices: np.ndarray) -> np.ndarray:
+    """RGB frames at the given (sorted or not) indices -> [len(indices), H, W, 3] uint8.
+
+    Decodes sequentially and stops after the last needed frame. A decode error or a video shorter
+    than the last index is a SampleError naming the file, frame and timestamp.
+    """
+    indices = np.asarray(indices, dtype=np.int64)
+    wanted = sorted(set(indices.tolist()))
+    last = wanted[-1]
+    got: dict[int, np.ndarray] = {}
+    k, t = -1, 0.0
+    try:
+        with av.open(str(path)) as c:
+            if not c.streams.video:
+                raise SampleError(f"{path}: no video stream")
+            s = c.streams.video[0]
+            for k, frame in enumerate(c.decode(s)):
+                t = float(frame.time or 0.0)
+                if k in wanted:
+                    got[k] = frame.to_ndarray(format="rgb24")
+                if k >= last:
+                    break
+    except SampleError:
+        raise
+    except FileNotFoundError:
+        raise SampleError(f"{path}: file not found") from None
+    except (av.error.FFmpegError, ValueError, OSError) as e:
+        raise SampleError(f"{path}: decode error after frame {k} (t={t:.3f}s): {type(e).__name__}: {e}") from None
+    if last not in got:
+        raise SampleError(f"{path}: video ends at frame {k} (t={t:.3f}s) but the sampling needs frame {last}")
+    shapes = {got[i].shape for i in wanted}
+    if len(shapes) != 1:
+        raise SampleError(f"{path}: frame size changes within the video ({sorted(shapes)})")
+    return np.stack([got[i] for i in indices.tolist()])
+
+
+def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: int, crf: int = 18) -> None:
+    """Write [T, H, W, 3] uint8 frames as h264 yuv420p; bit-exact flags make reruns byte-identical."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".part")
+    t, h, w, _ = frames.shape
+    with av.open(str(tmp), "w", format="mp4", options={"fflags": "+bitexact"}) as c:
+        s = c.add_stream("libx264", rate=fps, options={"crf": str(crf), "threads": "1", "preset": "medium"})
+        s.width, s.height, s.pix_fmt = w, h, "yuv420p"
+        s.codec_context.flags |= av.codec.context.Flags.bitexact
+        for img in frames:
+            for pkt in s.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")):
+                c.mux(pkt)
+        for pkt in s.encode():
+            c.mux(pkt)
+    os.replace(tmp, path)
