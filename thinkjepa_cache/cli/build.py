@@ -1,1 +1,84 @@
+"""`thinkjepa-cache build`: run the frozen models over a manifest into a Zarr store (resumable)."""
 
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from ..errors import UserError
+from ..progress import progress_bar
+from . import app
+
+
+def load_rows(pipe, root: Path | None, manifest: Path | None, simulate_ok: bool = True):
+    """The dataset root and validated manifest rows for a build; makes physion-sim's data on first use."""
+    from ..datasets import get_adapter
+    from ..manifest import assign_splits, read_manifest
+
+    root = Path(root) if root else pipe.default_root()
+    if not root.is_dir():
+        if pipe.dataset.simulate_if_missing and simulate_ok and manifest is None:
+            from ..simulate.dataset import SimOptions, simulate_dataset
+
+            sim = pipe.simulate
+            typer.echo(f"no data at {root}: simulating the default {pipe.dataset.name} dataset there", err=True)
+            simulate_dataset(root, SimOptions(scenarios=sim.scenarios, per_scenario=sim.per_scenario, frames=sim.frames,
+                                              fps=sim.fps, size=sim.size, seed=sim.seed), workers=2)
+        else:
+            raise UserError(f"dataset folder {root} not found; pass --root or set {pipe.root_env_var()} "
+                            f"(get the data: {pipe.dataset.source})")
+    if manifest is not None:
+        return root, read_manifest(Path(manifest), root)
+    default = root / "manifest.parquet"
+    if default.is_file():
+        return root, read_manifest(default, root)
+    adapter = get_adapter(pipe.dataset.adapter)
+    sp = pipe.split
+    rows = assign_splits([dict(r, split="train") for r in adapter.walk(root)],
+                         {"train": sp.train, "val": sp.val, "test": sp.test}, sp.seed, adapter.split_by)
+    from ..manifest import validate_rows
+
+    return root, validate_rows(rows, str(root), root)
+
+
+@app.command()
+def build(
+    dataset: str = typer.Option(..., help="Dataset name (pipelines/NAME.toml) or a pipeline .toml."),
+    root: Path = typer.Option(None, help="Dataset folder (default: the pipeline's data folder or $THINKJEPA_DATA_<NAME>)."),
+    manifest: Path = typer.Option(None, help="Manifest file; default <root>/manifest.parquet, else walk the root."),
+    store: Path = typer.Option(Path("cache.zarr"), help="Output Zarr store."),
+    models: str = typer.Option(None, help="paper | tiny | DIR (default: the pipeline's)."),
+    vjepa: str = typer.Option(None, help="Override the V-JEPA 2 checkpoint (hub id or folder)."),
+    vlm: str = typer.Option(None, help="Override the Qwen3-VL checkpoint (hub id or folder)."),
+    device: str = typer.Option("auto", help="auto | cpu | cuda[:N]."),
+    dtype: str = typer.Option("auto", help="Compute dtype: auto (bf16 on GPU, fp32 on CPU) | float32 | bfloat16 | float16."),
+    limit: int = typer.Option(None, help="Only the first N samples (rounded up to whole shards); rerun without it to finish."),
+    decode_workers: int = typer.Option(1, help="Decode worker processes (0: decode inline)."),
+    overwrite: bool = typer.Option(False, help="Replace an existing store built with another config."),
+    retry_failed: bool = typer.Option(False, help="Retry samples recorded as failed."),
+    no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
+) -> None:
+    """Cache V-JEPA 2 latents and Qwen3-VL hidden states. Exit 0: all done; 3: some samples failed."""
+    from ..pipeline import resolve_pipeline
+
+    pipe = resolve_pipeline(dataset)
+    root, rows = load_rows(pipe, root, manifest)
+    if limit is not None and limit < 1:
+        raise UserError("--limit must be >= 1")
+    from ..build import Models, pick_device, pick_dtype, run_build
+    from ..encoders.resolve import resolve_models
+
+    dev = pick_device(device)
+    choice = resolve_models(pipe, models, vjepa, vlm)
+    loaded = Models(choice, pipe, dev, pick_dtype(dtype, dev))
+    shard = pipe.store.shard_samples
+    n = len(rows) if limit is None else min(-(-limit // shard) * shard, len(rows))
+    with progress_bar("build", n, not no_progress) as advance:
+        res = run_build(pipe, rows, root, store, loaded, overwrite=overwrite, retry_failed=retry_failed, limit=limit,
+                        decode_workers=decode_workers, progress=advance)
+    typer.echo(f"{store}: {res.committed} samples written, {res.skipped} already done, {len(res.failed)} failed")
+    for i, reason in sorted(res.failed.items()):
+        typer.echo(f"  failed [{i}] {reason}")
+    if res.failed:
+        raise typer.Exit(3)

@@ -1,0 +1,289 @@
+"""`build`: manifest -> store. Decode ahead in worker processes, batch the frozen models, write behind.
+
+Work is done shard by shard in manifest order: a shard's samples are batched in a fixed way, encoded,
+and handed to a writer thread that stores the whole shard and then its `done` markers. A rerun skips
+shards whose samples are all committed or recorded as failed (`retry_failed` redoes those), so a killed
+build resumes, and because batches never depend on timing, reruns give identical arrays.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue
+import shutil
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import __version__
+from .datasets import get_adapter
+from .decode import PreparedSample, prepare_sample
+from .encoders.qwen import QwenThinker
+from .encoders.resolve import ModelChoice
+from .encoders.vjepa import VJEPAEncoder
+from .errors import SampleError, UserError
+from .pipeline import Pipeline
+from .store import ArraySpec, Store, config_difference, encode, fingerprint, storage_dtype
+
+
+@dataclass
+class BuildResult:
+    store: Path
+    committed: int
+    failed: dict[int, str] = field(default_factory=dict)
+    skipped: int = 0
+
+
+def pick_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise UserError(f"--device {device}: CUDA is not available on this machine (use --device cpu or auto)")
+    return torch.device(device)
+
+
+def pick_dtype(dtype: str, device: torch.device) -> torch.dtype:
+    if dtype == "auto":
+        return torch.bfloat16 if device.type == "cuda" else torch.float32
+    if dtype not in ("float32", "bfloat16", "float16"):
+        raise UserError(f"--dtype must be auto, float32, bfloat16 or float16, got {dtype!r}")
+    return getattr(torch, dtype)
+
+
+class Models:
+    """The two frozen encoders, loaded once per process."""
+
+    def __init__(self, choice: ModelChoice, pipe: Pipeline, device: torch.device, dtype: torch.dtype):
+        from transformers.utils import logging as hf_logging
+
+        hf_logging.disable_progress_bar()  # our own bar reports progress
+        self.vjepa = VJEPAEncoder(choice.vjepa, device, dtype)
+        self.vlm = QwenThinker(choice.vlm, pipe.vlm, device, dtype)
+        self.dtype = dtype
+
+    def identity(self) -> dict:
+        return {"vjepa": self.vjepa.identity, "vlm": self.vlm.identity, "compute_dtype": str(self.dtype).split(".")[-1]}
+
+
+def array_specs(pipe: Pipeline, models: Models) -> list[ArraySpec]:
+    s, v, logical = pipe.sampling, pipe.vlm, pipe.store.dtype
+    sd = storage_dtype(logical)
+    p, d, dc, L = models.vjepa.patches, models.vjepa.dim, models.vlm.dim, len(v.layers)
+    tub = models.vjepa.tubelet
+    specs = [
+        ArraySpec("vjepa/past", (s.past_frames // tub, p, d), sd, logical),
+        ArraySpec("vjepa/future", (s.future_frames // tub, p, d), sd, logical),
+        ArraySpec("vlm/enc", (L, v.max_enc_tokens, dc), sd, logical),
+        ArraySpec("vlm/enc_len", (), "int32"),
+        ArraySpec("vlm/enc_ids", (v.max_enc_tokens,), "int32"),
+        ArraySpec("vlm/ar", (L, v.max_new_tokens, dc), sd, logical),
+        ArraySpec("vlm/ar_len", (), "int32"),
+        ArraySpec("vlm/ar_ids", (v.max_new_tokens,), "int32"),
+        ArraySpec("vlm/text", (), "str"),
+        ArraySpec("frames/past", (s.past_frames,), "int32"),
+        ArraySpec("frames/future", (s.future_frames,), "int32"),
+        ArraySpec("frames/vlm", (s.vlm_frames,), "int32"),
+        ArraySpec("frames/boundary", (), "int32"),
+        ArraySpec("meta/sample_id", (), "str"),
+        ArraySpec("meta/split", (), "str"),
+        ArraySpec("meta/source", (), "str"),
+        ArraySpec("meta/num_frames", (), "int32"),
+        ArraySpec("meta/fps", (), "float32"),
+        ArraySpec("done", (), "bool"),
+        ArraySpec("failed", (), "bool"),
+        ArraySpec("failure", (), "str"),
+    ]
+    adapter = get_adapter(pipe.dataset.adapter)
+    for name, (shape, dtype) in adapter.target_specs(pipe).items():
+        specs.append(ArraySpec(f"targets/{name}", tuple(shape), dtype))
+    return specs
+
+
+def build_config(pipe: Pipeline, models: Models, rows: list[dict]) -> dict:
+    """What must match for a rerun to resume into an existing store."""
+    return {"pipeline": pipe.to_dict(), "models": models.identity(),
+            "manifest": fingerprint([[r["sample_id"], r["split"], r["video"], r["label"], r["annotation"]] for r in rows])}
+
+
+def open_or_create(path: Path, pipe: Pipeline, models: Models, rows: list[dict], overwrite: bool) -> Store:
+    config = build_config(pipe, models, rows)
+    if path.exists() and overwrite:
+        shutil.rmtree(path)
+    if path.exists():
+        store = Store.open(path, mode="r+")
+        diff = config_difference(store.attrs.get("build", {}), config)
+        if diff:
+            raise UserError(f"{path} was built with a different config ({diff[0]}"
+                            f"{f'; and {len(diff) - 1} more' if len(diff) > 1 else ''}); pass --overwrite or use another --store")
+        return store
+    v = pipe.vlm
+    attrs = {"dataset": pipe.dataset.name, "task": pipe.dataset.task, "build": config, "layers": v.layers,
+             "prompt": v.prompt, "dtype": pipe.store.dtype, "models": models.identity(),
+             "layer_semantics": "vlm layer l = hidden_states[l+1]: output of decoder layer l; the last is after the final norm",
+             "thinkjepa_version": __version__}
+    store = Store.create(path, array_specs(pipe, models), len(rows), pipe.store.shard_samples, pipe.store.clevel, attrs)
+    for name, key in (("meta/sample_id", "sample_id"), ("meta/split", "split"), ("meta/source", "video")):
+        store.array(name)[:] = np.asarray([r[key] for r in rows], dtype=object)
+    return store
+
+
+class DecodeAhead:
+    """Bounded look-ahead over prepare_sample in a process pool (or inline with workers=0), in order."""
+
+    def __init__(self, jobs: list[tuple[int, dict]], root: Path, pipe: Pipeline, workers: int, ahead: int):
+        self.jobs, self.root, self.pipe = deque(jobs), str(root), pipe
+        self.pool = mp.get_context("spawn").Pool(workers) if workers > 0 else None
+        self.ahead = max(1, ahead)
+        self.pending: deque = deque()
+
+    def _submit(self):
+        while self.jobs and len(self.pending) < self.ahead:
+            i, row = self.jobs.popleft()
+            args = (i, row, self.root, self.pipe)
+            self.pending.append(self.pool.apply_async(prepare_sample, args) if self.pool else args)
+
+    def next(self):
+        self._submit()
+        item = self.pending.popleft()
+        out = item.get() if self.pool else prepare_sample(*item)
+        self._submit()
+        return out
+
+    def close(self):
+        if self.pool:
+            self.pool.terminate()
+            self.pool.join()
+
+
+def encode_batch(models: Models, batch: list[PreparedSample]) -> list[dict]:
+    """Run the frozen models on one batch; past and future windows in separate V-JEPA forwards."""
+    past = models.vjepa.encode(torch.from_numpy(np.stack([s.past for s in batch])))  # [B, Tp/2, P, D]
+    future = models.vjepa.encode(torch.from_numpy(np.stack([s.future for s in batch])))  # [B, Tf/2, P, D]
+    vlm = models.vlm.run(torch.from_numpy(np.stack([s.vlm for s in batch])), [s.clip.vlm for s in batch],
+                         [s.fps for s in batch])
+    return [{"past": past[i], "future": future[i], "vlm": vlm[i]} for i in range(len(batch))]
+
+
+def _batches(items: list, size: int):
+    for k in range(0, len(items), size):
+        yield items[k:k + size]
+
+
+def shard_arrays(store_specs: dict[str, ArraySpec], pipe: Pipeline, n: int, results: dict[int, tuple]) -> dict:
+    """Dense numpy rows for one shard from per-sample results (zeros where a sample failed)."""
+    out = {name: np.zeros((n, *sp.shape), dtype=sp.dtype) for name, sp in store_specs.items()
+           if sp.dtype != "str" and name not in ("done", "failed")}
+    out["vlm/enc_ids"][:] = -1
+    out["vlm/ar_ids"][:] = -1
+    text = [""] * n
+    logical = pipe.store.dtype
+    for k, (prep, enc) in results.items():
+        v = enc["vlm"]
+        s_len, a_len = v.enc.shape[1], v.ar.shape[1]
+        out["vjepa/past"][k] = encode(enc["past"], logical)
+        out["vjepa/future"][k] = encode(enc["future"], logical)
+        out["vlm/enc"][k, :, :s_len] = encode(v.enc, logical)
+        out["vlm/ar"][k, :, :a_len] = encode(v.ar, logical)
+        out["vlm/enc_len"][k], out["vlm/ar_len"][k] = s_len, a_len
+        out["vlm/enc_ids"][k, :s_len] = v.enc_ids.cpu().numpy()
+        out["vlm/ar_ids"][k, :a_len] = v.ar_ids.cpu().numpy()
+        text[k] = v.text
+        out["frames/past"][k], out["frames/future"][k] = prep.clip.past, prep.clip.future
+        out["frames/vlm"][k], out["frames/boundary"][k] = prep.clip.vlm, prep.clip.boundary
+        for name, value in prep.targets.items():
+            out[f"targets/{name}"][k] = value
+        out["meta/num_frames"][k], out["meta/fps"][k] = prep.num_frames, prep.fps
+    out["vlm/text"] = np.asarray(text, dtype=object)
+    return out
+
+
+class ShardWriter:
+    """Writes finished shards in a background thread; errors surface on the next put or on close."""
+
+    def __init__(self, store: Store):
+        self.store = store
+        self.q: queue.Queue = queue.Queue(maxsize=2)
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        while (item := self.q.get()) is not None:
+            try:
+                self.store.write_shard(*item)
+            except BaseException as e:  # handed to the main thread
+                self.error = e
+                return
+
+    def put(self, *item):
+        if self.error:
+            raise self.error
+        self.q.put(item)
+
+    def close(self):
+        self.q.put(None)
+        self.thread.join()
+        if self.error:
+            raise self.error
+
+
+def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path: Path, models: Models, *, overwrite: bool = False,
+              retry_failed: bool = False, limit: int | None = None, decode_workers: int = 1,
+              progress=lambda n=1: None, shards: list[int] | None = None) -> BuildResult:
+    """Build (or resume) the store for `rows`; returns counts and the failures of this run.
+
+    The store always holds the whole manifest; `limit` builds only the shards holding the first
+    `limit` samples (rounded up to whole shards, so batches and arrays match a full build).
+    """
+    store = open_or_create(Path(store_path), pipe, models, rows, overwrite)
+    if limit is not None:
+        last = -(-min(limit, len(rows)) // store.shard_samples)
+        shards = [sh for sh in (shards if shards is not None else range(store.num_shards)) if sh < last]
+    specs = {sp.name: sp for sp in array_specs(pipe, models)}
+    done = store.done_mask()
+    failed_before = np.zeros_like(done)
+    failed_before[list(store.failures())] = True
+    resolved = done | (failed_before & ~retry_failed)
+    todo = [sh for sh in (shards if shards is not None else range(store.num_shards))
+            if not resolved[slice(*store.shard_range(sh))].all()]
+    skipped = int(sum(resolved[slice(*store.shard_range(sh))].sum() for sh in (shards if shards is not None else
+                      range(store.num_shards)) if sh not in todo))
+    progress(skipped)
+    jobs = [(i, rows[i]) for sh in todo for i in range(*store.shard_range(sh))]
+    bs = max(1, min(pipe.vjepa.batch_size, pipe.vlm.batch_size))
+    feeder = DecodeAhead(jobs, root, pipe, decode_workers, ahead=2 * bs + decode_workers)
+    writer = ShardWriter(store)
+    result = BuildResult(Path(store_path), 0, skipped=skipped)
+    try:
+        for sh in todo:
+            lo, hi = store.shard_range(sh)
+            prepared, reasons = [], [""] * (hi - lo)
+            for _ in range(lo, hi):
+                item = feeder.next()
+                if isinstance(item, tuple):
+                    reasons[item[0] - lo] = item[1]
+                    continue
+                try:
+                    models.vlm.check_prompt(item.clip.vlm, item.fps)
+                    prepared.append(item)
+                except SampleError as e:
+                    reasons[item.index - lo] = f"{rows[item.index]['sample_id']}: {e}"
+            results: dict[int, tuple] = {}
+            for batch in _batches(prepared, bs):
+                for prep, enc in zip(batch, encode_batch(models, batch)):
+                    results[prep.index - lo] = (prep, enc)
+            done_rows = np.array([k in results for k in range(hi - lo)])
+            failed_rows = np.array([bool(r) for r in reasons])
+            writer.put(sh, shard_arrays(specs, pipe, hi - lo, results), done_rows, failed_rows, reasons)
+            result.committed += int(done_rows.sum())
+            result.failed.update({lo + k: r for k, r in enumerate(reasons) if r})
+            progress(hi - lo)
+    finally:
+        feeder.close()
+        writer.close()
+    store.finalize()
+    return result

@@ -1,0 +1,52 @@
+"""Per-sample CPU work of a build, run ahead in worker processes: sample indices, decode, targets.
+
+Imports no torch, so spawned decode workers start fast. A failure comes back as a reason string
+naming the sample and file; it is recorded in the store and the build goes on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .datasets import get_adapter
+from .errors import SampleError
+from .pipeline import Pipeline
+from .sampling import SampledClip, sample_clip
+from .video import read_frames
+
+
+@dataclass
+class PreparedSample:
+    """Raw uint8 frames of one sample's three views, their indices, targets and metadata."""
+
+    index: int
+    clip: SampledClip
+    past: np.ndarray  # [Tp, H, W, 3] uint8
+    future: np.ndarray  # [Tf, H, W, 3] uint8
+    vlm: np.ndarray  # [Nu, H, W, 3] uint8, observed frames only
+    fps: float
+    num_frames: int
+    targets: dict[str, np.ndarray]
+
+
+def prepare_sample(index: int, row: dict, root: str, pipe: Pipeline) -> PreparedSample | tuple[int, str]:
+    """Everything the models need for one manifest row, or (index, reason) when the sample fails."""
+    adapter = get_adapter(pipe.dataset.adapter)
+    root_p = Path(root)
+    try:
+        n, fps = adapter.num_frames(row, root_p)
+        if not fps or fps <= 0:
+            raise SampleError("video has no frame rate; VLM timestamps need one")
+        clip = sample_clip(n, pipe.sampling)
+        # Decode the union once; split after. Only frames < boundary reach past and vlm.
+        wanted = np.unique(np.concatenate([clip.past, clip.future, clip.vlm]))
+        frames = read_frames(adapter.video_path(row, root_p), wanted)
+        pos = {int(f): k for k, f in enumerate(wanted)}
+        take = lambda idx: frames[[pos[int(i)] for i in idx]]  # noqa: E731
+        targets = adapter.targets(row, root_p, clip, pipe)
+        return PreparedSample(index, clip, take(clip.past), take(clip.future), take(clip.vlm), fps, n, targets)
+    except SampleError as e:
+        return index, f"{row['sample_id']}: {e}"

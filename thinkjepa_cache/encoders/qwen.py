@@ -1,0 +1,148 @@
+"""Frozen Qwen3-VL thinker through transformers: greedy thinking, then one teacher-forced forward.
+
+Prompt: the tokenizer's chat template with one video (the observed VLM frames, with per-frame
+timestamps in Qwen's `<t seconds>` format) and the pipeline's prompt, expanded exactly as
+Qwen3VLProcessor expands a video. Greedy generation up to max_new_tokens (stops at EOS) gives the
+thinking tokens; one forward over prompt + generated ids with output_hidden_states gives both streams.
+
+"Layer l" is hidden_states[l + 1] of that forward: the output of decoder layer l. For the last layer
+(27 in the paper model) transformers returns it after the final RMSNorm. Layers 0-2 are taken as the
+layer outputs, before deepstack adds the vision features to the next layer's input.
+"enc" states are those at the prompt positions; "ar" states those at the generated tokens' positions
+(all of them, EOS included: the teacher-forced pass also feeds the last generated token back).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..errors import SampleError
+from ..pipeline import VLMSection
+from ..preprocess import qwen_pixels
+from .resolve import weights_identity
+
+
+@dataclass
+class VLMOutput:
+    enc: torch.Tensor  # [L, S, Dc] prefill states at the pipeline's layers
+    ar: torch.Tensor  # [L, A, Dc] states of the generated tokens
+    enc_ids: torch.Tensor  # [S]
+    ar_ids: torch.Tensor  # [A]
+    text: str
+
+
+def frame_timestamps(indices: np.ndarray, fps: float, temporal: int) -> list[float]:
+    """Qwen's per-temporal-patch timestamps: mean time of the first and last frame of each group."""
+    idx = list(indices.tolist())
+    if len(idx) % temporal:
+        idx += [idx[-1]] * (temporal - len(idx) % temporal)
+    t = [i / fps for i in idx]
+    return [(t[i] + t[i + temporal - 1]) / 2 for i in range(0, len(t), temporal)]
+
+
+class QwenThinker:
+    def __init__(self, name_or_path: str, cfg: VLMSection, device: torch.device, dtype: torch.dtype):
+        from transformers import AutoTokenizer, Qwen3VLForConditionalGeneration
+
+        self.model = Qwen3VLForConditionalGeneration.from_pretrained(name_or_path, dtype=dtype).to(device).eval()
+        self.tok = AutoTokenizer.from_pretrained(name_or_path)
+        c = self.model.config
+        self.cfg, self.device, self.dtype = cfg, device, dtype
+        v = c.vision_config
+        self.patch, self.merge, self.temporal = v.patch_size, v.spatial_merge_size, v.temporal_patch_size
+        self.dim = c.text_config.hidden_size
+        self.num_layers = c.text_config.num_hidden_layers
+        bad = [l for l in cfg.layers if l >= self.num_layers]
+        if bad:
+            from ..errors import UserError
+
+            raise UserError(f"vlm.layers {bad} out of range: {name_or_path} has {self.num_layers} decoder layers (0-{self.num_layers - 1})")
+        self.video_id = c.video_token_id
+        self.eos = {c.text_config.eos_token_id} if isinstance(c.text_config.eos_token_id, int) else set(c.text_config.eos_token_id or [])
+        self.eos |= {self.tok.eos_token_id} if self.tok.eos_token_id is not None else set()
+        self.pad_id = self.tok.pad_token_id if self.tok.pad_token_id is not None else 0
+        self.identity = weights_identity(name_or_path, c)
+        messages = [{"role": "user", "content": [{"type": "video"}, {"type": "text", "text": cfg.prompt}]}]
+        self.template = self.tok.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+        self.wrapper = "<|vision_start|><|video_pad|><|vision_end|>"
+        if self.template.count(self.wrapper) != 1:
+            raise SampleError(f"{name_or_path}: chat template has no single video placeholder")
+
+    def pixels(self, frames: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int, int]]:
+        """[B, T, H, W, 3] uint8 -> ([B, S_vis, C*tp*p*p], grid) in the model's dtype."""
+        c = self.cfg
+        px, grid = qwen_pixels(frames.to(self.device), c.frame_size, self.patch, self.merge, self.temporal,
+                               c.min_pixels, c.max_pixels)
+        return px.to(self.dtype), grid
+
+    def grid(self, num_frames: int) -> tuple[int, int, int]:
+        """(gt, gh, gw) for a clip of num_frames VLM frames; frames are resized to a fixed square first."""
+        c = self.cfg
+        from ..preprocess import smart_resize
+
+        rh, rw = smart_resize(num_frames, c.frame_size, c.frame_size, self.temporal, self.patch * self.merge,
+                              c.min_pixels, c.max_pixels)
+        return (num_frames + (-num_frames % self.temporal)) // self.temporal, rh // self.patch, rw // self.patch
+
+    def check_prompt(self, indices: np.ndarray, fps: float) -> None:
+        """A SampleError when this clip's prefill would exceed vlm.max_enc_tokens (never truncated)."""
+        n = len(self.prompt_ids(indices, fps, self.grid(len(indices))))
+        if n > self.cfg.max_enc_tokens:
+            raise SampleError(f"VLM prompt has {n} tokens > vlm.max_enc_tokens={self.cfg.max_enc_tokens}; "
+                              "raise it in the pipeline (tokens are never truncated)")
+
+    def prompt_ids(self, indices: np.ndarray, fps: float, grid: tuple[int, int, int]) -> list[int]:
+        """Chat prompt with the video expanded per temporal patch: <t seconds><vision_start>pads<vision_end>."""
+        gt, gh, gw = grid
+        per_frame = gh * gw // (self.merge ** 2)
+        video = "".join(f"<{t:.1f} seconds><|vision_start|>" + "<|video_pad|>" * per_frame + "<|vision_end|>"
+                        for t in frame_timestamps(indices, fps, self.temporal)[:gt])
+        return self.tok(self.template.replace(self.wrapper, video), add_special_tokens=False)["input_ids"]
+
+    @torch.inference_mode()
+    def run(self, frames: torch.Tensor, indices: list[np.ndarray], fps: list[float]) -> list[VLMOutput]:
+        """Batch of observed VLM frames [B, T, H, W, 3] uint8 -> one VLMOutput per clip."""
+        b = frames.shape[0]
+        px, grid = self.pixels(frames)
+        prompts = [self.prompt_ids(indices[i], fps[i], grid) for i in range(b)]
+        for i in range(b):
+            self.check_prompt(indices[i], fps[i])
+        width = max(len(p) for p in prompts)
+        ids = torch.full((b, width), self.pad_id, dtype=torch.long)
+        mask = torch.zeros((b, width), dtype=torch.long)
+        for i, p in enumerate(prompts):  # left padding, so every prompt ends where generation starts
+            ids[i, width - len(p):] = torch.tensor(p)
+            mask[i, width - len(p):] = 1
+        ids, mask = ids.to(self.device), mask.to(self.device)
+        grid_thw = torch.tensor([grid] * b, device=self.device)
+        pixel_values = px.reshape(-1, px.shape[-1])  # [B*S_vis, C*tp*p*p]
+        mm = (ids == self.video_id).int() * 2  # token types: 0 text, 2 video
+        gen = self.model.generate(input_ids=ids, attention_mask=mask, pixel_values_videos=pixel_values,
+                                  video_grid_thw=grid_thw, mm_token_type_ids=mm, max_new_tokens=self.cfg.max_new_tokens,
+                                  do_sample=False, num_beams=1, pad_token_id=self.pad_id)
+        new = gen[:, width:]  # [B, A]
+        lengths = []
+        for i in range(b):
+            row = new[i].tolist()
+            stop = next((k for k, t in enumerate(row) if t in self.eos), None)
+            lengths.append(len(row) if stop is None else stop + 1)
+        full_mask = torch.cat([mask, torch.zeros_like(new)], dim=1)
+        for i, n in enumerate(lengths):
+            full_mask[i, width:width + n] = 1
+        full = torch.where(full_mask.bool(), gen, torch.full_like(gen, self.pad_id))
+        mm_full = (full == self.video_id).int() * 2
+        self.model.model.rope_deltas = None  # positions are recomputed for the new sequence
+        out = self.model(input_ids=full, attention_mask=full_mask, pixel_values_videos=pixel_values,
+                         video_grid_thw=grid_thw, mm_token_type_ids=mm_full, output_hidden_states=True, use_cache=False)
+        hs = torch.stack([out.hidden_states[l + 1] for l in self.cfg.layers], dim=1)  # [B, L, W+A, Dc]
+        results = []
+        for i in range(b):
+            s0 = width - len(prompts[i])
+            results.append(VLMOutput(
+                enc=hs[i, :, s0:width], ar=hs[i, :, width:width + lengths[i]],
+                enc_ids=full[i, s0:width], ar_ids=full[i, width:width + lengths[i]],
+                text=self.tok.decode(full[i, width:width + lengths[i]].tolist(), skip_special_tokens=False)))
+        return results
