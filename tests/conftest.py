@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
+
+# Tiny models are made once per test session in a private folder, never in the user's cache.
+os.environ["THINKJEPA_HOME"] = tempfile.mkdtemp(prefix="thinkjepa-test-home-")
 
 
 def run_main(main, args: list[str], capsys) -> tuple[int, str, str]:
@@ -33,8 +38,43 @@ def cache_cli(capsys):
 @pytest.fixture(scope="session")
 def sim_root(tmp_path_factory) -> Path:
     """24 simulated trials (6 scenarios x 4), 48 frames at 64x64: the shared small dataset."""
-    from thinkjepa_cache.simulate.dataset import SimOptions, simulate_dataset
+    import subprocess
 
     root = tmp_path_factory.mktemp("sim") / "physion-sim"
-    simulate_dataset(root, SimOptions(per_scenario=4, seed=0), workers=2)
+    subprocess.run([sys.executable, "-m", "thinkjepa_cache", "simulate", "--out", str(root), "--per-scenario", "4",
+                    "--seed", "0", "--workers", "2", "--no-progress"], check=True, capture_output=True)
     return root
+
+
+@pytest.fixture(scope="session")
+def pipe():
+    from thinkjepa_cache.pipeline import resolve_pipeline
+
+    return resolve_pipeline("physion-sim")
+
+
+@pytest.fixture(scope="session")
+def tiny_models(pipe):
+    import torch
+
+    from thinkjepa_cache.build import Models
+    from thinkjepa_cache.encoders.resolve import resolve_models
+
+    return Models(resolve_models(pipe, "tiny"), pipe, torch.device("cpu"), torch.float32)
+
+
+def sim_rows(root, pipe):
+    from thinkjepa_cache.cli.build import load_rows
+
+    return load_rows(pipe, root, None)[1]
+
+
+@pytest.fixture(scope="session")
+def sim_store(sim_root, pipe, tiny_models, tmp_path_factory):
+    """The simulated dataset built once with the tiny models."""
+    from thinkjepa_cache.build import run_build
+
+    path = tmp_path_factory.mktemp("store") / "cache.zarr"
+    res = run_build(pipe, sim_rows(sim_root, pipe), sim_root, path, tiny_models, decode_workers=0)
+    assert res.committed == 24 and not res.failed
+    return path

@@ -18,7 +18,7 @@ from thinkjepa_cache.pipeline import available_datasets, load_pipeline_file, res
 
 def test_manifest_command_splits_deterministically(cache_cli, sim_root, tmp_path):
     a, b = tmp_path / "a.parquet", tmp_path / "b.parquet"
-    assert cache_cli("manifest", "--dataset", "physion", "--root", sim_root, "--out", a)[0] == 0
+    assert cache_cli("manifest", "--dataset", "physion-sim", "--root", sim_root, "--out", a)[0] == 0
     assert cache_cli("manifest", "--dataset", "physion-sim", "--root", sim_root, "--out", b)[0] == 0
     ra, rb = read_manifest(a, sim_root), read_manifest(b, sim_root)
     assert ra == rb and len(ra) == 24
@@ -26,7 +26,7 @@ def test_manifest_command_splits_deterministically(cache_cli, sim_root, tmp_path
     assert set(splits) == {"train", "val", "test"}
     for split in ("train", "test"):  # stratified: both labels in the big splits
         assert {r["label"] for r in ra if r["split"] == split} == {0, 1}
-    code, _, _ = cache_cli("manifest", "--dataset", "physion", "--root", sim_root, "--out", a, "--seed", "7")
+    code, _, _ = cache_cli("manifest", "--dataset", "physion-sim", "--root", sim_root, "--out", a, "--seed", "7")
     assert read_manifest(a, sim_root) != rb
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -15,7 +17,13 @@ from thinkjepa_cache.video import probe, read_frames
 
 
 def _digest(root):
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+    """Bytes of every file, except mp4s, whose decoded frames stand in for them (see docs/simulate.md)."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            data = read_frames(p, np.arange(probe(p)[0])).tobytes() if p.suffix == ".mp4" else p.read_bytes()
+            out[str(p.relative_to(root))] = hashlib.sha256(data).hexdigest()
+    return out
 
 
 def test_layout_balance_and_decodable(sim_root):
@@ -34,8 +42,10 @@ def test_layout_balance_and_decodable(sim_root):
 
 
 def test_same_seed_gives_identical_files(sim_root, tmp_path):
+    # a second run of the CLI, as a user would; in a fresh process (see docs/simulate.md on x264)
     again = tmp_path / "again"
-    simulate_dataset(again, SimOptions(per_scenario=4, seed=0), workers=1)
+    subprocess.run([sys.executable, "-m", "thinkjepa_cache", "simulate", "--out", str(again), "--per-scenario", "4",
+                    "--seed", "0", "--no-progress"], check=True, capture_output=True)
     assert _digest(again) == _digest(sim_root)
 
 

@@ -33,9 +33,9 @@ from .store import ArraySpec, Store, config_difference, encode, fingerprint, sto
 @dataclass
 class BuildResult:
     store: Path
-    committed: int
-    failed: dict[int, str] = field(default_factory=dict)
-    skipped: int = 0
+    committed: int  # samples written by this run
+    failed: dict[int, str] = field(default_factory=dict)  # every failure recorded in the store
+    skipped: int = 0  # samples already committed before this run
 
 
 def pick_device(device: str) -> torch.device:
@@ -250,7 +250,7 @@ def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path: Path, mo
     resolved = done | (failed_before & ~retry_failed)
     todo = [sh for sh in (shards if shards is not None else range(store.num_shards))
             if not resolved[slice(*store.shard_range(sh))].all()]
-    skipped = int(sum(resolved[slice(*store.shard_range(sh))].sum() for sh in (shards if shards is not None else
+    skipped = int(sum(done[slice(*store.shard_range(sh))].sum() for sh in (shards if shards is not None else
                       range(store.num_shards)) if sh not in todo))
     progress(skipped)
     jobs = [(i, rows[i]) for sh in todo for i in range(*store.shard_range(sh))]
@@ -280,10 +280,10 @@ def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path: Path, mo
             failed_rows = np.array([bool(r) for r in reasons])
             writer.put(sh, shard_arrays(specs, pipe, hi - lo, results), done_rows, failed_rows, reasons)
             result.committed += int(done_rows.sum())
-            result.failed.update({lo + k: r for k, r in enumerate(reasons) if r})
             progress(hi - lo)
     finally:
         feeder.close()
         writer.close()
     store.finalize()
+    result.failed = store.failures()  # this run's and earlier ones: the exit code reports them all
     return result

@@ -23,7 +23,7 @@ def run_cli(app, debug_flag: str = "--debug") -> None:
     if debug:
         sys.argv.remove(debug_flag)
     try:
-        app(standalone_mode=False)
+        rc = app(standalone_mode=False)  # returns the code of a typer.Exit in this mode
     except UserError as e:
         if debug:
             raise
@@ -46,3 +46,5 @@ def run_cli(app, debug_flag: str = "--debug") -> None:
             print("aborted", file=sys.stderr)
             sys.exit(1)
         raise
+    if isinstance(rc, int) and rc:
+        sys.exit(rc)

@@ -71,17 +71,42 @@ def read_frames(path: str | os.PathLike, indices: np.ndarray) -> np.ndarray:
     return np.stack([got[i] for i in indices.tolist()])
 
 
-def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: int, crf: int = 18) -> None:
-    """Write [T, H, W, 3] uint8 frames as h264 yuv420p; bit-exact flags make reruns byte-identical."""
+def rgb_to_yuv420p(img: np.ndarray) -> np.ndarray:
+    """[H, W, 3] uint8 RGB -> [H*3/2, W] planar yuv420p (BT.601, limited range, 2x2 chroma mean).
+
+    Done here rather than by FFmpeg's swscale, whose cached converter carries state from one video to
+    the next and made the same frames encode differently within one process.
+    """
+    x = img.astype(np.float32)
+    r, g, b = x[..., 0], x[..., 1], x[..., 2]
+    y = 16 + (65.481 * r + 128.553 * g + 24.966 * b) / 255
+    cb = 128 + (-37.797 * r - 74.203 * g + 112.0 * b) / 255
+    cr = 128 + (112.0 * r - 93.786 * g - 18.214 * b) / 255
+    h, w = y.shape
+    sub = lambda c: c.reshape(h // 2, 2, w // 2, 2).mean(axis=(1, 3))  # noqa: E731
+    planes = [y, sub(cb).reshape(h // 4, w), sub(cr).reshape(h // 4, w)]
+    return np.clip(np.rint(np.concatenate(planes, axis=0)), 0, 255).astype(np.uint8)
+
+
+def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: int, crf: int = 18, lossless: bool = False) -> None:
+    """Write [T, H, W, 3] uint8 frames as h264 yuv420p; bit-exact flags make reruns byte-identical.
+
+    lossless: qp 0 with no B-frames, so each decoded frame depends on that frame alone (tests use it).
+    """
     path = Path(path)
     tmp = path.with_name(path.name + ".part")
     t, h, w, _ = frames.shape
+    if h % 4 or w % 2:
+        raise ValueError(f"frame size {w}x{h}: width must be even and height a multiple of 4 for yuv420p")
     with av.open(str(tmp), "w", format="mp4", options={"fflags": "+bitexact"}) as c:
-        s = c.add_stream("libx264", rate=fps, options={"crf": str(crf), "threads": "1", "preset": "medium"})
+        opts = {"qp": "0", "bf": "0"} if lossless else {"crf": str(crf)}
+        s = c.add_stream("libx264", rate=fps, options={**opts, "threads": "1", "preset": "medium"})
         s.width, s.height, s.pix_fmt = w, h, "yuv420p"
+        s.codec_context.thread_count = 1  # x264 output depends on its thread count; fix it
+        s.codec_context.thread_type = "NONE"
         s.codec_context.flags |= av.codec.context.Flags.bitexact
         for img in frames:
-            for pkt in s.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")):
+            for pkt in s.encode(av.VideoFrame.from_ndarray(rgb_to_yuv420p(img), format="yuv420p")):
                 c.mux(pkt)
         for pkt in s.encode():
             c.mux(pkt)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import json
+import multiprocessing
 import os
 import shutil
 import zlib
@@ -68,7 +69,7 @@ def _make_trial(args: tuple[SimOptions, str, int, str]) -> tuple[str, bool]:
     res = run_trial(params, opts.frames, opts.fps, opts.size, render=True)
     name = trial_name(scenario, index)
     folder = Path(out) / scenario.capitalize()
-    write_mp4(folder / "mp4s-redyellow" / f"{name}.mp4", res.frames, opts.fps)
+    write_mp4(folder / "mp4s-redyellow" / f"{name}.mp4", res.frames, opts.fps, lossless=True)
     sidecar = {
         "trial": name, "scenario": scenario, "label": res.label, "first_contact_frame": res.first_contact_frame,
         "contact_frames": res.contact_frames.astype(int).tolist(), "seed": opts.seed, "attempt": attempt,
@@ -83,8 +84,8 @@ def simulate_dataset(out: Path, opts: SimOptions, workers: int = 1, overwrite: b
     unknown = [s for s in opts.scenarios if s not in SCENARIOS]
     if unknown:
         raise UserError(f"unknown scenario(s) {', '.join(unknown)} (known: {', '.join(SCENARIOS)})")
-    if opts.per_scenario < 1 or opts.frames < 2 or opts.fps < 1 or opts.fps > 240 or opts.size < 16:
-        raise UserError("simulate needs --per-scenario >= 1, --frames >= 2, 1 <= --fps <= 240, --size >= 16")
+    if opts.per_scenario < 1 or opts.frames < 2 or not 1 <= opts.fps <= 240 or opts.size < 16 or opts.size % 4:
+        raise UserError("simulate needs --per-scenario >= 1, --frames >= 2, 1 <= --fps <= 240, --size >= 16 and a multiple of 4")
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         if not overwrite:
@@ -98,7 +99,7 @@ def simulate_dataset(out: Path, opts: SimOptions, workers: int = 1, overwrite: b
     labels: dict[str, bool] = {}
     try:
         if workers > 1:
-            with ProcessPoolExecutor(workers) as pool:
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
                 for name, label in pool.map(_make_trial, jobs):
                     labels[name] = label
                     progress()

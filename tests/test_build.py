@@ -1,0 +1,289 @@
+"""Stage one: store contents, leakage, parity with the models, determinism, resume, failures."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import dask.array as da
+import numpy as np
+import pytest
+import torch
+import zarr
+
+from conftest import sim_rows
+from thinkjepa_cache.build import Models, run_build
+from thinkjepa_cache.encoders.resolve import resolve_models
+from thinkjepa_cache.inspection import verify_store
+from thinkjepa_cache.pipeline import load_pipeline_file
+from thinkjepa_cache.preprocess import qwen_patchify, smart_resize, vjepa_pixels
+from thinkjepa_cache.store import Store, dask_array
+from thinkjepa_cache.video import read_frames, write_mp4
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _arrays(path):
+    st = Store.open(path)
+    return {name: arr[:] for name, arr in st.arrays().items()}
+
+
+def _assert_same_arrays(a, b, skip=()):
+    assert a.keys() == b.keys()
+    for k in a:
+        if k not in skip:
+            assert np.array_equal(a[k], b[k]), k
+
+
+def test_store_verifies_and_reads_with_dask(sim_store, cache_cli):
+    code, out, _ = cache_cli("verify", sim_store)
+    assert code == 0 and "24 committed samples checked, 0 problem(s)" in out
+    st = Store.open(sim_store)
+    assert st.attrs["layers"] == [0, 4, 8, 12, 16, 20, 24, 27]
+    assert st.attrs["models"]["vlm"]["sha256"]
+    for name, arr in st.arrays().items():
+        if arr.dtype.kind in "OTU":
+            continue
+        raw = da.from_zarr(zarr.open_group(str(sim_store), mode="r")[name])
+        assert raw.shape == arr.shape
+        x = dask_array(sim_store, name).compute()
+        assert x.shape == arr.shape
+        if arr.attrs.get("logical_dtype") == "bfloat16":
+            assert x.dtype == np.float32 and np.isfinite(x).all()
+    past = dask_array(sim_store, "vjepa/past")
+    assert past.shape == (24, 4, 16, 96)  # [N, Tp/2, P, D]
+    assert float(abs(past).mean().compute()) > 0
+    code, out, _ = cache_cli("info", sim_store)
+    assert code == 0 and "24 done, 0 failed" in out and "vjepa/past" in out
+    code, out, _ = cache_cli("inspect", sim_store)
+    assert code == 0 and "dask_array" in out
+
+
+def test_recorded_indices_respect_the_boundary(sim_store):
+    st = Store.open(sim_store)
+    b = st.read("frames/boundary", slice(None))
+    assert (st.read("frames/past", slice(None)).max(1) < b).all()
+    assert (st.read("frames/vlm", slice(None)).max(1) < b).all()
+    assert (st.read("frames/future", slice(None)).min(1) >= b).all()
+    labels = st.read("targets/contact", slice(None))
+    assert 0.35 <= labels.mean() <= 0.65
+
+
+def _one_video_dataset(tmp_path, name, frames, fps=30):
+    root = tmp_path / name
+    (root / "Drop" / "mp4s-redyellow").mkdir(parents=True)
+    write_mp4(root / "Drop" / "mp4s-redyellow" / "drop_0000.mp4", frames, fps, lossless=True)
+    (root / "labels.csv").write_text(",ground truth outcome\ndrop_0000,True\n")
+    return root
+
+
+def test_no_leakage_future_frames_change_nothing_observed(sim_root, pipe, tiny_models, tmp_path):
+    frames = read_frames(sim_root / "Drop" / "mp4s-redyellow" / "drop_0000.mp4", np.arange(48))
+    boundary = 24
+    changed = frames.copy()
+    changed[boundary:] = np.random.default_rng(0).integers(0, 256, changed[boundary:].shape, dtype=np.uint8)
+    ra, rb = _one_video_dataset(tmp_path, "a", frames), _one_video_dataset(tmp_path, "b", changed)
+    # the lossless videos decode to identical observed frames and different future ones
+    assert np.array_equal(read_frames(ra / "Drop/mp4s-redyellow/drop_0000.mp4", np.arange(24)),
+                          read_frames(rb / "Drop/mp4s-redyellow/drop_0000.mp4", np.arange(24)))
+    out = {}
+    for name, root in (("a", ra), ("b", rb)):
+        run_build(pipe, sim_rows(root, pipe), root, tmp_path / f"{name}.zarr", tiny_models, decode_workers=0)
+        out[name] = _arrays(tmp_path / f"{name}.zarr")
+    assert out["a"]["frames/boundary"][0] == boundary
+    for k in out["a"]:
+        if k.startswith("vlm/") or k == "vjepa/past" or k.startswith("frames/"):
+            assert np.array_equal(out["a"][k], out["b"][k]), f"{k} changed when only future frames changed"
+    assert not np.array_equal(out["a"]["vjepa/future"], out["b"]["vjepa/future"])
+
+
+@pytest.fixture(scope="module")
+def exact_store(sim_root, tiny_models, tmp_path_factory):
+    """Two samples, float32 on disk, batch 1: stored values must equal the models' own outputs exactly."""
+    tmp = tmp_path_factory.mktemp("exact")
+    text = (REPO / "pipelines" / "physion-sim.toml").read_text()
+    text = text.replace('dtype = "bfloat16"', 'dtype = "float32"').replace("shard_samples = 8", "shard_samples = 2")
+    text = text.replace("batch_size = 8", "batch_size = 1").replace("batch_size = 4", "batch_size = 1")
+    (tmp / "exact.toml").write_text(text)
+    p = load_pipeline_file(tmp / "exact.toml")
+    models = Models(resolve_models(p, "tiny"), p, torch.device("cpu"), torch.float32)
+    rows = sim_rows(sim_root, p)
+    run_build(p, rows, sim_root, tmp / "exact.zarr", models, limit=2, decode_workers=0)
+    return p, models, rows, tmp / "exact.zarr"
+
+
+def test_vjepa_parity(exact_store, sim_root):
+    from transformers import VJEPA2Model
+
+    p, models, rows, path = exact_store
+    st = Store.open(path)
+    past_idx, fut_idx = st.read("frames/past", 0), st.read("frames/future", 0)
+    frames = torch.from_numpy(read_frames(sim_root / rows[0]["video"], np.concatenate([past_idx, fut_idx])))
+    ref = VJEPA2Model.from_pretrained(models.vjepa.model.name_or_path).eval()
+    with torch.no_grad():
+        for idx, name in ((slice(0, 8), "vjepa/past"), (slice(8, 16), "vjepa/future")):
+            out = ref(pixel_values_videos=vjepa_pixels(frames[None, idx], ref.config.crop_size), skip_predictor=True)
+            expect = out.last_hidden_state.reshape(1, 4, 16, 96)[0]  # [T/2, P, D]
+            assert torch.equal(torch.from_numpy(st.read(name, 0)), expect), name
+
+
+def test_vlm_parity_with_generation_hidden_states(exact_store, sim_root):
+    p, models, rows, path = exact_store
+    st = Store.open(path)
+    th = models.vlm
+    vlm_idx = st.read("frames/vlm", 0)
+    frames = torch.from_numpy(read_frames(sim_root / rows[0]["video"], vlm_idx))[None]
+    px, grid = th.pixels(frames)
+    ids = torch.tensor([th.prompt_ids(vlm_idx, float(st.read("meta/fps", 0)), grid)])
+    mm = (ids == th.video_id).int() * 2
+    with torch.no_grad():
+        g = th.model.generate(input_ids=ids, attention_mask=torch.ones_like(ids), pixel_values_videos=px[0],
+                              video_grid_thw=torch.tensor([grid]), mm_token_type_ids=mm, max_new_tokens=p.vlm.max_new_tokens,
+                              do_sample=False, output_hidden_states=True, return_dict_in_generate=True)
+    s_len, a_len = int(st.read("vlm/enc_len", 0)), int(st.read("vlm/ar_len", 0))
+    assert s_len == ids.shape[1]
+    assert st.read("vlm/enc_ids", 0)[:s_len].tolist() == ids[0].tolist()
+    assert st.read("vlm/ar_ids", 0)[:a_len].tolist() == g.sequences[0, s_len:s_len + a_len].tolist()
+    enc, ar = st.read("vlm/enc", 0), st.read("vlm/ar", 0)  # [L, S_max, Dc], [L, A_max, Dc]
+    assert not enc[:, s_len:].any() and not ar[:, a_len:].any()  # padding is zeros
+    for j, layer in enumerate(p.vlm.layers):
+        np.testing.assert_allclose(enc[j, :s_len], g.hidden_states[0][layer + 1][0].numpy(), atol=2e-5)
+        for k in range(a_len - 1):  # generation step k+1 feeds generated token k
+            np.testing.assert_allclose(ar[j, k], g.hidden_states[k + 1][layer + 1][0, -1].numpy(), atol=2e-5)
+
+
+def test_qwen_patchify_and_resize_match_transformers():
+    import transformers.models.qwen3_vl.video_processing_qwen3_vl as vp
+
+    x = torch.randn(2, 5, 3, 64, 96)
+    ours = qwen_patchify(x, 16, 2, 2)
+    theirs, gt, gh, gw = vp.Qwen3VLVideoProcessor.patchify(None, x, patch_size=16, merge_size=2, temporal_patch_size=2)
+    assert torch.equal(ours, theirs) and (gt, gh, gw) == (3, 4, 6)
+    for t, h, w in [(32, 256, 256), (8, 64, 64), (16, 1080, 1920), (4, 20, 300), (64, 512, 512)]:
+        assert smart_resize(t, h, w, 2, 32, 4096, 25165824) == vp.smart_resize(t, h, w, 2, 32, 4096, 25165824)
+
+
+def test_full_video_processor_parity_where_torchvision_works():
+    pytest.importorskip("torchvision", reason="transformers' video processors need a working torchvision")
+    from transformers import Qwen3VLVideoProcessor
+
+    from thinkjepa_cache.preprocess import qwen_pixels
+
+    frames = torch.randint(0, 256, (1, 8, 64, 64, 3), dtype=torch.uint8)
+    proc = Qwen3VLVideoProcessor(size={"shortest_edge": 4096, "longest_edge": 25165824}, do_sample_frames=False)
+    ref = proc(videos=[frames[0].permute(0, 3, 1, 2)], return_tensors="pt", cap_pixels_per_frame=False)
+    ours, grid = qwen_pixels(frames, 64, 16, 2, 2, 4096, 25165824)
+    assert tuple(ref["video_grid_thw"][0].tolist()) == grid
+    torch.testing.assert_close(ours[0], ref["pixel_values_videos"])
+
+
+def test_two_builds_are_identical(sim_root, sim_store, pipe, tiny_models, tmp_path):
+    run_build(pipe, sim_rows(sim_root, pipe), sim_root, tmp_path / "again.zarr", tiny_models, decode_workers=2)
+    _assert_same_arrays(_arrays(sim_store), _arrays(tmp_path / "again.zarr"))
+
+
+def test_sigkill_then_resume_equals_clean_build(sim_root, sim_store, tmp_path):
+    store = tmp_path / "killed.zarr"
+    cmd = [sys.executable, "-m", "thinkjepa_cache", "build", "--dataset", "physion-sim", "--root", str(sim_root),
+           "--store", str(store), "--models", "tiny", "--no-progress", "--decode-workers", "0"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=os.environ.copy())
+    deadline = time.time() + 120
+    killed_mid = False
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            done = zarr.open_group(str(store), mode="r")["done"][:]
+            if 0 < done.sum() < 24:
+                os.kill(proc.pid, signal.SIGKILL)
+                killed_mid = True
+                break
+        except Exception:
+            pass
+        time.sleep(0.05)
+    proc.wait()
+    assert killed_mid, "the build finished before it could be killed"
+    partial = zarr.open_group(str(store), mode="r")["done"][:]
+    assert 0 < partial.sum() < 24
+    res = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
+    assert res.returncode == 0, res.stderr
+    assert f"{int(partial.sum())} already done" in res.stdout
+    _assert_same_arrays(_arrays(sim_store), _arrays(store))
+
+
+def test_broken_videos_are_recorded_failures(sim_root, sim_store, pipe, tiny_models, tmp_path, cache_cli):
+    root = tmp_path / "broken"
+    shutil.copytree(sim_root, root)
+    vids = root / "Collide" / "mp4s-redyellow"
+    (vids / "collide_0000.mp4").write_bytes(b"")  # zero bytes
+    data = (vids / "collide_0001.mp4").read_bytes()
+    (vids / "collide_0001.mp4").write_bytes(data[: len(data) // 3])  # truncated
+    (vids / "collide_0002.mp4").write_bytes(b"this is not a video at all" * 100)
+    write_mp4(vids / "collide_0003.mp4", np.zeros((10, 64, 64, 3), np.uint8), 30)  # too short
+    store = tmp_path / "b.zarr"
+    code, out, _ = cache_cli("build", "--dataset", "physion-sim", "--root", root, "--store", store, "--models", "tiny",
+                             "--no-progress", "--decode-workers", "0")
+    assert code == 3
+    assert "20 samples written" in out and "4 failed" in out
+    st = Store.open(store)
+    fails = st.failures()
+    ids = st.read("meta/sample_id", slice(None))
+    assert sorted(ids[i] for i in fails) == [f"Collide/collide_000{k}" for k in range(4)]
+    assert "collide_0000.mp4" in fails[int(np.flatnonzero(ids == "Collide/collide_0000")[0])]
+    assert "frames" in fails[int(np.flatnonzero(ids == "Collide/collide_0003")[0])]
+    good = _arrays(sim_store)
+    got = _arrays(store)
+    ok = np.flatnonzero(st.done_mask())
+    assert len(ok) == 20
+    for k in ("vjepa/past", "vjepa/future", "vlm/enc", "vlm/ar", "targets/contact"):
+        assert np.array_equal(got[k][ok], good[k][ok]), k
+    assert verify_store(store)[0] == []
+    code, out, _ = cache_cli("build", "--dataset", "physion-sim", "--root", root, "--store", store, "--models", "tiny",
+                             "--no-progress")
+    assert code == 3 and "0 samples written, 20 already done" in out  # failures are not retried by default
+
+
+def test_changed_config_refuses_with_the_difference(sim_root, sim_store, cache_cli, tmp_path):
+    store = tmp_path / "c.zarr"
+    shutil.copytree(sim_store, store)
+    code, _, err = cache_cli("build", "--dataset", "physion-sim", "--root", sim_root, "--store", store,
+                             "--models", "tiny", "--dtype", "bfloat16", "--no-progress")
+    assert code == 2 and "compute_dtype" in err and "--overwrite" in err and len(err.strip().splitlines()) == 1
+
+
+def test_incompatible_stores_stop_clearly(sim_store, tmp_path, cache_cli):
+    bad = tmp_path / "newer.zarr"
+    shutil.copytree(sim_store, bad)
+    g = zarr.open_group(str(bad), mode="r+")
+    g.attrs["format_version"] = 99
+    code, _, err = cache_cli("verify", bad)
+    assert code == 2 and "newer than this thinkjepa supports" in err
+    code, _, err = cache_cli("info", tmp_path)
+    assert code == 2 and "not a thinkjepa store" in err
+
+
+def test_missing_chunk_fails_verify(sim_store, tmp_path, cache_cli):
+    bad = tmp_path / "holes.zarr"
+    shutil.copytree(sim_store, bad)
+    chunk = next((bad / "vjepa" / "past" / "c").rglob("*"))
+    while chunk.is_dir():
+        chunk = next(chunk.iterdir())
+    chunk.unlink()
+    code, out, _ = cache_cli("verify", bad)
+    assert code == 1 and "problem(s)" in out and "vjepa/past" in out
+
+
+def test_missing_root_and_default_simulation(tmp_path, cache_cli, monkeypatch):
+    code, _, err = cache_cli("build", "--dataset", "physion", "--root", tmp_path / "none", "--store", tmp_path / "s.zarr")
+    assert code == 2 and "THINKJEPA_DATA_PHYSION" in err and "Physion" in err
+    text = (REPO / "pipelines" / "physion-sim.toml").read_text().replace("per_scenario = 8", "per_scenario = 1")
+    text = text.replace('scenarios = ["collide", "roll", "drop", "dominoes", "support", "contain"]', 'scenarios = ["drop", "roll"]')
+    text = text.replace('data_dir = "data/physion-sim"', f'data_dir = "{tmp_path / "auto"}"')
+    (tmp_path / "p.toml").write_text(text)
+    code, out, err = cache_cli("build", "--dataset", tmp_path / "p.toml", "--store", tmp_path / "auto.zarr", "--no-progress")
+    assert code == 0, err
+    assert "simulating" in err and (tmp_path / "auto" / "labels.csv").is_file() and "2 samples written" in out
