@@ -75,7 +75,6 @@ class VLMSection:
     min_pixels: int = 4096  # Qwen3-VL video processor size.shortest_edge
     max_pixels: int = 25165824  # Qwen3-VL video processor size.longest_edge
     batch_size: int = 2
-    keep_vision: bool = False  # also store the vision tower's merged tokens
 
 
 @dataclass
