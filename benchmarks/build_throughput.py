@@ -1,0 +1,69 @@
+"""Build throughput divided by models-only throughput on the same clips (goal >= 0.9 on this CPU).
+
+Bench-size models of real width (V-JEPA 2 width 1024, Qwen3-VL width 2048; few layers) so that model
+compute dominates as it does at paper scale. Models-only = encode_batch on clips already decoded in
+memory; the build adds decoding, preprocessing, encoding to the store's dtype and writing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+
+def bench_models(root: Path) -> tuple[Path, Path]:
+    from transformers import Qwen3VLForConditionalGeneration, VJEPA2Model
+
+    from thinkjepa_cache.encoders.tiny import build_tokenizer, tiny_qwen_config, tiny_vjepa_config
+
+    vcfg = tiny_vjepa_config()
+    vcfg.hidden_size, vcfg.num_attention_heads, vcfg.num_hidden_layers, vcfg.mlp_ratio = 1024, 16, 2, 4.0
+    torch.manual_seed(0)
+    VJEPA2Model(vcfg).save_pretrained(root / "vjepa")
+    tok = build_tokenizer(root / "vlm")
+    qcfg = tiny_qwen_config(tok.get_vocab(), hidden=2048, layers=28)
+    qcfg.text_config.intermediate_size = 2048
+    Qwen3VLForConditionalGeneration(qcfg).save_pretrained(root / "vlm")
+    return root / "vjepa", root / "vlm"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--per-scenario", type=int, default=2)
+    a = ap.parse_args()
+    from thinkjepa_cache.build import Models, encode_batch, run_build
+    from thinkjepa_cache.cli.build import load_rows
+    from thinkjepa_cache.decode import prepare_sample
+    from thinkjepa_cache.encoders.resolve import ModelChoice
+    from thinkjepa_cache.pipeline import resolve_pipeline
+    from thinkjepa_cache.simulate.dataset import SimOptions, simulate_dataset
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        simulate_dataset(tmp / "sim", SimOptions(per_scenario=a.per_scenario), workers=2)
+        vj, qw = bench_models(tmp / "models")
+        pipe = resolve_pipeline("physion-sim")
+        pipe.vlm.layers = [0, 4, 8, 12, 16, 20, 24, 27]
+        models = Models(ModelChoice(str(vj), str(qw), "dir"), pipe, torch.device("cpu"), torch.float32)
+        root, rows = load_rows(pipe, tmp / "sim", None)
+        bs = min(pipe.vjepa.batch_size, pipe.vlm.batch_size)
+        prepared = [prepare_sample(i, r, str(root), pipe) for i, r in enumerate(rows)]
+        encode_batch(models, prepared[:bs])  # warm-up
+        t = time.perf_counter()
+        for k in range(0, len(prepared), bs):
+            encode_batch(models, prepared[k:k + bs])
+        t_models = time.perf_counter() - t
+        t = time.perf_counter()
+        run_build(pipe, rows, root, tmp / "bench.zarr", models, decode_workers=1)
+        t_build = time.perf_counter() - t
+    n = len(rows)
+    print(f"models only: {n / t_models:.2f} clips/s; build: {n / t_build:.2f} clips/s; "
+          f"build / models = {t_models / t_build:.3f} ({n} clips, batch {bs}, CPU)")
+
+
+if __name__ == "__main__":
+    main()
