@@ -129,8 +129,7 @@ class Pipeline:
 
     def default_root(self) -> Path:
         """Where the data is expected: env THINKJEPA_DATA_<NAME>, else the pipeline's data_dir."""
-        env = "THINKJEPA_DATA_" + self.dataset.name.upper().replace("-", "_")
-        return Path(os.environ.get(env) or self.dataset.data_dir or f"data/{self.dataset.name}")
+        return Path(os.environ.get(self.root_env_var()) or self.dataset.data_dir or f"data/{self.dataset.name}")
 
     def root_env_var(self) -> str:
         return "THINKJEPA_DATA_" + self.dataset.name.upper().replace("-", "_")

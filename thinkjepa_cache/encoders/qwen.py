@@ -89,7 +89,9 @@ class QwenThinker:
 
     def check_prompt(self, indices: np.ndarray, fps: float) -> None:
         """A SampleError when this clip's prefill would exceed vlm.max_enc_tokens (never truncated)."""
-        n = len(self.prompt_ids(indices, fps, self.grid(len(indices))))
+        self._check_length(len(self.prompt_ids(indices, fps, self.grid(len(indices)))))
+
+    def _check_length(self, n: int) -> None:
         if n > self.cfg.max_enc_tokens:
             raise SampleError(f"VLM prompt has {n} tokens > vlm.max_enc_tokens={self.cfg.max_enc_tokens}; "
                               "raise it in the pipeline (tokens are never truncated)")
@@ -108,8 +110,8 @@ class QwenThinker:
         b = frames.shape[0]
         px, grid = self.pixels(frames)
         prompts = [self.prompt_ids(indices[i], fps[i], grid) for i in range(b)]
-        for i in range(b):
-            self.check_prompt(indices[i], fps[i])
+        for p in prompts:
+            self._check_length(len(p))
         width = max(len(p) for p in prompts)
         ids = torch.full((b, width), self.pad_id, dtype=torch.long)
         mask = torch.zeros((b, width), dtype=torch.long)
