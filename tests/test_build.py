@@ -280,7 +280,7 @@ def test_missing_chunk_fails_verify(sim_store, tmp_path, cache_cli):
 def test_missing_root_and_default_simulation(tmp_path, cache_cli, monkeypatch):
     code, _, err = cache_cli("build", "--dataset", "physion", "--root", tmp_path / "none", "--store", tmp_path / "s.zarr")
     assert code == 2 and "THINKJEPA_DATA_PHYSION" in err and "Physion" in err
-    text = (REPO / "pipelines" / "physion-sim.toml").read_text().replace("per_scenario = 8", "per_scenario = 1")
+    text = (REPO / "pipelines" / "physion-sim.toml").read_text().replace("per_scenario = 32", "per_scenario = 1")
     text = text.replace('scenarios = ["collide", "roll", "drop", "dominoes", "support", "contain"]', 'scenarios = ["drop", "roll"]')
     text = text.replace('data_dir = "data/physion-sim"', f'data_dir = "{tmp_path / "auto"}"')
     (tmp_path / "p.toml").write_text(text)

@@ -123,6 +123,7 @@ def open_or_create(path: Path, pipe: Pipeline, models: Models, rows: list[dict],
     v = pipe.vlm
     attrs = {"dataset": pipe.dataset.name, "task": pipe.dataset.task, "build": config, "layers": v.layers,
              "prompt": v.prompt, "dtype": pipe.store.dtype, "models": models.identity(),
+             "special_ids": models.vlm.special_ids,
              "layer_semantics": "vlm layer l = hidden_states[l+1]: output of decoder layer l; the last is after the final norm",
              "thinkjepa_version": __version__}
     store = Store.create(path, array_specs(pipe, models), len(rows), pipe.store.shard_samples, pipe.store.clevel, attrs)

@@ -110,9 +110,10 @@ def write_manifest(rows: list[dict], path: Path) -> None:
 def assign_splits(rows: list[dict], ratios: dict[str, float], seed: int, by: str = "stratify") -> list[dict]:
     """Deterministic seeded splits.
 
-    by="stratify": rows are shuffled within each (group, label) stratum, strata are laid end to end, and
-    splits are dealt along that order by largest deficit, so every stratum gets its share and totals
-    match the ratios even when strata are tiny. by="group": whole groups go to one split (EgoDex: by task).
+    by="stratify": rows are shuffled within each (group, label) stratum, interleaved so that each
+    stratum is spread evenly along one order, and each row goes to the split most behind its share
+    overall, within its label and within its stratum: totals and every label and stratum come close to
+    the ratios, even when strata are tiny. by="group": whole groups go to one split (EgoDex: by task).
     """
     rng = np.random.default_rng(seed)
     names = [s for s in SPLITS if ratios[s] > 0]
@@ -138,10 +139,21 @@ def assign_splits(rows: list[dict], ratios: dict[str, float], seed: int, by: str
     strata: dict[tuple, list[int]] = {}
     for i in sorted(range(len(out)), key=lambda i: out[i]["sample_id"]):
         strata.setdefault((out[i]["group"], out[i]["label"]), []).append(i)
-    order = []
-    for key in sorted(strata):
+    spread = []  # each stratum's rows spread evenly along the dealing order, so each gets its share
+    for s, key in enumerate(sorted(strata)):
         idx = strata[key]
-        order += [idx[j] for j in rng.permutation(len(idx))]
-    for i, name in zip(order, deal(len(order))):
-        out[i]["split"] = name
+        spread += [((r + 0.5) / len(idx), s, idx[j]) for r, j in enumerate(rng.permutation(len(idx)))]
+    order = [i for _, _, i in sorted(spread)]
+    counts: dict = {}  # taken per split, for all rows, per label and per stratum
+    for i in order:
+        keys = ("all", ("label", out[i]["label"]), (out[i]["group"], out[i]["label"]))
+        score = np.zeros(len(names))
+        for key in keys:
+            seen, taken = counts.setdefault(key, [0, np.zeros(len(names))])
+            score += weights * (seen + 1) - taken  # how far each split is behind its share
+        j = int(np.argmax(score))
+        for key in keys:
+            counts[key][0] += 1
+            counts[key][1][j] += 1
+        out[i]["split"] = names[j]
     return out

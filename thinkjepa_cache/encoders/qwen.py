@@ -67,6 +67,11 @@ class QwenThinker:
         self.identity = weights_identity(name_or_path, c)
         messages = [{"role": "user", "content": [{"type": "video"}, {"type": "text", "text": cfg.prompt}]}]
         self.template = self.tok.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+        self.special_ids = {  # stored in the store's attributes so the trainer can filter tokens by id
+            "think": [i for i in self.tok.convert_tokens_to_ids(["<think>", "</think>"]) if i is not None],
+            "video": [self.video_id],
+            "vision_markers": [i for i in self.tok.convert_tokens_to_ids(["<|vision_start|>", "<|vision_end|>"]) if i is not None],
+        }
         self.wrapper = "<|vision_start|><|video_pad|><|vision_end|>"
         if self.template.count(self.wrapper) != 1:
             raise SampleError(f"{name_or_path}: chat template has no single video placeholder")

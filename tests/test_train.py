@@ -1,0 +1,261 @@
+"""Stage two: data over a store, predictor and guidance shapes, causality, per-sample guidance, resume."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from thinkjepa_cache.errors import UserError
+from thinkjepa_train.config import TrainConfig
+from thinkjepa_train.data import Layout, ShardShuffleSampler, StoreData
+from thinkjepa_train.loop import evaluate, fit, load_run
+from thinkjepa_train.models.conditioning import pyramid_level
+from thinkjepa_train.models.predictor import Predictor, frame_causal_mask
+from thinkjepa_train.models.world import WorldModel
+from thinkjepa_train.synthetic import THINK_IDS, write_synthetic_store
+
+QUIET = dict(progress=False, echo=lambda *a: None)
+SMALL = dict(dim=32, depth=2, heads=2, log_every=1000)
+
+
+@pytest.fixture(scope="module")
+def syn(tmp_path_factory) -> Path:
+    return write_synthetic_store(tmp_path_factory.mktemp("syn") / "syn.zarr")
+
+
+def layout(**kw) -> Layout:
+    base = dict(past_steps=2, future_steps=2, stored_future_steps=2, patches=4, grid=(2, 2), dim=32, frames_per_step=2,
+                vlm_layers=(0, 4, 8), vlm_dim=16, enc_tokens=12, ar_tokens=6, joints=4, action_dim=0)
+    return Layout(**{**base, **kw})
+
+
+def batch_for(lay: Layout, b: int = 3, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    L = len(lay.vlm_layers)
+    out = {"past": torch.randn(b, lay.past_steps, lay.patches, lay.dim, generator=g),
+           "future": torch.randn(b, lay.stored_future_steps, lay.patches, lay.dim, generator=g),
+           "contact": torch.tensor([0.0, 1.0, 1.0][:b]),
+           "traj": torch.randn(b, lay.future_steps * 2, lay.joints, 3, generator=g),
+           "traj_past": torch.randn(b, lay.past_steps * 2, lay.joints, 3, generator=g),
+           "traj_valid": torch.ones(b, lay.future_steps * 2, lay.joints, dtype=torch.bool)}
+    for s, n in (("enc", lay.enc_tokens), ("ar", lay.ar_tokens)):
+        out[f"{s}_mean"] = torch.randn(b, L, lay.vlm_dim, generator=g)
+        out[f"{s}_tok"] = torch.randn(b, L, n, lay.vlm_dim, generator=g)
+        out[f"{s}_mask"] = torch.rand(b, n, generator=g) > 0.3
+    if lay.action_dim:
+        out["actions"] = torch.randn(b, lay.past_steps + lay.stored_future_steps, lay.action_dim, generator=g)
+    return out
+
+
+@pytest.mark.parametrize("conditioning", ["film", "xattn", "adaln", "none"])
+@pytest.mark.parametrize("sources", [["enc"], ["ar"], ["enc", "ar"]])
+@pytest.mark.parametrize("levels", [1, 3])
+def test_shapes_for_every_conditioning_source_and_layer_selection(conditioning, sources, levels):
+    lay = layout(vlm_layers=(0, 4, 8)[:levels])
+    cfg = TrainConfig(conditioning=conditioning, sources=sources, **SMALL)
+    batch = batch_for(lay)
+    batch = {k: (v[:, :levels] if k.endswith(("_mean", "_tok")) else v) for k, v in batch.items()}
+    for task in ("contact", "trajectory"):
+        out = WorldModel(cfg, lay, task)(batch)
+        assert out["future_hat"].shape == (3, 2, 4, 32)  # [B, tf, P, D]
+        if task == "contact":
+            assert out["logit"].shape == (3,)
+        else:
+            assert out["traj"].shape == (3, 4, 4, 3)  # [B, tf frames, J, 3]
+        assert torch.isfinite(out["future_hat"]).all()
+
+
+def test_baselines_and_observed_only_head_shapes():
+    lay = layout()
+    batch = batch_for(lay)
+    out = WorldModel(TrainConfig(model="vlm-only", **SMALL), lay, "trajectory")(batch)
+    assert out["traj"].shape == (3, 4, 4, 3) and "future_hat" not in out
+    out = WorldModel(TrainConfig(model="persistence", **SMALL), lay, "trajectory")(batch)
+    assert torch.equal(out["traj"], batch["traj_past"][:, -1:].expand(-1, 4, -1, -1))
+    assert torch.equal(out["future_hat"], batch["past"][:, -1:].expand(-1, 2, -1, -1))
+    m = WorldModel(TrainConfig(contact_head="observed", **SMALL), lay, "contact")
+    assert m.predictor is None and m(batch)["logit"].shape == (3,)
+
+
+def test_pyramid_mapping_conditions_every_block():
+    assert [pyramid_level(i, 12, 8) for i in range(12)] == [0, 1, 1, 2, 3, 3, 4, 4, 5, 6, 6, 7]
+    assert [pyramid_level(i, 12, 1) for i in range(12)] == [0] * 12  # one layer: every block, not only the first
+    lay = layout(vlm_layers=(8,))
+    m = WorldModel(TrainConfig(conditioning="film", **SMALL), lay, "contact")
+    with torch.no_grad():
+        m.conditioner.gates.fill_(1.0)
+    b = batch_for(lay)
+    b = {k: (v[:, :1] if k.endswith("_mean") else v) for k, v in b.items()}
+    g = m.conditioner(b)
+    assert all(g.for_block(i)["film"][0].abs().sum() > 0 for i in range(2))
+
+
+def test_gates_start_closed_so_guidance_changes_nothing_at_init():
+    lay = layout()
+    for cond in ("film", "xattn", "adaln"):
+        cfg = TrainConfig(conditioning=cond, **SMALL)
+        m = WorldModel(cfg, lay, "contact")
+        torch.manual_seed(0)
+        plain = WorldModel(TrainConfig(conditioning="none", **SMALL), lay, "contact")
+        plain.predictor.load_state_dict({k: v for k, v in m.predictor.state_dict().items() if k in plain.predictor.state_dict()})
+        b = batch_for(lay)
+        with torch.no_grad():
+            assert torch.allclose(m.predictor(b["past"], 2, m.guidance(b)), plain.predictor(b["past"], 2), atol=1e-6)
+
+
+def test_causality_prediction_at_step_t_ignores_later_context():
+    torch.manual_seed(0)
+    p = Predictor(in_dim=16, dim=32, depth=2, heads=2, grid=(2, 2), action_dim=3).eval()
+    past = torch.randn(2, 4, 4, 16)
+    actions = torch.randn(2, 6, 3)
+    with torch.no_grad():
+        ref = p(past, 2, actions=actions, all_positions=True)  # [B, 6, P, D]
+        for t in range(5):
+            later = past.clone()
+            later[:, t + 1:] += torch.randn_like(later[:, t + 1:]) * 5  # context after step t changes
+            acts = actions.clone()
+            acts[:, t + 1:] = torch.randn_like(acts[:, t + 1:])
+            out = p(later, 2, actions=acts, all_positions=True)
+            assert torch.allclose(out[:, :t + 1], ref[:, :t + 1], atol=1e-5), f"step <= {t} saw the future"
+            assert not torch.allclose(out[:, t + 1:], ref[:, t + 1:])
+    mask = frame_causal_mask(3, 2)
+    assert mask.tolist()[2] == [True, True, True, True, False, False]  # token 2 is at step 1: sees steps 0-1
+
+
+def test_guidance_is_per_sample_not_batch_averaged():
+    """Each sample's prediction depends on its own VLM features only."""
+    lay = layout()
+    for cond in ("film", "xattn", "adaln"):
+        m = WorldModel(TrainConfig(conditioning=cond, **SMALL), lay, "contact").eval()
+        with torch.no_grad():  # open the gates (and adaLN's zero-initialised output)
+            for name, prm in m.conditioner.named_parameters():
+                if "gates" in name:
+                    prm.fill_(1.0)
+            if cond == "adaln":
+                for mlp in m.conditioner.mlps:
+                    torch.nn.init.normal_(mlp[-1].weight, std=0.1)
+        b = batch_for(lay)
+        b2 = {k: v.clone() for k, v in b.items()}
+        for k in ("enc_mean", "ar_mean", "enc_tok", "ar_tok"):
+            b2[k][1] += 3.0  # change sample 1's VLM features only
+        with torch.no_grad():
+            y1, y2 = m(b)["future_hat"], m(b2)["future_hat"]
+        assert torch.allclose(y1[[0, 2]], y2[[0, 2]], atol=1e-5), cond
+        assert not torch.allclose(y1[1], y2[1]), cond
+
+
+def test_film_beats_none_and_permuted_vlm_features_remove_the_gain(syn, tmp_path):
+    """The label lives in the VLM features only: film must learn it, none cannot, permuting them kills it."""
+    permuted = write_synthetic_store(tmp_path / "permuted.zarr", permute_vlm=True)
+    acc = {}
+    for cond in ("film", "none"):
+        cfg = TrainConfig(store=str(syn), conditioning=cond, epochs=12, lr=1e-3, **SMALL)
+        fit(cfg, tmp_path / cond, **QUIET)
+        model, data, c = load_run(tmp_path / cond, "last", torch.device("cpu"))
+        acc[cond] = evaluate(model, data, "all", torch.device("cpu"), c)["acc"]
+        if cond == "film":
+            model, data, c = load_run(tmp_path / cond, "last", torch.device("cpu"), str(permuted))
+            acc["film-permuted"] = evaluate(model, data, "all", torch.device("cpu"), c)["acc"]
+    assert acc["film"] > 0.85, acc
+    assert acc["none"] < 0.7, acc
+    assert acc["film-permuted"] < 0.7, acc
+
+
+def test_resume_ends_with_the_same_weights(syn, tmp_path):
+    cfg = TrainConfig(store=str(syn), epochs=2, checkpoint_every=3, **SMALL)
+    fit(cfg, tmp_path / "clean", **QUIET)
+    # an interrupted run: stops after step 4 without saving; its last checkpoint is from step 3
+    fit(cfg, tmp_path / "cut", stop_after=4, **QUIET)
+    assert json.loads((tmp_path / "cut" / "last.json").read_text())["step"] == 3
+    fit(cfg, tmp_path / "cut", resume=True, **QUIET)
+    from safetensors.torch import load_file
+
+    a, b = load_file(tmp_path / "clean" / "last.safetensors"), load_file(tmp_path / "cut" / "last.safetensors")
+    assert a.keys() == b.keys()
+    for k in a:
+        if k.startswith(("model.", "optim.")):
+            assert torch.equal(a[k], b[k]), k
+
+
+def test_resume_refuses_a_changed_config_and_a_rerun_without_resume(syn, tmp_path):
+    cfg = TrainConfig(store=str(syn), epochs=1, **SMALL)
+    fit(cfg, tmp_path / "r", **QUIET)
+    with pytest.raises(UserError, match="--resume"):
+        fit(cfg, tmp_path / "r", **QUIET)
+    with pytest.raises(UserError, match="lr"):
+        fit(TrainConfig(store=str(syn), epochs=2, **{**SMALL, "log_every": 1000}, lr=5e-4), tmp_path / "r", resume=True, **QUIET)
+
+
+def test_vlm_token_means_mask_padding_and_dropped_tokens(syn):
+    from thinkjepa_cache.store import Store
+
+    data = StoreData(TrainConfig(store=str(syn), drop_tokens="think", layers="0,8"))
+    assert data.drop == THINK_IDS and data.layout.vlm_layers == (0, 8)
+    ds = data.dataset("train")
+    item = ds[3]
+    i = int(ds.indices[3])
+    st = Store.open(syn)
+    ar = st.read("vlm/ar", i)[[0, 2]]  # [2, A, Dc]
+    ids, n = st.array("vlm/ar_ids")[i], int(st.array("vlm/ar_len")[i])
+    keep = (np.arange(len(ids)) < n) & ~np.isin(ids, THINK_IDS)
+    assert not keep[0]  # the </think> marker is left out
+    np.testing.assert_allclose(item["ar_mean"].numpy(), ar[:, keep].mean(1), rtol=1e-6)
+
+
+def test_layer_selection():
+    from thinkjepa_train.data import select_layers
+
+    stored = [0, 4, 8, 12, 16, 20, 24, 27]
+    assert select_layers("all", stored) == list(range(8))
+    assert select_layers("last", stored) == [7]
+    assert select_layers("mid", stored) == [4]
+    assert select_layers("0,27", stored) == [0, 7]
+    with pytest.raises(UserError, match="not in the store"):
+        select_layers("5", stored)
+
+
+def test_shard_sampler_is_seeded_shard_local_and_splits_ranks():
+    shards = np.repeat(np.arange(4), 8)  # 32 positions in 4 shards
+    s = ShardShuffleSampler(shards, seed=1)
+    s.set_epoch(0)
+    order = s.order()
+    assert sorted(order.tolist()) == list(range(32))
+    assert all(len(set(shards[order[k:k + 8]])) == 1 for k in range(0, 32, 8))  # one shard at a time
+    s.set_epoch(1)
+    assert not np.array_equal(s.order(), order)
+    s.set_epoch(0, start=5)
+    assert list(s) == order[5:].tolist()
+    ranks = [ShardShuffleSampler(shards, seed=1, rank=r, world=2) for r in range(2)]
+    parts = [r.order() for r in ranks]
+    assert len(parts[0]) == len(parts[1]) == 16 and not set(parts[0]) & set(parts[1])
+
+
+def test_store_checks_name_what_is_missing(syn, tmp_path):
+    bad = tmp_path / "nope.zarr"
+    with pytest.raises(UserError, match="not a thinkjepa store"):
+        StoreData(TrainConfig(store=str(bad)))
+    with pytest.raises(UserError, match="--task"):
+        TrainConfig(task="segmentation").validate()
+    with pytest.raises(UserError, match="holds 2 past"):
+        StoreData(TrainConfig(store=str(syn), past_steps=3))
+
+
+def test_trajectory_and_rollout_tasks_train_and_roll_out(syn, tmp_path):
+    from thinkjepa_train.loop import rollout_eval
+
+    m = fit(TrainConfig(store=str(syn), task="trajectory", epochs=1, **SMALL), tmp_path / "traj", **QUIET)
+    assert {"ade", "fde", "acc", "latent_fd"} <= set(m)
+    m = fit(TrainConfig(store=str(syn), task="rollout", past_steps=1, epochs=20, lr=3e-3, **SMALL), tmp_path / "roll", **QUIET)
+    assert {"fd", "sl1", "cd"} <= set(m)
+    model, data, cfg = load_run(tmp_path / "roll", "best", torch.device("cpu"))
+    assert data.layout.future_steps == 1 and data.layout.action_dim == 8  # 2 frames x 4 per step
+    res = rollout_eval(model, data, "test", [2, 4, 8], torch.device("cpu"), cfg)
+    assert set(res["horizons"]["4"]) == {"latent_fd", "latent_sl1", "latent_cd"}
+    assert "skipped" in res["horizons"]["8"]  # the store holds 4 future frames
+    p = fit(TrainConfig(store=str(syn), task="rollout", model="persistence", past_steps=1, epochs=1, **SMALL),
+            tmp_path / "persist", **QUIET)
+    assert p["fd"] > m["fd"]  # the learned action-conditioned rollout beats copy-last

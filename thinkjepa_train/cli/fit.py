@@ -1,0 +1,60 @@
+"""`fit`: train the predictor and head from a store (defaults chain from `thinkjepa-cache build`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from . import app
+
+
+@app.command()
+def fit(
+    store: Path = typer.Option(Path("cache.zarr"), help="Stage-one store."),
+    task: str = typer.Option("", help="contact | trajectory | rollout (default: the store's dataset's task)."),
+    model: str = typer.Option("jepa", help="jepa (predictor + head) | vlm-only | persistence (baselines)."),
+    conditioning: str = typer.Option("film", help="film | xattn | adaln | none (the V-JEPA predictor baseline)."),
+    sources: str = typer.Option("enc,ar", help="VLM streams: enc (prefill), ar (thinking tokens) or enc,ar."),
+    layers: str = typer.Option("all", help="all | last | mid | comma list of stored layer numbers."),
+    drop_tokens: str = typer.Option("", help="think (drop <think> markers) or a comma list of token ids to leave out."),
+    contact_head: str = typer.Option("full", help="full (observed + predicted latents) | observed (observed only)."),
+    past_steps: int = typer.Option(0, help="Context latent steps (0 = all stored)."),
+    future_steps: int = typer.Option(0, help="Predicted latent steps per block (0 = all stored; rollout: = past)."),
+    dim: int = typer.Option(0, help="Predictor width (0 = auto)."),
+    depth: int = typer.Option(0, help="Predictor depth (0 = auto)."),
+    heads: int = typer.Option(0, help="Predictor heads (0 = auto)."),
+    epochs: int = typer.Option(20),
+    batch_size: int = typer.Option(8),
+    lr: float = typer.Option(1e-4, help="Predictor and conditioning learning rate."),
+    head_lr: float = typer.Option(1e-3),
+    weight_decay: float = typer.Option(1e-4),
+    schedule: str = typer.Option("cosine", help="cosine | step | constant, after linear warmup."),
+    latent_loss: str = typer.Option("mse", help="mse | l1"),
+    latent_weight: float = typer.Option(1.0),
+    task_weight: float = typer.Option(1.0),
+    seed: int = typer.Option(0),
+    device: str = typer.Option("auto", help="auto | cpu | cuda[:N]"),
+    workers: int = typer.Option(0, help="DataLoader worker processes."),
+    checkpoint_every: int = typer.Option(0, help="Also checkpoint every N steps (0 = epoch ends)."),
+    out: Path = typer.Option(None, help="Run folder (default runs/<task>-<model or conditioning>)."),
+    resume: bool = typer.Option(False, help="Continue the run in --out from its last checkpoint."),
+    progress: bool = typer.Option(True),
+) -> None:
+    """Train; evaluates on the val split each epoch and keeps the best checkpoint by the task's metric."""
+    from ..config import TrainConfig
+    from ..data import StoreData
+    from ..loop import fit as run_fit
+
+    cfg = TrainConfig(store=str(store), task=task, model=model, conditioning=conditioning,
+                      sources=[s.strip() for s in sources.split(",") if s.strip()], layers=layers,
+                      drop_tokens=drop_tokens, contact_head=contact_head, past_steps=past_steps,
+                      future_steps=future_steps, dim=dim, depth=depth, heads=heads, epochs=epochs,
+                      batch_size=batch_size, lr=lr, head_lr=head_lr, weight_decay=weight_decay, schedule=schedule,
+                      latent_loss=latent_loss, latent_weight=latent_weight, task_weight=task_weight, seed=seed,
+                      device=device, workers=workers, checkpoint_every=checkpoint_every).validate()
+    if out is None:
+        resolved = StoreData(cfg).task
+        out = Path("runs") / f"{resolved}-{cfg.conditioning if cfg.model == 'jepa' else cfg.model}"
+    typer.echo(f"run folder: {out}")
+    run_fit(cfg, out, resume=resume, progress=progress, echo=typer.echo)

@@ -1,0 +1,47 @@
+"""`predict`: per-sample predictions of a trained run (contact probabilities or trajectories) to Parquet."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from . import app
+
+
+@app.command()
+def predict(
+    run: Path = typer.Option(..., help="Run folder written by `fit`."),
+    split: str = typer.Option("test", help="train | val | test | all"),
+    out: Path = typer.Option(None, help="Parquet file (default RUN/predictions-<split>.parquet)."),
+    checkpoint: str = typer.Option("best"),
+    store: Path = typer.Option(None, help="Another store of the same layout (default: the run's)."),
+    device: str = typer.Option("auto"),
+) -> None:
+    """One row per sample with its sample_id: prob and label (contact) or pred/true trajectories (flattened)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from ..loop import evaluate, load_run, pick_device
+
+    dev = pick_device(device)
+    model, data, cfg = load_run(run, checkpoint, dev, str(store) if store else None)
+    arrays = evaluate(model, data, split, dev, cfg, keep=True)["_arrays"]
+    idx = arrays["index"]
+    cols = {"sample_id": data.sample_id[idx].tolist(), "index": idx.tolist()}
+    if data.task == "contact":
+        cols.update(prob=arrays["prob"].tolist(), label=arrays["label"].astype(int).tolist())
+    if data.task == "trajectory":
+        t, j = arrays["traj_hat"].shape[1:3]
+        cols.update(trajectory=arrays["traj_hat"].reshape(len(idx), -1).tolist(),
+                    target=arrays["traj"].reshape(len(idx), -1).tolist())
+        meta = {b"trajectory_shape": f"{t},{j},3".encode()}
+    if data.task == "rollout":
+        cols.update(latent_fd=__import__("numpy").linalg.norm(arrays["future_hat"] - arrays["future"], axis=-1)
+                    .reshape(len(idx), -1).mean(1).tolist())
+    table = pa.table(cols)
+    if data.task == "trajectory":
+        table = table.replace_schema_metadata(meta)
+    path = out or run / f"predictions-{split}.parquet"
+    pq.write_table(table, path)
+    typer.echo(f"wrote {len(idx)} predictions to {path}")

@@ -1,0 +1,46 @@
+"""`tabulate`: several runs' eval JSONs as one markdown table, like the paper's ablations."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from thinkjepa_cache.errors import UserError
+
+from . import app
+
+COLUMNS = {"contact": ["acc", "balanced_acc", "auc"], "trajectory": ["ade", "fde", "acc"],
+           "rollout": ["fd", "sl1", "cd"]}
+
+
+def table(runs: list[Path], split: str) -> str:
+    rows, task = [], None
+    for run in runs:
+        path = run / f"eval-{split}.json"
+        if not path.is_file():
+            raise UserError(f"{path} is missing; run `thinkjepa-train eval --run {run} --split {split}` first")
+        m = json.loads(path.read_text())
+        if task and m["task"] != task:
+            raise UserError(f"{run} is a {m['task']} run; the table holds {task} runs")
+        task = m["task"]
+        rows.append(m)
+    cols = COLUMNS[task]
+    lines = [f"| run | model | conditioning | {' | '.join(cols)} |", "|" + " --- |" * (len(cols) + 3)]
+    for run, m in zip(runs, rows):
+        lines.append(f"| {run.name} | {m['model']} | {m['conditioning']} | " + " | ".join(f"{m[c]:.3f}" for c in cols) + " |")
+    return "\n".join(lines)
+
+
+@app.command()
+def tabulate(
+    runs: list[Path] = typer.Argument(..., help="Run folders, each evaluated with `eval` on --split."),
+    split: str = typer.Option("test"),
+    out: Path = typer.Option(None, help="Also write the table to this markdown file."),
+) -> None:
+    """Print a markdown table of the runs' metrics on one split."""
+    text = table(runs, split)
+    if out:
+        out.write_text(text + "\n")
+    typer.echo(text)

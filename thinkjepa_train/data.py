@@ -1,0 +1,295 @@
+"""Stage-one store -> training batches: lazy per-sample reads, split selection, shard-aware shuffling.
+
+Only the per-sample latents and VLM states are read lazily; the small per-sample arrays (lengths,
+token ids, targets, splits) are loaded once. FiLM, adaLN and the VLM-only head need only the masked
+token mean of each VLM layer (a bias-free linear map of a mean is the mean of the mapped tokens), so
+the data path hands them [L, Dc] means; cross-attention gets the tokens and their mask.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+
+from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.store import Store, fingerprint
+
+from .config import TrainConfig
+
+TASK_BY_DATASET = {"physion": "contact", "physion-sim": "contact", "egodex": "trajectory",
+                   "egoexo4d": "trajectory", "bair": "rollout"}
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Shapes of what the model sees, from the store and the config."""
+
+    past_steps: int  # latent steps of context
+    future_steps: int  # latent steps per predicted block
+    stored_future_steps: int
+    patches: int
+    grid: tuple[int, int]
+    dim: int  # V-JEPA latent width D
+    frames_per_step: int  # dense frames per latent step (the tubelet)
+    vlm_layers: tuple[int, ...]  # selected stored layer numbers
+    vlm_dim: int
+    enc_tokens: int
+    ar_tokens: int
+    joints: int = 0
+    action_dim: int = 0  # per latent step (frames_per_step x per-frame action)
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+def resolve_task(cfg: TrainConfig, store: Store) -> str:
+    if cfg.task:
+        return cfg.task
+    stored = store.attrs.get("task") or TASK_BY_DATASET.get(store.attrs.get("dataset", ""), "")
+    if stored not in ("contact", "trajectory", "rollout"):
+        raise UserError(f"{store.path}: cannot tell the task from the store (dataset {store.attrs.get('dataset')!r}); pass --task")
+    return stored
+
+
+def uses_vlm(cfg: TrainConfig) -> bool:
+    return cfg.model == "vlm-only" or (cfg.model == "jepa" and cfg.conditioning != "none")
+
+
+def required_arrays(cfg: TrainConfig, task: str) -> list[str]:
+    """The store arrays this task, model and conditioning read; checked before training starts."""
+    need = ["vjepa/past", "vjepa/future", "done", "meta/split", "meta/sample_id", "frames/past"]
+    if uses_vlm(cfg):
+        for s in cfg.sources:
+            need += [f"vlm/{s}", f"vlm/{s}_len", f"vlm/{s}_ids"]
+    need += {"contact": ["targets/contact"], "trajectory": ["targets/trajectory"], "rollout": ["targets/actions"]}[task]
+    return need
+
+
+def select_layers(spec: str, stored: list[int]) -> list[int]:
+    """Indices into the store's layer axis for all | last | mid | '0,12,27'."""
+    if spec == "all":
+        return list(range(len(stored)))
+    if spec == "last":
+        return [len(stored) - 1]
+    if spec == "mid":
+        return [len(stored) // 2]
+    wanted = [int(x) for x in spec.split(",")]
+    missing = [l for l in wanted if l not in stored]
+    if missing:
+        raise UserError(f"--layers {spec}: layers {missing} are not in the store (it holds {stored})")
+    return [stored.index(l) for l in wanted]
+
+
+def drop_ids(spec: str, store: Store) -> list[int]:
+    if not spec:
+        return []
+    if spec == "think":
+        ids = (store.attrs.get("special_ids") or {}).get("think")
+        if not ids:
+            raise UserError(f"{store.path}: the store does not record the <think> token ids; pass --drop-tokens as ids")
+        return [int(i) for i in ids]
+    return [int(x) for x in spec.split(",")]
+
+
+class StoreData:
+    """One store opened for training: checks, layout, split indices and the small arrays in memory."""
+
+    def __init__(self, cfg: TrainConfig):
+        self.path = Path(cfg.store)
+        store = Store.open(self.path)
+        self.cfg, self.task = cfg, resolve_task(cfg, store)
+        missing = [a for a in required_arrays(cfg, self.task) if not store.has(a)]
+        if missing:
+            raise UserError(f"{self.path}: task {self.task!r} with model {cfg.model!r} needs arrays {missing}, "
+                            f"which this store lacks; rebuild it with a pipeline for this task")
+        self.attrs = store.attrs
+        self.fingerprint = {"path": str(self.path), "created": self.attrs.get("created"),
+                            "build": fingerprint(self.attrs.get("build", {}))}
+        self.done = store.done_mask()
+        self.split = np.array(store.array("meta/split")[:].tolist(), dtype=str)
+        self.sample_id = np.array(store.array("meta/sample_id")[:].tolist(), dtype=str)
+        self.shard_samples = store.shard_samples
+        past, fut = store.array("vjepa/past"), store.array("vjepa/future")
+        tp_all, p, d = past.shape[1], past.shape[2], past.shape[3]
+        tf_all = fut.shape[1]
+        fps = store.array("frames/past").shape[1] // tp_all
+        tp = cfg.past_steps or tp_all
+        tf = cfg.future_steps or (tp if self.task == "rollout" else tf_all)  # rollout: blocks as long as the context
+        if tp > tp_all or tf > tf_all:
+            raise UserError(f"--past-steps {tp} / --future-steps {tf}: the store holds {tp_all} past and {tf_all} future steps")
+        if self.task == "rollout" and tf_all % tf:
+            raise UserError(f"--future-steps {tf}: rollout blocks must divide the store's {tf_all} future steps")
+        g = int(round(p ** 0.5))
+        if g * g != p:
+            raise UserError(f"{self.path}: {p} patches per step is not a square grid")
+        self.layer_index: list[int] = []
+        self.drop: list[int] = []
+        dc = s_enc = s_ar = 0
+        stored_layers = list(self.attrs.get("layers", []))
+        if uses_vlm(cfg):
+            self.layer_index = select_layers(cfg.layers, stored_layers)
+            self.drop = drop_ids(cfg.drop_tokens, store)
+            dc = store.array(f"vlm/{cfg.sources[0]}").shape[-1]
+            s_enc = store.array("vlm/enc").shape[2] if "enc" in cfg.sources else 0
+            s_ar = store.array("vlm/ar").shape[2] if "ar" in cfg.sources else 0
+        self.small: dict[str, np.ndarray] = {}
+        for s in cfg.sources if uses_vlm(cfg) else []:
+            self.small[f"{s}_len"] = np.asarray(store.array(f"vlm/{s}_len")[:])
+            self.small[f"{s}_ids"] = np.asarray(store.array(f"vlm/{s}_ids")[:])
+        joints = action_dim = 0
+        if self.task == "contact":
+            self.small["contact"] = np.asarray(store.array("targets/contact")[:], dtype=np.float32)
+        if store.has("targets/trajectory"):
+            traj = store.array("targets/trajectory")
+            if traj.shape[1] != (tp_all + tf_all) * fps:
+                raise UserError(f"{self.path}: targets/trajectory has {traj.shape[1]} frames, expected past + future "
+                                f"= {(tp_all + tf_all) * fps}")
+            joints = traj.shape[2]
+        if store.has("targets/actions"):
+            action_dim = store.array("targets/actions").shape[-1] * fps
+        self.layout = Layout(tp, tf, tf_all, p, (g, g), d, fps, tuple(stored_layers[i] for i in self.layer_index), dc,
+                             s_enc, s_ar, joints, action_dim if self.task == "rollout" else 0)
+        self.tp_all = tp_all
+        self.has_valid = store.has("targets/trajectory_valid")
+
+    def indices(self, split: str) -> np.ndarray:
+        """Committed samples of one split, in store order."""
+        if split == "all":
+            idx = np.flatnonzero(self.done)
+        else:
+            idx = np.flatnonzero(self.done & (self.split == split))
+        if len(idx) == 0:
+            have = sorted(set(self.split[self.done].tolist()))
+            raise UserError(f"{self.path}: no committed samples in split {split!r} (the store has {have})")
+        return idx
+
+    def dataset(self, split: str, full_future: bool = False) -> "SampleDataset":
+        return SampleDataset(self, self.indices(split), full_future)
+
+
+class SampleDataset(Dataset):
+    """One sample per item as float32 tensors; the store is opened lazily in each worker process."""
+
+    def __init__(self, data: StoreData, indices: np.ndarray, full_future: bool = False):
+        self.path, self.cfg, self.task, self.layout = data.path, data.cfg, data.task, data.layout
+        self.indices = indices
+        self.small, self.layer_index, self.drop = data.small, data.layer_index, data.drop
+        self.tp_all, self.shard_samples = data.tp_all, data.shard_samples
+        self.full_future = full_future  # rollout evaluation reads every stored future step
+        self._store: Store | None = None
+        self._shard: dict[str, tuple[int, np.ndarray]] = {}  # per array: (shard, its decoded rows)
+        self.has_valid = data.has_valid
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    @property
+    def store(self) -> Store:
+        if self._store is None:
+            self._store = Store.open(self.path)
+        return self._store
+
+    def row(self, name: str, i: int) -> np.ndarray:
+        """Sample i of one array as floats. The shard holding it is read whole and kept until the next
+        shard is asked for: the shard-aware sampler visits a shard's samples together, so each shard
+        is read once per epoch in one call instead of one call per sample."""
+        sh = i // self.shard_samples
+        cached = self._shard.get(name)
+        if cached is None or cached[0] != sh:
+            lo = sh * self.shard_samples
+            cached = (sh, self.store.read(name, slice(lo, lo + self.shard_samples)))
+            self._shard[name] = cached
+        return cached[1][i - sh * self.shard_samples]
+
+    def vlm(self, i: int, stream: str) -> dict[str, torch.Tensor]:
+        """Masked per-layer token means [L, Dc] (or tokens [L, S, Dc] and mask [S] for xattn)."""
+        n = int(self.small[f"{stream}_len"][i])
+        ids = self.small[f"{stream}_ids"][i]
+        keep = np.arange(len(ids)) < n
+        if self.drop:
+            keep &= ~np.isin(ids, self.drop)
+        states = torch.from_numpy(self.row(f"vlm/{stream}", i)[self.layer_index])  # [L, S, Dc]
+        mask = torch.from_numpy(keep)
+        if self.cfg.conditioning == "xattn" and self.cfg.model == "jepa":
+            return {f"{stream}_tok": states, f"{stream}_mask": mask}
+        w = mask.to(states.dtype)
+        mean = (states * w[None, :, None]).sum(1) / w.sum().clamp(min=1.0)  # [L, Dc]
+        return {f"{stream}_mean": mean}
+
+    def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
+        i = int(self.indices[k])
+        lay = self.layout
+        tp, tf = lay.past_steps, (lay.stored_future_steps if self.full_future else lay.future_steps)
+        item: dict[str, torch.Tensor] = {"index": torch.tensor(i)}
+        item["past"] = torch.from_numpy(self.row("vjepa/past", i)[self.tp_all - tp:])  # [tp, P, D]
+        item["future"] = torch.from_numpy(self.row("vjepa/future", i)[:tf])  # [tf, P, D]
+        if uses_vlm(self.cfg):
+            for s in self.cfg.sources:
+                item.update(self.vlm(i, s))
+        f = lay.frames_per_step
+        lo, hi = (self.tp_all - tp) * f, (self.tp_all + tf) * f  # dense frames of this window
+        if self.task == "contact":
+            item["contact"] = torch.tensor(self.small["contact"][i])
+        if self.task == "trajectory":
+            traj = np.asarray(self.row("targets/trajectory", i), np.float32)  # [Tp+Tf frames, J, 3]
+            item["traj_past"] = torch.from_numpy(traj[lo:self.tp_all * f])
+            item["traj"] = torch.from_numpy(traj[self.tp_all * f:hi])
+            valid = (np.asarray(self.row("targets/trajectory_valid", i), bool) if self.has_valid
+                     else np.isfinite(traj).all(-1))
+            item["traj_valid"] = torch.from_numpy(valid[self.tp_all * f:hi])
+            item["traj"] = torch.nan_to_num(item["traj"])
+        if self.task == "rollout":
+            act = np.asarray(self.row("targets/actions", i), np.float32)[lo:hi]  # [frames, A]
+            item["actions"] = torch.from_numpy(act.reshape(tp + tf, -1))  # [tp+tf steps, f*A]
+        return item
+
+
+class ShardShuffleSampler(Sampler[int]):
+    """Shuffles shard order, then samples within each shard, seeded by (seed, epoch); rank-sliced for DDP.
+
+    Consecutive reads stay within one shard file, and each epoch's order depends only on the seed and
+    the epoch, so a resumed run sees the same batches (`start` skips those already trained on).
+    """
+
+    def __init__(self, positions_shards: np.ndarray, seed: int, shuffle: bool = True, rank: int = 0, world: int = 1):
+        self.shards = np.asarray(positions_shards)  # shard of each dataset position
+        self.seed, self.shuffle, self.rank, self.world = seed, shuffle, rank, world
+        self.epoch, self.start = 0, 0
+
+    def set_epoch(self, epoch: int, start: int = 0) -> None:
+        self.epoch, self.start = epoch, start
+
+    def order(self) -> np.ndarray:
+        pos = np.arange(len(self.shards))
+        if self.shuffle:
+            rng = np.random.default_rng([self.seed, self.epoch])
+            groups = [pos[self.shards == s] for s in np.unique(self.shards)]
+            pos = np.concatenate([rng.permutation(groups[j]) for j in rng.permutation(len(groups))])
+        if self.world > 1:  # equal share per rank (wrapping), contiguous so each rank reads whole shards
+            per = -(-len(pos) // self.world)
+            pos = np.resize(pos, per * self.world)[self.rank * per:(self.rank + 1) * per]
+        return pos
+
+    def __iter__(self):
+        return iter(self.order()[self.start:].tolist())
+
+    def __len__(self) -> int:
+        return max(0, len(self.order()) - self.start)
+
+
+def make_loader(ds: SampleDataset, cfg: TrainConfig, shuffle: bool, rank: int = 0, world: int = 1,
+                batch_size: int | None = None):
+    """A DataLoader over `ds` with the shard-aware sampler; returns (loader, sampler)."""
+    from torch.utils.data import DataLoader
+
+    sampler = ShardShuffleSampler(ds.indices // ds.shard_samples, cfg.seed, shuffle, rank, world)
+    kw = dict(num_workers=cfg.workers, persistent_workers=False)
+    if cfg.workers > 0:
+        kw.update(prefetch_factor=cfg.prefetch, multiprocessing_context="spawn")
+    loader = DataLoader(ds, batch_size=batch_size or cfg.batch_size, sampler=sampler, drop_last=False,
+                        generator=torch.Generator().manual_seed(cfg.seed), **kw)
+    return loader, sampler

@@ -1,0 +1,291 @@
+"""fit / evaluate / rollout / predict: one readable training loop over a stage-one store.
+
+A run folder holds `config.json`, `metrics.jsonl` (one JSON object per log line), checkpoints
+`last.*` and `best.*` (see checkpoint.py), `eval-<split>.json`, `rollout-<split>.json` and PNG plots.
+Resume restores weights, optimizer, RNG and the position in the epoch: with the epoch's order a function
+of (seed, epoch), a resumed run ends with the same weights as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import time
+from contextlib import nullcontext
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.progress import progress_bar
+
+from . import checkpoint
+from .checkpoint import json_safe
+from .config import TrainConfig
+from .data import Layout, StoreData, make_loader
+from .losses import total_loss
+from .metrics import SELECTION, contact_metrics, latent_metrics, trajectory_metrics
+from .models.world import WorldModel
+
+
+def pick_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise UserError(f"--device {device}: CUDA is not available here (use --device cpu or auto)")
+    return torch.device(device)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def lr_factor(step: int, total: int, cfg: TrainConfig) -> float:
+    """Linear warmup, then cosine to zero, 10x steps, or constant."""
+    warm = cfg.warmup_steps or max(1, int(0.05 * total))
+    if step < warm:
+        return (step + 1) / warm
+    if cfg.schedule == "cosine":
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
+    if cfg.schedule == "step":
+        every = cfg.step_every or max(1, total // 3)
+        return 0.1 ** ((step - warm) // every)
+    return 1.0
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def autocast(device: torch.device):
+    return torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else nullcontext()
+
+
+def build_model(cfg: TrainConfig, layout: Layout, task: str, device: torch.device) -> WorldModel:
+    seed_everything(cfg.seed)
+    return WorldModel(cfg, layout, task).to(device)
+
+
+def make_optimizer(model: WorldModel, cfg: TrainConfig) -> torch.optim.Optimizer | None:
+    groups = [{"params": ps, "lr": lr, "base_lr": lr}
+              for ps, lr in ((model.body_parameters(), cfg.lr), (model.head_parameters(), cfg.head_lr)) if ps]
+    return torch.optim.AdamW(groups, weight_decay=cfg.weight_decay) if groups else None
+
+
+class Log:
+    """Append-only JSONL metrics log."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def write(self, **row) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(json_safe(row), allow_nan=False) + "\n")
+
+
+@torch.no_grad()
+def evaluate(model: WorldModel, data: StoreData, split: str, device: torch.device, cfg: TrainConfig,
+             keep: bool = False) -> dict:
+    """Metrics for one split (REFERENCE section 2); with keep=True also the per-sample outputs."""
+    model.eval()
+    ds = data.dataset(split, full_future=data.task == "rollout")
+    loader, _ = make_loader(ds, cfg, shuffle=False)
+    outs: dict[str, list] = {}
+    for batch in loader:
+        batch = to_device(batch, device)
+        with autocast(device):
+            out = model.rollout(batch, batch["future"].shape[1] // data.layout.future_steps) if data.task == "rollout" \
+                else model(batch)
+        rows = {"index": batch["index"]}
+        if "future_hat" in out:
+            rows["future_hat"], rows["future"] = out["future_hat"].float(), batch["future"]
+        if data.task == "contact":
+            rows["prob"], rows["label"] = torch.sigmoid(out["logit"].float()), batch["contact"]
+        if data.task == "trajectory":
+            rows["traj_hat"], rows["traj"], rows["traj_valid"] = out["traj"].float(), batch["traj"], batch["traj_valid"]
+        for k, v in rows.items():
+            outs.setdefault(k, []).append(v.cpu().numpy())
+    cat = {k: np.concatenate(v) for k, v in outs.items()}
+    metrics: dict = {"split": split, "samples": int(len(cat["index"]))}
+    if "future_hat" in cat:
+        metrics.update({f"latent_{k}": v for k, v in latent_metrics(cat["future_hat"], cat["future"]).items()})
+    if data.task == "contact":
+        metrics.update(contact_metrics(cat["label"], cat["prob"]))
+    elif data.task == "trajectory":
+        metrics.update(trajectory_metrics(cat["traj_hat"], cat["traj"], cat["traj_valid"]))
+    elif data.task == "rollout":
+        metrics.update(latent_metrics(cat["future_hat"], cat["future"]))
+    model.train()
+    if keep:
+        metrics["_arrays"] = cat
+    return metrics
+
+
+def selection_value(task: str, metrics: dict) -> float:
+    key, higher = SELECTION[task]
+    v = metrics.get(key, float("nan"))
+    if isinstance(v, float) and math.isnan(v):  # e.g. AUC of a one-class split: fall back to accuracy
+        v = metrics.get("acc", 0.0)
+    return v if higher else -v
+
+
+def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True, stop_after: int | None = None,
+        rank: int = 0, world: int = 1, echo=print) -> dict:
+    """Train; returns the final summary. `stop_after` ends the run after that many steps (tests of resume)."""
+    cfg.validate()
+    device = pick_device(cfg.device)
+    data = StoreData(cfg)
+    out = Path(out)
+    last = out / "last.json"
+    if last.exists() and not resume:
+        raise UserError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    if resume and not last.exists():
+        raise UserError(f"--resume: {out} has no checkpoint to resume from")
+    out.mkdir(parents=True, exist_ok=True)
+    model = build_model(cfg, data.layout, data.task, device)
+    ddp_model = model
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        ddp_model = DistributedDataParallel(model)
+    opt = make_optimizer(model, cfg)
+    train_ds = data.dataset("train", full_future=data.task == "rollout")
+    loader, sampler = make_loader(train_ds, cfg, shuffle=True, rank=rank, world=world)
+    per_epoch = -(-len(sampler.order()) // cfg.batch_size)
+    total = per_epoch * cfg.epochs
+    step, epoch0, start_in_epoch, best = 0, 0, 0, -math.inf
+    if resume:
+        doc = checkpoint.load(out, "last", model, opt, restore_rng=True)
+        saved = TrainConfig.from_dict(doc["config"])
+        if {**saved.to_dict(), "epochs": 0} != {**cfg.to_dict(), "epochs": 0}:
+            diff = [k for k in cfg.to_dict() if k != "epochs" and cfg.to_dict()[k] != saved.to_dict()[k]]
+            raise UserError(f"--resume: the config differs from the run's ({diff[0]}: run has "
+                            f"{saved.to_dict()[diff[0]]!r}); only --epochs may change")
+        if doc["store"]["build"] != data.fingerprint["build"]:
+            raise UserError(f"--resume: {cfg.store} is not the store this run was trained on")
+        step, epoch0, start_in_epoch = doc["step"], doc["epoch"], doc["batch_in_epoch"]
+        best = -math.inf if doc["best"] is None else doc["best"]  # null: no epoch evaluated yet
+    elif rank == 0:
+        (out / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "layout": data.layout.to_dict(),
+                                                     "task": data.task, "dims": model.dims}, indent=1) + "\n")
+    log = Log(out / "metrics.jsonl")
+    n_params = sum(p.numel() for p in model.parameters())
+    if rank == 0:
+        echo(f"task {data.task}, model {cfg.model}, conditioning {cfg.conditioning}, {n_params / 1e6:.2f}M parameters, "
+             f"{len(train_ds)} train samples, {total} steps on {device}")
+
+    def meta(epoch: int, batch_in_epoch: int, metrics: dict | None = None) -> dict:
+        return {"config": cfg.to_dict(), "task": data.task, "layout": data.layout.to_dict(), "step": step,
+                "epoch": epoch, "batch_in_epoch": batch_in_epoch, "best": best, "metrics": metrics or {},
+                "store": data.fingerprint}
+
+    if opt is None:  # persistence on trajectories: nothing to train, evaluate only
+        metrics = evaluate(model, data, cfg.eval_split, device, cfg)
+        checkpoint.save(out, "last", model, None, meta(cfg.epochs, 0, metrics))
+        checkpoint.save(out, "best", model, None, meta(cfg.epochs, 0, metrics))
+        log.write(step=0, epoch=cfg.epochs, kind="eval", **metrics)
+        return metrics
+    model.train()
+    t0 = time.perf_counter()
+    metrics: dict = {}
+    with progress_bar("fit", total, enabled=progress and rank == 0) as advance:
+        advance(step)
+        for epoch in range(epoch0, cfg.epochs):
+            sampler.set_epoch(epoch, start_in_epoch * cfg.batch_size)
+            loader.generator.manual_seed(cfg.seed * 1000 + epoch)
+            for b, batch in enumerate(loader, start=start_in_epoch):
+                for g in opt.param_groups:
+                    g["lr"] = g["base_lr"] * lr_factor(step, total, cfg)
+                batch = to_device(batch, device)
+                with autocast(device):
+                    loss, parts = total_loss(ddp_model(batch), batch, cfg, data.task)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip) if cfg.clip > 0 else None
+                opt.step()
+                step += 1
+                advance()
+                if rank == 0 and (step % cfg.log_every == 0 or step == 1):
+                    log.write(step=step, epoch=epoch, kind="train", loss=float(loss.detach()), **parts,
+                              lr=opt.param_groups[0]["lr"], grad_norm=float(grad_norm) if grad_norm is not None else None,
+                              elapsed_s=round(time.perf_counter() - t0, 3))
+                if rank == 0 and cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
+                    checkpoint.save(out, "last", model, opt, meta(epoch, b + 1))
+                if stop_after is not None and step >= stop_after:
+                    return {"stopped_at": step}
+            start_in_epoch = 0
+            if rank == 0:
+                metrics = evaluate(model, data, cfg.eval_split, device, cfg)
+                log.write(step=step, epoch=epoch, kind="eval", **metrics)
+                value = selection_value(data.task, metrics)
+                if value > best:
+                    best = value
+                    checkpoint.save(out, "best", model, opt, meta(epoch + 1, 0, metrics))
+                checkpoint.save(out, "last", model, opt, meta(epoch + 1, 0, metrics))
+    if rank == 0:
+        from .plots import learning_curves
+
+        learning_curves(out)
+        echo(f"done: {step} steps; {cfg.eval_split} " + ", ".join(f"{k} {v:.4g}" for k, v in metrics.items()
+                                                                    if isinstance(v, float)))
+    return metrics
+
+
+def load_run(run: Path, which: str, device: torch.device, store: str | None = None):
+    """Model, data and config of a trained run (optionally over another store of the same layout)."""
+    doc = checkpoint.load_meta(run, which)
+    cfg = TrainConfig.from_dict(doc["config"])
+    if store:
+        cfg.store = store
+    cfg.device = str(device)
+    data = StoreData(cfg)
+    if data.layout.to_dict() != doc["layout"]:
+        raise UserError(f"{cfg.store}: its layout differs from the one {run} was trained on")
+    model = WorldModel(cfg, data.layout, data.task).to(device)
+    checkpoint.load(run, which, model)
+    model.eval()
+    return model, data, cfg
+
+
+def rollout_eval(model: WorldModel, data: StoreData, split: str, horizons: list[int], device: torch.device,
+                 cfg: TrainConfig) -> dict:
+    """Recursive rollout at each horizon H (in dense frames): A@H, F@H, Acc@H and latent FD/SL1/CD@H."""
+    lay = data.layout
+    block_frames = lay.future_steps * lay.frames_per_step
+    avail = lay.stored_future_steps * lay.frames_per_step
+    ds = data.dataset(split, full_future=True)
+    loader, _ = make_loader(ds, cfg, shuffle=False)
+    blocks = -(-max(min(h, avail) for h in horizons) // block_frames)
+    acc: dict[str, list] = {}
+    for batch in loader:
+        batch = to_device(batch, device)
+        with autocast(device):
+            out = model.rollout(batch, blocks)
+        for k, v in (("future_hat", out["future_hat"]), ("future", batch["future"]), ("traj_hat", out.get("traj")),
+                     ("traj", batch.get("traj")), ("traj_valid", batch.get("traj_valid"))):
+            if v is not None:
+                acc.setdefault(k, []).append(v.float().cpu().numpy() if v.dtype.is_floating_point else v.cpu().numpy())
+    cat = {k: np.concatenate(v) for k, v in acc.items()}
+    result: dict = {"split": split, "samples": int(len(cat["future"])), "block_frames": block_frames, "horizons": {}}
+    for h in horizons:
+        if h > avail:
+            result["horizons"][str(h)] = {"skipped": f"the store holds {avail} future frames"}
+            continue
+        steps = -(-h // lay.frames_per_step)
+        row = {f"latent_{k}": v for k, v in latent_metrics(cat["future_hat"][:, :steps], cat["future"][:, :steps]).items()}
+        if "traj_hat" in cat:
+            m = trajectory_metrics(cat["traj_hat"][:, :h], cat["traj"][:, :h], cat["traj_valid"][:, :h])
+            row.update({"A": m["ade"], "F": m["fde"], "Acc": m["acc"]})
+        result["horizons"][str(h)] = row
+    return result
+
+
+def write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(json_safe(obj), indent=1, allow_nan=False) + "\n")
+    os.replace(tmp, path)

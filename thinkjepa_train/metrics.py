@@ -1,0 +1,89 @@
+"""The paper's metrics, exactly as docs/metrics.md defines them (REFERENCE section 2). numpy in, floats out."""
+
+from __future__ import annotations
+
+import numpy as np
+
+ACC_THRESHOLD_M = 0.05  # a joint is "accurate" when its L2 error is under 5 cm
+
+
+def trajectory_metrics(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> dict[str, float]:
+    """ADE, FDE, Acc of trajectories [B, T, J, 3] in metres; `valid` [B, T, J] masks joints a dataset lacks.
+
+    err = ||pred - gt||_2 over xyz. ADE: mean over (T, J) per sample, then over samples. FDE: mean over J
+    at the last frame per sample, then over samples. Acc: fraction of (sample, frame, joint) with err < 5 cm.
+    With a mask, each mean runs over the valid entries; samples with none valid are left out.
+    """
+    pred, gt = np.asarray(pred, np.float64), np.asarray(gt, np.float64)
+    if pred.shape != gt.shape or pred.ndim != 4 or pred.shape[-1] != 3:
+        raise ValueError(f"trajectories must both be [B, T, J, 3], got {pred.shape} and {gt.shape}")
+    err = np.linalg.norm(pred - gt, axis=-1)  # [B, T, J]
+    v = np.ones(err.shape, bool) if valid is None else np.asarray(valid, bool)
+    per_sample = v.reshape(len(v), -1).sum(1)
+    keep = per_sample > 0
+    ade = (np.where(v, err, 0).reshape(len(err), -1).sum(1)[keep] / per_sample[keep]).mean()
+    last, vlast = err[:, -1], v[:, -1]  # [B, J]
+    kl = vlast.sum(1) > 0
+    fde = (np.where(vlast, last, 0).sum(1)[kl] / vlast.sum(1)[kl]).mean()
+    acc = (err < ACC_THRESHOLD_M)[v].mean()
+    return {"ade": float(ade), "fde": float(fde), "acc": float(acc)}
+
+
+def latent_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
+    """FD, SL1, CD of predicted vs target latents [..., D], computed in float32.
+
+    FD: L2 distance along D, averaged over tokens. SL1: smooth L1 (beta 1), mean over elements.
+    CD: 1 - cosine similarity along D, averaged over tokens.
+    """
+    p, t = np.asarray(pred, np.float32), np.asarray(target, np.float32)
+    if p.shape != t.shape:
+        raise ValueError(f"latents differ in shape: {p.shape} vs {t.shape}")
+    diff = p - t
+    fd = np.linalg.norm(diff, axis=-1).mean()
+    a = np.abs(diff)
+    sl1 = np.where(a < 1.0, 0.5 * diff * diff, a - 0.5).mean()
+    eps = np.float32(1e-8)
+    cos = (p * t).sum(-1) / np.maximum(np.linalg.norm(p, axis=-1) * np.linalg.norm(t, axis=-1), eps)
+    return {"fd": float(fd), "sl1": float(sl1), "cd": float((1.0 - cos).mean())}
+
+
+def roc_auc(labels: np.ndarray, scores: np.ndarray) -> float:
+    """Area under the ROC curve = P(score of a positive > score of a negative), ties counted half."""
+    y, s = np.asarray(labels).astype(bool), np.asarray(scores, np.float64)
+    pos, neg = s[y], s[~y]
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")  # undefined with one class only
+    order = np.argsort(s, kind="mergesort")
+    ranks = np.empty(len(s))
+    sorted_s = s[order]
+    i = 0
+    while i < len(s):  # average ranks over ties (1-based)
+        j = i
+        while j + 1 < len(s) and sorted_s[j + 1] == sorted_s[i]:
+            j += 1
+        ranks[order[i:j + 1]] = (i + j) / 2 + 1
+        i = j + 1
+    return float((ranks[y].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
+
+
+def roc_curve(labels: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(false positive rates, true positive rates) at every distinct threshold, from (0,0) to (1,1)."""
+    y, s = np.asarray(labels).astype(bool), np.asarray(scores, np.float64)
+    thresholds = np.unique(s)[::-1]
+    tpr = [0.0] + [float((s[y] >= th).mean()) if y.any() else 0.0 for th in thresholds]
+    fpr = [0.0] + [float((s[~y] >= th).mean()) if (~y).any() else 0.0 for th in thresholds]
+    return np.asarray(fpr), np.asarray(tpr)
+
+
+def contact_metrics(labels: np.ndarray, probs: np.ndarray, threshold: float = 0.5) -> dict[str, float]:
+    """Accuracy, balanced accuracy (mean of TPR and TNR) and ROC-AUC of a binary readout."""
+    y = np.asarray(labels).astype(bool)
+    p = np.asarray(probs, np.float64)
+    hat = p >= threshold
+    tpr = float(hat[y].mean()) if y.any() else float("nan")
+    tnr = float((~hat[~y]).mean()) if (~y).any() else float("nan")
+    return {"acc": float((hat == y).mean()), "balanced_acc": float(np.nanmean([tpr, tnr])), "auc": roc_auc(y, p)}
+
+
+# Which metric picks the best checkpoint, and whether higher is better.
+SELECTION = {"contact": ("auc", True), "trajectory": ("ade", False), "rollout": ("fd", False)}

@@ -1,0 +1,147 @@
+"""The latent predictor: context projection, a learned mask token per future position, 3D RoPE over
+(time, height, width), frame-block-causal attention (a token at step t attends to steps <= t) through
+scaled_dot_product_attention, and per-block hooks for FiLM, adaLN and cross-attention guidance."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def rope_tables(steps: int, grid: tuple[int, int], head_dim: int, base: float = 10000.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """cos/sin [N, head_dim/2] for N = steps*h*w tokens in (t, y, x) order; 1/3 of the pairs per axis.
+
+    Each axis rotates 2*((head_dim//3)//2) channels; leftover channels (head_dim not divisible by 6)
+    get angle 0, i.e. are not rotated.
+    """
+    h, w = grid
+    d_axis = 2 * ((head_dim // 3) // 2)
+    freqs = 1.0 / base ** (torch.arange(0, d_axis, 2, dtype=torch.float64) / d_axis)  # [d_axis/2]
+    t, y, x = torch.meshgrid(torch.arange(steps), torch.arange(h), torch.arange(w), indexing="ij")
+    angles = [pos.reshape(-1, 1).double() * freqs for pos in (t, y, x)]  # 3 x [N, d_axis/2]
+    ang = torch.cat(angles, dim=1)  # [N, 3*d_axis/2]
+    pad = head_dim // 2 - ang.shape[1]
+    ang = F.pad(ang, (0, pad))  # [N, head_dim/2]
+    return ang.cos().float(), ang.sin().float()
+
+
+def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Rotate channel pairs (2k, 2k+1) of x [B, H, N, hd] by the angles in cos/sin [N, hd/2]."""
+    x1, x2 = x[..., 0::2], x[..., 1::2]
+    out = torch.stack((x1 * cos - x2 * sin, x1 * sin + x2 * cos), dim=-1)  # [B, H, N, hd/2, 2]
+    return out.flatten(-2)
+
+
+def frame_causal_mask(steps: int, tokens_per_step: int, device=None) -> torch.Tensor:
+    """[N, N] bool, True where query token i may attend to key token j: step(j) <= step(i)."""
+    step = torch.arange(steps, device=device).repeat_interleave(tokens_per_step)
+    return step[None, :] <= step[:, None]
+
+
+class Attention(nn.Module):
+    def __init__(self, dim: int, heads: int, dropout: float = 0.0):
+        super().__init__()
+        self.heads, self.dropout = heads, dropout
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        b, n, d = x.shape
+        qkv = self.qkv(x).reshape(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)  # [3, B, H, N, hd]
+        q, k, v = apply_rope(qkv[0], cos, sin), apply_rope(qkv[1], cos, sin), qkv[2]
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
+        return self.proj(out.transpose(1, 2).reshape(b, n, d))  # [B, N, D]
+
+
+class CrossAttention(nn.Module):
+    """Predictor tokens attend to projected VLM tokens; padding and dropped tokens are masked out."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.norm = nn.LayerNorm(dim)
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor) -> torch.Tensor:
+        b, n, d = x.shape
+        s, hd = ctx.shape[1], d // self.heads
+        q = self.q(self.norm(x)).reshape(b, n, self.heads, hd).transpose(1, 2)  # [B, H, N, hd]
+        kv = self.kv(ctx).reshape(b, s, 2, self.heads, hd).permute(2, 0, 3, 1, 4)  # [2, B, H, S, hd]
+        mask = ctx_mask[:, None, None, :]  # [B, 1, 1, S]
+        out = F.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=mask)
+        # a sample with no VLM token left attends to nothing: its output is zero, not NaN
+        out = torch.where(ctx_mask.any(1)[:, None, None, None], out, torch.zeros_like(out))
+        return self.proj(out.transpose(1, 2).reshape(b, n, d))
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block. film: x*(1+gamma)+beta before it; adaln: shift/scale/gate per branch;
+    xattn: a gated cross-attention branch after self-attention."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, dropout: float, xattn: bool):
+        super().__init__()
+        self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.attn = Attention(dim, heads, dropout)
+        hidden = int(dim * mlp_ratio)
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, dim))
+        self.xattn = CrossAttention(dim, heads) if xattn else None
+
+    def forward(self, x, cos, sin, mask, film=None, ada=None, ctx=None):
+        if film is not None:
+            gamma, beta = film  # [B, D] each
+            x = x * (1 + gamma[:, None]) + beta[:, None]
+        h = self.norm1(x)
+        if ada is not None:
+            sh1, sc1, g1, sh2, sc2, g2 = (a[:, None] for a in ada)  # [B, 1, D] each
+            x = x + (1 + g1) * self.attn(h * (1 + sc1) + sh1, cos, sin, mask)
+        else:
+            x = x + self.attn(h, cos, sin, mask)
+        if self.xattn is not None and ctx is not None:
+            tokens, tmask, gate = ctx
+            x = x + torch.tanh(gate) * self.xattn(x, tokens, tmask)
+        h = self.norm2(x)
+        if ada is not None:
+            return x + (1 + g2) * self.mlp(h * (1 + sc2) + sh2)
+        return x + self.mlp(h)
+
+
+class Predictor(nn.Module):
+    """Past latents [B, tp, P, D] (+ guidance) -> predicted latents [B, tf, P, D] for the next tf steps."""
+
+    def __init__(self, in_dim: int, dim: int, depth: int, heads: int, grid: tuple[int, int], mlp_ratio: float = 4.0,
+                 dropout: float = 0.0, xattn: bool = False, action_dim: int = 0):
+        super().__init__()
+        if dim % heads or (dim // heads) % 2:
+            raise ValueError(f"predictor dim {dim} must split into {heads} heads of even width")
+        self.dim, self.depth, self.heads, self.grid = dim, depth, heads, grid
+        self.in_proj = nn.Linear(in_dim, dim)
+        self.mask_token = nn.Parameter(torch.zeros(1, 1, dim))
+        nn.init.trunc_normal_(self.mask_token, std=0.02)
+        self.action_proj = nn.Linear(action_dim, dim) if action_dim else None
+        self.blocks = nn.ModuleList(Block(dim, heads, mlp_ratio, dropout, xattn) for _ in range(depth))
+        self.norm = nn.LayerNorm(dim)
+        self.out_proj = nn.Linear(dim, in_dim)
+
+    def forward(self, past: torch.Tensor, future_steps: int, guidance=None, actions: torch.Tensor | None = None,
+                all_positions: bool = False) -> torch.Tensor:
+        b, tp, p, _ = past.shape
+        steps = tp + future_steps
+        x = self.in_proj(past).reshape(b, tp * p, self.dim)  # [B, tp*P, dim]
+        q = self.mask_token.expand(b, future_steps * p, self.dim)  # [B, tf*P, dim]
+        x = torch.cat([x, q], dim=1)  # [B, (tp+tf)*P, dim]
+        if self.action_proj is not None:
+            if actions is None or actions.shape[1] != steps:
+                raise ValueError(f"action-conditioned predictor needs actions for {steps} steps")
+            a = self.action_proj(actions)  # [B, steps, dim]
+            x = x + a.repeat_interleave(p, dim=1)  # [B, steps*P, dim]
+        cos, sin = rope_tables(steps, self.grid, self.dim // self.heads)
+        cos, sin = cos.to(x.device, x.dtype), sin.to(x.device, x.dtype)
+        mask = frame_causal_mask(steps, p, x.device)
+        for i, blk in enumerate(self.blocks):
+            g = guidance.for_block(i) if guidance is not None else {}
+            x = blk(x, cos, sin, mask, **g)
+        out = self.out_proj(self.norm(x)).reshape(b, steps, p, -1)  # [B, steps, P, D]
+        return out if all_positions else out[:, tp:]

@@ -1,0 +1,125 @@
+"""The trained model: predictor + guidance + task head, or a baseline (vlm-only, persistence)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ..config import TrainConfig
+from ..data import Layout
+from .conditioning import Signature, make_conditioner
+from .heads import ContactHead, TrajectoryHead, VLMOnlyHead
+from .predictor import Predictor
+
+
+def resolve_dims(cfg: TrainConfig, layout: Layout) -> dict:
+    """Predictor size: the config's, else the paper's 384/12/6 (hidden 512) for wide latents, small for tiny stores."""
+    paper = layout.dim >= 768
+    dim = cfg.dim or (384 if paper else 64)
+    heads = cfg.heads or (6 if paper else 4)
+    return {"dim": dim, "depth": cfg.depth or (12 if paper else 4), "heads": heads,
+            "cond_hidden": cfg.cond_hidden or (512 if dim == 384 else 2 * dim)}
+
+
+class WorldModel(nn.Module):
+    def __init__(self, cfg: TrainConfig, layout: Layout, task: str):
+        super().__init__()
+        self.cfg, self.layout, self.task = cfg, layout, task
+        dims = resolve_dims(cfg, layout)
+        self.dims = dims
+        d, levels = layout.dim, max(1, len(layout.vlm_layers))
+        jepa = cfg.model == "jepa"
+        self.predictor = None
+        if jepa and not (task == "contact" and cfg.contact_head == "observed"):
+            self.predictor = Predictor(d, dims["dim"], dims["depth"], dims["heads"], layout.grid, cfg.mlp_ratio,
+                                       cfg.dropout, xattn=cfg.conditioning == "xattn", action_dim=layout.action_dim)
+        self.conditioner = None
+        if self.predictor is not None and cfg.conditioning != "none":
+            self.conditioner = make_conditioner(cfg.conditioning, layout.vlm_dim, dims["dim"], dims["depth"],
+                                                cfg.sources, dims["cond_hidden"], levels)
+        self.head = self.vlm_head = None
+        frames = layout.future_steps * layout.frames_per_step
+        if cfg.model == "vlm-only":
+            if task == "rollout":
+                raise ValueError("the vlm-only baseline has no latents to roll out")
+            out = (1,) if task == "contact" else (frames, layout.joints, 3)
+            self.vlm_head = VLMOnlyHead(Signature(layout.vlm_dim, dims["dim"], cfg.sources), levels, out)
+        elif task == "contact":
+            steps = layout.past_steps + (0 if self.predictor is None and cfg.model != "persistence" else layout.future_steps)
+            self.head = ContactHead(d, steps, layout.patches)
+        elif task == "trajectory" and cfg.model == "jepa":
+            self.head = TrajectoryHead(d, layout.past_steps + layout.future_steps, layout.patches, frames, layout.joints)
+
+    def head_parameters(self) -> list[nn.Parameter]:
+        return [p for m in (self.head, self.vlm_head) if m is not None for p in m.parameters()]
+
+    def body_parameters(self) -> list[nn.Parameter]:
+        return [p for m in (self.predictor, self.conditioner) if m is not None for p in m.parameters()]
+
+    def predict_block(self, past: torch.Tensor, steps: int, batch: dict, guidance, actions=None) -> torch.Tensor:
+        """Next `steps` latents [B, steps, P, D] from the context [B, tp, P, D]."""
+        if self.cfg.model == "persistence":
+            return past[:, -1:].expand(-1, steps, -1, -1)  # copy the last observed step
+        return self.predictor(past, steps, guidance, actions)
+
+    def guidance(self, batch: dict):
+        return self.conditioner(batch) if self.conditioner is not None else None
+
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        """One window: observed past -> predicted future latents and the task output."""
+        out: dict[str, torch.Tensor] = {}
+        if self.vlm_head is not None:
+            y = self.vlm_head(batch)
+            out["logit" if self.task == "contact" else "traj"] = y[:, 0] if self.task == "contact" else y
+            return out
+        past, tf = batch["past"], self.layout.future_steps
+        if self.task == "rollout":
+            return self.rollout_teacher_forced(batch)
+        if self.predictor is not None or self.cfg.model == "persistence":
+            out["future_hat"] = self.predict_block(past, tf, batch, self.guidance(batch))
+        if self.task == "contact":
+            seq = past if "future_hat" not in out else torch.cat([past, out["future_hat"]], dim=1)
+            out["logit"] = self.head(seq)
+        elif self.task == "trajectory":
+            if self.cfg.model == "persistence":
+                last = batch["traj_past"][:, -1:]  # [B, 1, J, 3]
+                out["traj"] = last.expand(-1, tf * self.layout.frames_per_step, -1, -1)
+            else:
+                out["traj"] = self.head(torch.cat([past, out["future_hat"]], dim=1))
+        return out
+
+    def _actions(self, batch: dict, k: int, tp: int, tf: int):
+        """Actions of block k's window (its context and its predicted steps), or None."""
+        if self.layout.action_dim == 0:
+            return None
+        return batch["actions"][:, k * tf:k * tf + tp + tf]
+
+    def rollout_teacher_forced(self, batch: dict) -> dict[str, torch.Tensor]:
+        """Training for the rollout task: every block predicted from the true latents before it."""
+        tp, tf = self.layout.past_steps, self.layout.future_steps
+        seq = torch.cat([batch["past"], batch["future"]], dim=1)  # [B, tp + n*tf, P, D]
+        n = batch["future"].shape[1] // tf
+        guidance = self.guidance(batch)
+        preds = [self.predict_block(seq[:, k * tf:k * tf + tp], tf, batch, guidance, self._actions(batch, k, tp, tf))
+                 for k in range(n)]
+        return {"future_hat": torch.cat(preds, dim=1)}
+
+    @torch.no_grad()
+    def rollout(self, batch: dict, blocks: int) -> dict[str, torch.Tensor]:
+        """Recursive rollout (paper Eqs. 3-4): each predicted block becomes the next block's context."""
+        tp, tf, f = self.layout.past_steps, self.layout.future_steps, self.layout.frames_per_step
+        ctx, guidance = batch["past"], self.guidance(batch)
+        preds, trajs = [], []
+        for k in range(blocks):
+            block = self.predict_block(ctx, tf, batch, guidance, self._actions(batch, k, tp, tf))
+            if self.task == "trajectory":
+                if self.cfg.model == "persistence":
+                    trajs.append(batch["traj_past"][:, -1:].expand(-1, tf * f, -1, -1))
+                else:
+                    trajs.append(self.head(torch.cat([ctx, block], dim=1)))
+            preds.append(block)
+            ctx = torch.cat([ctx, block], dim=1)[:, -tp:]
+        out = {"future_hat": torch.cat(preds, dim=1)}
+        if trajs:
+            out["traj"] = torch.cat(trajs, dim=1)
+        return out

@@ -1,0 +1,73 @@
+"""PNG plots of a run: learning curves, ROC for contact, predicted vs true trajectories (matplotlib, Agg)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def learning_curves(run: Path) -> Path:
+    """Training loss per logged step and the selection metric per epoch -> curves.png."""
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    train = [r for r in rows if r["kind"] == "train"]
+    evals = [r for r in rows if r["kind"] == "eval"]
+    plt = _pyplot()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.5))
+    a.plot([r["step"] for r in train], [r["loss"] for r in train], label="loss")
+    for part in ("latent", "task"):
+        if any(part in r for r in train):
+            a.plot([r["step"] for r in train if part in r], [r[part] for r in train if part in r], label=part, alpha=0.7)
+    a.set_xlabel("step"), a.set_yscale("log"), a.legend(), a.set_title("training loss")
+    keys = [k for k in ("auc", "acc", "ade", "fde", "fd", "latent_fd") if evals and k in evals[-1]]
+    for k in keys[:3]:
+        b.plot([r["step"] for r in evals], [r[k] for r in evals], marker="o", label=k)
+    b.set_xlabel("step"), b.legend(), b.set_title(f"{evals[-1]['split'] if evals else 'eval'} metrics")
+    fig.tight_layout()
+    path = run / "curves.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def roc_plot(run: Path, split: str, fpr: np.ndarray, tpr: np.ndarray, auc: float) -> Path:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(4, 4))
+    ax.plot(fpr, tpr, label=f"AUC {auc:.3f}")
+    ax.plot([0, 1], [0, 1], "--", color="grey")
+    ax.set_xlabel("false positive rate"), ax.set_ylabel("true positive rate"), ax.legend(loc="lower right")
+    ax.set_title(f"contact ROC ({split})")
+    fig.tight_layout()
+    path = run / f"roc-{split}.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def trajectory_plot(run: Path, split: str, pred: np.ndarray, gt: np.ndarray, joints=(25, 51)) -> Path:
+    """x-z paths of a few joints of the first samples: true solid, predicted dashed."""
+    plt = _pyplot()
+    n = min(3, len(pred))
+    fig, axes = plt.subplots(1, n, figsize=(4 * n, 3.5), squeeze=False)
+    for s in range(n):
+        ax = axes[0, s]
+        for j in [j for j in joints if j < gt.shape[2]] or [0]:
+            line, = ax.plot(gt[s, :, j, 0], gt[s, :, j, 2], label=f"joint {j}")
+            ax.plot(pred[s, :, j, 0], pred[s, :, j, 2], "--", color=line.get_color())
+        ax.set_xlabel("x (m)"), ax.set_ylabel("z (m)"), ax.set_title(f"sample {s}")
+    axes[0, 0].legend()
+    fig.tight_layout()
+    path = run / f"trajectories-{split}.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

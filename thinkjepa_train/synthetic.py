@@ -1,0 +1,92 @@
+"""A small store in the real stage-one format with a planted signal, for the trainer's tests and benchmarks.
+
+The contact label is planted in the VLM states only (a label-dependent direction added to every
+token); the V-JEPA latents are label-independent noise. A predictor that uses per-sample guidance can
+beat chance; one without guidance, with guidance averaged over the batch, or with the VLM features
+permuted across samples cannot. Written through thinkjepa_cache.store, like a real build.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from thinkjepa_cache.store import ArraySpec, Store, encode
+
+THINK_IDS = [7, 8]  # stand-ins for <think>, </think>
+
+
+def write_synthetic_store(path: Path, n: int = 64, past_steps: int = 2, future_steps: int = 2, grid: int = 2,
+                          dim: int = 32, vlm_dim: int = 16, layers=(0, 4, 8), enc_tokens: int = 12, ar_tokens: int = 6,
+                          joints: int = 4, action_dim: int = 4, task: str = "contact", seed: int = 0,
+                          signal: float = 3.0, permute_vlm: bool = False, shard_samples: int = 8) -> Path:
+    rng = np.random.default_rng(seed)
+    fps = 2  # dense frames per latent step (the tubelet)
+    p, L = grid * grid, len(layers)
+    tp_f, tf_f = past_steps * fps, future_steps * fps
+    specs = [ArraySpec("vjepa/past", (past_steps, p, dim), "uint16", "bfloat16"),
+             ArraySpec("vjepa/future", (future_steps, p, dim), "uint16", "bfloat16"),
+             ArraySpec("vlm/enc", (L, enc_tokens, vlm_dim), "uint16", "bfloat16"),
+             ArraySpec("vlm/enc_len", (), "int32"), ArraySpec("vlm/enc_ids", (enc_tokens,), "int32"),
+             ArraySpec("vlm/ar", (L, ar_tokens, vlm_dim), "uint16", "bfloat16"),
+             ArraySpec("vlm/ar_len", (), "int32"), ArraySpec("vlm/ar_ids", (ar_tokens,), "int32"),
+             ArraySpec("frames/past", (tp_f,), "int32"), ArraySpec("frames/future", (tf_f,), "int32"),
+             ArraySpec("meta/sample_id", (), "str"), ArraySpec("meta/split", (), "str"),
+             ArraySpec("targets/contact", (), "int8"),
+             ArraySpec("targets/trajectory", (tp_f + tf_f, joints, 3), "float32"),
+             ArraySpec("targets/actions", (tp_f + tf_f, action_dim), "float32"),
+             ArraySpec("done", (), "bool"), ArraySpec("failed", (), "bool"), ArraySpec("failure", (), "str")]
+    attrs = {"dataset": "synthetic", "task": task, "layers": list(layers), "prompt": "Describe this video.",
+             "dtype": "bfloat16", "special_ids": {"think": THINK_IDS},
+             "build": {"synthetic": dict(n=n, seed=seed, signal=signal, permute_vlm=permute_vlm)}}
+    store = Store.create(Path(path), specs, n, shard_samples, 3, attrs)
+    label = np.arange(n) % 2
+    rng.shuffle(label)
+    direction = rng.standard_normal(vlm_dim).astype(np.float32)
+    direction /= np.linalg.norm(direction)
+    enc = rng.standard_normal((n, L, enc_tokens, vlm_dim)).astype(np.float32)
+    ar = rng.standard_normal((n, L, ar_tokens, vlm_dim)).astype(np.float32)
+    sign = (2.0 * label - 1.0)[:, None, None, None]
+    enc += signal * sign * direction
+    ar += signal * sign * direction
+    enc_len = rng.integers(enc_tokens // 2, enc_tokens + 1, n)
+    ar_len = rng.integers(2, ar_tokens + 1, n)
+    enc_ids = rng.integers(10, 100, (n, enc_tokens))
+    ar_ids = rng.integers(10, 100, (n, ar_tokens))
+    ar_ids[:, 0] = THINK_IDS[1]  # a </think> marker in the thinking stream
+    for arr, ln in ((enc, enc_len), (ar, ar_len)):
+        pad = np.arange(arr.shape[2])[None, :] >= ln[:, None]  # [n, S]
+        arr[np.broadcast_to(pad[:, None, :], arr.shape[:3])] = 0.0  # padding
+    enc_ids[np.arange(enc_tokens)[None] >= enc_len[:, None]] = -1
+    ar_ids[np.arange(ar_tokens)[None] >= ar_len[:, None]] = -1
+    if permute_vlm:
+        perm = rng.permutation(n)
+        enc, ar, enc_len, ar_len, enc_ids, ar_ids = (x[perm] for x in (enc, ar, enc_len, ar_len, enc_ids, ar_ids))
+    actions = rng.standard_normal((n, tp_f + tf_f, action_dim)).astype(np.float32)
+    # latents follow a simple action-driven dynamic so rollout has something to learn
+    mix = rng.standard_normal((action_dim * fps, dim)).astype(np.float32) / np.sqrt(action_dim * fps)
+    steps = past_steps + future_steps
+    z = np.zeros((n, steps, p, dim), np.float32)
+    z[:, 0] = rng.standard_normal((n, p, dim))
+    a_step = actions.reshape(n, steps, -1)
+    for t in range(1, steps):
+        z[:, t] = 0.9 * z[:, t - 1] + (a_step[:, t] @ mix)[:, None, :]
+    traj = np.cumsum(rng.standard_normal((n, tp_f + tf_f, joints, 3)).astype(np.float32) * 0.01, axis=1)
+    split = np.array(["train"] * n, dtype=object)
+    split[int(0.6 * n):int(0.8 * n)] = "val"
+    split[int(0.8 * n):] = "test"
+    data = {"vjepa/past": encode(z[:, :past_steps], "bfloat16"), "vjepa/future": encode(z[:, past_steps:], "bfloat16"),
+            "vlm/enc": encode(enc, "bfloat16"), "vlm/ar": encode(ar, "bfloat16"),
+            "vlm/enc_len": enc_len.astype(np.int32), "vlm/ar_len": ar_len.astype(np.int32),
+            "vlm/enc_ids": enc_ids.astype(np.int32), "vlm/ar_ids": ar_ids.astype(np.int32),
+            "frames/past": np.tile(np.arange(tp_f, dtype=np.int32), (n, 1)),
+            "frames/future": np.tile(np.arange(tp_f, tp_f + tf_f, dtype=np.int32), (n, 1)),
+            "meta/sample_id": np.array([f"s{i:04d}" for i in range(n)], dtype=object), "meta/split": split,
+            "targets/contact": label.astype(np.int8), "targets/trajectory": traj, "targets/actions": actions}
+    for sh in range(store.num_shards):
+        lo, hi = store.shard_range(sh)
+        store.write_shard(sh, {k: v[lo:hi] for k, v in data.items()}, np.ones(hi - lo, bool), np.zeros(hi - lo, bool),
+                          [""] * (hi - lo))
+    store.finalize()
+    return Path(path)
