@@ -1,0 +1,86 @@
+"""Stage-two throughput: store-fed training divided by the same loop fed from in-memory tensors (goal
+>= 0.9), and train steps/s of the paper predictor config (384/12/6 on 16+16 steps x 256 patches x 1024).
+
+The store is synthetic but in the real format (thinkjepa_train.synthetic), with V-JEPA L-size latents
+and Qwen3-VL 2B-width states, so reading and decoding it costs what a real store costs per sample.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+
+def train_steps(model, opt, batches, cfg, task) -> float:
+    """Seconds for one pass of optimiser steps over `batches` (an iterable of batches)."""
+    from thinkjepa_train.losses import total_loss
+
+    t0 = time.perf_counter()
+    n = 0
+    for batch in batches:
+        loss, _ = total_loss(model(batch), batch, cfg, task)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        n += len(batch["index"])
+    return n / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--samples", type=int, default=48)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--rounds", type=int, default=3, help="alternating store-fed / in-memory passes (median)")
+    ap.add_argument("--paper-steps", type=int, default=1)
+    a = ap.parse_args()
+    from thinkjepa_train.config import TrainConfig
+    from thinkjepa_train.data import StoreData, make_loader
+    from thinkjepa_train.loop import build_model, make_optimizer
+    from thinkjepa_train.synthetic import write_synthetic_store
+
+    with tempfile.TemporaryDirectory() as tmp:
+        store = write_synthetic_store(Path(tmp) / "bench.zarr", n=a.samples, past_steps=4, future_steps=4, grid=8,
+                                      dim=1024, vlm_dim=2048, layers=(0, 4, 8, 12, 16, 20, 24, 27), enc_tokens=256,
+                                      ar_tokens=16)
+        cfg = TrainConfig(store=str(store), dim=384, depth=12, heads=6, batch_size=8, workers=a.workers)
+        data = StoreData(cfg)
+        ds = data.dataset("train")
+        loader, sampler = make_loader(ds, cfg, shuffle=True)
+        memory = [b for b in loader]  # the same batches, held in memory
+        model = build_model(cfg, data.layout, data.task, torch.device("cpu"))
+        opt = make_optimizer(model, cfg)
+        train_steps(model, opt, memory[:1], cfg, data.task)  # warm-up
+        fed_runs, mem_runs = [], []
+        for r in range(a.rounds):  # alternate, so drift on a shared machine hits both alike
+            sampler.set_epoch(1 + r)
+            fed_runs.append(train_steps(model, opt, loader, cfg, data.task))
+            mem_runs.append(train_steps(model, opt, memory, cfg, data.task))
+        fed, mem = sorted(fed_runs)[len(fed_runs) // 2], sorted(mem_runs)[len(mem_runs) // 2]
+        print(f"store-fed {fed:.2f} samples/s, in-memory {mem:.2f} samples/s, median of {a.rounds} "
+              f"({len(ds)} samples, {a.workers} loader worker(s), 4+4 steps x 64 patches x 1024, VLM 8 x 256 x 2048)")
+        print(f"store-fed / in-memory = {fed / mem:.3f}  (goal >= 0.9)")
+
+        paper = TrainConfig(dim=384, depth=12, heads=6)
+        from thinkjepa_train.data import Layout
+        from thinkjepa_train.models.world import WorldModel
+
+        lay = Layout(16, 16, 16, 256, (16, 16), 1024, 2, (0, 4, 8, 12, 16, 20, 24, 27), 2048, 1536, 16)
+        torch.manual_seed(0)
+        model = WorldModel(paper, lay, "contact")
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+        b = {"index": torch.arange(1), "past": torch.randn(1, 16, 256, 1024), "future": torch.randn(1, 16, 256, 1024),
+             "enc_mean": torch.randn(1, 8, 2048), "ar_mean": torch.randn(1, 8, 2048), "contact": torch.ones(1)}
+        train_steps(model, opt, [b], paper, "contact")  # warm-up
+        t0 = time.perf_counter()
+        train_steps(model, opt, [b] * a.paper_steps, paper, "contact")
+        dt = (time.perf_counter() - t0) / a.paper_steps
+        print(f"paper predictor config (384/12/6, film, 8192 tokens, batch 1): {1 / dt:.3f} train steps/s on "
+              f"{torch.get_num_threads()} CPU threads ({sum(p.numel() for p in model.parameters()) / 1e6:.1f}M parameters)")
+
+
+if __name__ == "__main__":
+    main()
