@@ -73,10 +73,10 @@ def array_specs(pipe: Pipeline, models: Models) -> list[ArraySpec]:
     s, v, logical = pipe.sampling, pipe.vlm, pipe.store.dtype
     sd = storage_dtype(logical)
     p, d, dc, L = models.vjepa.patches, models.vjepa.dim, models.vlm.dim, len(v.layers)
-    tub = models.vjepa.tubelet
+    tub, rep = models.vjepa.tubelet, pipe.vjepa.repeat_frames
     specs = [
-        ArraySpec("vjepa/past", (s.past_frames // tub, p, d), sd, logical),
-        ArraySpec("vjepa/future", (s.future_frames // tub, p, d), sd, logical),
+        ArraySpec("vjepa/past", (s.past_frames * rep // tub, p, d), sd, logical),
+        ArraySpec("vjepa/future", (s.future_frames * rep // tub, p, d), sd, logical),
         ArraySpec("vlm/enc", (L, v.max_enc_tokens, dc), sd, logical),
         ArraySpec("vlm/enc_len", (), "int32"),
         ArraySpec("vlm/enc_ids", (v.max_enc_tokens,), "int32"),

@@ -15,7 +15,6 @@ from .datasets import get_adapter
 from .errors import SampleError
 from .pipeline import Pipeline
 from .sampling import SampledClip, sample_clip
-from .video import read_frames
 
 
 @dataclass
@@ -24,8 +23,8 @@ class PreparedSample:
 
     index: int
     clip: SampledClip
-    past: np.ndarray  # [Tp, H, W, 3] uint8
-    future: np.ndarray  # [Tf, H, W, 3] uint8
+    past: np.ndarray  # [Tp * repeat, H, W, 3] uint8
+    future: np.ndarray  # [Tf * repeat, H, W, 3] uint8
     vlm: np.ndarray  # [Nu, H, W, 3] uint8, observed frames only
     fps: float
     num_frames: int
@@ -43,10 +42,12 @@ def prepare_sample(index: int, row: dict, root: str, pipe: Pipeline) -> Prepared
         clip = sample_clip(n, pipe.sampling)
         # Decode the union once; split after. Only frames < boundary reach past and vlm.
         wanted = np.unique(np.concatenate([clip.past, clip.future, clip.vlm]))
-        frames = read_frames(adapter.video_path(row, root_p), wanted)
+        frames = adapter.frames(row, root_p, wanted)
         pos = {int(f): k for k, f in enumerate(wanted)}
         take = lambda idx: frames[[pos[int(i)] for i in idx]]  # noqa: E731
+        rep = pipe.vjepa.repeat_frames  # each dense frame fed `rep` times (single-frame tubelets)
+        past, future = np.repeat(take(clip.past), rep, axis=0), np.repeat(take(clip.future), rep, axis=0)
         targets = adapter.targets(row, root_p, clip, pipe)
-        return PreparedSample(index, clip, take(clip.past), take(clip.future), take(clip.vlm), fps, n, targets)
+        return PreparedSample(index, clip, past, future, take(clip.vlm), fps, n, targets)
     except SampleError as e:
         return index, f"{row['sample_id']}: {e}"

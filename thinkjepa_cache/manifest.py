@@ -115,6 +115,12 @@ def assign_splits(rows: list[dict], ratios: dict[str, float], seed: int, by: str
     overall, within its label and within its stratum: totals and every label and stratum come close to
     the ratios, even when strata are tiny. by="group": whole groups go to one split (EgoDex: by task).
     """
+    if by == "preset":  # the dataset fixes its test set (BAIR's test/ folder); train/val split the rest
+        rest = [r for r in rows if r.get("split") != "test"]
+        tv = {"train": ratios["train"], "val": ratios["val"], "test": 0.0}
+        total = tv["train"] + tv["val"]
+        dealt = iter(assign_splits(rest, {k: v / total for k, v in tv.items()}, seed) if rest and total else [])
+        return [dict(r) if r.get("split") == "test" else next(dealt) for r in rows]
     rng = np.random.default_rng(seed)
     names = [s for s in SPLITS if ratios[s] > 0]
     weights = np.array([ratios[s] for s in names], dtype=float)

@@ -56,10 +56,15 @@ class SamplingSection:
 
 @dataclass
 class VJEPASection:
-    """V-JEPA 2 encoder: hub id or folder, and the batch of clips per forward."""
+    """V-JEPA 2 encoder: hub id or folder, and the batch of clips per forward.
+
+    repeat_frames > 1 feeds every sampled frame that many times (V-JEPA 2-AC's way of encoding single
+    frames with a 2-frame tubelet: BAIR's 5-frame blocks become 5 latent steps with repeat 2).
+    """
 
     model: str = PAPER_VJEPA
     batch_size: int = 4
+    repeat_frames: int = 1
 
 
 @dataclass
@@ -172,9 +177,12 @@ def validate(p: Pipeline, file: str) -> Pipeline:
     for key in ("past_frames", "future_frames", "dense_stride", "vlm_frames"):
         if getattr(s, key) < 1:
             raise UserError(f"{file}: 'sampling.{key}' must be >= 1")
+    if p.vjepa.repeat_frames not in (1, 2):
+        raise UserError(f"{file}: 'vjepa.repeat_frames' must be 1 or 2 (the tubelet), got {p.vjepa.repeat_frames}")
     for key in ("past_frames", "future_frames"):
-        if getattr(s, key) % 2:
-            raise UserError(f"{file}: 'sampling.{key}' must be even (V-JEPA tubelets are 2 frames)")
+        if getattr(s, key) * p.vjepa.repeat_frames % 2:
+            raise UserError(f"{file}: 'sampling.{key}' must be even (V-JEPA tubelets are 2 frames), "
+                            "or set vjepa.repeat_frames = 2")
     if s.vlm_frames < 2:
         raise UserError(f"{file}: 'sampling.vlm_frames' must be >= 2 (Eq. 1 needs two frames; Qwen's temporal patch is 2)")
     v = p.vlm

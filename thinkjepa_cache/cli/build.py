@@ -35,7 +35,7 @@ def load_rows(pipe, root: Path | None, manifest: Path | None, simulate_ok: bool 
         return root, read_manifest(default, root)
     adapter = get_adapter(pipe.dataset.adapter)
     sp = pipe.split
-    rows = assign_splits([dict(r, split="train") for r in adapter.walk(root)],
+    rows = assign_splits([{"split": "train", **r} for r in adapter.walk(root)],
                          {"train": sp.train, "val": sp.val, "test": sp.test}, sp.seed, adapter.split_by)
     from ..manifest import validate_rows
 

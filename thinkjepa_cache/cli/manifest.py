@@ -36,7 +36,7 @@ def manifest(
               "test": sp.test if test is None else test}
     if min(ratios.values()) < 0 or abs(sum(ratios.values()) - 1) > 1e-6:
         raise UserError(f"split ratios must be >= 0 and sum to 1, got {ratios}")
-    rows = assign_splits([dict(r, split="train") for r in rows], ratios, sp.seed if seed is None else seed, adapter.split_by)
+    rows = assign_splits([{"split": "train", **r} for r in rows], ratios, sp.seed if seed is None else seed, adapter.split_by)
     out = Path(out) if out else root / "manifest.parquet"
     write_manifest(rows, out)
     c = Counter(r["split"] for r in rows)

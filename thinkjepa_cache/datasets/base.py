@@ -12,14 +12,14 @@ import numpy as np
 
 from ..pipeline import Pipeline
 from ..sampling import SampledClip
-from ..video import probe
+from ..video import probe, read_frames
 
 
 class DatasetAdapter:
     """Base adapter: one video per manifest row, no targets."""
 
     name = "base"
-    split_by = "stratify"  # or "group": whole groups go to one split
+    split_by = "stratify"  # "group": whole groups go to one split; "preset": walk() sets test rows
 
     def walk(self, root: Path) -> list[dict]:
         """Manifest rows (without split) for everything found under root."""
@@ -27,6 +27,10 @@ class DatasetAdapter:
 
     def video_path(self, row: dict, root: Path) -> Path:
         return root / row["video"]
+
+    def frames(self, row: dict, root: Path, indices: np.ndarray) -> np.ndarray:
+        """RGB frames [len(indices), H, W, 3] uint8 at sorted indices; a SampleError names what failed."""
+        return read_frames(self.video_path(row, root), indices)
 
     def num_frames(self, row: dict, root: Path) -> tuple[int, float]:
         """(frames, fps) the sampling is computed over; by default the video's own count."""

@@ -62,7 +62,10 @@ class PhysionAdapter(DatasetAdapter):
                 if stem in labels:
                     label = int(labels[stem])
                 elif h5 is not None:
-                    label = int(hdf5_label(h5))
+                    try:
+                        label = int(hdf5_label(h5))
+                    except SampleError:
+                        label = -1  # unreadable: targets() reads it again and records the reason
                 else:
                     raise UserError(f"{mp4}: no label for trial '{stem}' in {labels_file} and no per-trial HDF5")
                 rows.append({"sample_id": f"{scen.name}/{stem}", "video": str(mp4.relative_to(root)),
@@ -76,6 +79,8 @@ class PhysionAdapter(DatasetAdapter):
         return {"contact": ((), "int8")}
 
     def targets(self, row: dict, root: Path, clip: SampledClip, pipe: Pipeline):
+        if row["label"] == -1 and row["annotation"]:
+            return {"contact": np.asarray(hdf5_label(root / row["annotation"]), dtype=np.int8)}
         if row["label"] not in (0, 1):
             raise SampleError(f"{row['sample_id']}: contact label must be 0 or 1, got {row['label']}")
         return {"contact": np.asarray(row["label"], dtype=np.int8)}

@@ -1,0 +1,332 @@
+"""Real dataset adapters on fixture files written in each dataset's own on-disk format.
+
+Each test writes a small dataset (same paths, keys and dtypes as the real one), runs `manifest` and a
+`tiny` build, and checks that stored targets equal the fixture's values, and that broken fixtures
+become recorded failures with reasons while the other samples stay intact.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from thinkjepa_cache.datasets.egodex import JOINTS
+from thinkjepa_cache.datasets.egoexo4d import MAP
+from thinkjepa_cache.datasets.tfrecord import masked_crc, parse_example, read_record, record_offsets
+from thinkjepa_cache.errors import SampleError
+from thinkjepa_cache.store import Store
+from thinkjepa_cache.video import write_mp4
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL_VLM = {"max_new_tokens = 16": "max_new_tokens = 4", "frame_size = 256": "frame_size = 64",
+             "max_enc_tokens = 1536": "max_enc_tokens = 256", 'default_models = "paper"': 'default_models = "tiny"'}
+
+
+def small_pipeline(tmp: Path, name: str, edits: dict[str, str]) -> Path:
+    text = (REPO / "pipelines" / f"{name}.toml").read_text()
+    for old, new in {**SMALL_VLM, **edits}.items():
+        assert old in text or old in SMALL_VLM, old
+        text = text.replace(old, new)
+    path = tmp / f"{name}-small.toml"
+    path.write_text(text)
+    return path
+
+
+def video(path: Path, n: int, seed: int, size: int = 32) -> np.ndarray:
+    frames = np.random.default_rng(seed).integers(0, 255, (n, size, size, 3), dtype=np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_mp4(path, frames, 30, lossless=True)
+    return frames
+
+
+def build(cache_cli, pipeline: Path, root: Path, store: Path) -> tuple[int, str]:
+    code, out, err = cache_cli("manifest", "--dataset", pipeline, "--root", root)
+    assert code == 0, err
+    code, out, err = cache_cli("build", "--dataset", pipeline, "--root", root, "--store", store, "--no-progress",
+                               "--decode-workers", "0")
+    return code, out + err
+
+
+def committed(store: Path) -> dict[str, int]:
+    st = Store.open(store)
+    ids = st.array("meta/sample_id")[:].tolist()
+    return {ids[i]: i for i in np.flatnonzero(st.done_mask())}
+
+
+# ---- EgoDex ---------------------------------------------------------------------------------
+def egodex_episode(root: Path, split: str, task: str, n: int, frames: int, seed: int, *, video_frames=None,
+                   drop_key=None, nan=False) -> np.ndarray:
+    video(root / split / task / f"{n}.mp4", video_frames or frames, seed)
+    rng = np.random.default_rng(seed)
+    pos = rng.normal(size=(frames, 52, 3)).astype(np.float32)  # world-frame joint positions
+    with h5py.File(root / split / task / f"{n}.hdf5", "w") as f:
+        for j, name in enumerate(JOINTS):
+            if name == drop_key:
+                continue
+            m = np.tile(np.eye(4, dtype=np.float32), (frames, 1, 1))
+            m[:, :3, 3] = pos[:, j]
+            if nan and j == 7:
+                m[frames - 1, 0, 3] = np.nan  # the last frame is always sampled
+            f[f"transforms/{name}"] = m
+            f[f"confidences/{name}"] = rng.random(frames).astype(np.float32)
+        cam = np.tile(np.eye(4, dtype=np.float32), (frames, 1, 1))
+        cam[:, :3, 3] = np.arange(frames)[:, None]  # camera moves: frame t at x = t
+        f["transforms/camera"] = cam
+        f["camera/intrinsic"] = np.array([[700, 0, 960], [0, 700, 540], [0, 0, 1]], np.float32)
+        f.attrs["task"] = task
+        f.attrs["llm_description"] = f"the person does {task}"
+    return pos
+
+
+def test_egodex_targets_joint_order_world_frame_and_failures(tmp_path, cache_cli):
+    root = tmp_path / "egodex"
+    poses = {}
+    for k, (task, n) in enumerate([("fold", 0), ("fold", 1), ("pour", 0), ("stack", 0)]):
+        poses[f"part1/{task}/{n}"] = egodex_episode(root, "part1", task, n, 40, k)
+    egodex_episode(root, "part2", "wipe", 0, 40, 10, drop_key="leftThumbTip")  # a missing key
+    egodex_episode(root, "part2", "wipe", 1, 40, 11, nan=True)  # a NaN pose in the future window
+    egodex_episode(root, "part2", "wipe", 2, 40, 12, video_frames=30)  # video shorter than annotation
+    pipe = small_pipeline(tmp_path, "egodex", {"past_frames = 32": "past_frames = 8", "future_frames = 32": "future_frames = 8",
+                                               "vlm_frames = 32": "vlm_frames = 4"})
+    store = tmp_path / "egodex.zarr"
+    code, log = build(cache_cli, pipe, root, store)
+    assert code == 3, log  # some failed
+    st = Store.open(store)
+    reasons = st.failures().values()
+    assert any("missing 'transforms/leftThumbTip'" in r for r in reasons), reasons
+    assert any("non-finite pose of rightRingFingerIntermediateBase" in r for r in reasons), reasons
+    assert any("shorter than its annotation" in r for r in reasons), reasons
+    done = committed(store)
+    assert set(done) == set(poses)
+    for sid, i in done.items():
+        idx = np.concatenate([st.read("frames/past", i), st.read("frames/future", i)])
+        np.testing.assert_array_equal(st.read("targets/trajectory", i), poses[sid][idx])  # paper joint order
+        cam = st.read("targets/camera_past", i)
+        np.testing.assert_array_equal(cam[:, 0, 3], st.read("frames/past", i))  # observed frames' poses only
+    assert st.read("targets/trajectory", 0).shape == (16, 52, 3)
+    assert JOINTS[0] == "rightLittleFingerMetacarpal" and JOINTS[25] == "rightForearm" and JOINTS[51] == "leftForearm"
+    from thinkjepa_cache.manifest import read_manifest
+
+    rows = read_manifest(root / "manifest.parquet", root)
+    by_task = {}
+    for r in rows:
+        by_task.setdefault(r["group"], set()).add(r["split"])
+    assert all(len(s) == 1 for s in by_task.values())  # grouped by task
+    assert json.loads(next(r for r in rows if r["group"] == "pour")["extra"])["description"] == "the person does pour"
+
+
+# ---- EgoExo4D -------------------------------------------------------------------------------
+def egoexo_take(root: Path, split: str, uid: str, name: str, annotated: list[int], n_video: int, seed: int,
+                few_views_at=None, drop_3d_at=None) -> dict:
+    video(root / "takes" / name / "frame_aligned_videos" / "aria01_214-1.mp4", n_video, seed)
+    rng = np.random.default_rng(seed)
+    ann, truth = {}, {}
+    for fr in annotated:
+        joints = {}
+        for jn in MAP:
+            xyz = rng.normal(size=3).round(4)
+            views = 1 if (few_views_at == fr and jn == "left_wrist") else 3
+            joints[jn] = {"x": float(xyz[0]), "y": float(xyz[1]), "z": float(xyz[2]), "num_views_for_3d": views}
+            truth[(fr, jn)] = xyz
+        ann[str(fr)] = [{"annotation3D": joints, "annotation2D": {}}] if drop_3d_at != fr else [{"annotation2D": {}}]
+    path = root / "annotations/ego_pose" / split / "hand/annotation" / f"{uid}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(ann))
+    return truth
+
+
+def test_egoexo4d_joint_mapping_masks_and_failures(tmp_path, cache_cli):
+    root = tmp_path / "egoexo"
+    takes = [("u1", "cooking_1"), ("u2", "cooking_2"), ("u3", "bike_1"), ("u4", "bike_2"), ("u5", "bad_short")]
+    (root).mkdir()
+    (root / "takes.json").write_text(json.dumps([{"take_uid": u, "take_name": n} for u, n in takes]))
+    annotated = list(range(0, 60, 3))  # sparse: every third frame
+    truth = {u: egoexo_take(root, "train" if k < 3 else "val", u, n, annotated, 60, k, few_views_at=30)
+             for k, (u, n) in enumerate(takes[:4])}
+    egoexo_take(root, "val", "u5", "bad_short", annotated, 40, 9)  # video shorter than its annotation
+    pipe = small_pipeline(tmp_path, "egoexo4d", {"past_frames = 32": "past_frames = 8", "future_frames = 32": "future_frames = 8",
+                                                 "vlm_frames = 32": "vlm_frames = 4"})
+    store = tmp_path / "egoexo.zarr"
+    code, log = build(cache_cli, pipe, root, store)
+    assert code == 3, log
+    st = Store.open(store)
+    assert any("annotation reaches frame 57" in r for r in st.failures().values())
+    done = committed(store)
+    assert set(done) == {"u1", "u2", "u3", "u4"}
+    inv = {v: k for k, v in MAP.items()}
+    for uid, i in done.items():
+        traj, valid, numbers = (st.read(f"targets/{k}", i) for k in ("trajectory", "trajectory_valid", "frame_numbers"))
+        assert set(numbers.tolist()) <= set(annotated)
+        for t, fr in enumerate(numbers.tolist()):
+            for j in range(52):
+                if j not in inv:
+                    assert not valid[t, j]  # metacarpals and forearms: no EgoExo4D joint
+                    continue
+                np.testing.assert_allclose(traj[t, j], truth[uid][(fr, inv[j])], rtol=1e-6)
+                assert valid[t, j] == (not (fr == 30 and inv[j] == "left_wrist"))  # one view: masked
+    assert Store.open(store).array("meta/split")[done["u4"]] == "test"  # val annotations are the test set
+
+
+# ---- BAIR -----------------------------------------------------------------------------------
+def _varint(n: int) -> bytes:
+    out = b""
+    while True:
+        b = n & 0x7F
+        n >>= 7
+        out += bytes([b | (0x80 if n else 0)])
+        if not n:
+            return out
+
+
+def _ld(field: int, payload: bytes) -> bytes:
+    return _varint(field << 3 | 2) + _varint(len(payload)) + payload
+
+
+def example(features: dict) -> bytes:
+    """A tf.train.Example, encoded as TensorFlow does (packed float lists)."""
+    entries = b""
+    for key, value in features.items():
+        if isinstance(value, bytes):
+            feat = _ld(1, _ld(1, value))  # BytesList
+        else:
+            feat = _ld(2, _ld(1, np.asarray(value, "<f4").tobytes()))  # FloatList, packed
+        entries += _ld(1, _ld(1, key.encode()) + _ld(2, feat))
+    return _ld(1, entries)
+
+
+def tfrecord(records: list[bytes]) -> bytes:
+    out = b""
+    for data in records:
+        length = struct.pack("<Q", len(data))
+        out += length + struct.pack("<I", masked_crc(length)) + data + struct.pack("<I", masked_crc(data))
+    return out
+
+
+def bair_trajectory(seed: int, steps: int = 30, drop=None):
+    rng = np.random.default_rng(seed)
+    imgs = rng.integers(0, 255, (steps, 64, 64, 3), dtype=np.uint8)
+    act = rng.normal(size=(steps, 4)).astype(np.float32)
+    ee = rng.normal(size=(steps, 3)).astype(np.float32)
+    feats = {}
+    for i in range(steps):
+        feats[f"{i}/image_aux1/encoded"] = imgs[i].tobytes()
+        feats[f"{i}/image_main/encoded"] = imgs[i, ::-1].tobytes()
+        if drop != (i, "action"):
+            feats[f"{i}/action"] = act[i]
+        feats[f"{i}/endeffector_pos"] = ee[i]
+    return example(feats), imgs, act, ee
+
+
+def test_tfrecord_reader_checks_crc_and_parses_examples(tmp_path):
+    data, imgs, act, _ = bair_trajectory(0, steps=3)
+    path = tmp_path / "t.tfrecords"
+    path.write_bytes(tfrecord([data, data]))
+    offs = record_offsets(path)
+    assert len(offs) == 2
+    ex = parse_example(read_record(path, offs[1]))
+    assert ex["1/image_aux1/encoded"][0] == imgs[1].tobytes()
+    np.testing.assert_array_equal(ex["2/action"], act[2])
+    raw = bytearray(path.read_bytes())
+    raw[100] ^= 0xFF  # flip a data byte of record 0
+    path.write_bytes(bytes(raw))
+    with pytest.raises(SampleError, match="data CRC mismatch"):
+        read_record(path, 0)
+    path.write_bytes(tfrecord([data])[:-50])
+    assert record_offsets(path) == [0]
+    with pytest.raises(SampleError, match="truncated"):
+        read_record(path, 0)
+
+
+def test_bair_frames_actions_and_broken_records(tmp_path, cache_cli):
+    base = tmp_path / "bair" / "softmotion30_44k"
+    (base / "train").mkdir(parents=True)
+    (base / "test").mkdir()
+    truth = {}
+    recs = []
+    for k in range(6):
+        data, imgs, act, ee = bair_trajectory(k)
+        recs.append(data)
+        truth[f"train/traj_0_to_255/{k:03d}"] = (imgs, act, ee)
+    bad_key, *_ = bair_trajectory(50, drop=(7, "action"))
+    recs.append(bad_key)  # record 6: step 7 has no action
+    (base / "train" / "traj_0_to_255.tfrecords").write_bytes(tfrecord(recs))
+    good, imgs, act, ee = bair_trajectory(60)
+    truth["test/traj_256_to_511/000"] = (imgs, act, ee)
+    corrupt = bytearray(tfrecord([good]))
+    corrupt[5000] ^= 0x01  # record 1 of the test file: crc mismatch
+    second = bytes(corrupt)
+    third = tfrecord([bair_trajectory(70)[0]])[:-1000]  # record 2: truncated
+    (base / "test" / "traj_256_to_511.tfrecords").write_bytes(tfrecord([good]) + second + third)
+    pipe = small_pipeline(tmp_path, "bair", {"max_enc_tokens = 512": "max_enc_tokens = 256"})
+    store = tmp_path / "bair.zarr"
+    code, log = build(cache_cli, pipe, tmp_path / "bair", store)
+    assert code == 3, log
+    st = Store.open(store)
+    reasons = list(st.failures().values())
+    assert any("'7/action' missing" in r for r in reasons), reasons
+    assert any("data CRC mismatch" in r for r in reasons), reasons
+    assert any("truncated" in r for r in reasons), reasons
+    done = committed(store)
+    assert set(done) == set(truth)
+    for sid, i in done.items():
+        imgs, act, ee = truth[sid]
+        np.testing.assert_array_equal(st.read("frames/past", i), np.arange(5))  # observe x0:x4
+        np.testing.assert_array_equal(st.read("frames/future", i), np.arange(5, 20))  # three 5-frame blocks
+        np.testing.assert_array_equal(st.read("targets/actions", i), act[:20])
+        np.testing.assert_array_equal(st.read("targets/endeffector", i), ee[:20])
+        assert st.read("vjepa/past", i).shape[0] == 5  # each frame repeated into one tubelet
+    split = st.array("meta/split")[:].tolist()
+    assert split[done["test/traj_256_to_511/000"]] == "test"
+    assert all(split[i] in ("train", "val") for s, i in done.items() if s.startswith("train/"))
+
+
+def test_bair_frames_reach_the_encoder_as_stored(tmp_path):
+    """The decoded image_aux1 frames are the raw bytes of the record, each fed twice to V-JEPA."""
+    from thinkjepa_cache.decode import prepare_sample
+    from thinkjepa_cache.pipeline import resolve_pipeline
+
+    base = tmp_path / "softmotion30_44k" / "train"
+    base.mkdir(parents=True)
+    data, imgs, _, _ = bair_trajectory(3)
+    (base / "traj_0_to_255.tfrecords").write_bytes(tfrecord([data]))
+    pipe = resolve_pipeline("bair")
+    row = {"sample_id": "x", "video": "softmotion30_44k/train/traj_0_to_255.tfrecords", "extra": json.dumps({"offset": 0}),
+           "label": -1, "annotation": "", "split": "train", "group": ""}
+    prep = prepare_sample(0, row, str(tmp_path), pipe)
+    np.testing.assert_array_equal(prep.past, np.repeat(imgs[:5], 2, axis=0))
+    np.testing.assert_array_equal(prep.vlm, imgs[:5])
+
+
+# ---- Physion readout sets -------------------------------------------------------------------
+def test_physion_readout_hdf5_labels_and_a_broken_hdf5(tmp_path, cache_cli):
+    root = tmp_path / "physion"
+    labels = {}
+    for k in range(4):
+        trial = f"pilot_it2_collision_{k:04d}"
+        video(root / "Collide" / "mp4s-redyellow" / f"{trial}_img.mp4", 40, k, size=64)
+        h5 = root / "Collide" / "hdf5" / f"{trial}.hdf5"
+        h5.parent.mkdir(parents=True, exist_ok=True)
+        with h5py.File(h5, "w") as f:
+            for fr in range(40):
+                touching = k % 2 == 1 and fr == 30  # contact in one frame only: the OR makes the label
+                f[f"frames/{fr:04d}/labels/target_contacting_zone"] = np.array(touching)
+        labels[f"Collide/{trial}"] = k % 2
+    video(root / "Collide" / "mp4s-redyellow" / "broken_0000_img.mp4", 40, 9, size=64)
+    with h5py.File(root / "Collide" / "hdf5" / "broken_0000.hdf5", "w") as f:
+        f["frames/0000/labels/other"] = np.array(True)  # no target_contacting_zone
+    pipe = small_pipeline(tmp_path, "physion", {"past_frames = 32": "past_frames = 8", "future_frames = 32": "future_frames = 8",
+                                                "vlm_frames = 32": "vlm_frames = 4"})
+    store = tmp_path / "physion.zarr"
+    code, log = build(cache_cli, pipe, root, store)
+    assert code == 3, log
+    st = Store.open(store)
+    assert any("target_contacting_zone" in r or "cannot read Physion label" in r for r in st.failures().values())
+    done = committed(store)
+    assert set(done) == set(labels)
+    for sid, i in done.items():
+        assert int(st.read("targets/contact", i)) == labels[sid]
