@@ -232,27 +232,35 @@ class ShardWriter:
             raise self.error
 
 
-def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path: Path, models: Models, *, overwrite: bool = False,
-              retry_failed: bool = False, limit: int | None = None, decode_workers: int = 1,
-              progress=lambda n=1: None, shards: list[int] | None = None) -> BuildResult:
-    """Build (or resume) the store for `rows`; returns counts and the failures of this run.
-
-    The store always holds the whole manifest; `limit` builds only the shards holding the first
-    `limit` samples (rounded up to whole shards, so batches and arrays match a full build).
-    """
-    store = open_or_create(Path(store_path), pipe, models, rows, overwrite)
+def pending_shards(store: Store, rows: list[dict], limit: int | None, retry_failed: bool,
+                   shards: list[int] | None = None) -> tuple[list[int], int]:
+    """(shards still to build, samples already committed in the others); `limit` keeps the shards
+    holding the first `limit` samples (whole shards, so batches and arrays match a full build)."""
+    shards = list(shards if shards is not None else range(store.num_shards))
     if limit is not None:
         last = -(-min(limit, len(rows)) // store.shard_samples)
-        shards = [sh for sh in (shards if shards is not None else range(store.num_shards)) if sh < last]
-    specs = {sp.name: sp for sp in array_specs(pipe, models)}
+        shards = [sh for sh in shards if sh < last]
     done = store.done_mask()
     failed_before = np.zeros_like(done)
     failed_before[list(store.failures())] = True
     resolved = done | (failed_before & ~retry_failed)
-    todo = [sh for sh in (shards if shards is not None else range(store.num_shards))
-            if not resolved[slice(*store.shard_range(sh))].all()]
-    skipped = int(sum(done[slice(*store.shard_range(sh))].sum() for sh in (shards if shards is not None else
-                      range(store.num_shards)) if sh not in todo))
+    todo = [sh for sh in shards if not resolved[slice(*store.shard_range(sh))].all()]
+    skipped = int(sum(done[slice(*store.shard_range(sh))].sum() for sh in shards if sh not in todo))
+    return todo, skipped
+
+
+def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path: Path, models: Models, *, overwrite: bool = False,
+              retry_failed: bool = False, limit: int | None = None, decode_workers: int = 1,
+              progress=lambda n=1: None, shards: list[int] | None = None, finalize: bool = True) -> BuildResult:
+    """Build (or resume) the store for `rows`; returns counts and the failures of this run.
+
+    The store always holds the whole manifest; `limit` builds only the shards holding the first
+    `limit` samples. `shards` restricts the work to those shards (a distributed task's share);
+    `finalize=False` leaves consolidating the metadata to the caller (one writer of zarr.json).
+    """
+    store = open_or_create(Path(store_path), pipe, models, rows, overwrite)
+    specs = {sp.name: sp for sp in array_specs(pipe, models)}
+    todo, skipped = pending_shards(store, rows, limit, retry_failed, shards)
     progress(skipped)
     jobs = [(i, rows[i]) for sh in todo for i in range(*store.shard_range(sh))]
     bs = max(1, min(pipe.vjepa.batch_size, pipe.vlm.batch_size))
@@ -285,6 +293,7 @@ def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path: Path, mo
     finally:
         feeder.close()
         writer.close()
-    store.finalize()
+    if finalize:
+        store.finalize()
     result.failed = store.failures()  # this run's and earlier ones: the exit code reports them all
     return result

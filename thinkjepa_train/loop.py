@@ -31,9 +31,9 @@ from .metrics import SELECTION, contact_metrics, latent_metrics, trajectory_metr
 from .models.world import WorldModel
 
 
-def pick_device(device: str) -> torch.device:
+def pick_device(device: str, local_rank: int = 0) -> torch.device:
     if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        return torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError(f"--device {device}: CUDA is not available here (use --device cpu or auto)")
     return torch.device(device)
@@ -138,7 +138,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
         rank: int = 0, world: int = 1, echo=print) -> dict:
     """Train; returns the final summary. `stop_after` ends the run after that many steps (tests of resume)."""
     cfg.validate()
-    device = pick_device(cfg.device)
+    device = pick_device(cfg.device, int(os.environ.get("LOCAL_RANK", 0)))
     data = StoreData(cfg)
     out = Path(out)
     last = out / "last.json"
@@ -152,7 +152,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel
 
-        ddp_model = DistributedDataParallel(model)
+        ddp_model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     opt = make_optimizer(model, cfg)
     train_ds = data.dataset("train", full_future=data.task == "rollout")
     loader, sampler = make_loader(train_ds, cfg, shuffle=True, rank=rank, world=world)
@@ -180,7 +180,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
              f"{len(train_ds)} train samples, {total} steps on {device}")
 
     def meta(epoch: int, batch_in_epoch: int, metrics: dict | None = None) -> dict:
-        return {"config": cfg.to_dict(), "task": data.task, "layout": data.layout.to_dict(), "step": step,
+        return {"config": cfg.to_dict(), "task": data.task, "layout": data.layout.to_dict(), "world_size": world, "step": step,
                 "epoch": epoch, "batch_in_epoch": batch_in_epoch, "best": best, "metrics": metrics or {},
                 "store": data.fingerprint}
 
@@ -227,6 +227,8 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
                     best = value
                     checkpoint.save(out, "best", model, opt, meta(epoch + 1, 0, metrics))
                 checkpoint.save(out, "last", model, opt, meta(epoch + 1, 0, metrics))
+    if world > 1:
+        torch.distributed.barrier()  # rank 0 evaluates and saves last; the others wait for it
     if rank == 0:
         from .plots import learning_curves
 

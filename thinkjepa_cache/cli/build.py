@@ -55,6 +55,8 @@ def build(
     dtype: str = typer.Option("auto", help="Compute dtype: auto (bf16 on GPU, fp32 on CPU) | float32 | bfloat16 | float16."),
     limit: int = typer.Option(None, help="Only the first N samples (rounded up to whole shards); rerun without it to finish."),
     decode_workers: int = typer.Option(1, help="Decode worker processes (0: decode inline)."),
+    workers: int = typer.Option(None, help="Build on a local dask cluster of N workers (models loaded once per worker)."),
+    scheduler: str = typer.Option(None, help="Build on an existing dask cluster at this scheduler address."),
     overwrite: bool = typer.Option(False, help="Replace an existing store built with another config."),
     retry_failed: bool = typer.Option(False, help="Retry samples recorded as failed."),
     no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
@@ -69,14 +71,26 @@ def build(
     from ..build import Models, pick_device, pick_dtype, run_build
     from ..encoders.resolve import resolve_models
 
-    dev = pick_device(device)
+    if workers is not None and workers < 1:
+        raise UserError("--workers must be >= 1")
+    if workers is not None and scheduler:
+        raise UserError("pass --workers (a local cluster) or --scheduler (an existing one), not both")
     choice = resolve_models(pipe, models, vjepa, vlm)
-    loaded = Models(choice, pipe, dev, pick_dtype(dtype, dev))
     shard = pipe.store.shard_samples
     n = len(rows) if limit is None else min(-(-limit // shard) * shard, len(rows))
     with progress_bar("build", n, not no_progress) as advance:
-        res = run_build(pipe, rows, root, store, loaded, overwrite=overwrite, retry_failed=retry_failed, limit=limit,
-                        decode_workers=decode_workers, progress=advance)
+        if workers or scheduler:
+            from ..distributed import run_distributed_build
+
+            pick_device(device)  # a bad --device fails here, not on every worker
+            res = run_distributed_build(pipe, rows, root, store, choice, device=device, dtype=dtype, workers=workers,
+                                        scheduler=scheduler, overwrite=overwrite, retry_failed=retry_failed,
+                                        limit=limit, progress=advance)
+        else:
+            dev = pick_device(device)
+            loaded = Models(choice, pipe, dev, pick_dtype(dtype, dev))
+            res = run_build(pipe, rows, root, store, loaded, overwrite=overwrite, retry_failed=retry_failed,
+                            limit=limit, decode_workers=decode_workers, progress=advance)
     typer.echo(f"{store}: {res.committed} samples written, {res.skipped} already done, {len(res.failed)} failed")
     for i, reason in sorted(res.failed.items()):
         typer.echo(f"  failed [{i}] {reason}")

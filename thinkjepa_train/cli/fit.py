@@ -56,5 +56,30 @@ def fit(
     if out is None:
         resolved = StoreData(cfg).task
         out = Path("runs") / f"{resolved}-{cfg.conditioning if cfg.model == 'jepa' else cfg.model}"
-    typer.echo(f"run folder: {out}")
-    run_fit(cfg, out, resume=resume, progress=progress, echo=typer.echo)
+    rank, world = ddp_setup(cfg.device)
+    if rank == 0:
+        typer.echo(f"run folder: {out}" + (f" ({world} DDP processes)" if world > 1 else ""))
+    try:
+        run_fit(cfg, out, resume=resume, progress=progress, echo=typer.echo, rank=rank, world=world)
+    finally:
+        if world > 1:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+def ddp_setup(device: str) -> tuple[int, int]:
+    """(rank, world size): under torchrun (WORLD_SIZE set) join the process group, gloo on CPU, nccl on CUDA."""
+    import os
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return 0, 1
+    import torch
+    import torch.distributed as dist
+
+    cuda = torch.cuda.is_available() and device != "cpu"
+    if cuda:
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+    dist.init_process_group("nccl" if cuda else "gloo")
+    return dist.get_rank(), world

@@ -1,0 +1,57 @@
+"""Scale-out: a local dask cluster of two workers builds the same arrays as one process; two-process
+gloo DDP trains and its checkpoint loads."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import torch
+
+from thinkjepa_cache.store import Store
+
+
+def assert_same_arrays(a, b):
+    sa, sb = Store.open(a), Store.open(b)
+    names = set(sa.arrays())
+    assert names == set(sb.arrays())
+    for name in sorted(names):
+        x, y = sa.array(name)[:], sb.array(name)[:]
+        assert np.array_equal(np.asarray(x), np.asarray(y)), name
+
+
+def test_two_dask_workers_build_what_one_process_builds(sim_root, sim_store, tmp_path, cache_cli):
+    store = tmp_path / "dist.zarr"
+    # first a partial build (one shard), then the rest on the cluster: resume works across both paths
+    code, out, err = cache_cli("build", "--dataset", "physion-sim", "--root", sim_root, "--store", store, "--limit", "8",
+                               "--workers", "2", "--no-progress")
+    assert code == 0, err
+    assert "8 samples written" in out
+    code, out, err = cache_cli("build", "--dataset", "physion-sim", "--root", sim_root, "--store", store, "--workers", "2",
+                               "--no-progress")
+    assert code == 0, err
+    assert "16 samples written, 8 already done" in out  # nothing lost, nothing built twice
+    assert_same_arrays(store, sim_store)
+    assert Store.open(store).done_mask().all()
+
+
+def test_two_process_gloo_ddp_trains_and_its_checkpoint_loads(tmp_path):
+    from thinkjepa_train.synthetic import write_synthetic_store
+
+    store = write_synthetic_store(tmp_path / "syn.zarr")
+    run = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+                           "-m", "thinkjepa_train", "fit", "--store", str(store), "--epochs", "2", "--dim", "32",
+                           "--depth", "2", "--heads", "2", "--out", str(run), "--no-progress"],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    meta = json.loads((run / "last.json").read_text())
+    assert meta["world_size"] == 2 and meta["step"] == 2 * 3  # 38 train samples: 19 per rank, 3 batches of 8
+    from thinkjepa_train.loop import evaluate, load_run
+
+    model, data, cfg = load_run(run, "last", torch.device("cpu"))
+    assert 0.0 <= evaluate(model, data, "test", torch.device("cpu"), cfg)["acc"] <= 1.0

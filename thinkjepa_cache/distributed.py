@@ -1,0 +1,89 @@
+"""`build --workers N` / `--scheduler ADDRESS`: the build on dask.distributed.
+
+A worker plugin loads the frozen models once per worker (on GPU machines worker k takes GPU
+k mod count); each task builds whole shards, so every shard has exactly one writer. The store is
+created (or checked against the config) by one task before any shard task starts; shard tasks
+skip committed shards exactly as a single-process build does, so a rerun resumes. The client
+consolidates the metadata once at the end. Progress counts completed shard tasks.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from distributed import WorkerPlugin, get_worker
+
+from .build import BuildResult, Models, open_or_create, pending_shards, pick_dtype, run_build
+from .encoders.resolve import ModelChoice
+from .pipeline import Pipeline
+from .store import Store
+
+PLUGIN = "thinkjepa-models"
+
+
+class ModelsPlugin(WorkerPlugin):
+    """Holds one worker's loaded models."""
+
+    name = PLUGIN
+
+    def __init__(self, choice: ModelChoice, pipe: Pipeline, device: str, dtype: str):
+        self.choice, self.pipe, self.device, self.dtype = choice, pipe, device, dtype
+        self.models: Models | None = None
+
+    def setup(self, worker) -> None:
+        import torch
+
+        device = self.device
+        if device == "auto":
+            index = worker.name if isinstance(worker.name, int) else 0
+            device = f"cuda:{index % torch.cuda.device_count()}" if torch.cuda.is_available() else "cpu"
+        torch.set_num_threads(max(1, int(worker.state.nthreads)))
+        dev = torch.device(device)
+        self.models = Models(self.choice, self.pipe, dev, pick_dtype(self.dtype, dev))
+
+
+def _models() -> Models:
+    return get_worker().plugins[PLUGIN].models
+
+
+def _create(pipe: Pipeline, rows: list[dict], store_path: str, overwrite: bool) -> None:
+    open_or_create(Path(store_path), pipe, _models(), rows, overwrite)
+
+
+def _build_shard(pipe: Pipeline, rows: list[dict], root: str, store_path: str, shard: int, retry_failed: bool) -> int:
+    res = run_build(pipe, rows, Path(root), Path(store_path), _models(), retry_failed=retry_failed,
+                    decode_workers=0, shards=[shard], finalize=False)
+    return res.committed
+
+
+def run_distributed_build(pipe: Pipeline, rows: list[dict], root: Path, store_path: Path, choice: ModelChoice, *,
+                          device: str = "auto", dtype: str = "auto", workers: int | None = None,
+                          scheduler: str | None = None, overwrite: bool = False, retry_failed: bool = False,
+                          limit: int | None = None, progress=lambda n=1: None) -> BuildResult:
+    from distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if scheduler is None:
+        cluster = LocalCluster(n_workers=workers or 1, threads_per_worker=1, processes=True, dashboard_address=None)
+    client = Client(scheduler or cluster)
+    try:
+        client.register_plugin(ModelsPlugin(choice, pipe, device, dtype))
+        rows_f = client.scatter(rows, broadcast=True)
+        client.submit(_create, pipe, rows_f, str(store_path), overwrite, pure=False).result()
+        store = Store.open(Path(store_path))
+        todo, skipped = pending_shards(store, rows, limit, retry_failed)
+        progress(skipped)
+        futures = {client.submit(_build_shard, pipe, rows_f, str(root), str(store_path), sh, retry_failed,
+                                 pure=False, key=f"thinkjepa-shard-{sh}-{store_path.name}"): sh for sh in todo}
+        committed = 0
+        for fut in as_completed(futures):
+            committed += fut.result()  # a task's exception surfaces here
+            lo, hi = store.shard_range(futures[fut])
+            progress(hi - lo)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    store = Store.open(Path(store_path), mode="r+")
+    store.finalize()
+    return BuildResult(Path(store_path), committed, store.failures(), skipped)
