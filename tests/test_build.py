@@ -188,7 +188,8 @@ def test_two_builds_are_identical(sim_root, sim_store, pipe, tiny_models, tmp_pa
     _assert_same_arrays(_arrays(sim_store), _arrays(tmp_path / "again.zarr"))
 
 
-def test_sigkill_then_resume_equals_clean_build(sim_root, sim_store, tmp_path):
+@pytest.mark.parametrize("kill_after", [0, 8, 16], ids=["before-any-commit", "after-shard-1", "after-shard-2"])
+def test_sigkill_then_resume_equals_clean_build(sim_root, sim_store, tmp_path, kill_after):
     store = tmp_path / "killed.zarr"
     cmd = [sys.executable, "-m", "thinkjepa_cache", "build", "--dataset", "physion-sim", "--root", str(sim_root),
            "--store", str(store), "--models", "tiny", "--no-progress", "--decode-workers", "0"]
@@ -198,7 +199,7 @@ def test_sigkill_then_resume_equals_clean_build(sim_root, sim_store, tmp_path):
     while time.time() < deadline and proc.poll() is None:
         try:
             done = zarr.open_group(str(store), mode="r")["done"][:]
-            if 0 < done.sum() < 24:
+            if kill_after <= done.sum() < 24:
                 os.kill(proc.pid, signal.SIGKILL)
                 killed_mid = True
                 break
@@ -208,7 +209,7 @@ def test_sigkill_then_resume_equals_clean_build(sim_root, sim_store, tmp_path):
     proc.wait()
     assert killed_mid, "the build finished before it could be killed"
     partial = zarr.open_group(str(store), mode="r")["done"][:]
-    assert 0 < partial.sum() < 24
+    assert kill_after <= partial.sum() < 24
     res = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
     assert res.returncode == 0, res.stderr
     assert f"{int(partial.sum())} already done" in res.stdout

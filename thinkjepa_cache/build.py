@@ -126,10 +126,12 @@ def open_or_create(path: Path, pipe: Pipeline, models: Models, rows: list[dict],
              "special_ids": models.vlm.special_ids,
              "layer_semantics": "vlm layer l = hidden_states[l+1]: output of decoder layer l; the last is after the final norm",
              "thinkjepa_version": __version__}
-    store = Store.create(path, array_specs(pipe, models), len(rows), pipe.store.shard_samples, pipe.store.clevel, attrs)
-    for name, key in (("meta/sample_id", "sample_id"), ("meta/split", "split"), ("meta/source", "video")):
-        store.array(name)[:] = np.asarray([r[key] for r in rows], dtype=object)
-    return store
+    def init(store: Store) -> None:
+        for name, key in (("meta/sample_id", "sample_id"), ("meta/split", "split"), ("meta/source", "video")):
+            store.array(name)[:] = np.asarray([r[key] for r in rows], dtype=object)
+
+    return Store.create(path, array_specs(pipe, models), len(rows), pipe.store.shard_samples, pipe.store.clevel,
+                        attrs, init=init)
 
 
 class DecodeAhead:
@@ -170,8 +172,16 @@ def encode_batch(models: Models, batch: list[PreparedSample]) -> list[dict]:
 
 
 def _batches(items: list, size: int):
-    for k in range(0, len(items), size):
-        yield items[k:k + size]
+    """Batches of up to `size` samples in order; clips of another frame size start a new batch
+    (each model call stacks frames of one size; videos of one dataset may differ)."""
+    batch: list = []
+    for item in items:
+        if batch and (len(batch) == size or item.past.shape != batch[0].past.shape or item.vlm.shape != batch[0].vlm.shape):
+            yield batch
+            batch = []
+        batch.append(item)
+    if batch:
+        yield batch
 
 
 def shard_arrays(store_specs: dict[str, ArraySpec], pipe: Pipeline, n: int, results: dict[int, tuple]) -> dict:

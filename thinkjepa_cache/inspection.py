@@ -47,14 +47,7 @@ def verify_store(path: Path) -> tuple[list[str], int]:
     for name, arr in arrays.items():
         if arr.shape[0] != n:
             problems.append(f"{name}: first axis {arr.shape[0]} != num_samples {n}")
-    shards = sorted({int(i) // st.shard_samples for i in idx})
-    for name in ("vjepa/past", "vjepa/future", "vlm/enc", "vlm/ar", "done"):
-        # zarr reads a missing chunk as zeros; committed shards of these arrays always exist on disk
-        arr = arrays[name]
-        for sh in shards:
-            key = "c/" + "/".join([str(sh)] + ["0"] * (arr.ndim - 1))
-            if not (st.path / name / key).is_file():
-                problems.append(f"{name}: shard {sh} (samples {sh * st.shard_samples}-) is missing on disk ({key})")
+    problems += st.integrity_problems(["vjepa/past", "vjepa/future", "vlm/enc", "vlm/ar", "done"])
     enc_len = st.read("vlm/enc_len", slice(None))
     ar_len = st.read("vlm/ar_len", slice(None))
     for i in idx:

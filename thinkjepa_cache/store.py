@@ -72,9 +72,20 @@ class Store:
     # ---- creation and opening -------------------------------------------------------------
     @classmethod
     def create(cls, path: Path, specs: list[ArraySpec], num_samples: int, shard_samples: int, clevel: int,
-               attrs: dict) -> "Store":
-        """Allocate every array (nothing written yet); attributes carry the build config and provenance."""
-        root = zarr.open_group(str(path), mode="w", zarr_format=3)
+               attrs: dict, init=None) -> "Store":
+        """Allocate every array (no sample written yet); attributes carry the build config and provenance.
+
+        The store is made in `<path>.partial`, `init(store)` fills what belongs to its creation (the
+        manifest's ids), and only then is it renamed to `path`: a build killed while creating leaves
+        no half-made store behind.
+        """
+        import shutil
+
+        path = Path(path)
+        tmp = path.with_name(path.name + ".partial")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        root = zarr.open_group(str(tmp), mode="w", zarr_format=3)
         codec = BloscCodec(cname="zstd", clevel=clevel, shuffle="shuffle")
         s = min(shard_samples, num_samples)
         for sp in specs:
@@ -87,12 +98,16 @@ class Store:
             arr = root.create_array(sp.name, dtype=sp.dtype if sp.dtype != "str" else str, **kw)
             if sp.logical_dtype:
                 arr.attrs["logical_dtype"] = sp.logical_dtype
-        root.attrs.update({
+        full = json.loads(json.dumps({
             "format": FORMAT, "format_version": FORMAT_VERSION, "package_version": __version__,
             "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             "num_samples": num_samples, "shard_samples": s, **attrs,
-        })
-        return cls(path, root)
+        }, default=str))
+        root.attrs.update({**full, "attrs_sha256": fingerprint(full)})
+        if init is not None:
+            init(cls(tmp, root))
+        tmp.rename(path)
+        return cls(path, zarr.open_group(str(path), mode="r+", zarr_format=3))
 
     @classmethod
     def open(cls, path: Path, mode: str = "r") -> "Store":
@@ -154,6 +169,24 @@ class Store:
 
         walk(self.root, "")
         return out
+
+    def integrity_problems(self, names: list[str]) -> list[str]:
+        """Cheap checks before reading: the root attributes are as written (their sha256 is kept beside
+        them), and every committed shard of `names` exists on disk (zarr would read a missing one as zeros)."""
+        problems = []
+        attrs = self.attrs
+        recorded = attrs.pop("attrs_sha256", None)
+        if recorded is not None and fingerprint(attrs) != recorded:
+            problems.append("root attributes were edited after the build (attrs_sha256 does not match)")
+        done = self.done_mask()
+        shards = sorted({int(i) // self.shard_samples for i in np.flatnonzero(done)})
+        for name in names:
+            arr = self.array(name)
+            for sh in shards:
+                key = "c/" + "/".join([str(sh)] + ["0"] * (arr.ndim - 1))
+                if not (self.path / name / key).is_file():
+                    problems.append(f"{name}: shard {sh} (samples {sh * self.shard_samples}-) is missing on disk ({key})")
+        return problems
 
     # ---- writing ------------------------------------------------------------------------
     def shard_range(self, shard: int) -> tuple[int, int]:

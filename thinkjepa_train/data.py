@@ -106,6 +106,11 @@ class StoreData:
         if missing:
             raise UserError(f"{self.path}: task {self.task!r} with model {cfg.model!r} needs arrays {missing}, "
                             f"which this store lacks; rebuild it with a pipeline for this task")
+        bad = store.integrity_problems([a for a in required_arrays(cfg, self.task) if a.startswith(("vjepa/", "vlm/"))
+                                        and not a.endswith(("_len", "_ids"))])
+        if bad:
+            raise UserError(f"{self.path}: {bad[0]}{f' (and {len(bad) - 1} more)' if len(bad) > 1 else ''}; "
+                            "run `thinkjepa-cache verify` and rebuild the store")
         self.attrs = store.attrs
         self.fingerprint = {"path": str(self.path), "created": self.attrs.get("created"),
                             "build": fingerprint(self.attrs.get("build", {}))}
