@@ -31,10 +31,8 @@ def bench_models(root: Path) -> tuple[Path, Path]:
     return root / "vjepa", root / "vlm"
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--per-scenario", type=int, default=2)
-    a = ap.parse_args()
+def measure(per_scenario: int = 2, keep: Path | None = None) -> dict:
+    """Models-only and build clips/s on the same simulated clips; `keep` copies the built store there."""
     from thinkjepa_cache.build import Models, encode_batch, run_build
     from thinkjepa_cache.cli.build import load_rows
     from thinkjepa_cache.decode import prepare_sample
@@ -44,7 +42,7 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        simulate_dataset(tmp / "sim", SimOptions(per_scenario=a.per_scenario), workers=2)
+        simulate_dataset(tmp / "sim", SimOptions(per_scenario=per_scenario), workers=2)
         vj, qw = bench_models(tmp / "models")
         pipe = resolve_pipeline("physion-sim")
         pipe.vlm.layers = [0, 4, 8, 12, 16, 20, 24, 27]
@@ -60,9 +58,22 @@ def main() -> None:
         t = time.perf_counter()
         run_build(pipe, rows, root, tmp / "bench.zarr", models, decode_workers=1)
         t_build = time.perf_counter() - t
+        if keep is not None:
+            import shutil
+
+            shutil.copytree(tmp / "bench.zarr", keep)
     n = len(rows)
-    print(f"models only: {n / t_models:.2f} clips/s; build: {n / t_build:.2f} clips/s; "
-          f"build / models = {t_models / t_build:.3f} ({n} clips, batch {bs}, CPU)")
+    return {"clips": n, "batch": bs, "models_clips_per_s": n / t_models, "build_clips_per_s": n / t_build,
+            "ratio": t_models / t_build}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--per-scenario", type=int, default=2)
+    a = ap.parse_args()
+    m = measure(a.per_scenario)
+    print(f"models only: {m['models_clips_per_s']:.2f} clips/s; build: {m['build_clips_per_s']:.2f} clips/s; "
+          f"build / models = {m['ratio']:.3f} ({m['clips']} clips, batch {m['batch']}, CPU)")
 
 
 if __name__ == "__main__":

@@ -30,23 +30,17 @@ def train_steps(model, opt, batches, cfg, task) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--samples", type=int, default=48)
-    ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--rounds", type=int, default=3, help="alternating store-fed / in-memory passes (median)")
-    ap.add_argument("--paper-steps", type=int, default=1)
-    a = ap.parse_args()
+def measure(samples: int = 48, workers: int = 1, rounds: int = 3, paper_steps: int = 1) -> dict:
     from thinkjepa_train.config import TrainConfig
     from thinkjepa_train.data import StoreData, make_loader
     from thinkjepa_train.loop import build_model, make_optimizer
     from thinkjepa_train.synthetic import write_synthetic_store
 
     with tempfile.TemporaryDirectory() as tmp:
-        store = write_synthetic_store(Path(tmp) / "bench.zarr", n=a.samples, past_steps=4, future_steps=4, grid=8,
+        store = write_synthetic_store(Path(tmp) / "bench.zarr", n=samples, past_steps=4, future_steps=4, grid=8,
                                       dim=1024, vlm_dim=2048, layers=(0, 4, 8, 12, 16, 20, 24, 27), enc_tokens=256,
                                       ar_tokens=16)
-        cfg = TrainConfig(store=str(store), dim=384, depth=12, heads=6, batch_size=8, workers=a.workers)
+        cfg = TrainConfig(store=str(store), dim=384, depth=12, heads=6, batch_size=8, workers=workers)
         data = StoreData(cfg)
         ds = data.dataset("train")
         loader, sampler = make_loader(ds, cfg, shuffle=True)
@@ -55,14 +49,13 @@ def main() -> None:
         opt = make_optimizer(model, cfg)
         train_steps(model, opt, memory[:1], cfg, data.task)  # warm-up
         fed_runs, mem_runs = [], []
-        for r in range(a.rounds):  # alternate, so drift on a shared machine hits both alike
+        for r in range(rounds):  # alternate, so drift on a shared machine hits both alike
             sampler.set_epoch(1 + r)
             fed_runs.append(train_steps(model, opt, loader, cfg, data.task))
             mem_runs.append(train_steps(model, opt, memory, cfg, data.task))
         fed, mem = sorted(fed_runs)[len(fed_runs) // 2], sorted(mem_runs)[len(mem_runs) // 2]
-        print(f"store-fed {fed:.2f} samples/s, in-memory {mem:.2f} samples/s, median of {a.rounds} "
-              f"({len(ds)} samples, {a.workers} loader worker(s), 4+4 steps x 64 patches x 1024, VLM 8 x 256 x 2048)")
-        print(f"store-fed / in-memory = {fed / mem:.3f}  (goal >= 0.9)")
+        result = {"store_fed_samples_per_s": fed, "in_memory_samples_per_s": mem, "ratio": fed / mem,
+                  "train_samples": len(ds), "workers": workers, "rounds": rounds}
 
         paper = TrainConfig(dim=384, depth=12, heads=6)
         from thinkjepa_train.data import Layout
@@ -74,12 +67,31 @@ def main() -> None:
         opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
         b = {"index": torch.arange(1), "past": torch.randn(1, 16, 256, 1024), "future": torch.randn(1, 16, 256, 1024),
              "enc_mean": torch.randn(1, 8, 2048), "ar_mean": torch.randn(1, 8, 2048), "contact": torch.ones(1)}
+        if paper_steps < 1:
+            return result
         train_steps(model, opt, [b], paper, "contact")  # warm-up
         t0 = time.perf_counter()
-        train_steps(model, opt, [b] * a.paper_steps, paper, "contact")
-        dt = (time.perf_counter() - t0) / a.paper_steps
-        print(f"paper predictor config (384/12/6, film, 8192 tokens, batch 1): {1 / dt:.3f} train steps/s on "
-              f"{torch.get_num_threads()} CPU threads ({sum(p.numel() for p in model.parameters()) / 1e6:.1f}M parameters)")
+        train_steps(model, opt, [b] * paper_steps, paper, "contact")
+        dt = (time.perf_counter() - t0) / paper_steps
+        result.update(paper_steps_per_s=1 / dt, paper_params=sum(p.numel() for p in model.parameters()),
+                      threads=torch.get_num_threads())
+    return result
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--samples", type=int, default=48)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--rounds", type=int, default=3, help="alternating store-fed / in-memory passes (median)")
+    ap.add_argument("--paper-steps", type=int, default=1)
+    a = ap.parse_args()
+    m = measure(a.samples, a.workers, a.rounds, a.paper_steps)
+    print(f"store-fed {m['store_fed_samples_per_s']:.2f} samples/s, in-memory {m['in_memory_samples_per_s']:.2f} "
+          f"samples/s, median of {a.rounds} ({m['train_samples']} samples, {a.workers} loader worker(s), "
+          "4+4 steps x 64 patches x 1024, VLM 8 x 256 x 2048)")
+    print(f"store-fed / in-memory = {m['ratio']:.3f}  (goal >= 0.9)")
+    print(f"paper predictor config (384/12/6, film, 8192 tokens, batch 1): {m['paper_steps_per_s']:.3f} train steps/s "
+          f"on {m['threads']} CPU threads ({m['paper_params'] / 1e6:.1f}M parameters)")
 
 
 if __name__ == "__main__":
