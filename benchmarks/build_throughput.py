@@ -2,7 +2,8 @@
 
 Bench-size models of real width (V-JEPA 2 width 1024, Qwen3-VL width 2048; few layers) so that model
 compute dominates as it does at paper scale. Models-only = encode_batch on clips already decoded in
-memory; the build adds decoding, preprocessing, encoding to the store's dtype and writing.
+memory; the build adds decoding, preprocessing, encoding to the store's dtype and writing. Decode
+workers as the build's default picks them (inline on a 2-core CPU).
 """
 
 from __future__ import annotations
@@ -31,9 +32,9 @@ def bench_models(root: Path) -> tuple[Path, Path]:
     return root / "vjepa", root / "vlm"
 
 
-def measure(per_scenario: int = 2, keep: Path | None = None) -> dict:
+def measure(per_scenario: int = 2, keep: Path | None = None, rounds: int = 2) -> dict:
     """Models-only and build clips/s on the same simulated clips; `keep` copies the built store there."""
-    from thinkjepa_cache.build import Models, encode_batch, run_build
+    from thinkjepa_cache.build import Models, auto_decode_workers, encode_batch, run_build
     from thinkjepa_cache.cli.build import load_rows
     from thinkjepa_cache.decode import prepare_sample
     from thinkjepa_cache.encoders.resolve import ModelChoice
@@ -51,20 +52,24 @@ def measure(per_scenario: int = 2, keep: Path | None = None) -> dict:
         bs = min(pipe.vjepa.batch_size, pipe.vlm.batch_size)
         prepared = [prepare_sample(i, r, str(root), pipe) for i, r in enumerate(rows)]
         encode_batch(models, prepared[:bs])  # warm-up
-        t = time.perf_counter()
-        for k in range(0, len(prepared), bs):
-            encode_batch(models, prepared[k:k + bs])
-        t_models = time.perf_counter() - t
-        t = time.perf_counter()
-        run_build(pipe, rows, root, tmp / "bench.zarr", models, decode_workers=1)
-        t_build = time.perf_counter() - t
+        workers = auto_decode_workers(torch.device("cpu"))
+        t_models, t_build = [], []
+        for r in range(rounds):  # alternate and keep the best of each: a shared machine's drift hits both alike
+            t = time.perf_counter()
+            for k in range(0, len(prepared), bs):
+                encode_batch(models, prepared[k:k + bs])
+            t_models.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            run_build(pipe, rows, root, tmp / "bench.zarr", models, decode_workers=workers, overwrite=True)
+            t_build.append(time.perf_counter() - t)
+        t_models, t_build = min(t_models), min(t_build)
         if keep is not None:
             import shutil
 
             shutil.copytree(tmp / "bench.zarr", keep)
     n = len(rows)
     return {"clips": n, "batch": bs, "models_clips_per_s": n / t_models, "build_clips_per_s": n / t_build,
-            "ratio": t_models / t_build}
+            "ratio": t_models / t_build, "decode_workers": workers}
 
 
 def main() -> None:
@@ -73,7 +78,8 @@ def main() -> None:
     a = ap.parse_args()
     m = measure(a.per_scenario)
     print(f"models only: {m['models_clips_per_s']:.2f} clips/s; build: {m['build_clips_per_s']:.2f} clips/s; "
-          f"build / models = {m['ratio']:.3f} ({m['clips']} clips, batch {m['batch']}, CPU)")
+          f"build / models = {m['ratio']:.3f} ({m['clips']} clips, batch {m['batch']}, "
+          f"{m['decode_workers']} decode workers, best of 2, CPU)")
 
 
 if __name__ == "__main__":

@@ -46,6 +46,16 @@ def pick_device(device: str) -> torch.device:
     return torch.device(device)
 
 
+def auto_decode_workers(device: torch.device) -> int:
+    """Decode processes that do not take cores from the models: on CPU the cores torch's threads leave
+    free (none on a 2-core machine, where inline decoding is faster), on a GPU all but one, up to 4."""
+    import os
+
+    cores = os.cpu_count() or 1
+    spare = cores - 1 if device.type == "cuda" else cores - torch.get_num_threads()
+    return max(0, min(4, spare))
+
+
 def pick_dtype(dtype: str, device: torch.device) -> torch.dtype:
     if dtype == "auto":
         return torch.bfloat16 if device.type == "cuda" else torch.float32

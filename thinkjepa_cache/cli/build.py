@@ -54,7 +54,7 @@ def build(
     device: str = typer.Option("auto", help="auto | cpu | cuda[:N]."),
     dtype: str = typer.Option("auto", help="Compute dtype: auto (bf16 on GPU, fp32 on CPU) | float32 | bfloat16 | float16."),
     limit: int = typer.Option(None, help="Only the first N samples (rounded up to whole shards); rerun without it to finish."),
-    decode_workers: int = typer.Option(1, help="Decode worker processes (0: decode inline)."),
+    decode_workers: int = typer.Option(None, help="Decode worker processes (0: decode inline; default: the cores the models leave free)."),
     workers: int = typer.Option(None, help="Build on a local dask cluster of N workers (models loaded once per worker)."),
     scheduler: str = typer.Option(None, help="Build on an existing dask cluster at this scheduler address."),
     overwrite: bool = typer.Option(False, help="Replace an existing store built with another config."),
@@ -87,8 +87,12 @@ def build(
                                         scheduler=scheduler, overwrite=overwrite, retry_failed=retry_failed,
                                         limit=limit, progress=advance)
         else:
+            from ..build import auto_decode_workers
+
             dev = pick_device(device)
             loaded = Models(choice, pipe, dev, pick_dtype(dtype, dev))
+            if decode_workers is None:
+                decode_workers = auto_decode_workers(dev)
             res = run_build(pipe, rows, root, store, loaded, overwrite=overwrite, retry_failed=retry_failed,
                             limit=limit, decode_workers=decode_workers, progress=advance)
     typer.echo(f"{store}: {res.committed} samples written, {res.skipped} already done, {len(res.failed)} failed")
