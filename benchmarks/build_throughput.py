@@ -32,7 +32,7 @@ def bench_models(root: Path) -> tuple[Path, Path]:
     return root / "vjepa", root / "vlm"
 
 
-def measure(per_scenario: int = 2, keep: Path | None = None, rounds: int = 2) -> dict:
+def measure(per_scenario: int = 2, keep: Path | None = None, rounds: int = 2, device: str = "cpu") -> dict:
     """Models-only and build clips/s on the same simulated clips; `keep` copies the built store there."""
     from thinkjepa_cache.build import Models, auto_decode_workers, encode_batch, run_build
     from thinkjepa_cache.cli.build import load_rows
@@ -47,17 +47,20 @@ def measure(per_scenario: int = 2, keep: Path | None = None, rounds: int = 2) ->
         vj, qw = bench_models(tmp / "models")
         pipe = resolve_pipeline("physion-sim")
         pipe.vlm.layers = [0, 4, 8, 12, 16, 20, 24, 27]
-        models = Models(ModelChoice(str(vj), str(qw), "dir"), pipe, torch.device("cpu"), torch.float32)
+        dev = torch.device(device)
+        models = Models(ModelChoice(str(vj), str(qw), "dir"), pipe, dev, torch.bfloat16 if dev.type == "cuda" else torch.float32)
         root, rows = load_rows(pipe, tmp / "sim", None)
         bs = min(pipe.vjepa.batch_size, pipe.vlm.batch_size)
         prepared = [prepare_sample(i, r, str(root), pipe) for i, r in enumerate(rows)]
         encode_batch(models, prepared[:bs])  # warm-up
-        workers = auto_decode_workers(torch.device("cpu"))
+        workers = auto_decode_workers(dev)
         t_models, t_build = [], []
         for r in range(rounds):  # alternate and keep the best of each: a shared machine's drift hits both alike
             t = time.perf_counter()
             for k in range(0, len(prepared), bs):
                 encode_batch(models, prepared[k:k + bs])
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
             t_models.append(time.perf_counter() - t)
             t = time.perf_counter()
             run_build(pipe, rows, root, tmp / "bench.zarr", models, decode_workers=workers, overwrite=True)
@@ -69,7 +72,7 @@ def measure(per_scenario: int = 2, keep: Path | None = None, rounds: int = 2) ->
             shutil.copytree(tmp / "bench.zarr", keep)
     n = len(rows)
     return {"clips": n, "batch": bs, "models_clips_per_s": n / t_models, "build_clips_per_s": n / t_build,
-            "ratio": t_models / t_build, "decode_workers": workers}
+            "ratio": t_models / t_build, "decode_workers": workers, "device": device}
 
 
 def main() -> None:

@@ -15,22 +15,29 @@ from pathlib import Path
 import torch
 
 
-def train_steps(model, opt, batches, cfg, task) -> float:
-    """Seconds for one pass of optimiser steps over `batches` (an iterable of batches)."""
+def train_steps(model, opt, batches, cfg, task, device=torch.device("cpu")) -> float:
+    """Samples/s of one pass of optimiser steps over `batches` (an iterable of batches)."""
+    from thinkjepa_train.loop import autocast, to_device
     from thinkjepa_train.losses import total_loss
 
     t0 = time.perf_counter()
     n = 0
     for batch in batches:
-        loss, _ = total_loss(model(batch), batch, cfg, task)
+        batch = to_device(batch, device)
+        with autocast(device):
+            loss, _ = total_loss(model(batch), batch, cfg, task)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         n += len(batch["index"])
+    if device.type == "cuda":
+        torch.cuda.synchronize()
     return n / (time.perf_counter() - t0)
 
 
-def measure(samples: int = 48, workers: int = 1, rounds: int = 3, paper_steps: int = 1) -> dict:
+def measure(samples: int = 48, workers: int = 1, rounds: int = 3, paper_steps: int = 1, device: str = "cpu") -> dict:
+    from thinkjepa_train.loop import to_device
+
     from thinkjepa_train.config import TrainConfig
     from thinkjepa_train.data import StoreData, make_loader
     from thinkjepa_train.loop import build_model, make_optimizer
@@ -40,19 +47,20 @@ def measure(samples: int = 48, workers: int = 1, rounds: int = 3, paper_steps: i
         store = write_synthetic_store(Path(tmp) / "bench.zarr", n=samples, past_steps=4, future_steps=4, grid=8,
                                       dim=1024, vlm_dim=2048, layers=(0, 4, 8, 12, 16, 20, 24, 27), enc_tokens=256,
                                       ar_tokens=16)
-        cfg = TrainConfig(store=str(store), dim=384, depth=12, heads=6, batch_size=8, workers=workers)
+        dev = torch.device(device)
+        cfg = TrainConfig(store=str(store), dim=384, depth=12, heads=6, batch_size=8, workers=workers, device=device)
         data = StoreData(cfg)
         ds = data.dataset("train")
         loader, sampler = make_loader(ds, cfg, shuffle=True)
-        memory = [b for b in loader]  # the same batches, held in memory
-        model = build_model(cfg, data.layout, data.task, torch.device("cpu"))
+        memory = [to_device(b, dev) for b in loader]  # the same batches, held in (device) memory
+        model = build_model(cfg, data.layout, data.task, dev)
         opt = make_optimizer(model, cfg)
-        train_steps(model, opt, memory[:1], cfg, data.task)  # warm-up
+        train_steps(model, opt, memory[:1], cfg, data.task, dev)  # warm-up
         fed_runs, mem_runs = [], []
         for r in range(rounds):  # alternate, so drift on a shared machine hits both alike
             sampler.set_epoch(1 + r)
-            fed_runs.append(train_steps(model, opt, loader, cfg, data.task))
-            mem_runs.append(train_steps(model, opt, memory, cfg, data.task))
+            fed_runs.append(train_steps(model, opt, loader, cfg, data.task, dev))
+            mem_runs.append(train_steps(model, opt, memory, cfg, data.task, dev))
         fed, mem = sorted(fed_runs)[len(fed_runs) // 2], sorted(mem_runs)[len(mem_runs) // 2]
         result = {"store_fed_samples_per_s": fed, "in_memory_samples_per_s": mem, "ratio": fed / mem,
                   "train_samples": len(ds), "workers": workers, "rounds": rounds}
@@ -63,15 +71,15 @@ def measure(samples: int = 48, workers: int = 1, rounds: int = 3, paper_steps: i
 
         lay = Layout(16, 16, 16, 256, (16, 16), 1024, 2, (0, 4, 8, 12, 16, 20, 24, 27), 2048, 1536, 16)
         torch.manual_seed(0)
-        model = WorldModel(paper, lay, "contact")
+        model = WorldModel(paper, lay, "contact").to(dev)
         opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
         b = {"index": torch.arange(1), "past": torch.randn(1, 16, 256, 1024), "future": torch.randn(1, 16, 256, 1024),
              "enc_mean": torch.randn(1, 8, 2048), "ar_mean": torch.randn(1, 8, 2048), "contact": torch.ones(1)}
         if paper_steps < 1:
             return result
-        train_steps(model, opt, [b], paper, "contact")  # warm-up
+        train_steps(model, opt, [b], paper, "contact", dev)  # warm-up
         t0 = time.perf_counter()
-        train_steps(model, opt, [b] * paper_steps, paper, "contact")
+        train_steps(model, opt, [b] * paper_steps, paper, "contact", dev)
         dt = (time.perf_counter() - t0) / paper_steps
         result.update(paper_steps_per_s=1 / dt, paper_params=sum(p.numel() for p in model.parameters()),
                       threads=torch.get_num_threads())

@@ -330,3 +330,22 @@ def test_physion_readout_hdf5_labels_and_a_broken_hdf5(tmp_path, cache_cli):
     assert set(done) == set(labels)
     for sid, i in done.items():
         assert int(st.read("targets/contact", i)) == labels[sid]
+
+
+def test_egodex_description_as_optional_prompt_context(tiny_models, pipe):
+    """Off by default (the description covers the whole episode, future included); on, it follows the prompt."""
+    import dataclasses
+
+    from thinkjepa_cache.decode import sample_prompt
+
+    row = {"extra": json.dumps({"description": "fold the towel in half"})}
+    assert sample_prompt(row, pipe) is None
+    on = dataclasses.replace(pipe, vlm=dataclasses.replace(pipe.vlm, prompt_context="description"))
+    text = sample_prompt(row, on)
+    assert text == "Describe this video. fold the towel in half"
+    assert sample_prompt({"extra": "{}"}, on) is None
+    vlm = tiny_models.vlm
+    idx = np.arange(8)
+    grid = vlm.grid(8)
+    base, extra = vlm.prompt_ids(idx, 30.0, grid), vlm.prompt_ids(idx, 30.0, grid, text)
+    assert len(extra) > len(base) and "fold the towel in half" in vlm.tok.decode(extra)

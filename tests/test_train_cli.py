@@ -93,3 +93,25 @@ def test_held_out_contact_accuracy_above_chance_on_a_larger_simulation(tmp_path)
     m = json.loads((run / "eval-test.json").read_text())
     assert m["samples"] == 48
     assert m["balanced_acc"] > 0.55 and m["auc"] > 0.6, m
+
+
+def test_trajectory_run_writes_plots_predictions_and_a_table(tmp_path, train_cli):
+    from thinkjepa_train.synthetic import write_synthetic_store
+
+    store = write_synthetic_store(tmp_path / "traj.zarr", task="trajectory")
+    run = tmp_path / "runs" / "traj"
+    small = ["--dim", "32", "--depth", "2", "--heads", "2", "--epochs", "2", "--no-progress"]
+    assert train_cli("fit", "--store", store, "--out", run, *small)[0] == 0
+    code, out, err = train_cli("eval", "--run", run)
+    assert code == 0, err
+    m = json.loads((run / "eval-test.json").read_text())
+    assert m["task"] == "trajectory" and {"ade", "fde", "acc"} <= set(m)
+    assert (run / "trajectories-test.png").is_file()
+    assert train_cli("predict", "--run", run)[0] == 0
+    t = pq.read_table(run / "predictions-test.parquet")
+    assert t.schema.metadata[b"trajectory_shape"] == b"4,4,3" and len(t["trajectory"][0]) == 4 * 4 * 3
+    base = tmp_path / "runs" / "persist"
+    assert train_cli("fit", "--store", store, "--model", "persistence", "--out", base, *small)[0] == 0
+    assert train_cli("eval", "--run", base)[0] == 0
+    code, out, _ = train_cli("tabulate", str(run), str(base))
+    assert "| ade | fde | acc |" in out and "| persist | persistence |" in out

@@ -177,7 +177,7 @@ def encode_batch(models: Models, batch: list[PreparedSample]) -> list[dict]:
     past = models.vjepa.encode(torch.from_numpy(np.stack([s.past for s in batch])))  # [B, Tp/2, P, D]
     future = models.vjepa.encode(torch.from_numpy(np.stack([s.future for s in batch])))  # [B, Tf/2, P, D]
     vlm = models.vlm.run(torch.from_numpy(np.stack([s.vlm for s in batch])), [s.clip.vlm for s in batch],
-                         [s.fps for s in batch])
+                         [s.fps for s in batch], [s.prompt for s in batch])
     return [{"past": past[i], "future": future[i], "vlm": vlm[i]} for i in range(len(batch))]
 
 
@@ -297,7 +297,7 @@ def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path: Path, mo
                     reasons[item[0] - lo] = item[1]
                     continue
                 try:
-                    models.vlm.check_prompt(item.clip.vlm, item.fps)
+                    models.vlm.check_prompt(item.clip.vlm, item.fps, item.prompt)
                     prepared.append(item)
                 except SampleError as e:
                     reasons[item.index - lo] = f"{rows[item.index]['sample_id']}: {e}"

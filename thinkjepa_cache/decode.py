@@ -6,6 +6,7 @@ naming the sample and file; it is recorded in the store and the build goes on.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +30,17 @@ class PreparedSample:
     fps: float
     num_frames: int
     targets: dict[str, np.ndarray]
+    prompt: str | None = None  # the VLM prompt when vlm.prompt_context adds per-sample text, else None
+
+
+def sample_prompt(row: dict, pipe: Pipeline) -> str | None:
+    """The pipeline's prompt followed by the manifest's per-sample text when `vlm.prompt_context` names
+    a key of the row's `extra` (EgoDex: "description"); None (the pipeline's prompt) otherwise."""
+    key = pipe.vlm.prompt_context
+    if not key:
+        return None
+    text = json.loads(row.get("extra") or "{}").get(key, "")
+    return f"{pipe.vlm.prompt} {text}".strip() if text else None
 
 
 def prepare_sample(index: int, row: dict, root: str, pipe: Pipeline) -> PreparedSample | tuple[int, str]:
@@ -48,6 +60,6 @@ def prepare_sample(index: int, row: dict, root: str, pipe: Pipeline) -> Prepared
         rep = pipe.vjepa.repeat_frames  # each dense frame fed `rep` times (single-frame tubelets)
         past, future = np.repeat(take(clip.past), rep, axis=0), np.repeat(take(clip.future), rep, axis=0)
         targets = adapter.targets(row, root_p, clip, pipe)
-        return PreparedSample(index, clip, past, future, take(clip.vlm), fps, n, targets)
+        return PreparedSample(index, clip, past, future, take(clip.vlm), fps, n, targets, sample_prompt(row, pipe))
     except SampleError as e:
         return index, f"{row['sample_id']}: {e}"

@@ -80,6 +80,7 @@ class VLMSection:
     min_pixels: int = 4096  # Qwen3-VL video processor size.shortest_edge
     max_pixels: int = 25165824  # Qwen3-VL video processor size.longest_edge
     batch_size: int = 2
+    prompt_context: str = ""  # a key of the manifest's `extra` appended to the prompt per sample ("description")
 
 
 @dataclass

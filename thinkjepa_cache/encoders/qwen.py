@@ -65,8 +65,8 @@ class QwenThinker:
         self.eos |= {self.tok.eos_token_id} if self.tok.eos_token_id is not None else set()
         self.pad_id = self.tok.pad_token_id if self.tok.pad_token_id is not None else 0
         self.identity = weights_identity(name_or_path, c)
-        messages = [{"role": "user", "content": [{"type": "video"}, {"type": "text", "text": cfg.prompt}]}]
-        self.template = self.tok.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+        self._templates: dict[str, str] = {}
+        self.template = self.template_for(cfg.prompt)
         self.special_ids = {  # stored in the store's attributes so the trainer can filter tokens by id
             "think": [i for i in self.tok.convert_tokens_to_ids(["<think>", "</think>"]) if i is not None],
             "video": [self.video_id],
@@ -75,6 +75,13 @@ class QwenThinker:
         self.wrapper = "<|vision_start|><|video_pad|><|vision_end|>"
         if self.template.count(self.wrapper) != 1:
             raise SampleError(f"{name_or_path}: chat template has no single video placeholder")
+
+    def template_for(self, prompt: str) -> str:
+        """The chat template text for one prompt (one video, then the prompt), cached per prompt."""
+        if prompt not in self._templates:
+            messages = [{"role": "user", "content": [{"type": "video"}, {"type": "text", "text": prompt}]}]
+            self._templates[prompt] = self.tok.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+        return self._templates[prompt]
 
     def pixels(self, frames: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int, int]]:
         """[B, T, H, W, 3] uint8 -> ([B, S_vis, C*tp*p*p], grid) in the model's dtype."""
@@ -92,29 +99,33 @@ class QwenThinker:
                               c.min_pixels, c.max_pixels)
         return (num_frames + (-num_frames % self.temporal)) // self.temporal, rh // self.patch, rw // self.patch
 
-    def check_prompt(self, indices: np.ndarray, fps: float) -> None:
+    def check_prompt(self, indices: np.ndarray, fps: float, prompt: str | None = None) -> None:
         """A SampleError when this clip's prefill would exceed vlm.max_enc_tokens (never truncated)."""
-        self._check_length(len(self.prompt_ids(indices, fps, self.grid(len(indices)))))
+        self._check_length(len(self.prompt_ids(indices, fps, self.grid(len(indices)), prompt)))
 
     def _check_length(self, n: int) -> None:
         if n > self.cfg.max_enc_tokens:
             raise SampleError(f"VLM prompt has {n} tokens > vlm.max_enc_tokens={self.cfg.max_enc_tokens}; "
                               "raise it in the pipeline (tokens are never truncated)")
 
-    def prompt_ids(self, indices: np.ndarray, fps: float, grid: tuple[int, int, int]) -> list[int]:
+    def prompt_ids(self, indices: np.ndarray, fps: float, grid: tuple[int, int, int], prompt: str | None = None) -> list[int]:
         """Chat prompt with the video expanded per temporal patch: <t seconds><vision_start>pads<vision_end>."""
         gt, gh, gw = grid
         per_frame = gh * gw // (self.merge ** 2)
         video = "".join(f"<{t:.1f} seconds><|vision_start|>" + "<|video_pad|>" * per_frame + "<|vision_end|>"
                         for t in frame_timestamps(indices, fps, self.temporal)[:gt])
-        return self.tok(self.template.replace(self.wrapper, video), add_special_tokens=False)["input_ids"]
+        template = self.template if prompt is None else self.template_for(prompt)
+        return self.tok(template.replace(self.wrapper, video), add_special_tokens=False)["input_ids"]
 
     @torch.inference_mode()
-    def run(self, frames: torch.Tensor, indices: list[np.ndarray], fps: list[float]) -> list[VLMOutput]:
-        """Batch of observed VLM frames [B, T, H, W, 3] uint8 -> one VLMOutput per clip."""
+    def run(self, frames: torch.Tensor, indices: list[np.ndarray], fps: list[float],
+            texts: list[str | None] | None = None) -> list[VLMOutput]:
+        """Batch of observed VLM frames [B, T, H, W, 3] uint8 -> one VLMOutput per clip (`texts`: per-clip
+        prompts, None for the pipeline's)."""
         b = frames.shape[0]
         px, grid = self.pixels(frames)
-        prompts = [self.prompt_ids(indices[i], fps[i], grid) for i in range(b)]
+        texts = texts or [None] * b
+        prompts = [self.prompt_ids(indices[i], fps[i], grid, texts[i]) for i in range(b)]
         for p in prompts:
             self._check_length(len(p))
         width = max(len(p) for p in prompts)
