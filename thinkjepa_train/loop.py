@@ -31,6 +31,10 @@ from .metrics import SELECTION, contact_metrics, latent_metrics, trajectory_metr
 from .models.world import WorldModel
 
 
+# Settings a resumed run may change: they do not change what is computed (epochs extends the schedule).
+RESUME_MAY_CHANGE = {"epochs", "device", "workers", "prefetch", "log_every", "checkpoint_every"}
+
+
 def pick_device(device: str, local_rank: int = 0) -> torch.device:
     if device == "auto":
         return torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
@@ -161,11 +165,11 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     step, epoch0, start_in_epoch, best = 0, 0, 0, -math.inf
     if resume:
         doc = checkpoint.load(out, "last", model, opt, restore_rng=True)
-        saved = TrainConfig.from_dict(doc["config"])
-        if {**saved.to_dict(), "epochs": 0} != {**cfg.to_dict(), "epochs": 0}:
-            diff = [k for k in cfg.to_dict() if k != "epochs" and cfg.to_dict()[k] != saved.to_dict()[k]]
-            raise UserError(f"--resume: the config differs from the run's ({diff[0]}: run has "
-                            f"{saved.to_dict()[diff[0]]!r}); only --epochs may change")
+        saved, now = TrainConfig.from_dict(doc["config"]).to_dict(), cfg.to_dict()
+        diff = [k for k in now if k not in RESUME_MAY_CHANGE and now[k] != saved[k]]
+        if diff:
+            raise UserError(f"--resume: the config differs from the run's ({diff[0]}: run has {saved[diff[0]]!r}, "
+                            f"now {now[diff[0]]!r}); only {', '.join(sorted(RESUME_MAY_CHANGE))} may change")
         if doc["store"]["build"] != data.fingerprint["build"]:
             raise UserError(f"--resume: {cfg.store} is not the store this run was trained on")
         step, epoch0, start_in_epoch = doc["step"], doc["epoch"], doc["batch_in_epoch"]

@@ -19,6 +19,7 @@ def predict(
     device: str = typer.Option("auto"),
 ) -> None:
     """One row per sample with its sample_id: prob and label (contact) or pred/true trajectories (flattened)."""
+    import numpy as np
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -35,13 +36,12 @@ def predict(
         t, j = arrays["traj_hat"].shape[1:3]
         cols.update(trajectory=arrays["traj_hat"].reshape(len(idx), -1).tolist(),
                     target=arrays["traj"].reshape(len(idx), -1).tolist())
-        meta = {b"trajectory_shape": f"{t},{j},3".encode()}
     if data.task == "rollout":
-        cols.update(latent_fd=__import__("numpy").linalg.norm(arrays["future_hat"] - arrays["future"], axis=-1)
-                    .reshape(len(idx), -1).mean(1).tolist())
+        fd = np.linalg.norm(arrays["future_hat"] - arrays["future"], axis=-1)  # [N, steps, P]
+        cols.update(latent_fd=fd.reshape(len(idx), -1).mean(1).tolist())
     table = pa.table(cols)
     if data.task == "trajectory":
-        table = table.replace_schema_metadata(meta)
+        table = table.replace_schema_metadata({b"trajectory_shape": f"{t},{j},3".encode()})
     path = out or run / f"predictions-{split}.parquet"
     pq.write_table(table, path)
     typer.echo(f"wrote {len(idx)} predictions to {path}")
