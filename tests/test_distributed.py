@@ -36,6 +36,9 @@ def test_two_dask_workers_build_what_one_process_builds(sim_root, sim_store, tmp
     assert "16 samples written, 8 already done" in out  # nothing lost, nothing built twice
     assert_same_arrays(store, sim_store)
     assert Store.open(store).done_mask().all()
+    code, out, err = cache_cli("build", "--dataset", "physion-sim", "--root", sim_root, "--store", store, "--workers", "2",
+                               "--no-progress")
+    assert code == 0 and "0 samples written, 24 already done" in out  # a repeated run changes nothing
 
 
 def test_two_process_gloo_ddp_trains_and_its_checkpoint_loads(tmp_path):
