@@ -49,7 +49,7 @@ def test_one_sample_at_paper_scale(tmp_path):
     del vj
     tok = build_tokenizer(models / "vlm")
     torch.manual_seed(1)
-    qw = Qwen3VLForConditionalGeneration._from_config(qwen3vl_2b_config(tok.get_vocab()), torch_dtype=torch.bfloat16)
+    qw = Qwen3VLForConditionalGeneration._from_config(qwen3vl_2b_config(tok.get_vocab()), dtype=torch.bfloat16)
     n_params = sum(p.numel() for p in qw.parameters())
     assert 1.5e9 < n_params < 2.5e9, n_params
     qw.save_pretrained(models / "vlm")
@@ -57,6 +57,7 @@ def test_one_sample_at_paper_scale(tmp_path):
 
     root = tmp_path / "physion"
     frames = np.random.default_rng(0).integers(0, 255, (64, 256, 256, 3), dtype=np.uint8)
+    (root / "Collide" / "mp4s-redyellow").mkdir(parents=True)
     write_mp4(root / "Collide" / "mp4s-redyellow" / "trial_0000_img.mp4", frames, 30)
     (root / "labels.csv").write_text(",ground truth outcome\ntrial_0000,True\n")
     (root / "manifest.jsonl").write_text(json.dumps({"sample_id": "Collide/trial_0000", "split": "test",

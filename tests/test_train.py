@@ -259,3 +259,11 @@ def test_trajectory_and_rollout_tasks_train_and_roll_out(syn, tmp_path):
     p = fit(TrainConfig(store=str(syn), task="rollout", model="persistence", past_steps=1, epochs=1, **SMALL),
             tmp_path / "persist", **QUIET)
     assert p["fd"] > m["fd"]  # the learned action-conditioned rollout beats copy-last
+
+
+def test_resume_of_a_finished_run_reports_it_and_resume_starts_a_new_one(syn, tmp_path):
+    cfg = TrainConfig(store=str(syn), epochs=1, **SMALL)
+    first = fit(cfg, tmp_path / "r", resume=True, **QUIET)  # nothing to resume: starts the run
+    again = fit(cfg, tmp_path / "r", resume=True, **QUIET)  # finished: no step, same metrics
+    assert json.loads((tmp_path / "r" / "last.json").read_text())["step"] == 5
+    assert again["acc"] == first["acc"]

@@ -148,8 +148,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     last = out / "last.json"
     if last.exists() and not resume:
         raise UserError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
-    if resume and not last.exists():
-        raise UserError(f"--resume: {out} has no checkpoint to resume from")
+    resume = resume and last.exists()  # --resume on a folder with no checkpoint starts the run
     out.mkdir(parents=True, exist_ok=True)
     model = build_model(cfg, data.layout, data.task, device)
     ddp_model = model
@@ -162,7 +161,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     loader, sampler = make_loader(train_ds, cfg, shuffle=True, rank=rank, world=world)
     per_epoch = -(-len(sampler.order()) // cfg.batch_size)
     total = per_epoch * cfg.epochs
-    step, epoch0, start_in_epoch, best = 0, 0, 0, -math.inf
+    step, epoch0, start_in_epoch, best, metrics = 0, 0, 0, -math.inf, {}
     if resume:
         doc = checkpoint.load(out, "last", model, opt, restore_rng=True)
         saved, now = TrainConfig.from_dict(doc["config"]).to_dict(), cfg.to_dict()
@@ -174,6 +173,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
             raise UserError(f"--resume: {cfg.store} is not the store this run was trained on")
         step, epoch0, start_in_epoch = doc["step"], doc["epoch"], doc["batch_in_epoch"]
         best = -math.inf if doc["best"] is None else doc["best"]  # null: no epoch evaluated yet
+        metrics = doc["metrics"]
     elif rank == 0:
         (out / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "layout": data.layout.to_dict(),
                                                      "task": data.task, "dims": model.dims}, indent=1) + "\n")
@@ -196,7 +196,6 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
         return metrics
     model.train()
     t0 = time.perf_counter()
-    metrics: dict = {}
     with progress_bar("fit", total, enabled=progress and rank == 0) as advance:
         advance(step)
         for epoch in range(epoch0, cfg.epochs):

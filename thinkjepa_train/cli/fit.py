@@ -38,7 +38,7 @@ def fit(
     workers: int = typer.Option(0, help="DataLoader worker processes."),
     checkpoint_every: int = typer.Option(0, help="Also checkpoint every N steps (0 = epoch ends)."),
     out: Path = typer.Option(None, help="Run folder (default runs/<task>-<model or conditioning>)."),
-    resume: bool = typer.Option(False, help="Continue the run in --out from its last checkpoint."),
+    resume: bool = typer.Option(False, help="Continue the run in --out from its last checkpoint (start it if there is none)."),
     progress: bool = typer.Option(True),
 ) -> None:
     """Train; evaluates on the val split each epoch and keeps the best checkpoint by the task's metric."""
