@@ -288,3 +288,20 @@ def test_missing_root_and_default_simulation(tmp_path, cache_cli, monkeypatch):
     code, out, err = cache_cli("build", "--dataset", tmp_path / "p.toml", "--store", tmp_path / "auto.zarr", "--no-progress")
     assert code == 0, err
     assert "simulating" in err and (tmp_path / "auto" / "labels.csv").is_file() and "2 samples written" in out
+
+
+def test_vlm_batch_with_left_padding_matches_one_clip_at_a_time(tiny_models):
+    """Prompts of different lengths (timestamps of another width) batched with left padding give the
+    states and tokens that each clip gets alone."""
+    vlm = tiny_models.vlm
+    rng = np.random.default_rng(0)
+    frames = torch.from_numpy(rng.integers(0, 255, (2, 8, 64, 64, 3), dtype=np.uint8))
+    idx = [np.arange(0, 16, 2), np.arange(0, 160, 20)]
+    fps = [30.0, 3.0]  # "<0.5 seconds>" vs "<45.0 seconds>": the second prompt is longer
+    assert len(vlm.prompt_ids(idx[0], fps[0], vlm.grid(8))) != len(vlm.prompt_ids(idx[1], fps[1], vlm.grid(8)))
+    both = vlm.run(frames, idx, fps)
+    for i in range(2):
+        alone = vlm.run(frames[i:i + 1], [idx[i]], [fps[i]])[0]
+        assert torch.equal(both[i].enc_ids, alone.enc_ids) and torch.equal(both[i].ar_ids, alone.ar_ids)
+        torch.testing.assert_close(both[i].enc, alone.enc, atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(both[i].ar, alone.ar, atol=1e-4, rtol=1e-4)
