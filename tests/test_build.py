@@ -305,3 +305,31 @@ def test_vlm_batch_with_left_padding_matches_one_clip_at_a_time(tiny_models):
         assert torch.equal(both[i].enc_ids, alone.enc_ids) and torch.equal(both[i].ar_ids, alone.ar_ids)
         torch.testing.assert_close(both[i].enc, alone.enc, atol=1e-4, rtol=1e-4)
         torch.testing.assert_close(both[i].ar, alone.ar, atol=1e-4, rtol=1e-4)
+
+
+def test_vision_tokens_and_deepstack_features_when_kept(sim_root, sim_store, pipe, tmp_path):
+    """vlm.keep_vision stores the vision tower's merged tokens and deepstack features; they equal the
+    model's own get_video_features for the same frames, and nothing else in the store changes."""
+    import dataclasses
+
+    from thinkjepa_cache.preprocess import qwen_pixels
+
+    keep = dataclasses.replace(pipe, vlm=dataclasses.replace(pipe.vlm, keep_vision=True))
+    models = Models(resolve_models(keep, "tiny"), keep, torch.device("cpu"), torch.float32)
+    store = tmp_path / "vision.zarr"
+    run_build(keep, sim_rows(sim_root, keep), sim_root, store, models, limit=8, decode_workers=0)
+    st, ref = Store.open(store), Store.open(sim_store)
+    vlm = models.vlm
+    s_vis, k = vlm.vision_shape(keep.sampling.vlm_frames)
+    assert st.array("vlm/vision").shape[1:] == (s_vis, vlm.dim) and st.array("vlm/deepstack").shape[1:] == (k, s_vis, vlm.dim)
+    for name in ("vjepa/past", "vlm/enc", "vlm/ar", "vlm/enc_ids"):
+        assert np.array_equal(st.read(name, slice(0, 8)), ref.read(name, slice(0, 8))), name
+    frames = read_frames(sim_root / sim_rows(sim_root, keep)[0]["video"], st.read("frames/vlm", 0))
+    px, grid = qwen_pixels(torch.from_numpy(frames)[None], keep.vlm.frame_size, vlm.patch, vlm.merge, vlm.temporal,
+                           keep.vlm.min_pixels, keep.vlm.max_pixels)
+    with torch.no_grad():
+        out = vlm.model.model.get_video_features(px.reshape(-1, px.shape[-1]), torch.tensor([grid]))
+    bf16 = lambda t: t.to(torch.bfloat16).float().numpy()  # noqa: E731  (the store's dtype)
+    (merged,) = out.pooler_output  # one video: transformers returns the per-video split
+    np.testing.assert_array_equal(st.read("vlm/vision", 0), bf16(merged))
+    np.testing.assert_array_equal(st.read("vlm/deepstack", 0), bf16(torch.stack([f[0] for f in out.deepstack_features])))

@@ -107,6 +107,9 @@ def array_specs(pipe: Pipeline, models: Models) -> list[ArraySpec]:
         ArraySpec("failed", (), "bool"),
         ArraySpec("failure", (), "str"),
     ]
+    if v.keep_vision:
+        s_vis, k = models.vlm.vision_shape(s.vlm_frames)
+        specs += [ArraySpec("vlm/vision", (s_vis, dc), sd, logical), ArraySpec("vlm/deepstack", (k, s_vis, dc), sd, logical)]
     adapter = get_adapter(pipe.dataset.adapter)
     for name, (shape, dtype) in adapter.target_specs(pipe).items():
         specs.append(ArraySpec(f"targets/{name}", tuple(shape), dtype))
@@ -213,6 +216,8 @@ def shard_arrays(store_specs: dict[str, ArraySpec], pipe: Pipeline, n: int, resu
         out["vlm/enc_ids"][k, :s_len] = v.enc_ids.cpu().numpy()
         out["vlm/ar_ids"][k, :a_len] = v.ar_ids.cpu().numpy()
         text[k] = v.text
+        if v.vision is not None:
+            out["vlm/vision"][k], out["vlm/deepstack"][k] = encode(v.vision, logical), encode(v.deepstack, logical)
         out["frames/past"][k], out["frames/future"][k] = prep.clip.past, prep.clip.future
         out["frames/vlm"][k], out["frames/boundary"][k] = prep.clip.vlm, prep.clip.boundary
         for name, value in prep.targets.items():

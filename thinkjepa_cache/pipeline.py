@@ -81,6 +81,7 @@ class VLMSection:
     max_pixels: int = 25165824  # Qwen3-VL video processor size.longest_edge
     batch_size: int = 2
     prompt_context: str = ""  # a key of the manifest's `extra` appended to the prompt per sample ("description")
+    keep_vision: bool = False  # also store the vision tower's merged tokens and deepstack features
 
 
 @dataclass

@@ -10,6 +10,8 @@ thinking tokens; one forward over prompt + generated ids with output_hidden_stat
 layer outputs, before deepstack adds the vision features to the next layer's input.
 "enc" states are those at the prompt positions; "ar" states those at the generated tokens' positions
 (all of them, EOS included: the teacher-forced pass also feeds the last generated token back).
+With vlm.keep_vision the vision tower's merged tokens and deepstack features of that same forward
+are kept too (a forward hook on the tower).
 """
 
 from __future__ import annotations
@@ -32,6 +34,8 @@ class VLMOutput:
     enc_ids: torch.Tensor  # [S]
     ar_ids: torch.Tensor  # [A]
     text: str
+    vision: torch.Tensor | None = None  # [S_vis, Dc] the vision tower's merged tokens (vlm.keep_vision)
+    deepstack: torch.Tensor | None = None  # [K, S_vis, Dc] its deepstack features
 
 
 def frame_timestamps(indices: np.ndarray, fps: float, temporal: int) -> list[float]:
@@ -82,6 +86,11 @@ class QwenThinker:
             messages = [{"role": "user", "content": [{"type": "video"}, {"type": "text", "text": prompt}]}]
             self._templates[prompt] = self.tok.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
         return self._templates[prompt]
+
+    def vision_shape(self, num_frames: int) -> tuple[int, int]:
+        """(merged vision tokens per clip, deepstack levels) for clips of num_frames VLM frames."""
+        gt, gh, gw = self.grid(num_frames)
+        return gt * gh * gw // self.merge ** 2, len(self.model.config.vision_config.deepstack_visual_indexes)
 
     def pixels(self, frames: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int, int]]:
         """[B, T, H, W, 3] uint8 -> ([B, S_vis, C*tp*p*p], grid) in the model's dtype."""
@@ -153,8 +162,20 @@ class QwenThinker:
         full = torch.where(full_mask.bool(), gen, torch.full_like(gen, self.pad_id))
         mm_full = (full == self.video_id).int() * 2
         self.model.model.rope_deltas = None  # positions are recomputed for the new sequence
-        out = self.model(input_ids=full, attention_mask=full_mask, pixel_values_videos=pixel_values,
-                         video_grid_thw=grid_thw, mm_token_type_ids=mm_full, output_hidden_states=True, use_cache=False)
+        seen: list = []
+        hook = (self.model.model.visual.register_forward_hook(lambda mod, args, out: seen.append(out))
+                if self.cfg.keep_vision else None)
+        try:
+            out = self.model(input_ids=full, attention_mask=full_mask, pixel_values_videos=pixel_values,
+                             video_grid_thw=grid_thw, mm_token_type_ids=mm_full, output_hidden_states=True, use_cache=False)
+        finally:
+            if hook is not None:
+                hook.remove()
+        vision = deepstack = None
+        if seen:  # the tower's output (transformers splits it per video in place after the call)
+            per_video = lambda x: torch.stack(list(x)) if isinstance(x, (tuple, list)) else x.reshape(b, -1, self.dim)  # noqa: E731
+            vision = per_video(seen[-1].pooler_output)  # [B, S_vis, Dc]
+            deepstack = torch.stack([per_video(f) for f in seen[-1].deepstack_features], dim=1)  # [B, K, S_vis, Dc]
         hs = torch.stack([out.hidden_states[l + 1] for l in self.cfg.layers], dim=1)  # [B, L, W+A, Dc]
         results = []
         for i in range(b):
@@ -162,5 +183,6 @@ class QwenThinker:
             results.append(VLMOutput(
                 enc=hs[i, :, s0:width], ar=hs[i, :, width:width + lengths[i]],
                 enc_ids=full[i, s0:width], ar_ids=full[i, width:width + lengths[i]],
-                text=self.tok.decode(full[i, width:width + lengths[i]].tolist(), skip_special_tokens=False)))
+                text=self.tok.decode(full[i, width:width + lengths[i]].tolist(), skip_special_tokens=False),
+                vision=None if vision is None else vision[i], deepstack=None if deepstack is None else deepstack[i]))
         return results
