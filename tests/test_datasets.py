@@ -52,6 +52,13 @@ def build(cache_cli, pipeline: Path, root: Path, store: Path) -> tuple[int, str]
     return code, out + err
 
 
+def assert_failed_with(store: Path, *fragments: str) -> None:
+    """Each fragment appears in some recorded failure reason."""
+    reasons = list(Store.open(store).failures().values())
+    for fragment in fragments:
+        assert any(fragment in r for r in reasons), (fragment, reasons)
+
+
 def committed(store: Path) -> dict[str, int]:
     st = Store.open(store)
     ids = st.array("meta/sample_id")[:].tolist()
@@ -96,11 +103,9 @@ def test_egodex_targets_joint_order_world_frame_and_failures(tmp_path, cache_cli
     store = tmp_path / "egodex.zarr"
     code, log = build(cache_cli, pipe, root, store)
     assert code == 3, log  # some failed
+    assert_failed_with(store, "missing 'transforms/leftThumbTip'", "non-finite pose of rightRingFingerIntermediateBase",
+                       "shorter than its annotation")
     st = Store.open(store)
-    reasons = st.failures().values()
-    assert any("missing 'transforms/leftThumbTip'" in r for r in reasons), reasons
-    assert any("non-finite pose of rightRingFingerIntermediateBase" in r for r in reasons), reasons
-    assert any("shorter than its annotation" in r for r in reasons), reasons
     done = committed(store)
     assert set(done) == set(poses)
     for sid, i in done.items():
@@ -154,8 +159,8 @@ def test_egoexo4d_joint_mapping_masks_and_failures(tmp_path, cache_cli):
     store = tmp_path / "egoexo.zarr"
     code, log = build(cache_cli, pipe, root, store)
     assert code == 3, log
+    assert_failed_with(store, "annotation reaches frame 57")
     st = Store.open(store)
-    assert any("annotation reaches frame 57" in r for r in st.failures().values())
     done = committed(store)
     assert set(done) == {"u1", "u2", "u3", "u4"}
     inv = {v: k for k, v in MAP.items()}
@@ -266,11 +271,8 @@ def test_bair_frames_actions_and_broken_records(tmp_path, cache_cli):
     store = tmp_path / "bair.zarr"
     code, log = build(cache_cli, pipe, tmp_path / "bair", store)
     assert code == 3, log
+    assert_failed_with(store, "'7/action' missing", "data CRC mismatch", "truncated")
     st = Store.open(store)
-    reasons = list(st.failures().values())
-    assert any("'7/action' missing" in r for r in reasons), reasons
-    assert any("data CRC mismatch" in r for r in reasons), reasons
-    assert any("truncated" in r for r in reasons), reasons
     done = committed(store)
     assert set(done) == set(truth)
     for sid, i in done.items():

@@ -38,14 +38,6 @@ class BuildResult:
     skipped: int = 0  # samples already committed before this run
 
 
-def pick_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise UserError(f"--device {device}: CUDA is not available on this machine (use --device cpu or auto)")
-    return torch.device(device)
-
-
 def auto_decode_workers(device: torch.device) -> int:
     """Decode processes that do not take cores from the models: on CPU the cores torch's threads leave
     free (none on a 2-core machine, where inline decoding is faster), on a GPU all but one, up to 4."""

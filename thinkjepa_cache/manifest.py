@@ -114,6 +114,8 @@ def assign_splits(rows: list[dict], ratios: dict[str, float], seed: int, by: str
     stratum is spread evenly along one order, and each row goes to the split most behind its share
     overall, within its label and within its stratum: totals and every label and stratum come close to
     the ratios, even when strata are tiny. by="group": whole groups go to one split (EgoDex: by task).
+    by="preset": rows the walker marked split "test" keep it (BAIR's test folder); the rest are
+    stratified into train and val.
     """
     if by == "preset":  # the dataset fixes its test set (BAIR's test/ folder); train/val split the rest
         rest = [r for r in rows if r.get("split") != "test"]
@@ -124,21 +126,24 @@ def assign_splits(rows: list[dict], ratios: dict[str, float], seed: int, by: str
     rng = np.random.default_rng(seed)
     names = [s for s in SPLITS if ratios[s] > 0]
     weights = np.array([ratios[s] for s in names], dtype=float)
+    counts: dict = {}  # per key ("all", a label, a stratum): rows seen and rows taken per split
 
-    def deal(n: int) -> list[str]:
-        taken = np.zeros(len(names))
-        out = []
-        for k in range(n):
-            j = int(np.argmax(weights * (k + 1) - taken))
-            taken[j] += 1
-            out.append(names[j])
-        return out
+    def pick(keys: tuple) -> str:
+        """The split most behind its share, summed over the keys' counts; then count the row."""
+        score = np.zeros(len(names))
+        for key in keys:
+            seen, taken = counts.setdefault(key, [0, np.zeros(len(names))])
+            score += weights * (seen + 1) - taken
+        j = int(np.argmax(score))
+        for key in keys:
+            counts[key][0] += 1
+            counts[key][1][j] += 1
+        return names[j]
 
     out = [dict(r) for r in rows]
     if by == "group":
         groups = sorted({r["group"] for r in out})
-        order = [groups[j] for j in rng.permutation(len(groups))]
-        split_of = dict(zip(order, deal(len(order))))
+        split_of = {groups[j]: pick(("all",)) for j in rng.permutation(len(groups))}
         for r in out:
             r["split"] = split_of[r["group"]]
         return out
@@ -149,17 +154,6 @@ def assign_splits(rows: list[dict], ratios: dict[str, float], seed: int, by: str
     for s, key in enumerate(sorted(strata)):
         idx = strata[key]
         spread += [((r + 0.5) / len(idx), s, idx[j]) for r, j in enumerate(rng.permutation(len(idx)))]
-    order = [i for _, _, i in sorted(spread)]
-    counts: dict = {}  # taken per split, for all rows, per label and per stratum
-    for i in order:
-        keys = ("all", ("label", out[i]["label"]), (out[i]["group"], out[i]["label"]))
-        score = np.zeros(len(names))
-        for key in keys:
-            seen, taken = counts.setdefault(key, [0, np.zeros(len(names))])
-            score += weights * (seen + 1) - taken  # how far each split is behind its share
-        j = int(np.argmax(score))
-        for key in keys:
-            counts[key][0] += 1
-            counts[key][1][j] += 1
-        out[i]["split"] = names[j]
+    for i in (i for _, _, i in sorted(spread)):
+        out[i]["split"] = pick(("all", ("label", out[i]["label"]), (out[i]["group"], out[i]["label"])))
     return out

@@ -196,10 +196,16 @@ def validate(p: Pipeline, file: str) -> Pipeline:
         raise UserError(f"{file}: 'store.dtype' must be bfloat16, float16 or float32, got {p.store.dtype!r}")
     if p.store.shard_samples < 1:
         raise UserError(f"{file}: 'store.shard_samples' must be >= 1")
-    sp = p.split
-    if min(sp.train, sp.val, sp.test) < 0 or abs(sp.train + sp.val + sp.test - 1.0) > 1e-6:
-        raise UserError(f"{file}: split ratios must be >= 0 and sum to 1, got {sp.train}/{sp.val}/{sp.test}")
+    check_split_ratios({"train": p.split.train, "val": p.split.val, "test": p.split.test}, f"{file}: ")
     return p
+
+
+def check_split_ratios(ratios: dict[str, float], where: str = "") -> dict[str, float]:
+    """train/val/test ratios must be >= 0 and sum to 1; `where` prefixes the error (the pipeline file)."""
+    if min(ratios.values()) < 0 or abs(sum(ratios.values()) - 1.0) > 1e-6:
+        raise UserError(f"{where}split ratios must be >= 0 and sum to 1, got "
+                        f"{ratios['train']}/{ratios['val']}/{ratios['test']} (train/val/test)")
+    return ratios
 
 
 def load_pipeline_file(path: Path) -> Pipeline:

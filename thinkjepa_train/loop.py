@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from thinkjepa_cache.devices import pick_device
 from thinkjepa_cache.errors import UserError
 from thinkjepa_cache.progress import progress_bar
 
@@ -33,14 +34,6 @@ from .models.world import WorldModel
 
 # Settings a resumed run may change: they do not change what is computed (epochs extends the schedule).
 RESUME_MAY_CHANGE = {"epochs", "device", "workers", "prefetch", "log_every", "checkpoint_every"}
-
-
-def pick_device(device: str, local_rank: int = 0) -> torch.device:
-    if device == "auto":
-        return torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise UserError(f"--device {device}: CUDA is not available here (use --device cpu or auto)")
-    return torch.device(device)
 
 
 def seed_everything(seed: int) -> None:

@@ -35,8 +35,8 @@ def load_rows(pipe, root: Path | None, manifest: Path | None, simulate_ok: bool 
         return root, read_manifest(default, root)
     adapter = get_adapter(pipe.dataset.adapter)
     sp = pipe.split
-    rows = assign_splits([{"split": "train", **r} for r in adapter.walk(root)],
-                         {"train": sp.train, "val": sp.val, "test": sp.test}, sp.seed, adapter.split_by)
+    rows = assign_splits(adapter.walk(root), {"train": sp.train, "val": sp.val, "test": sp.test}, sp.seed,
+                         adapter.split_by)
     from ..manifest import validate_rows
 
     return root, validate_rows(rows, str(root), root)
@@ -68,7 +68,8 @@ def build(
     root, rows = load_rows(pipe, root, manifest)
     if limit is not None and limit < 1:
         raise UserError("--limit must be >= 1")
-    from ..build import Models, pick_device, pick_dtype, run_build
+    from ..build import Models, pick_dtype, run_build
+    from ..devices import pick_device
     from ..encoders.resolve import resolve_models
 
     if workers is not None and workers < 1:

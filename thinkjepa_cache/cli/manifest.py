@@ -10,7 +10,7 @@ import typer
 from ..datasets import get_adapter
 from ..errors import UserError
 from ..manifest import assign_splits, write_manifest
-from ..pipeline import resolve_pipeline
+from ..pipeline import check_split_ratios, resolve_pipeline
 from . import app
 
 
@@ -30,13 +30,10 @@ def manifest(
     if not root.is_dir():
         raise UserError(f"dataset folder {root} not found; pass --root or set {pipe.root_env_var()} ({pipe.dataset.source})")
     adapter = get_adapter(pipe.dataset.adapter)
-    rows = adapter.walk(root)
     sp = pipe.split
-    ratios = {"train": sp.train if train is None else train, "val": sp.val if val is None else val,
-              "test": sp.test if test is None else test}
-    if min(ratios.values()) < 0 or abs(sum(ratios.values()) - 1) > 1e-6:
-        raise UserError(f"split ratios must be >= 0 and sum to 1, got {ratios}")
-    rows = assign_splits([{"split": "train", **r} for r in rows], ratios, sp.seed if seed is None else seed, adapter.split_by)
+    ratios = check_split_ratios({"train": sp.train if train is None else train, "val": sp.val if val is None else val,
+                                 "test": sp.test if test is None else test})
+    rows = assign_splits(adapter.walk(root), ratios, sp.seed if seed is None else seed, adapter.split_by)
     out = Path(out) if out else root / "manifest.parquet"
     write_manifest(rows, out)
     c = Counter(r["split"] for r in rows)

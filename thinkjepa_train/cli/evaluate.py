@@ -24,7 +24,9 @@ def evaluate_cmd(
     device: str = typer.Option("auto"),
 ) -> None:
     """Evaluate with the paper's metrics (docs/metrics.md); ROC or trajectory plots beside the JSON."""
-    from ..loop import evaluate, load_run, pick_device, write_json
+    from thinkjepa_cache.devices import pick_device
+
+    from ..loop import evaluate, load_run, write_json
     from ..metrics import roc_curve
     from ..plots import roc_plot, trajectory_plot
 

@@ -23,7 +23,9 @@ def predict(
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from ..loop import evaluate, load_run, pick_device
+    from thinkjepa_cache.devices import pick_device
+
+    from ..loop import evaluate, load_run
 
     dev = pick_device(device)
     model, data, cfg = load_run(run, checkpoint, dev, str(store) if store else None)

@@ -19,7 +19,9 @@ def rollout(
     device: str = typer.Option("auto"),
 ) -> None:
     """A@H, F@H, Acc@H (trajectory tasks) and latent FD/SL1/CD@H -> rollout-<split>.json."""
-    from ..loop import load_run, pick_device, rollout_eval, write_json
+    from thinkjepa_cache.devices import pick_device
+
+    from ..loop import load_run, rollout_eval, write_json
 
     try:
         hs = sorted({int(h) for h in horizons.split(",")})
