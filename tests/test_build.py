@@ -133,7 +133,9 @@ def test_vjepa_parity(exact_store, sim_root):
             assert torch.equal(torch.from_numpy(st.read(name, 0)), expect), name
 
 
-def test_vlm_parity_with_generation_hidden_states(exact_store, sim_root):
+def test_vlm_parity_with_generation_raw_layer_outputs(exact_store, sim_root):
+    """Stored layer l = the raw output of decoder layer l, as a forward hook sees it during generation
+    (the release's definition): the prefill for enc, one state per fed-back generated token for ar."""
     p, models, rows, path = exact_store
     st = Store.open(path)
     th = models.vlm
@@ -142,20 +144,39 @@ def test_vlm_parity_with_generation_hidden_states(exact_store, sim_root):
     px, grid = th.pixels(frames)
     ids = torch.tensor([th.prompt_ids(vlm_idx, float(st.read("meta/fps", 0)), grid)])
     mm = (ids == th.video_id).int() * 2
-    with torch.no_grad():
-        g = th.model.generate(input_ids=ids, attention_mask=torch.ones_like(ids), pixel_values_videos=px[0],
-                              video_grid_thw=torch.tensor([grid]), mm_token_type_ids=mm, max_new_tokens=p.vlm.max_new_tokens,
-                              do_sample=False, output_hidden_states=True, return_dict_in_generate=True)
+    decoder = th.model.model.language_model.layers
+    calls: dict[int, list] = {l: [] for l in p.vlm.layers}
+    hooks = [decoder[l].register_forward_hook(lambda m, a, out, l=l: calls[l].append(out[0] if isinstance(out, tuple) else out))
+             for l in p.vlm.layers]
+    try:
+        with torch.no_grad():
+            g = th.model.generate(input_ids=ids, attention_mask=torch.ones_like(ids), pixel_values_videos=px[0],
+                                  video_grid_thw=torch.tensor([grid]), mm_token_type_ids=mm,
+                                  max_new_tokens=p.vlm.max_new_tokens, do_sample=False, output_hidden_states=True,
+                                  return_dict_in_generate=True)
+    finally:
+        for h in hooks:
+            h.remove()
     s_len, a_len = int(st.read("vlm/enc_len", 0)), int(st.read("vlm/ar_len", 0))
+    generated = g.sequences.shape[1] - s_len
     assert s_len == ids.shape[1]
+    assert a_len == generated - 1  # the last generated token is never fed back: no state for it
     assert st.read("vlm/enc_ids", 0)[:s_len].tolist() == ids[0].tolist()
     assert st.read("vlm/ar_ids", 0)[:a_len].tolist() == g.sequences[0, s_len:s_len + a_len].tolist()
     enc, ar = st.read("vlm/enc", 0), st.read("vlm/ar", 0)  # [L, S_max, Dc], [L, A_max, Dc]
+    assert ar.shape[1] == p.vlm.max_new_tokens - 1
     assert not enc[:, s_len:].any() and not ar[:, a_len:].any()  # padding is zeros
+    last = th.num_layers - 1
     for j, layer in enumerate(p.vlm.layers):
-        np.testing.assert_allclose(enc[j, :s_len], g.hidden_states[0][layer + 1][0].numpy(), atol=2e-5)
-        for k in range(a_len - 1):  # generation step k+1 feeds generated token k
-            np.testing.assert_allclose(ar[j, k], g.hidden_states[k + 1][layer + 1][0, -1].numpy(), atol=2e-5)
+        np.testing.assert_allclose(enc[j, :s_len], calls[layer][0][0].numpy(), atol=2e-5)  # the prefill call
+        for k in range(a_len):  # decode call k+1 feeds generated token k
+            np.testing.assert_allclose(ar[j, k], calls[layer][k + 1][0, -1].numpy(), atol=2e-5)
+        normed = g.hidden_states[0][layer + 1][0].numpy()  # transformers' hidden_states
+        if layer == last:  # ... is after the final RMSNorm for the last layer: not what the release caches
+            assert not np.allclose(enc[j, :s_len], normed, atol=1e-3)
+        else:
+            np.testing.assert_allclose(enc[j, :s_len], normed, atol=2e-5)
+    assert last in p.vlm.layers
 
 
 def test_qwen_patchify_and_resize_match_transformers():

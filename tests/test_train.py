@@ -86,25 +86,21 @@ def test_pyramid_mapping_conditions_every_block():
     assert [pyramid_level(i, 12, 1) for i in range(12)] == [0] * 12  # one layer: every block, not only the first
     lay = layout(vlm_layers=(8,))
     m = WorldModel(TrainConfig(conditioning="film", **SMALL), lay, "contact")
-    with torch.no_grad():
-        m.conditioner.gates.fill_(1.0)
+    open_guidance(m)
     b = batch_for(lay)
     b = {k: (v[:, :1] if k.endswith("_mean") else v) for k, v in b.items()}
     g = m.conditioner(b)
     assert all(g.for_block(i)["film"][0].abs().sum() > 0 for i in range(2))
 
 
-def test_gates_start_closed_so_guidance_changes_nothing_at_init():
-    lay = layout()
-    for cond in ("film", "xattn", "adaln"):
-        cfg = TrainConfig(conditioning=cond, **SMALL)
-        m = WorldModel(cfg, lay, "contact")
-        torch.manual_seed(0)
-        plain = WorldModel(TrainConfig(conditioning="none", **SMALL), lay, "contact")
-        plain.predictor.load_state_dict({k: v for k, v in m.predictor.state_dict().items() if k in plain.predictor.state_dict()})
-        b = batch_for(lay)
-        with torch.no_grad():
-            assert torch.allclose(m.predictor(b["past"], 2, m.guidance(b)), plain.predictor(b["past"], 2), atol=1e-6)
+def open_guidance(m: WorldModel) -> None:
+    """Give every zero-initialised guidance output layer random weights and open every gate."""
+    with torch.no_grad():
+        for name, prm in m.named_parameters():
+            if "gates" in name:
+                prm.fill_(1.0)
+            elif prm.dim() == 2 and not prm.abs().sum() and ("conditioner.mlps" in name or "xattn.proj" in name):
+                torch.nn.init.normal_(prm, std=0.1)
 
 
 def test_causality_prediction_at_step_t_ignores_later_context():
@@ -131,13 +127,7 @@ def test_guidance_is_per_sample_not_batch_averaged():
     lay = layout()
     for cond in ("film", "xattn", "adaln"):
         m = WorldModel(TrainConfig(conditioning=cond, **SMALL), lay, "contact").eval()
-        with torch.no_grad():  # open the gates (and adaLN's zero-initialised output)
-            for name, prm in m.conditioner.named_parameters():
-                if "gates" in name:
-                    prm.fill_(1.0)
-            if cond == "adaln":
-                for mlp in m.conditioner.mlps:
-                    torch.nn.init.normal_(mlp[-1].weight, std=0.1)
+        open_guidance(m)
         b = batch_for(lay)
         b2 = {k: v.clone() for k, v in b.items()}
         for k in ("enc_mean", "ar_mean", "enc_tok", "ar_tok"):

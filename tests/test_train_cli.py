@@ -53,6 +53,7 @@ def test_fit_eval_predict_rollout_tabulate_on_the_simulated_store(sim_store, tmp
     code, out, err = train_cli("tabulate", str(run), str(base), "--out", tmp_path / "table.md")
     assert code == 0, err
     assert "| film | jepa | film |" in out and "| none | jepa | none |" in out
+    assert "| guidance gain |" in out and " auc |" in out.splitlines()[2] and out.splitlines()[3].endswith("| - |")
     assert (tmp_path / "table.md").read_text().startswith("| run |")
 
 

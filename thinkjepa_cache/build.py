@@ -82,9 +82,9 @@ def array_specs(pipe: Pipeline, models: Models) -> list[ArraySpec]:
         ArraySpec("vlm/enc", (L, v.max_enc_tokens, dc), sd, logical),
         ArraySpec("vlm/enc_len", (), "int32"),
         ArraySpec("vlm/enc_ids", (v.max_enc_tokens,), "int32"),
-        ArraySpec("vlm/ar", (L, v.max_new_tokens, dc), sd, logical),
+        ArraySpec("vlm/ar", (L, v.max_new_tokens - 1, dc), sd, logical),  # the fed-back tokens: all but the last
         ArraySpec("vlm/ar_len", (), "int32"),
-        ArraySpec("vlm/ar_ids", (v.max_new_tokens,), "int32"),
+        ArraySpec("vlm/ar_ids", (v.max_new_tokens - 1,), "int32"),
         ArraySpec("vlm/text", (), "str"),
         ArraySpec("frames/past", (s.past_frames,), "int32"),
         ArraySpec("frames/future", (s.future_frames,), "int32"),

@@ -190,8 +190,9 @@ def validate(p: Pipeline, file: str) -> Pipeline:
     v = p.vlm
     if not v.layers or len(set(v.layers)) != len(v.layers) or min(v.layers) < 0:
         raise UserError(f"{file}: 'vlm.layers' must be distinct non-negative decoder layer indices, got {v.layers}")
-    if v.max_new_tokens < 1 or v.max_enc_tokens < 1:
-        raise UserError(f"{file}: 'vlm.max_new_tokens' and 'vlm.max_enc_tokens' must be >= 1")
+    if v.max_new_tokens < 2 or v.max_enc_tokens < 1:
+        raise UserError(f"{file}: 'vlm.max_new_tokens' must be >= 2 (its last token is never fed back, so 1 keeps no "
+                        "thinking state) and 'vlm.max_enc_tokens' >= 1")
     if p.store.dtype not in ("bfloat16", "float16", "float32"):
         raise UserError(f"{file}: 'store.dtype' must be bfloat16, float16 or float32, got {p.store.dtype!r}")
     if p.store.shard_samples < 1:

@@ -12,6 +12,8 @@ TASKS = ("contact", "trajectory", "rollout")
 CONDITIONING = ("film", "xattn", "adaln", "none")
 MODELS = ("jepa", "vlm-only", "persistence")
 SOURCES = ("enc", "ar")
+GUIDANCE_INITS = ("zero", "tanh-gate")
+SELECT = ("best", "last")
 
 
 @dataclass
@@ -22,6 +24,7 @@ class TrainConfig:
     conditioning: str = "film"  # film | xattn | adaln | none (the V-JEPA predictor baseline)
     sources: list[str] = field(default_factory=lambda: ["enc", "ar"])
     layers: str = "all"  # all | last | mid | comma list of stored layer numbers
+    enc_tokens: int = 0  # use only the first N prefill tokens per sample (the release's trainer: 480); 0 = all
     drop_tokens: str = ""  # "" | think | comma list of token ids: VLM tokens left out of guidance
     contact_head: str = "full"  # full (observed + predicted latents) | observed (observed latents only)
     past_steps: int = 0  # latent steps of context (0 = all stored past); a step is one tubelet
@@ -31,7 +34,9 @@ class TrainConfig:
     depth: int = 0
     heads: int = 0
     mlp_ratio: float = 4.0
+    attention: str = "causal"  # causal (frame-block-causal) | full (bidirectional over context + queries, the release)
     cond_hidden: int = 0  # hidden width of the per-block FiLM/adaLN MLP (0 = auto: 512 at dim 384)
+    guidance_init: str = "zero"  # zero (zero-initialised output layers) | tanh-gate (the release's tanh(g), g = 0)
     dropout: float = 0.0
     # losses
     latent_loss: str = "mse"  # mse | l1
@@ -40,7 +45,8 @@ class TrainConfig:
     # optimisation
     epochs: int = 20
     batch_size: int = 8
-    lr: float = 1e-4  # predictor and conditioning
+    lr: float = 1e-4  # predictor
+    guidance_lr: float = 0.0  # conditioning (FiLM/adaLN MLPs, cross-attention, signature); 0 = --lr
     head_lr: float = 1e-3
     weight_decay: float = 1e-4
     schedule: str = "cosine"  # cosine | step | constant
@@ -52,6 +58,7 @@ class TrainConfig:
     workers: int = 0  # DataLoader worker processes
     prefetch: int = 2
     eval_split: str = "val"
+    select: str = "best"  # best (by the task's val metric, ties by val loss) | last: the checkpoint eval uses
     checkpoint_every: int = 0  # also checkpoint every N steps within an epoch (0 = at epoch ends only)
     log_every: int = 10
 
@@ -66,6 +73,12 @@ class TrainConfig:
         need(bool(self.sources) and all(s in SOURCES for s in self.sources) and len(set(self.sources)) == len(self.sources),
              f"--sources must be enc, ar or enc,ar, got {','.join(self.sources)!r}")
         need(self.contact_head in ("full", "observed"), f"--contact-head must be full or observed, got {self.contact_head!r}")
+        need(self.guidance_init in GUIDANCE_INITS, f"--guidance-init must be zero or tanh-gate, got {self.guidance_init!r}")
+        need(self.attention in ("causal", "full"), f"--attention must be causal or full, got {self.attention!r}")
+        need(self.enc_tokens >= 0, f"--enc-tokens must be >= 0 (0 = all), got {self.enc_tokens}")
+        need(self.select in SELECT, f"--select must be best or last, got {self.select!r}")
+        need(self.lr > 0 and self.head_lr > 0 and self.guidance_lr >= 0,
+             "--lr and --head-lr must be > 0 and --guidance-lr >= 0 (0 = --lr)")
         need(self.latent_loss in ("mse", "l1"), f"--latent-loss must be mse or l1, got {self.latent_loss!r}")
         need(self.schedule in ("cosine", "step", "constant"), f"--schedule must be cosine, step or constant, got {self.schedule!r}")
         need(self.epochs >= 1 and self.batch_size >= 1, "--epochs and --batch-size must be at least 1")
@@ -91,7 +104,8 @@ class TrainConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise UserError(f"checkpoint config has unknown keys {unknown}: written by a newer thinkjepa?")
-        return cls(**d)
+        # runs saved before `guidance_init` existed were all trained with the release's tanh gates
+        return cls(**{"guidance_init": "tanh-gate", **d})
 
     def __str__(self) -> str:
         return json.dumps(self.to_dict(), indent=1)

@@ -172,16 +172,28 @@ class StoreData:
             raise UserError(f"{self.path}: no committed samples in split {split!r} (the store has {have})")
         return idx
 
-    def dataset(self, split: str, full_future: bool = False) -> "SampleDataset":
-        return SampleDataset(self, self.indices(split), full_future)
+    def dataset(self, split: str, full_future: bool = False, permute_vlm: int | None = None) -> "SampleDataset":
+        """The split as a Dataset; `permute_vlm` (a seed) gives every sample the VLM features of another
+        sample of the split (a random cyclic derangement), the control for the guidance gain."""
+        idx = self.indices(split)
+        vlm_from = None
+        if permute_vlm is not None:
+            if len(idx) < 2:
+                raise UserError(f"split {split!r} has {len(idx)} sample: permuting VLM features needs at least 2")
+            cycle = np.random.default_rng([permute_vlm, len(idx)]).permutation(len(idx))
+            vlm_from = np.empty_like(idx)
+            vlm_from[cycle] = idx[np.roll(cycle, -1)]  # position cycle[k] reads sample cycle[k+1]: no fixed point
+        return SampleDataset(self, idx, full_future, vlm_from)
 
 
 class SampleDataset(Dataset):
     """One sample per item as float32 tensors; the store is opened lazily in each worker process."""
 
-    def __init__(self, data: StoreData, indices: np.ndarray, full_future: bool = False):
+    def __init__(self, data: StoreData, indices: np.ndarray, full_future: bool = False,
+                 vlm_from: np.ndarray | None = None):
         self.path, self.cfg, self.task, self.layout = data.path, data.cfg, data.task, data.layout
         self.indices = indices
+        self.vlm_from = vlm_from  # per position: the sample whose VLM features it reads (None = its own)
         self.small, self.layer_index, self.drop = data.small, data.layer_index, data.drop
         self.tp_all, self.shard_samples = data.tp_all, data.shard_samples
         self.full_future = full_future  # rollout evaluation reads every stored future step
@@ -215,6 +227,8 @@ class SampleDataset(Dataset):
         n = int(self.small[f"{stream}_len"][i])
         ids = self.small[f"{stream}_ids"][i]
         keep = np.arange(len(ids)) < n
+        if stream == "enc" and self.cfg.enc_tokens:
+            keep &= np.arange(len(ids)) < self.cfg.enc_tokens  # --enc-tokens N: the first N prefill tokens
         if self.drop:
             keep &= ~np.isin(ids, self.drop)
         states = torch.from_numpy(self.row(f"vlm/{stream}", i)[self.layer_index])  # [L, S, Dc]
@@ -233,8 +247,9 @@ class SampleDataset(Dataset):
         item["past"] = torch.from_numpy(self.row("vjepa/past", i)[self.tp_all - tp:])  # [tp, P, D]
         item["future"] = torch.from_numpy(self.row("vjepa/future", i)[:tf])  # [tf, P, D]
         if uses_vlm(self.cfg):
+            j = i if self.vlm_from is None else int(self.vlm_from[k])
             for s in self.cfg.sources:
-                item.update(self.vlm(i, s))
+                item.update(self.vlm(j, s))
         f = lay.frames_per_step
         lo, hi = (self.tp_all - tp) * f, (self.tp_all + tf) * f  # dense frames of this window
         if self.task == "contact":

@@ -26,14 +26,17 @@ from thinkjepa_cache.progress import progress_bar
 from . import checkpoint
 from .checkpoint import json_safe
 from .config import TrainConfig
-from .data import Layout, StoreData, make_loader
+from .data import Layout, StoreData, make_loader, uses_vlm
 from .losses import total_loss
 from .metrics import SELECTION, contact_metrics, latent_metrics, trajectory_metrics
+from .models.predictor import GuidanceProbe
 from .models.world import WorldModel
 
 
+SMALL_EVAL_SPLIT = 30  # below this many val samples, `best` selection gets a warning
+
 # Settings a resumed run may change: they do not change what is computed (epochs extends the schedule).
-RESUME_MAY_CHANGE = {"epochs", "device", "workers", "prefetch", "log_every", "checkpoint_every"}
+RESUME_MAY_CHANGE = {"epochs", "device", "workers", "prefetch", "log_every", "checkpoint_every", "select"}
 
 
 def seed_everything(seed: int) -> None:
@@ -69,8 +72,10 @@ def build_model(cfg: TrainConfig, layout: Layout, task: str, device: torch.devic
 
 
 def make_optimizer(model: WorldModel, cfg: TrainConfig) -> torch.optim.Optimizer | None:
-    groups = [{"params": ps, "lr": lr, "base_lr": lr}
-              for ps, lr in ((model.body_parameters(), cfg.lr), (model.head_parameters(), cfg.head_lr)) if ps]
+    """AdamW over three groups: predictor (--lr), guidance (--guidance-lr, 0 = --lr), heads (--head-lr)."""
+    plan = ((model.body_parameters(), cfg.lr), (model.guidance_parameters(), cfg.guidance_lr or cfg.lr),
+            (model.head_parameters(), cfg.head_lr))
+    groups = [{"params": ps, "lr": lr, "base_lr": lr} for ps, lr in plan if ps]
     return torch.optim.AdamW(groups, weight_decay=cfg.weight_decay) if groups else None
 
 
@@ -87,17 +92,24 @@ class Log:
 
 @torch.no_grad()
 def evaluate(model: WorldModel, data: StoreData, split: str, device: torch.device, cfg: TrainConfig,
-             keep: bool = False) -> dict:
-    """Metrics for one split (REFERENCE section 2); with keep=True also the per-sample outputs."""
+             keep: bool = False, permute_vlm: int | None = None) -> dict:
+    """Metrics for one split (REFERENCE section 2), the mean loss and, for a guided model, per-block
+    guidance statistics; with keep=True also the per-sample outputs. `permute_vlm` (a seed) feeds every
+    sample the VLM features of another sample of the split: the control for the guidance gain."""
     model.eval()
-    ds = data.dataset(split, full_future=data.task == "rollout")
+    ds = data.dataset(split, full_future=data.task == "rollout", permute_vlm=permute_vlm)
     loader, _ = make_loader(ds, cfg, shuffle=False)
+    guided = model.predictor is not None and (model.conditioner is not None)
+    if guided:
+        model.predictor.probe = GuidanceProbe()
     outs: dict[str, list] = {}
+    loss_sum = 0.0
     for batch in loader:
         batch = to_device(batch, device)
         with autocast(device):
             out = model.rollout(batch, batch["future"].shape[1] // data.layout.future_steps) if data.task == "rollout" \
                 else model(batch)
+            loss_sum += float(total_loss(out, batch, cfg, data.task, evaluating=True)[0]) * len(batch["index"])
         rows = {"index": batch["index"]}
         if "future_hat" in out:
             rows["future_hat"], rows["future"] = out["future_hat"].float(), batch["future"]
@@ -108,7 +120,10 @@ def evaluate(model: WorldModel, data: StoreData, split: str, device: torch.devic
         for k, v in rows.items():
             outs.setdefault(k, []).append(v.cpu().numpy())
     cat = {k: np.concatenate(v) for k, v in outs.items()}
-    metrics: dict = {"split": split, "samples": int(len(cat["index"]))}
+    metrics: dict = {"split": split, "samples": int(len(cat["index"])), "loss": loss_sum / len(cat["index"])}
+    if guided:
+        metrics["guidance"] = model.predictor.probe.summary()
+        model.predictor.probe = None
     if "future_hat" in cat:
         metrics.update({f"latent_{k}": v for k, v in latent_metrics(cat["future_hat"], cat["future"]).items()})
     if data.task == "contact":
@@ -123,12 +138,27 @@ def evaluate(model: WorldModel, data: StoreData, split: str, device: torch.devic
     return metrics
 
 
-def selection_value(task: str, metrics: dict) -> float:
+def selection_value(task: str, metrics: dict) -> tuple[float, float]:
+    """(task metric, -loss), higher is better: a tie on the metric (common on a small val split) goes to
+    the lower val loss."""
     key, higher = SELECTION[task]
     v = metrics.get(key, float("nan"))
     if isinstance(v, float) and math.isnan(v):  # e.g. AUC of a one-class split: fall back to accuracy
         v = metrics.get("acc", 0.0)
-    return v if higher else -v
+    return (v if higher else -v), -metrics.get("loss", 0.0)
+
+
+def guidance_gain(model: WorldModel, data: StoreData, split: str, device: torch.device, cfg: TrainConfig,
+                  own: dict, seed: int = 0) -> dict | None:
+    """The task metric with each sample's own VLM features and with another sample's (permuted across
+    the split); None for a model that reads no VLM features."""
+    if not uses_vlm(cfg) or cfg.model == "persistence":
+        return None
+    permuted = evaluate(model, data, split, device, cfg, permute_vlm=seed)
+    key, higher = SELECTION[data.task]
+    gain = own[key] - permuted[key] if higher else permuted[key] - own[key]
+    return {"metric": key, "higher_is_better": higher, "own": own[key], "permuted": permuted[key], "gain": gain,
+            "permuted_metrics": {k: v for k, v in permuted.items() if isinstance(v, float)}}
 
 
 def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True, stop_after: int | None = None,
@@ -154,7 +184,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     loader, sampler = make_loader(train_ds, cfg, shuffle=True, rank=rank, world=world)
     per_epoch = -(-len(sampler.order()) // cfg.batch_size)
     total = per_epoch * cfg.epochs
-    step, epoch0, start_in_epoch, best, metrics = 0, 0, 0, -math.inf, {}
+    step, epoch0, start_in_epoch, best, metrics = 0, 0, 0, None, {}
     if resume:
         doc = checkpoint.load(out, "last", model, opt, restore_rng=True)
         saved, now = TrainConfig.from_dict(doc["config"]).to_dict(), cfg.to_dict()
@@ -165,16 +195,20 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
         if doc["store"]["build"] != data.fingerprint["build"]:
             raise UserError(f"--resume: {cfg.store} is not the store this run was trained on")
         step, epoch0, start_in_epoch = doc["step"], doc["epoch"], doc["batch_in_epoch"]
-        best = -math.inf if doc["best"] is None else doc["best"]  # null: no epoch evaluated yet
+        best = None if doc["best"] is None else tuple(doc["best"])  # null: no epoch evaluated yet
         metrics = doc["metrics"]
     elif rank == 0:
         (out / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "layout": data.layout.to_dict(),
                                                      "task": data.task, "dims": model.dims}, indent=1) + "\n")
     log = Log(out / "metrics.jsonl")
     n_params = sum(p.numel() for p in model.parameters())
+    n_eval = len(data.indices(cfg.eval_split))  # an empty eval split stops here, before any training
     if rank == 0:
         echo(f"task {data.task}, model {cfg.model}, conditioning {cfg.conditioning}, {n_params / 1e6:.2f}M parameters, "
              f"{len(train_ds)} train samples, {total} steps on {device}")
+        if n_eval < SMALL_EVAL_SPLIT and cfg.select == "best":
+            echo(f"warning: the {cfg.eval_split} split has {n_eval} samples (< {SMALL_EVAL_SPLIT}): choosing the best "
+                 "epoch on it is noisy (ties go to the lower val loss); --select last uses the final weights")
 
     def meta(epoch: int, batch_in_epoch: int, metrics: dict | None = None) -> dict:
         return {"config": cfg.to_dict(), "task": data.task, "layout": data.layout.to_dict(), "world_size": world, "step": step,
@@ -219,7 +253,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
                 metrics = evaluate(model, data, cfg.eval_split, device, cfg)
                 log.write(step=step, epoch=epoch, kind="eval", **metrics)
                 value = selection_value(data.task, metrics)
-                if value > best:
+                if best is None or value > best:
                     best = value
                     checkpoint.save(out, "best", model, opt, meta(epoch + 1, 0, metrics))
                 checkpoint.save(out, "last", model, opt, meta(epoch + 1, 0, metrics))
@@ -234,8 +268,11 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     return metrics
 
 
-def load_run(run: Path, which: str, device: torch.device, store: str | None = None):
-    """Model, data and config of a trained run (optionally over another store of the same layout)."""
+def load_run(run: Path, which: str | None, device: torch.device, store: str | None = None):
+    """Model, data and config of a trained run (optionally over another store of the same layout);
+    `which` None or "" is the checkpoint the run selected (its config's `select`)."""
+    if not which:
+        which = checkpoint.load_meta(run, "last")["config"].get("select", "best")
     doc = checkpoint.load_meta(run, which)
     cfg = TrainConfig.from_dict(doc["config"])
     if store:

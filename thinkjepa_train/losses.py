@@ -19,14 +19,16 @@ def trajectory_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tenso
     return ((pred.float() - target.float()) ** 2 * w).sum() / (w.sum() * 3).clamp(min=1.0)
 
 
-def total_loss(out: dict, batch: dict, cfg: TrainConfig, task: str) -> tuple[torch.Tensor, dict[str, float]]:
-    """Weighted sum; returns the loss and its parts as floats for the log."""
+def total_loss(out: dict, batch: dict, cfg: TrainConfig, task: str, evaluating: bool = False
+               ) -> tuple[torch.Tensor, dict[str, float]]:
+    """Weighted sum; returns the loss and its parts as floats for the log. In training, outputs that no
+    parameter produced (a persistence copy) are left out; `evaluating` counts every output."""
     parts: dict[str, torch.Tensor] = {}
-    if "future_hat" in out and out["future_hat"].requires_grad:
+    if "future_hat" in out and (evaluating or out["future_hat"].requires_grad):
         parts["latent"] = cfg.latent_weight * latent_loss(out["future_hat"], batch["future"], cfg.latent_loss)
     if task == "contact":
         parts["task"] = cfg.task_weight * F.binary_cross_entropy_with_logits(out["logit"].float(), batch["contact"].float())
-    elif task == "trajectory" and out["traj"].requires_grad:
+    elif task == "trajectory" and (evaluating or out["traj"].requires_grad):
         parts["task"] = cfg.task_weight * trajectory_loss(out["traj"], batch["traj"], batch["traj_valid"])
     if not parts:
         return torch.zeros(()), {}

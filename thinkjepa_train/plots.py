@@ -17,24 +17,57 @@ def _pyplot():
     return plt
 
 
+SCORE_KEYS = ("auc", "acc", "balanced_acc")  # in [0, 1], higher is better
+DISTANCE_KEYS = ("ade", "fde", "fd", "latent_fd", "latent_sl1", "latent_cd", "loss")  # >= 0, lower is better
+
+
 def learning_curves(run: Path) -> Path:
-    """Training loss per logged step and the selection metric per epoch -> curves.png."""
+    """Training loss per logged step, then the eval metrics per epoch on two panels, scores in [0, 1] and
+    distances, so neither squashes the other -> curves.png; guided runs also get guidance.png."""
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
     train = [r for r in rows if r["kind"] == "train"]
     evals = [r for r in rows if r["kind"] == "eval"]
     plt = _pyplot()
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.5))
+    fig, (a, b, c) = plt.subplots(1, 3, figsize=(14, 3.5))
     a.plot([r["step"] for r in train], [r["loss"] for r in train], label="loss")
     for part in ("latent", "task"):
         if any(part in r for r in train):
             a.plot([r["step"] for r in train if part in r], [r[part] for r in train if part in r], label=part, alpha=0.7)
     a.set_xlabel("step"), a.set_yscale("log"), a.legend(), a.set_title("training loss")
-    keys = [k for k in ("auc", "acc", "ade", "fde", "fd", "latent_fd") if evals and k in evals[-1]]
-    for k in keys[:3]:
-        b.plot([r["step"] for r in evals], [r[k] for r in evals], marker="o", label=k)
-    b.set_xlabel("step"), b.legend(), b.set_title(f"{evals[-1]['split'] if evals else 'eval'} metrics")
+    split = evals[-1]["split"] if evals else "eval"
+    for ax, keys, title in ((b, SCORE_KEYS, "scores"), (c, DISTANCE_KEYS, "distances and loss")):
+        shown = [k for k in keys if evals and isinstance(evals[-1].get(k), (int, float))]
+        for k in shown:
+            ax.plot([r["step"] for r in evals], [r.get(k) for r in evals], marker="o", label=k)
+        ax.set_xlabel("step"), ax.set_title(f"{split} {title}")
+        if shown:
+            ax.legend()
+    b.set_ylim(0, 1.02)
     fig.tight_layout()
     path = run / "curves.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    if any(r.get("guidance") for r in evals):
+        guidance_plot(run, evals)
+    return path
+
+
+def guidance_plot(run: Path, evals: list[dict]) -> Path:
+    """Per block over training: the guidance's relative change of the activation, and its size -> guidance.png."""
+    evals = [r for r in evals if r.get("guidance")]
+    blocks = [g["block"] for g in evals[-1]["guidance"]]
+    size_keys = [k for k in ("gamma", "beta", "scale", "shift", "gate") if k in evals[-1]["guidance"][0]]
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 1 + len(size_keys), figsize=(4.5 * (1 + len(size_keys)), 3.5), squeeze=False)
+    steps = [r["step"] for r in evals]
+    for ax, key in zip(axes[0], ["ratio", *size_keys]):
+        for bi, blk in enumerate(blocks):
+            ax.plot(steps, [r["guidance"][bi].get(key) for r in evals], marker=".", label=f"block {blk}")
+        ax.set_xlabel("step"), ax.set_yscale("symlog", linthresh=1e-3)
+        ax.set_title("||guidance change|| / ||activation||" if key == "ratio" else f"mean |{key}|")
+    axes[0, 0].legend(fontsize="small")
+    fig.tight_layout()
+    path = run / "guidance.png"
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path

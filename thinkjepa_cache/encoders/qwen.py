@@ -5,11 +5,14 @@ timestamps in Qwen's `<t seconds>` format) and the pipeline's prompt, expanded e
 Qwen3VLProcessor expands a video. Greedy generation up to max_new_tokens (stops at EOS) gives the
 thinking tokens; one forward over prompt + generated ids with output_hidden_states gives both streams.
 
-"Layer l" is hidden_states[l + 1] of that forward: the output of decoder layer l. For the last layer
-(27 in the paper model) transformers returns it after the final RMSNorm. Layers 0-2 are taken as the
-layer outputs, before deepstack adds the vision features to the next layer's input.
-"enc" states are those at the prompt positions; "ar" states those at the generated tokens' positions
-(all of them, EOS included: the teacher-forced pass also feeds the last generated token back).
+"Layer l" is the raw output of decoder layer l, captured by a forward hook on that layer, as the
+public release caches it: for the last layer (27 in the paper model) that is before the final
+RMSNorm, and for layers 0-2 before deepstack adds the vision features to the next layer's input
+(transformers' hidden_states[l + 1] agrees for every layer but the last, which it returns normed).
+"enc" states are those at the prompt positions; "ar" states those of the generated tokens that were
+fed back into the model: greedy generation of n tokens feeds back the first n - 1 (the last, EOS or
+the max_new_tokens-th, is never an input), so "ar" holds n - 1 states, as the release's 15 for
+max_new_tokens = 16. The generated text keeps all n tokens.
 With vlm.keep_vision the vision tower's merged tokens and deepstack features of that same forward
 are kept too (a forward hook on the tower).
 """
@@ -156,33 +159,45 @@ class QwenThinker:
             row = new[i].tolist()
             stop = next((k for k, t in enumerate(row) if t in self.eos), None)
             lengths.append(len(row) if stop is None else stop + 1)
-        full_mask = torch.cat([mask, torch.zeros_like(new)], dim=1)
-        for i, n in enumerate(lengths):
+        fed = [n - 1 for n in lengths]  # generated tokens that were fed back: all but the last
+        text_ids = gen[:, :width + max(lengths)]
+        gen = gen[:, :width + max(fed)]
+        full_mask = torch.cat([mask, torch.zeros_like(gen[:, width:])], dim=1)
+        for i, n in enumerate(fed):
             full_mask[i, width:width + n] = 1
         full = torch.where(full_mask.bool(), gen, torch.full_like(gen, self.pad_id))
         mm_full = (full == self.video_id).int() * 2
         self.model.model.rope_deltas = None  # positions are recomputed for the new sequence
         seen: list = []
-        hook = (self.model.model.visual.register_forward_hook(lambda mod, args, out: seen.append(out))
-                if self.cfg.keep_vision else None)
+        layer_out: dict[int, torch.Tensor] = {}
+
+        def keep_layer(l: int):
+            def hook(mod, args, out):
+                layer_out[l] = out[0] if isinstance(out, (tuple, list)) else out  # [B, W+A, Dc] raw layer output
+            return hook
+
+        decoder = self.model.model.language_model.layers
+        hooks = [decoder[l].register_forward_hook(keep_layer(l)) for l in sorted(set(self.cfg.layers))]
+        if self.cfg.keep_vision:
+            hooks.append(self.model.model.visual.register_forward_hook(lambda mod, args, out: seen.append(out)))
         try:
-            out = self.model(input_ids=full, attention_mask=full_mask, pixel_values_videos=pixel_values,
-                             video_grid_thw=grid_thw, mm_token_type_ids=mm_full, output_hidden_states=True, use_cache=False)
+            self.model(input_ids=full, attention_mask=full_mask, pixel_values_videos=pixel_values,
+                       video_grid_thw=grid_thw, mm_token_type_ids=mm_full, use_cache=False)
         finally:
-            if hook is not None:
-                hook.remove()
+            for h in hooks:
+                h.remove()
         vision = deepstack = None
         if seen:  # the tower's output (transformers splits it per video in place after the call)
             per_video = lambda x: torch.stack(list(x)) if isinstance(x, (tuple, list)) else x.reshape(b, -1, self.dim)  # noqa: E731
             vision = per_video(seen[-1].pooler_output)  # [B, S_vis, Dc]
             deepstack = torch.stack([per_video(f) for f in seen[-1].deepstack_features], dim=1)  # [B, K, S_vis, Dc]
-        hs = torch.stack([out.hidden_states[l + 1] for l in self.cfg.layers], dim=1)  # [B, L, W+A, Dc]
+        hs = torch.stack([layer_out[l] for l in self.cfg.layers], dim=1)  # [B, L, W+A, Dc]
         results = []
         for i in range(b):
             s0 = width - len(prompts[i])
             results.append(VLMOutput(
-                enc=hs[i, :, s0:width], ar=hs[i, :, width:width + lengths[i]],
-                enc_ids=full[i, s0:width], ar_ids=full[i, width:width + lengths[i]],
-                text=self.tok.decode(full[i, width:width + lengths[i]].tolist(), skip_special_tokens=False),
+                enc=hs[i, :, s0:width], ar=hs[i, :, width:width + fed[i]],
+                enc_ids=full[i, s0:width], ar_ids=full[i, width:width + fed[i]],
+                text=self.tok.decode(text_ids[i, width:width + lengths[i]].tolist(), skip_special_tokens=False),
                 vision=None if vision is None else vision[i], deepstack=None if deepstack is None else deepstack[i]))
         return results

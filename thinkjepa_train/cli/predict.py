@@ -14,7 +14,7 @@ def predict(
     run: Path = typer.Option(..., help="Run folder written by `fit`."),
     split: str = typer.Option("test", help="train | val | test | all"),
     out: Path = typer.Option(None, help="Parquet file (default RUN/predictions-<split>.parquet)."),
-    checkpoint: str = typer.Option("best"),
+    checkpoint: str = typer.Option(None, help="best | last (default: the run's --select)."),
     store: Path = typer.Option(None, help="Another store of the same layout (default: the run's)."),
     device: str = typer.Option("auto"),
 ) -> None:

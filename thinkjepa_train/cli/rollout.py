@@ -14,7 +14,7 @@ def rollout(
     run: Path = typer.Option(..., help="Run folder written by `fit`."),
     split: str = typer.Option("test"),
     horizons: str = typer.Option("4,8,16,32", help="Horizons in dense frames."),
-    checkpoint: str = typer.Option("best"),
+    checkpoint: str = typer.Option(None, help="best | last (default: the run's --select)."),
     store: Path = typer.Option(None, help="Another store of the same layout (e.g. with a longer future)."),
     device: str = typer.Option("auto"),
 ) -> None:

@@ -27,9 +27,12 @@ def table(runs: list[Path], split: str) -> str:
         task = m["task"]
         rows.append(m)
     cols = COLUMNS[task]
-    lines = [f"| run | model | conditioning | {' | '.join(cols)} |", "|" + " --- |" * (len(cols) + 3)]
+    lines = [f"| run | model | conditioning | {' | '.join(cols)} | guidance gain |", "|" + " --- |" * (len(cols) + 4)]
     for run, m in zip(runs, rows):
-        lines.append(f"| {run.name} | {m['model']} | {m['conditioning']} | " + " | ".join(f"{m[c]:.3f}" for c in cols) + " |")
+        g = m.get("guidance_gain")
+        gain = f"{g['gain']:+.3f} {g['metric']}" if g else "-"  # own minus permuted VLM features
+        lines.append(f"| {run.name} | {m['model']} | {m['conditioning']} | " + " | ".join(f"{m[c]:.3f}" for c in cols)
+                     + f" | {gain} |")
     return "\n".join(lines)
 
 

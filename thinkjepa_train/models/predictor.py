@@ -1,5 +1,6 @@
 """The latent predictor: context projection, a learned mask token per future position, 3D RoPE over
-(time, height, width), frame-block-causal attention (a token at step t attends to steps <= t) through
+(time, height, width), frame-block-causal attention (a token at step t attends to steps <= t; or
+`attention="full"`, bidirectional over context + queries as in the public release) through
 scaled_dot_product_attention, and per-block hooks for FiLM, adaLN and cross-attention guidance."""
 
 from __future__ import annotations
@@ -55,15 +56,19 @@ class Attention(nn.Module):
 
 
 class CrossAttention(nn.Module):
-    """Predictor tokens attend to projected VLM tokens; padding and dropped tokens are masked out."""
+    """Predictor tokens attend to projected VLM tokens; padding and dropped tokens are masked out.
+    zero_out: the output layer starts at zero (the ungated, zero-initialised guidance)."""
 
-    def __init__(self, dim: int, heads: int):
+    def __init__(self, dim: int, heads: int, zero_out: bool = False):
         super().__init__()
         self.heads = heads
         self.norm = nn.LayerNorm(dim)
         self.q = nn.Linear(dim, dim)
         self.kv = nn.Linear(dim, 2 * dim)
         self.proj = nn.Linear(dim, dim)
+        if zero_out:
+            nn.init.zeros_(self.proj.weight)
+            nn.init.zeros_(self.proj.bias)
 
     def forward(self, x: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor) -> torch.Tensor:
         b, n, d = x.shape
@@ -77,53 +82,97 @@ class CrossAttention(nn.Module):
         return self.proj(out.transpose(1, 2).reshape(b, n, d))
 
 
+def relative_change(delta: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """||delta|| / ||x|| per sample (norms over tokens and channels), averaged over the batch."""
+    return (delta.float().flatten(1).norm(dim=1) / x.float().flatten(1).norm(dim=1).clamp(min=1e-12)).mean()
+
+
 class Block(nn.Module):
     """Pre-norm transformer block. film: x*(1+gamma)+beta before it; adaln: shift/scale/gate per branch;
-    xattn: a gated cross-attention branch after self-attention."""
+    xattn: a cross-attention branch after self-attention (tanh-gated, or ungated with a zero output layer).
 
-    def __init__(self, dim: int, heads: int, mlp_ratio: float, dropout: float, xattn: bool):
+    With `stats` (a dict) the block also records the size of its guidance and the guidance's change
+    relative to the activation it modulates (docs/train.md, "Reading the guidance diagnostics").
+    """
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, dropout: float, xattn: bool, xattn_zero: bool = False):
         super().__init__()
         self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
         self.attn = Attention(dim, heads, dropout)
         hidden = int(dim * mlp_ratio)
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, dim))
-        self.xattn = CrossAttention(dim, heads) if xattn else None
+        self.xattn = CrossAttention(dim, heads, zero_out=xattn_zero) if xattn else None
 
-    def forward(self, x, cos, sin, mask, film=None, ada=None, ctx=None):
+    def forward(self, x, cos, sin, mask, film=None, ada=None, ctx=None, stats: dict | None = None):
         if film is not None:
-            gamma, beta = film  # [B, D] each
-            x = x * (1 + gamma[:, None]) + beta[:, None]
+            gamma, beta, gate = film  # [B, D], [B, D] (gated already), and tanh(g) [2] or None
+            delta = x * gamma[:, None] + beta[:, None]  # [B, N, D]: x (1 + gamma) + beta - x
+            if stats is not None:
+                stats.update(gamma=gamma.abs().mean(), beta=beta.abs().mean(), ratio=relative_change(delta, x))
+                if gate is not None:
+                    stats.update(gate=gate.abs().mean())
+            x = x + delta
         h = self.norm1(x)
         if ada is not None:
             sh1, sc1, g1, sh2, sc2, g2 = (a[:, None] for a in ada)  # [B, 1, D] each
-            x = x + (1 + g1) * self.attn(h * (1 + sc1) + sh1, cos, sin, mask)
+            mod1 = h * (1 + sc1) + sh1
+            if stats is not None:
+                stats.update(scale=(sc1.abs().mean() + sc2.abs().mean()) / 2, shift=(sh1.abs().mean() + sh2.abs().mean()) / 2,
+                             gate=(g1.abs().mean() + g2.abs().mean()) / 2, ratio=relative_change(mod1 - h, h))
+            x = x + (1 + g1) * self.attn(mod1, cos, sin, mask)
         else:
             x = x + self.attn(h, cos, sin, mask)
         if self.xattn is not None and ctx is not None:
-            tokens, tmask, gate = ctx
-            x = x + torch.tanh(gate) * self.xattn(x, tokens, tmask)
+            tokens, tmask, gate = ctx  # gate: tanh(g_i), or None when ungated
+            branch = self.xattn(x, tokens, tmask)  # [B, N, D]
+            if gate is not None:
+                branch = gate * branch
+            if stats is not None:
+                stats.update(ratio=relative_change(branch, x), **({"gate": gate.abs()} if gate is not None else {}))
+            x = x + branch
         h = self.norm2(x)
         if ada is not None:
             return x + (1 + g2) * self.mlp(h * (1 + sc2) + sh2)
         return x + self.mlp(h)
 
 
+class GuidanceProbe:
+    """Accumulates each block's guidance statistics over the batches of one evaluation."""
+
+    def __init__(self):
+        self.sums: dict[int, dict[str, float]] = {}
+        self.counts: dict[int, int] = {}
+
+    def add(self, block: int, stats: dict) -> None:
+        acc = self.sums.setdefault(block, {})
+        for k, v in stats.items():
+            acc[k] = acc.get(k, 0.0) + float(v)
+        self.counts[block] = self.counts.get(block, 0) + 1
+
+    def summary(self) -> list[dict]:
+        """One row per block: {"block": i, "ratio": ..., and gamma/beta (film), scale/shift/gate (adaln), gate}."""
+        return [{"block": i, **{k: v / self.counts[i] for k, v in self.sums[i].items()}} for i in sorted(self.sums)]
+
+
 class Predictor(nn.Module):
     """Past latents [B, tp, P, D] (+ guidance) -> predicted latents [B, tf, P, D] for the next tf steps."""
 
     def __init__(self, in_dim: int, dim: int, depth: int, heads: int, grid: tuple[int, int], mlp_ratio: float = 4.0,
-                 dropout: float = 0.0, xattn: bool = False, action_dim: int = 0):
+                 dropout: float = 0.0, xattn: bool = False, action_dim: int = 0, xattn_zero: bool = False,
+                 attention: str = "causal"):
         super().__init__()
         if dim % heads or (dim // heads) % 2:
             raise ValueError(f"predictor dim {dim} must split into {heads} heads of even width")
         self.dim, self.depth, self.heads, self.grid = dim, depth, heads, grid
+        self.causal = attention == "causal"
         self.in_proj = nn.Linear(in_dim, dim)
         self.mask_token = nn.Parameter(torch.zeros(1, 1, dim))
         nn.init.trunc_normal_(self.mask_token, std=0.02)
         self.action_proj = nn.Linear(action_dim, dim) if action_dim else None
-        self.blocks = nn.ModuleList(Block(dim, heads, mlp_ratio, dropout, xattn) for _ in range(depth))
+        self.blocks = nn.ModuleList(Block(dim, heads, mlp_ratio, dropout, xattn, xattn_zero) for _ in range(depth))
         self.norm = nn.LayerNorm(dim)
         self.out_proj = nn.Linear(dim, in_dim)
+        self.probe: GuidanceProbe | None = None  # set during evaluation to record guidance statistics
 
     def forward(self, past: torch.Tensor, future_steps: int, guidance=None, actions: torch.Tensor | None = None,
                 all_positions: bool = False) -> torch.Tensor:
@@ -139,9 +188,12 @@ class Predictor(nn.Module):
             x = x + a.repeat_interleave(p, dim=1)  # [B, steps*P, dim]
         cos, sin = rope_tables(steps, self.grid, self.dim // self.heads)
         cos, sin = cos.to(x.device, x.dtype), sin.to(x.device, x.dtype)
-        mask = frame_causal_mask(steps, p, x.device)
+        mask = frame_causal_mask(steps, p, x.device) if self.causal else None
         for i, blk in enumerate(self.blocks):
             g = guidance.for_block(i) if guidance is not None else {}
-            x = blk(x, cos, sin, mask, **g)
+            stats = {} if self.probe is not None and g else None
+            x = blk(x, cos, sin, mask, stats=stats, **g)
+            if stats:
+                self.probe.add(i, stats)
         out = self.out_proj(self.norm(x)).reshape(b, steps, p, -1)  # [B, steps, P, D]
         return out if all_positions else out[:, tp:]

@@ -32,11 +32,12 @@ class WorldModel(nn.Module):
         self.predictor = None
         if jepa and not (task == "contact" and cfg.contact_head == "observed"):
             self.predictor = Predictor(d, dims["dim"], dims["depth"], dims["heads"], layout.grid, cfg.mlp_ratio,
-                                       cfg.dropout, xattn=cfg.conditioning == "xattn", action_dim=layout.action_dim)
+                                       cfg.dropout, xattn=cfg.conditioning == "xattn", action_dim=layout.action_dim,
+                                       xattn_zero=cfg.guidance_init == "zero", attention=cfg.attention)
         self.conditioner = None
         if self.predictor is not None and cfg.conditioning != "none":
             self.conditioner = make_conditioner(cfg.conditioning, layout.vlm_dim, dims["dim"], dims["depth"],
-                                                cfg.sources, dims["cond_hidden"], levels)
+                                                cfg.sources, dims["cond_hidden"], levels, cfg.guidance_init)
         self.head = self.vlm_head = None
         frames = layout.future_steps * layout.frames_per_step
         if cfg.model == "vlm-only":
@@ -53,8 +54,15 @@ class WorldModel(nn.Module):
     def head_parameters(self) -> list[nn.Parameter]:
         return [p for m in (self.head, self.vlm_head) if m is not None for p in m.parameters()]
 
+    def guidance_parameters(self) -> list[nn.Parameter]:
+        """The conditioner's parameters and the blocks' cross-attention branches: what VLM guidance learns."""
+        xattn = [b.xattn for b in self.predictor.blocks if b.xattn is not None] if self.predictor is not None else []
+        return [p for m in (self.conditioner, *xattn) if m is not None for p in m.parameters()]
+
     def body_parameters(self) -> list[nn.Parameter]:
-        return [p for m in (self.predictor, self.conditioner) if m is not None for p in m.parameters()]
+        """The predictor's own parameters (without the guidance ones)."""
+        guided = {id(p) for p in self.guidance_parameters()}
+        return [p for p in self.predictor.parameters() if id(p) not in guided] if self.predictor is not None else []
 
     def predict_block(self, past: torch.Tensor, steps: int, batch: dict, guidance, actions=None) -> torch.Tensor:
         """Next `steps` latents [B, steps, P, D] from the context [B, tp, P, D]."""

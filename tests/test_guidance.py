@@ -1,0 +1,141 @@
+"""Guidance carries what the VLM sees: identity at init with a live gradient, and the end-to-end cue test.
+
+The cue test makes its own videos in the Physion layout (thinkjepa_cache.simulate.cue): a bright square
+on the frames that only the VLM samples marks the positive trials. It builds them with the tiny models
+through the real stage-one pipeline, then trains at the default settings, so the label reaches the
+predictor only through the real VLM's hidden states and the guidance.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from conftest import run_main
+from thinkjepa_train.config import TrainConfig
+from thinkjepa_train.loop import evaluate, fit, load_run
+from thinkjepa_train.models.world import WorldModel
+
+from test_train import SMALL, batch_for, layout
+
+QUIET = dict(progress=False, echo=lambda *a: None)
+
+
+@pytest.mark.parametrize("init", ["zero", "tanh-gate"])
+@pytest.mark.parametrize("cond", ["film", "xattn", "adaln"])
+def test_guidance_is_an_identity_at_init(cond, init):
+    lay = layout()
+    m = WorldModel(TrainConfig(conditioning=cond, guidance_init=init, **SMALL), lay, "contact")
+    plain = WorldModel(TrainConfig(conditioning="none", **SMALL), lay, "contact")
+    plain.predictor.load_state_dict({k: v for k, v in m.predictor.state_dict().items() if k in plain.predictor.state_dict()})
+    b = batch_for(lay)
+    with torch.no_grad():
+        assert torch.equal(m.predictor(b["past"], 2, m.guidance(b)), plain.predictor(b["past"], 2))
+
+
+@pytest.mark.parametrize("cond", ["film", "xattn", "adaln"])
+def test_default_guidance_gets_a_gradient_at_step_zero(cond):
+    """The default (zero-initialised output layers): the layer that makes the guidance learns from step 0."""
+    lay = layout()
+    m = WorldModel(TrainConfig(conditioning=cond, **SMALL), lay, "contact")
+    b = batch_for(lay)
+    m(b)["future_hat"].square().mean().backward()
+    grads = {n: p.grad for n, p in m.named_parameters() if p.grad is not None}
+    if cond == "xattn":
+        out_layers = [f"predictor.blocks.{i}.xattn.proj.weight" for i in range(2)]
+    else:
+        out_layers = [f"conditioner.mlps.{i}.3.weight" for i in range(2)]
+    for name in out_layers:
+        assert grads[name].abs().sum() > 0, name
+    assert all(name in {n for n, _ in m.named_parameters()} for name in out_layers)
+
+
+def test_release_gates_starve_the_film_mlp_at_step_zero():
+    """The tanh-gate form: only the gate has a gradient at step 0; the MLP gets none until the gate opens."""
+    lay = layout()
+    m = WorldModel(TrainConfig(conditioning="film", guidance_init="tanh-gate", **SMALL), lay, "contact")
+    m(batch_for(lay))["future_hat"].square().mean().backward()
+    assert m.conditioner.gates.grad.abs().sum() > 0
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in m.conditioner.mlps.parameters())
+
+
+def test_guidance_lr_is_its_own_optimizer_group():
+    from thinkjepa_train.loop import make_optimizer
+
+    lay = layout()
+    m = WorldModel(TrainConfig(conditioning="xattn", **SMALL), lay, "contact")
+    opt = make_optimizer(m, TrainConfig(conditioning="xattn", guidance_lr=5e-3, **SMALL))
+    lrs = [g["lr"] for g in opt.param_groups]
+    assert lrs == [1e-4, 5e-3, 1e-3]
+    guidance = {id(p) for p in opt.param_groups[1]["params"]}
+    assert id(m.predictor.blocks[0].xattn.proj.weight) in guidance and id(m.conditioner.proj.weight) in guidance
+    assert id(m.predictor.blocks[0].attn.qkv.weight) not in guidance
+    assert sum(len(g["params"]) for g in opt.param_groups) == len(list(m.parameters()))
+
+
+@pytest.fixture(scope="module")
+def cue_store(tmp_path_factory, pipe, tiny_models):
+    """96 cue trials built with the tiny models (the label is visible only in VLM-only frames)."""
+    from thinkjepa_cache.build import run_build
+    from thinkjepa_cache.simulate.cue import cue_frames, write_cue_dataset
+    from conftest import sim_rows
+
+    root = tmp_path_factory.mktemp("cue") / "data"
+    write_cue_dataset(root, pipe.sampling, trials=96)
+    marked = cue_frames(48, pipe.sampling)
+    path = root.parent / "cue.zarr"
+    res = run_build(pipe, sim_rows(root, pipe), root, path, tiny_models, decode_workers=0)
+    assert res.committed == 96 and not res.failed
+    from thinkjepa_cache.store import Store
+
+    st = Store.open(path)
+    past, vlm = st.array("frames/past")[:], st.array("frames/vlm")[:]
+    assert not set(marked) & set(past.ravel().tolist())  # the dense window never shows the cue
+    assert set(marked) <= set(vlm[0].tolist())  # the VLM does
+    return path
+
+
+def test_film_reads_a_cue_only_the_vlm_sees_at_the_default_settings(cue_store, tmp_path, capsys):
+    """Default-length run: film is well above none and close to vlm-only on held-out samples, permuting
+    the VLM features across samples at eval removes the gain; diagnostics land in the run's files."""
+    from thinkjepa_train.cli import main
+
+    run = tmp_path / "film"
+    code, out, err = run_main(main, ["fit", "--store", cue_store, "--out", run, "--no-progress"], capsys)
+    assert code == 0, err
+    assert "warning: the val split has 12 samples" in out
+    code, out, err = run_main(main, ["eval", "--run", run, "--split", "test"], capsys)
+    assert code == 0, err
+    film = json.loads((run / "eval-test.json").read_text())
+    gain = film["guidance_gain"]
+    assert "guidance gain (auc" in out and f"{gain['gain']:+.4f}" in out
+    evals = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if '"eval"' in x]
+    assert len(evals) == 20 and all(len(r["guidance"]) == 4 for r in evals)  # every eval, every block
+    assert {"gamma", "beta", "ratio"} <= set(evals[-1]["guidance"][0])
+    assert evals[-1]["guidance"][-1]["ratio"] > 3 * evals[0]["guidance"][-1]["ratio"] > 0  # guidance opens
+    assert (run / "guidance.png").is_file() and (run / "curves.png").is_file()
+
+    acc = {"film": film["acc"]}
+    for name, kw in (("none", dict(conditioning="none")), ("vlm-only", dict(model="vlm-only"))):
+        cfg = TrainConfig(store=str(cue_store), **kw)
+        fit(cfg, tmp_path / name, **QUIET)
+        model, data, c = load_run(tmp_path / name, None, torch.device("cpu"))
+        acc[name] = evaluate(model, data, "test", torch.device("cpu"), c)["acc"]
+    assert acc["film"] >= acc["none"] + 0.25, acc
+    assert acc["film"] >= acc["vlm-only"] - 0.1, acc
+    assert gain["own"] > 0.9 and gain["permuted"] < 0.7 and gain["gain"] > 0.25, gain
+
+
+def test_tanh_gate_is_one_flag_away_and_guidance_diagnostics_show_its_gate(cue_store, tmp_path):
+    cfg = TrainConfig(store=str(cue_store), guidance_init="tanh-gate", epochs=2)
+    metrics = fit(cfg, tmp_path / "tanh", **QUIET)
+    assert {"block", "gamma", "beta", "gate", "ratio"} == set(metrics["guidance"][0])
+    assert 0 < metrics["guidance"][0]["gate"] < 0.01  # after 16 steps at lr 1e-4 the gate is still nearly shut
+
+
+def test_runs_saved_before_guidance_init_existed_load_with_the_gates_they_were_trained_with():
+    old = {k: v for k, v in TrainConfig().to_dict().items() if k not in ("guidance_init", "guidance_lr", "select")}
+    assert TrainConfig.from_dict(old).guidance_init == "tanh-gate"
+    assert TrainConfig.from_dict(TrainConfig().to_dict()).guidance_init == "zero"
