@@ -16,7 +16,8 @@ from pathlib import Path
 
 VARIANTS = {  # name -> fit options
     "none": dict(conditioning="none"),
-    "vlm-only": dict(model="vlm-only"),
+    "vlm-only (V-JEPA input zeroed)": dict(model="vlm-only"),
+    "vlm-mlp": dict(model="vlm-mlp"),
     "film zero (default)": dict(conditioning="film"),
     "film tanh-gate": dict(conditioning="film", guidance_init="tanh-gate"),
     "film tanh-gate, guidance lr 1e-3": dict(conditioning="film", guidance_init="tanh-gate", guidance_lr=1e-3),

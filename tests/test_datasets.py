@@ -212,9 +212,10 @@ def tfrecord(records: list[bytes]) -> bytes:
     return out
 
 
-def bair_trajectory(seed: int, steps: int = 30, drop=None):
+def bair_trajectory(seed: int, steps: int = 30, drop=None, imgs: np.ndarray | None = None):
     rng = np.random.default_rng(seed)
-    imgs = rng.integers(0, 255, (steps, 64, 64, 3), dtype=np.uint8)
+    drawn = rng.integers(0, 255, (steps, 64, 64, 3), dtype=np.uint8)
+    imgs = drawn if imgs is None else imgs
     act = rng.normal(size=(steps, 4)).astype(np.float32)
     ee = rng.normal(size=(steps, 3)).astype(np.float32)
     feats = {}
@@ -302,6 +303,45 @@ def test_bair_frames_reach_the_encoder_as_stored(tmp_path):
     prep = prepare_sample(0, row, str(tmp_path), pipe)
     np.testing.assert_array_equal(prep.past, np.repeat(imgs[:5], 2, axis=0))
     np.testing.assert_array_equal(prep.vlm, imgs[:5])
+
+
+def test_bair_rollout_blocks_never_see_later_blocks(tmp_path):
+    """Frames after block k change -> the past and blocks <= k are bit-identical (one forward per block);
+    encoding the 15 future frames in one forward (future_block_frames = 0) would leak into block 1."""
+    import dataclasses
+
+    import torch
+
+    from thinkjepa_cache.build import Models, encode_batch
+    from thinkjepa_cache.decode import prepare_sample
+    from thinkjepa_cache.encoders.resolve import resolve_models
+    from thinkjepa_cache.pipeline import resolve_pipeline
+
+    _, imgs, _, _ = bair_trajectory(5)
+    later = imgs.copy()
+    later[10:] = np.random.default_rng(9).integers(0, 255, later[10:].shape, dtype=np.uint8)  # blocks 2-3 change
+    base = tmp_path / "softmotion30_44k" / "train"
+    base.mkdir(parents=True)
+    (base / "traj_0_to_255.tfrecords").write_bytes(tfrecord([bair_trajectory(5)[0], bair_trajectory(5, imgs=later)[0]]))
+    pipe = resolve_pipeline("bair")
+    assert pipe.vjepa.future_block_frames == 5
+    one_pass = dataclasses.replace(pipe, vjepa=dataclasses.replace(pipe.vjepa, future_block_frames=0))
+    out = {}
+    for name, p in (("blocks", pipe), ("one", one_pass)):
+        models = Models(resolve_models(p, "tiny"), p, torch.device("cpu"), torch.float32)
+        preps = []
+        for k, off in enumerate(record_offsets(base / "traj_0_to_255.tfrecords")):
+            row = {"sample_id": str(k), "video": "softmotion30_44k/train/traj_0_to_255.tfrecords",
+                   "extra": json.dumps({"offset": off}), "label": -1, "annotation": "", "split": "train", "group": ""}
+            preps.append(prepare_sample(k, row, str(tmp_path), p))
+        out[name] = encode_batch(models, preps)
+    a, b = out["blocks"]
+    assert a["future"].shape[0] == 15  # 15 frames, each its own tubelet
+    assert torch.equal(a["past"], b["past"])
+    assert torch.equal(a["future"][:5], b["future"][:5])  # block 1 (frames 5-9): untouched by frames 10..
+    assert not torch.equal(a["future"][5:], b["future"][5:])
+    a1, b1 = out["one"]
+    assert not torch.equal(a1["future"][:5], b1["future"][:5])  # one forward: block 1 sees the later frames
 
 
 # ---- Physion readout sets -------------------------------------------------------------------

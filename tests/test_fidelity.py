@@ -51,3 +51,39 @@ def test_full_attention_is_the_release_bidirectional_form():
     assert not torch.allclose(f0[:, :2], f1[:, :2], atol=1e-3)  # full: every token sees every step
     with pytest.raises(Exception, match="--attention"):
         TrainConfig(attention="sideways").validate()
+
+
+def test_rollout_persistence_copies_the_last_observed_block():
+    from test_train import SMALL, batch_for, layout
+    from thinkjepa_train.models.world import WorldModel
+
+    lay = layout(past_steps=2, future_steps=2, stored_future_steps=4, action_dim=3)
+    m = WorldModel(TrainConfig(model="persistence", **SMALL), lay, "rollout")
+    b = batch_for(lay)
+    out = m.rollout(b, 2)["future_hat"]  # [B, 4, P, D]
+    assert torch.equal(out[:, :2], b["past"]) and torch.equal(out[:, 2:], b["past"])
+
+
+def test_vlm_only_is_the_guided_predictor_with_the_vjepa_input_zeroed():
+    from test_train import SMALL, batch_for, layout
+    from thinkjepa_train.models.world import WorldModel
+
+    for task in ("contact", "trajectory", "rollout"):
+        lay = layout(stored_future_steps=4, action_dim=3 if task == "rollout" else 0)
+        m = WorldModel(TrainConfig(model="vlm-only", **SMALL), lay, task).eval()
+        assert m.predictor is not None and m.conditioner is not None and m.vlm_head is None
+        b = batch_for(lay)
+        other = {**b, "past": torch.randn_like(b["past"]), "future": torch.randn_like(b["future"])}
+        with torch.no_grad():
+            y, y2 = m(b), m(other)
+            assert y["future_hat"].shape[-1] == lay.dim  # latent metrics exist
+            for k in y:
+                assert torch.equal(y[k], y2[k]), (task, k)  # nothing of V-JEPA reaches it
+            if task == "rollout":
+                assert m.rollout(b, 2)["future_hat"].shape == (3, 4, 4, 32)
+    with pytest.raises(Exception, match="--conditioning"):
+        TrainConfig(model="vlm-only", conditioning="none").validate()
+    mlp = WorldModel(TrainConfig(model="vlm-mlp", **SMALL), lay, "contact")
+    assert mlp.predictor is None and mlp.vlm_head is not None
+    with pytest.raises(Exception, match="cannot roll out"):
+        WorldModel(TrainConfig(model="vlm-mlp", **SMALL), lay, "rollout")

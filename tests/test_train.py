@@ -72,7 +72,7 @@ def test_shapes_for_every_conditioning_source_and_layer_selection(conditioning, 
 def test_baselines_and_observed_only_head_shapes():
     lay = layout()
     batch = batch_for(lay)
-    out = WorldModel(TrainConfig(model="vlm-only", **SMALL), lay, "trajectory")(batch)
+    out = WorldModel(TrainConfig(model="vlm-mlp", **SMALL), lay, "trajectory")(batch)
     assert out["traj"].shape == (3, 4, 4, 3) and "future_hat" not in out
     out = WorldModel(TrainConfig(model="persistence", **SMALL), lay, "trajectory")(batch)
     assert torch.equal(out["traj"], batch["traj_past"][:, -1:].expand(-1, 4, -1, -1))

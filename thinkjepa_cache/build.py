@@ -66,6 +66,7 @@ class Models:
         self.vjepa = VJEPAEncoder(choice.vjepa, device, dtype)
         self.vlm = QwenThinker(choice.vlm, pipe.vlm, device, dtype)
         self.dtype = dtype
+        self.future_block = pipe.vjepa.future_block_frames * pipe.vjepa.repeat_frames  # frames fed per forward; 0 = all
 
     def identity(self) -> dict:
         return {"vjepa": self.vjepa.identity, "vlm": self.vlm.identity, "compute_dtype": str(self.dtype).split(".")[-1]}
@@ -168,9 +169,12 @@ class DecodeAhead:
 
 
 def encode_batch(models: Models, batch: list[PreparedSample]) -> list[dict]:
-    """Run the frozen models on one batch; past and future windows in separate V-JEPA forwards."""
+    """Run the frozen models on one batch; past and future windows in separate V-JEPA forwards, and
+    with vjepa.future_block_frames each rollout block of the future in its own forward."""
     past = models.vjepa.encode(torch.from_numpy(np.stack([s.past for s in batch])))  # [B, Tp/2, P, D]
-    future = models.vjepa.encode(torch.from_numpy(np.stack([s.future for s in batch])))  # [B, Tf/2, P, D]
+    fut = torch.from_numpy(np.stack([s.future for s in batch]))  # [B, Tf*rep, H, W, 3] frames as fed
+    step = models.future_block or fut.shape[1]
+    future = torch.cat([models.vjepa.encode(fut[:, k:k + step]) for k in range(0, fut.shape[1], step)], dim=1)  # [B, Tf/2, P, D]
     vlm = models.vlm.run(torch.from_numpy(np.stack([s.vlm for s in batch])), [s.clip.vlm for s in batch],
                          [s.fps for s in batch], [s.prompt for s in batch])
     return [{"past": past[i], "future": future[i], "vlm": vlm[i]} for i in range(len(batch))]

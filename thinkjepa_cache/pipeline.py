@@ -65,6 +65,8 @@ class VJEPASection:
     model: str = PAPER_VJEPA
     batch_size: int = 4
     repeat_frames: int = 1
+    future_block_frames: int = 0  # encode the future window in forwards of this many frames (a rollout block
+    # each, so no block's latents see a later block); 0 = the whole future window in one forward
 
 
 @dataclass
@@ -179,6 +181,10 @@ def validate(p: Pipeline, file: str) -> Pipeline:
     for key in ("past_frames", "future_frames", "dense_stride", "vlm_frames"):
         if getattr(s, key) < 1:
             raise UserError(f"{file}: 'sampling.{key}' must be >= 1")
+    fb = p.vjepa.future_block_frames
+    if fb < 0 or (fb and (s.future_frames % fb or fb * p.vjepa.repeat_frames % 2)):
+        raise UserError(f"{file}: 'vjepa.future_block_frames' ({fb}) must divide sampling.future_frames "
+                        f"({s.future_frames}) into blocks of whole tubelets (times repeat_frames, even), or be 0")
     if p.vjepa.repeat_frames not in (1, 2):
         raise UserError(f"{file}: 'vjepa.repeat_frames' must be 1 or 2 (the tubelet), got {p.vjepa.repeat_frames}")
     for key in ("past_frames", "future_frames"):

@@ -10,7 +10,8 @@ from thinkjepa_cache.errors import UserError
 
 TASKS = ("contact", "trajectory", "rollout")
 CONDITIONING = ("film", "xattn", "adaln", "none")
-MODELS = ("jepa", "vlm-only", "persistence")
+MODELS = ("jepa", "vlm-only", "vlm-mlp", "persistence")
+PREDICTOR_MODELS = ("jepa", "vlm-only")  # the models with a latent predictor (and guidance)
 SOURCES = ("enc", "ar")
 GUIDANCE_INITS = ("zero", "tanh-gate")
 SELECT = ("best", "last")
@@ -20,7 +21,7 @@ SELECT = ("best", "last")
 class TrainConfig:
     store: str = "cache.zarr"
     task: str = ""  # "" = the store's dataset default (contact for Physion, trajectory for EgoDex/EgoExo4D, ...)
-    model: str = "jepa"  # jepa (predictor + head) | vlm-only (head on VLM features) | persistence (copy last)
+    model: str = "jepa"  # jepa | vlm-only (jepa with the V-JEPA input zeroed) | vlm-mlp (MLP on VLM means) | persistence
     conditioning: str = "film"  # film | xattn | adaln | none (the V-JEPA predictor baseline)
     sources: list[str] = field(default_factory=lambda: ["enc", "ar"])
     layers: str = "all"  # all | last | mid | comma list of stored layer numbers
@@ -69,6 +70,8 @@ class TrainConfig:
 
         need(self.task in TASKS or self.task == "", f"--task must be one of {', '.join(TASKS)}, got {self.task!r}")
         need(self.model in MODELS, f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
+        need(not (self.model == "vlm-only" and self.conditioning == "none"),
+             "--model vlm-only reads the VLM only through guidance: pick --conditioning film, adaln or xattn")
         need(self.conditioning in CONDITIONING, f"--conditioning must be one of {', '.join(CONDITIONING)}, got {self.conditioning!r}")
         need(bool(self.sources) and all(s in SOURCES for s in self.sources) and len(set(self.sources)) == len(self.sources),
              f"--sources must be enc, ar or enc,ar, got {','.join(self.sources)!r}")
@@ -104,8 +107,9 @@ class TrainConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise UserError(f"checkpoint config has unknown keys {unknown}: written by a newer thinkjepa?")
-        # runs saved before `guidance_init` existed were all trained with the release's tanh gates
-        return cls(**{"guidance_init": "tanh-gate", **d})
+        if "guidance_init" not in d:  # a run saved before guidance_init: tanh gates, and vlm-only was the MLP
+            d = {**d, "guidance_init": "tanh-gate", "model": "vlm-mlp" if d.get("model") == "vlm-only" else d.get("model", "jepa")}
+        return cls(**d)
 
     def __str__(self) -> str:
         return json.dumps(self.to_dict(), indent=1)

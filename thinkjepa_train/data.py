@@ -18,7 +18,7 @@ from torch.utils.data import Dataset, Sampler
 from thinkjepa_cache.errors import UserError
 from thinkjepa_cache.store import Store, fingerprint
 
-from .config import TrainConfig
+from .config import PREDICTOR_MODELS, TrainConfig
 
 TASK_BY_DATASET = {"physion": "contact", "physion-sim": "contact", "egodex": "trajectory",
                    "egoexo4d": "trajectory", "bair": "rollout"}
@@ -56,7 +56,7 @@ def resolve_task(cfg: TrainConfig, store: Store) -> str:
 
 
 def uses_vlm(cfg: TrainConfig) -> bool:
-    return cfg.model == "vlm-only" or (cfg.model == "jepa" and cfg.conditioning != "none")
+    return cfg.model == "vlm-mlp" or (cfg.model in PREDICTOR_MODELS and cfg.conditioning != "none")
 
 
 def required_arrays(cfg: TrainConfig, task: str) -> list[str]:
@@ -233,7 +233,7 @@ class SampleDataset(Dataset):
             keep &= ~np.isin(ids, self.drop)
         states = torch.from_numpy(self.row(f"vlm/{stream}", i)[self.layer_index])  # [L, S, Dc]
         mask = torch.from_numpy(keep)
-        if self.cfg.conditioning == "xattn" and self.cfg.model == "jepa":
+        if self.cfg.conditioning == "xattn" and self.cfg.model in PREDICTOR_MODELS:
             return {f"{stream}_tok": states, f"{stream}_mask": mask}
         w = mask.to(states.dtype)
         mean = (states * w[None, :, None]).sum(1) / w.sum().clamp(min=1.0)  # [L, Dc]

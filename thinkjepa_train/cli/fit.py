@@ -13,7 +13,7 @@ from . import app
 def fit(
     store: Path = typer.Option(Path("cache.zarr"), help="Stage-one store."),
     task: str = typer.Option("", help="contact | trajectory | rollout (default: the store's dataset's task)."),
-    model: str = typer.Option("jepa", help="jepa (predictor + head) | vlm-only | persistence (baselines)."),
+    model: str = typer.Option("jepa", help="jepa | vlm-only (V-JEPA input zeroed) | vlm-mlp | persistence (baselines)."),
     conditioning: str = typer.Option("film", help="film | xattn | adaln | none (the V-JEPA predictor baseline)."),
     sources: str = typer.Option("enc,ar", help="VLM streams: enc (prefill), ar (thinking tokens) or enc,ar."),
     layers: str = typer.Option("all", help="all | last | mid | comma list of stored layer numbers."),

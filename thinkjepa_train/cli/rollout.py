@@ -34,7 +34,7 @@ def rollout(
     if model.vlm_head is not None:
         from thinkjepa_cache.errors import UserError
 
-        raise UserError("rollout needs a latent predictor; this run is the vlm-only baseline")
+        raise UserError("rollout needs a latent predictor; this run is the vlm-mlp baseline")
     result = rollout_eval(model, data, split, hs, dev, cfg)
     write_json(run / f"rollout-{split}.json", result)
     for h, row in result["horizons"].items():

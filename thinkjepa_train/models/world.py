@@ -1,11 +1,18 @@
-"""The trained model: predictor + guidance + task head, or a baseline (vlm-only, persistence)."""
+"""The trained model: predictor + guidance + task head, or a baseline.
+
+Baselines: vlm-only (the paper's: the same predictor, guidance and head with the V-JEPA input zeroed,
+so the VLM features are all it has; it has latent metrics and rolls out), vlm-mlp (an MLP on the VLM
+signature, no predictor), persistence (copy the last observed step or block).
+"""
 
 from __future__ import annotations
 
 import torch
 from torch import nn
 
-from ..config import TrainConfig
+from thinkjepa_cache.errors import UserError
+
+from ..config import PREDICTOR_MODELS, TrainConfig
 from ..data import Layout
 from .conditioning import Signature, make_conditioner
 from .heads import ContactHead, TrajectoryHead, VLMOnlyHead
@@ -28,7 +35,7 @@ class WorldModel(nn.Module):
         dims = resolve_dims(cfg, layout)
         self.dims = dims
         d, levels = layout.dim, max(1, len(layout.vlm_layers))
-        jepa = cfg.model == "jepa"
+        jepa = cfg.model in PREDICTOR_MODELS
         self.predictor = None
         if jepa and not (task == "contact" and cfg.contact_head == "observed"):
             self.predictor = Predictor(d, dims["dim"], dims["depth"], dims["heads"], layout.grid, cfg.mlp_ratio,
@@ -40,15 +47,15 @@ class WorldModel(nn.Module):
                                                 cfg.sources, dims["cond_hidden"], levels, cfg.guidance_init)
         self.head = self.vlm_head = None
         frames = layout.future_steps * layout.frames_per_step
-        if cfg.model == "vlm-only":
+        if cfg.model == "vlm-mlp":
             if task == "rollout":
-                raise ValueError("the vlm-only baseline has no latents to roll out")
+                raise UserError("--model vlm-mlp predicts no latents, so it cannot roll out; use --model vlm-only")
             out = (1,) if task == "contact" else (frames, layout.joints, 3)
             self.vlm_head = VLMOnlyHead(Signature(layout.vlm_dim, dims["dim"], cfg.sources), levels, out)
         elif task == "contact":
             steps = layout.past_steps + (0 if self.predictor is None and cfg.model != "persistence" else layout.future_steps)
             self.head = ContactHead(d, steps, layout.patches)
-        elif task == "trajectory" and cfg.model == "jepa":
+        elif task == "trajectory" and cfg.model in PREDICTOR_MODELS:
             self.head = TrajectoryHead(d, layout.past_steps + layout.future_steps, layout.patches, frames, layout.joints)
 
     def head_parameters(self) -> list[nn.Parameter]:
@@ -67,15 +74,22 @@ class WorldModel(nn.Module):
     def predict_block(self, past: torch.Tensor, steps: int, batch: dict, guidance, actions=None) -> torch.Tensor:
         """Next `steps` latents [B, steps, P, D] from the context [B, tp, P, D]."""
         if self.cfg.model == "persistence":
+            if self.task == "rollout" and past.shape[1] >= steps:
+                return past[:, -steps:]  # BAIR's persistence: copy the last observed block
             return past[:, -1:].expand(-1, steps, -1, -1)  # copy the last observed step
         return self.predictor(past, steps, guidance, actions)
 
     def guidance(self, batch: dict):
         return self.conditioner(batch) if self.conditioner is not None else None
 
+    def visual(self, latents: torch.Tensor) -> torch.Tensor:
+        """The V-JEPA latents as the model may see them: zeros for the vlm-only baseline."""
+        return torch.zeros_like(latents) if self.cfg.model == "vlm-only" else latents
+
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         """One window: observed past -> predicted future latents and the task output."""
         out: dict[str, torch.Tensor] = {}
+        batch = {**batch, "past": self.visual(batch["past"])}
         if self.vlm_head is not None:
             y = self.vlm_head(batch)
             out["logit" if self.task == "contact" else "traj"] = y[:, 0] if self.task == "contact" else y
@@ -105,7 +119,7 @@ class WorldModel(nn.Module):
     def rollout_teacher_forced(self, batch: dict) -> dict[str, torch.Tensor]:
         """Training for the rollout task: every block predicted from the true latents before it."""
         tp, tf = self.layout.past_steps, self.layout.future_steps
-        seq = torch.cat([batch["past"], batch["future"]], dim=1)  # [B, tp + n*tf, P, D]
+        seq = self.visual(torch.cat([batch["past"], batch["future"]], dim=1))  # [B, tp + n*tf, P, D]
         n = batch["future"].shape[1] // tf
         guidance = self.guidance(batch)
         preds = [self.predict_block(seq[:, k * tf:k * tf + tp], tf, batch, guidance, self._actions(batch, k, tp, tf))
@@ -116,7 +130,7 @@ class WorldModel(nn.Module):
     def rollout(self, batch: dict, blocks: int) -> dict[str, torch.Tensor]:
         """Recursive rollout (paper Eqs. 3-4): each predicted block becomes the next block's context."""
         tp, tf, f = self.layout.past_steps, self.layout.future_steps, self.layout.frames_per_step
-        ctx, guidance = batch["past"], self.guidance(batch)
+        ctx, guidance = self.visual(batch["past"]), self.guidance(batch)
         preds, trajs = [], []
         for k in range(blocks):
             block = self.predict_block(ctx, tf, batch, guidance, self._actions(batch, k, tp, tf))
