@@ -354,3 +354,21 @@ def test_vision_tokens_and_deepstack_features_when_kept(sim_root, sim_store, pip
     (merged,) = out.pooler_output  # one video: transformers returns the per-video split
     np.testing.assert_array_equal(st.read("vlm/vision", 0), bf16(merged))
     np.testing.assert_array_equal(st.read("vlm/deepstack", 0), bf16(torch.stack([f[0] for f in out.deepstack_features])))
+    # direct visual conditioning trains from those tokens (film over their mean, xattn over the tokens)
+    from thinkjepa_cache.errors import UserError
+    from thinkjepa_train.config import TrainConfig
+    from thinkjepa_train.data import StoreData
+    from thinkjepa_train.loop import fit
+
+    for cond in ("film", "xattn"):
+        cfg = TrainConfig(store=str(store), sources=["vision"], conditioning=cond, epochs=1, eval_split="all",
+                          dim=32, depth=2, heads=2)
+        data = StoreData(cfg)
+        item = data.dataset("all")[0]
+        key = "vision_tok" if cond == "xattn" else "vision_mean"
+        assert item[key].shape == ((1, s_vis, vlm.dim) if cond == "xattn" else (1, vlm.dim))
+        assert data.layout.vlm_layers == () and data.layout.vlm_dim == vlm.dim
+        m = fit(cfg, tmp_path / f"vision-{cond}", progress=False, echo=lambda *a: None)
+        assert len(m["guidance"]) == 2
+    with pytest.raises(UserError, match="vlm.keep_vision"):
+        StoreData(TrainConfig(store=str(sim_store), sources=["vision"]))

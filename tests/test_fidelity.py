@@ -87,3 +87,77 @@ def test_vlm_only_is_the_guided_predictor_with_the_vjepa_input_zeroed():
     assert mlp.predictor is None and mlp.vlm_head is not None
     with pytest.raises(Exception, match="cannot roll out"):
         WorldModel(TrainConfig(model="vlm-mlp", **SMALL), lay, "rollout")
+
+
+def test_streamed_metrics_equal_the_concatenated_ones():
+    from thinkjepa_train.metrics import LatentSums, TrajectorySums, latent_metrics, trajectory_metrics
+
+    rng = np.random.default_rng(0)
+    p, t = rng.normal(size=(10, 3, 4, 8)).astype(np.float32), rng.normal(size=(10, 3, 4, 8)).astype(np.float32)
+    tp, tg = rng.normal(size=(10, 6, 5, 3)) * 0.05, rng.normal(size=(10, 6, 5, 3)) * 0.05
+    valid = rng.random((10, 6, 5)) > 0.3
+    valid[2] = False  # a sample with nothing valid is left out, as in trajectory_metrics
+    lat, traj = LatentSums(), TrajectorySums()
+    for lo, hi in ((0, 3), (3, 4), (4, 10)):  # uneven batches
+        lat.add(p[lo:hi], t[lo:hi])
+        traj.add(tp[lo:hi], tg[lo:hi], valid[lo:hi])
+    for k, v in latent_metrics(p, t).items():
+        assert lat.result()[k] == pytest.approx(v, rel=1e-5), k
+    for k, v in trajectory_metrics(tp, tg, valid).items():
+        assert traj.result()[k] == pytest.approx(v, rel=1e-9), k
+    np.testing.assert_allclose(np.concatenate(lat.per_sample_fd), np.linalg.norm(p - t, axis=-1).mean((1, 2)), rtol=1e-6)
+
+
+def test_evaluate_streams_and_matches_metrics_of_the_concatenated_outputs(syn, tmp_path):
+    from thinkjepa_train.data import make_loader
+    from thinkjepa_train.loop import evaluate, fit, load_run
+    from thinkjepa_train.metrics import latent_metrics
+
+    small = dict(dim=32, depth=2, heads=2, log_every=1000, batch_size=3)  # batches that split the shards unevenly
+    fit(TrainConfig(store=str(syn), epochs=1, **small), tmp_path / "r", progress=False, echo=lambda *a: None)
+    model, data, cfg = load_run(tmp_path / "r", "last", torch.device("cpu"))
+    got = evaluate(model, data, "all", torch.device("cpu"), cfg, keep=True)
+    assert "future_hat" not in got["_arrays"] and len(got["_arrays"]["latent_fd"]) == got["samples"]
+    preds, trues = [], []
+    with torch.no_grad():
+        for batch in make_loader(data.dataset("all"), cfg, shuffle=False)[0]:
+            preds.append(model(batch)["future_hat"].numpy())
+            trues.append(batch["future"].numpy())
+    ref = latent_metrics(np.concatenate(preds), np.concatenate(trues))
+    for k, v in ref.items():
+        assert got[f"latent_{k}"] == pytest.approx(v, rel=1e-5), k
+
+
+def test_thinking_span_is_found_across_the_prompt_and_the_generated_tokens():
+    from thinkjepa_train.data import thinking_span
+
+    enc, ar = np.array([1, 2, 7, 0]), np.array([3, 4, 8, 5, 6, 0])  # prompt ends with <think>=7; </think>=8
+    m_enc, m_ar = thinking_span(enc, 3, ar, 5, 7, 8)
+    assert m_enc.tolist() == [False, False, True, False]
+    assert m_ar.tolist() == [True, True, True, False, False, False]
+    assert thinking_span(np.array([1]), 1, np.array([8, 5]), 2, 7, 8)[1].tolist() == [True, False]  # a lone closer
+
+
+@pytest.mark.parametrize("cond", ["film", "xattn"])
+def test_think_span_removal_hard_zeroes_the_span(syn, cond):
+    from thinkjepa_cache.store import Store
+    from thinkjepa_train.synthetic import THINK_IDS
+
+    data = StoreData(TrainConfig(store=str(syn), drop_tokens="think-span", conditioning=cond))
+    ds = data.dataset("train")
+    k = next(k for k, i in enumerate(ds.indices) if data.small["ar_len"][i] > 2)
+    i = int(ds.indices[k])
+    n_enc, n_ar = int(data.small["enc_len"][i]), int(data.small["ar_len"][i])
+    data.small["enc_ids"][i, n_enc - 1] = THINK_IDS[0]  # as the Thinking template does: the prompt opens <think>
+    data.small["ar_ids"][i, :] = 50
+    data.small["ar_ids"][i, 1] = THINK_IDS[1]  # generation closes the span at its second token
+    item = ds[k]
+    st = Store.open(syn)
+    enc, ar = st.read("vlm/enc", i), st.read("vlm/ar", i)  # [L, S, Dc]
+    if cond == "film":
+        np.testing.assert_allclose(item["enc_mean"].numpy(), enc[:, :n_enc - 1].mean(1), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(item["ar_mean"].numpy(), ar[:, 2:n_ar].mean(1), rtol=1e-5, atol=1e-6)
+    else:
+        assert not item["enc_tok"][:, n_enc - 1].any() and not item["ar_tok"][:, :2].any()  # hard zeros
+        assert item["ar_tok"][:, 2:n_ar].abs().sum() > 0
+        assert item["ar_mask"].tolist() == [False, False] + [True] * (n_ar - 2) + [False] * (len(item["ar_mask"]) - n_ar)

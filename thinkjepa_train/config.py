@@ -12,7 +12,7 @@ TASKS = ("contact", "trajectory", "rollout")
 CONDITIONING = ("film", "xattn", "adaln", "none")
 MODELS = ("jepa", "vlm-only", "vlm-mlp", "persistence")
 PREDICTOR_MODELS = ("jepa", "vlm-only")  # the models with a latent predictor (and guidance)
-SOURCES = ("enc", "ar")
+SOURCES = ("enc", "ar", "vision")  # vision: the stored vision-tower tokens (direct visual conditioning)
 GUIDANCE_INITS = ("zero", "tanh-gate")
 SELECT = ("best", "last")
 
@@ -26,7 +26,7 @@ class TrainConfig:
     sources: list[str] = field(default_factory=lambda: ["enc", "ar"])
     layers: str = "all"  # all | last | mid | comma list of stored layer numbers
     enc_tokens: int = 0  # use only the first N prefill tokens per sample (the release's trainer: 480); 0 = all
-    drop_tokens: str = ""  # "" | think | comma list of token ids: VLM tokens left out of guidance
+    drop_tokens: str = ""  # "" | think (markers) | think-span (the whole thinking span) | token ids: left out of guidance
     contact_head: str = "full"  # full (observed + predicted latents) | observed (observed latents only)
     past_steps: int = 0  # latent steps of context (0 = all stored past); a step is one tubelet
     future_steps: int = 0  # latent steps predicted per block (0 = all stored future)
@@ -73,8 +73,9 @@ class TrainConfig:
         need(not (self.model == "vlm-only" and self.conditioning == "none"),
              "--model vlm-only reads the VLM only through guidance: pick --conditioning film, adaln or xattn")
         need(self.conditioning in CONDITIONING, f"--conditioning must be one of {', '.join(CONDITIONING)}, got {self.conditioning!r}")
-        need(bool(self.sources) and all(s in SOURCES for s in self.sources) and len(set(self.sources)) == len(self.sources),
-             f"--sources must be enc, ar or enc,ar, got {','.join(self.sources)!r}")
+        need(bool(self.sources) and all(s in SOURCES for s in self.sources) and len(set(self.sources)) == len(self.sources)
+             and ("vision" not in self.sources or self.sources == ["vision"]),
+             f"--sources must be enc, ar, enc,ar or vision (alone), got {','.join(self.sources)!r}")
         need(self.contact_head in ("full", "observed"), f"--contact-head must be full or observed, got {self.contact_head!r}")
         need(self.guidance_init in GUIDANCE_INITS, f"--guidance-init must be zero or tanh-gate, got {self.guidance_init!r}")
         need(self.attention in ("causal", "full"), f"--attention must be causal or full, got {self.attention!r}")
@@ -91,11 +92,11 @@ class TrainConfig:
                 [int(x) for x in self.layers.split(",")]
             except ValueError:
                 raise UserError(f"--layers must be all, last, mid or a comma list of layer numbers, got {self.layers!r}") from None
-        if self.drop_tokens not in ("", "think"):
+        if self.drop_tokens not in ("", "think", "think-span"):
             try:
                 [int(x) for x in self.drop_tokens.split(",")]
             except ValueError:
-                raise UserError(f"--drop-tokens must be think or a comma list of token ids, got {self.drop_tokens!r}") from None
+                raise UserError(f"--drop-tokens must be think, think-span or a comma list of token ids, got {self.drop_tokens!r}") from None
         return self
 
     def to_dict(self) -> dict:

@@ -64,7 +64,7 @@ def required_arrays(cfg: TrainConfig, task: str) -> list[str]:
     need = ["vjepa/past", "vjepa/future", "done", "meta/split", "meta/sample_id", "frames/past"]
     if uses_vlm(cfg):
         for s in cfg.sources:
-            need += [f"vlm/{s}", f"vlm/{s}_len", f"vlm/{s}_ids"]
+            need += [f"vlm/{s}"] if s == "vision" else [f"vlm/{s}", f"vlm/{s}_len", f"vlm/{s}_ids"]
     need += {"contact": ["targets/contact"], "trajectory": ["targets/trajectory"], "rollout": ["targets/actions"]}[task]
     return need
 
@@ -84,8 +84,36 @@ def select_layers(spec: str, stored: list[int]) -> list[int]:
     return [stored.index(l) for l in wanted]
 
 
+def think_ids(store: Store) -> list[int]:
+    """[<think>, </think>] ids from the store's special_ids attribute."""
+    ids = (store.attrs.get("special_ids") or {}).get("think")
+    if not ids or len(ids) != 2:
+        raise UserError(f"{store.path}: the store does not record the <think> and </think> token ids; "
+                        "pass --drop-tokens as ids")
+    return [int(i) for i in ids]
+
+
+def thinking_span(enc_ids: np.ndarray, enc_n: int, ar_ids: np.ndarray, ar_n: int, open_id: int, close_id: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Per stream, True for tokens inside a thinking span, markers included. The two streams are read as
+    one sequence (prompt, then generated tokens): the Thinking chat template opens <think> at the end of
+    the prompt, so generation starts inside the span and leaves it at </think>."""
+    inside = False
+    masks = []
+    for ids, n in ((enc_ids, enc_n), (ar_ids, ar_n)):
+        m = np.zeros(len(ids), bool)
+        for k in range(n):
+            if ids[k] == open_id:
+                inside = True
+            m[k] = inside or ids[k] == close_id
+            if ids[k] == close_id:
+                inside = False
+        masks.append(m)
+    return masks[0], masks[1]
+
+
 def drop_ids(spec: str, store: Store) -> list[int]:
-    if not spec:
+    if spec in ("", "think-span"):
         return []
     if spec == "think":
         ids = (store.attrs.get("special_ids") or {}).get("think")
@@ -103,6 +131,9 @@ class StoreData:
         store = Store.open(self.path)
         self.cfg, self.task = cfg, resolve_task(cfg, store)
         missing = [a for a in required_arrays(cfg, self.task) if not store.has(a)]
+        if "vlm/vision" in missing:
+            raise UserError(f"{self.path}: --sources vision needs vlm/vision, which this store lacks; "
+                            "rebuild it with vlm.keep_vision = true in the pipeline")
         if missing:
             raise UserError(f"{self.path}: task {self.task!r} with model {cfg.model!r} needs arrays {missing}, "
                             f"which this store lacks; rebuild it with a pipeline for this task")
@@ -133,16 +164,24 @@ class StoreData:
             raise UserError(f"{self.path}: {p} patches per step is not a square grid")
         self.layer_index: list[int] = []
         self.drop: list[int] = []
+        self.span: list[int] = []  # [<think>, </think>] ids with --drop-tokens think-span
         dc = s_enc = s_ar = 0
         stored_layers = list(self.attrs.get("layers", []))
-        if uses_vlm(cfg):
+        vision = cfg.sources == ["vision"]
+        if uses_vlm(cfg) and not vision:
             self.layer_index = select_layers(cfg.layers, stored_layers)
             self.drop = drop_ids(cfg.drop_tokens, store)
+            if cfg.drop_tokens == "think-span":
+                self.span = think_ids(store)
             dc = store.array(f"vlm/{cfg.sources[0]}").shape[-1]
             s_enc = store.array("vlm/enc").shape[2] if "enc" in cfg.sources else 0
             s_ar = store.array("vlm/ar").shape[2] if "ar" in cfg.sources else 0
+        elif uses_vlm(cfg):  # one level of vision-tower tokens [S_vis, Dc]
+            dc, s_enc = store.array("vlm/vision").shape[-1], store.array("vlm/vision").shape[1]
         self.small: dict[str, np.ndarray] = {}
-        for s in cfg.sources if uses_vlm(cfg) else []:
+        # token ids of the streams guidance reads; both streams with think-span, which is found across them
+        streams = [] if not uses_vlm(cfg) or vision else ["enc", "ar"] if self.span else cfg.sources
+        for s in streams:
             self.small[f"{s}_len"] = np.asarray(store.array(f"vlm/{s}_len")[:])
             self.small[f"{s}_ids"] = np.asarray(store.array(f"vlm/{s}_ids")[:])
         joints = action_dim = 0
@@ -194,7 +233,7 @@ class SampleDataset(Dataset):
         self.path, self.cfg, self.task, self.layout = data.path, data.cfg, data.task, data.layout
         self.indices = indices
         self.vlm_from = vlm_from  # per position: the sample whose VLM features it reads (None = its own)
-        self.small, self.layer_index, self.drop = data.small, data.layer_index, data.drop
+        self.small, self.layer_index, self.drop, self.span = data.small, data.layer_index, data.drop, data.span
         self.tp_all, self.shard_samples = data.tp_all, data.shard_samples
         self.full_future = full_future  # rollout evaluation reads every stored future step
         self._store: Store | None = None
@@ -223,7 +262,11 @@ class SampleDataset(Dataset):
         return cached[1][i - sh * self.shard_samples]
 
     def vlm(self, i: int, stream: str) -> dict[str, torch.Tensor]:
-        """Masked per-layer token means [L, Dc] (or tokens [L, S, Dc] and mask [S] for xattn)."""
+        """Masked per-layer token means [L, Dc] (or tokens [L, S, Dc] and mask [S] for xattn); the vision
+        stream is one level of every vision-tower token."""
+        if stream == "vision":
+            states = torch.from_numpy(self.row("vlm/vision", i))[None]  # [1, S_vis, Dc]
+            return self._reduce(stream, states, torch.ones(states.shape[1], dtype=torch.bool))
         n = int(self.small[f"{stream}_len"][i])
         ids = self.small[f"{stream}_ids"][i]
         keep = np.arange(len(ids)) < n
@@ -231,8 +274,16 @@ class SampleDataset(Dataset):
             keep &= np.arange(len(ids)) < self.cfg.enc_tokens  # --enc-tokens N: the first N prefill tokens
         if self.drop:
             keep &= ~np.isin(ids, self.drop)
+        if self.span:
+            sm = self.small
+            spans = thinking_span(sm["enc_ids"][i], int(sm["enc_len"][i]), sm["ar_ids"][i], int(sm["ar_len"][i]), *self.span)
+            keep &= ~spans[0 if stream == "enc" else 1]
         states = torch.from_numpy(self.row(f"vlm/{stream}", i)[self.layer_index])  # [L, S, Dc]
-        mask = torch.from_numpy(keep)
+        states = states * torch.from_numpy(keep)[None, :, None].to(states.dtype)  # dropped tokens hard-zeroed
+        return self._reduce(stream, states, torch.from_numpy(keep))
+
+    def _reduce(self, stream: str, states: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Tokens and mask for xattn, else the masked mean per level [L, Dc]."""
         if self.cfg.conditioning == "xattn" and self.cfg.model in PREDICTOR_MODELS:
             return {f"{stream}_tok": states, f"{stream}_mask": mask}
         w = mask.to(states.dtype)

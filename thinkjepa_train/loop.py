@@ -28,7 +28,7 @@ from .checkpoint import json_safe
 from .config import TrainConfig
 from .data import Layout, StoreData, make_loader, uses_vlm
 from .losses import total_loss
-from .metrics import SELECTION, contact_metrics, latent_metrics, trajectory_metrics
+from .metrics import SELECTION, LatentSums, TrajectorySums, contact_metrics
 from .models.predictor import GuidanceProbe
 from .models.world import WorldModel
 
@@ -96,13 +96,16 @@ def evaluate(model: WorldModel, data: StoreData, split: str, device: torch.devic
     """Metrics for one split (REFERENCE section 2), the mean loss and, for a guided model, per-block
     guidance statistics; with keep=True also the per-sample outputs. `permute_vlm` (a seed) feeds every
     sample the VLM features of another sample of the split: the control for the guidance gain."""
+    was_training = model.training
     model.eval()
     ds = data.dataset(split, full_future=data.task == "rollout", permute_vlm=permute_vlm)
     loader, _ = make_loader(ds, cfg, shuffle=False)
     guided = model.predictor is not None and (model.conditioner is not None)
     if guided:
         model.predictor.probe = GuidanceProbe()
-    outs: dict[str, list] = {}
+    # streamed: latents and trajectories are reduced per batch, so memory does not grow with the split
+    latents, trajs = LatentSums(), TrajectorySums()
+    kept: dict[str, list] = {}  # per-sample outputs, one float or one trajectory each
     loss_sum = 0.0
     for batch in loader:
         batch = to_device(batch, device)
@@ -112,27 +115,31 @@ def evaluate(model: WorldModel, data: StoreData, split: str, device: torch.devic
             loss_sum += float(total_loss(out, batch, cfg, data.task, evaluating=True)[0]) * len(batch["index"])
         rows = {"index": batch["index"]}
         if "future_hat" in out:
-            rows["future_hat"], rows["future"] = out["future_hat"].float(), batch["future"]
+            latents.add(out["future_hat"].float().cpu().numpy(), batch["future"].float().cpu().numpy())
         if data.task == "contact":
             rows["prob"], rows["label"] = torch.sigmoid(out["logit"].float()), batch["contact"]
         if data.task == "trajectory":
-            rows["traj_hat"], rows["traj"], rows["traj_valid"] = out["traj"].float(), batch["traj"], batch["traj_valid"]
+            traj = (out["traj"].float(), batch["traj"], batch["traj_valid"])
+            trajs.add(*(t.cpu().numpy() for t in traj))
+            if keep:
+                rows["traj_hat"], rows["traj"], rows["traj_valid"] = traj
         for k, v in rows.items():
-            outs.setdefault(k, []).append(v.cpu().numpy())
-    cat = {k: np.concatenate(v) for k, v in outs.items()}
+            kept.setdefault(k, []).append(v.cpu().numpy())
+    cat = {k: np.concatenate(v) for k, v in kept.items()}
     metrics: dict = {"split": split, "samples": int(len(cat["index"])), "loss": loss_sum / len(cat["index"])}
     if guided:
         metrics["guidance"] = model.predictor.probe.summary()
         model.predictor.probe = None
-    if "future_hat" in cat:
-        metrics.update({f"latent_{k}": v for k, v in latent_metrics(cat["future_hat"], cat["future"]).items()})
+    if latents.tokens:
+        metrics.update({f"latent_{k}": v for k, v in latents.result().items()})
+        cat["latent_fd"] = np.concatenate(latents.per_sample_fd)
     if data.task == "contact":
         metrics.update(contact_metrics(cat["label"], cat["prob"]))
     elif data.task == "trajectory":
-        metrics.update(trajectory_metrics(cat["traj_hat"], cat["traj"], cat["traj_valid"]))
+        metrics.update(trajs.result())
     elif data.task == "rollout":
-        metrics.update(latent_metrics(cat["future_hat"], cat["future"]))
-    model.train()
+        metrics.update(latents.result())
+    model.train(was_training)
     if keep:
         metrics["_arrays"] = cat
     return metrics
@@ -296,25 +303,30 @@ def rollout_eval(model: WorldModel, data: StoreData, split: str, horizons: list[
     ds = data.dataset(split, full_future=True)
     loader, _ = make_loader(ds, cfg, shuffle=False)
     blocks = -(-max(min(h, avail) for h in horizons) // block_frames)
-    acc: dict[str, list] = {}
+    inside = [h for h in horizons if h <= avail]
+    lat = {h: LatentSums() for h in inside}  # streamed per horizon: bounded memory on a full test split
+    traj = {h: TrajectorySums() for h in inside}
+    n = 0
     for batch in loader:
         batch = to_device(batch, device)
         with autocast(device):
             out = model.rollout(batch, blocks)
-        for k, v in (("future_hat", out["future_hat"]), ("future", batch["future"]), ("traj_hat", out.get("traj")),
-                     ("traj", batch.get("traj")), ("traj_valid", batch.get("traj_valid"))):
-            if v is not None:
-                acc.setdefault(k, []).append(v.float().cpu().numpy() if v.dtype.is_floating_point else v.cpu().numpy())
-    cat = {k: np.concatenate(v) for k, v in acc.items()}
-    result: dict = {"split": split, "samples": int(len(cat["future"])), "block_frames": block_frames, "horizons": {}}
+        pred, true = out["future_hat"].float().cpu().numpy(), batch["future"].float().cpu().numpy()
+        n += len(pred)
+        for h in inside:
+            steps = -(-h // lay.frames_per_step)
+            lat[h].add(pred[:, :steps], true[:, :steps])
+            if "traj" in out:
+                traj[h].add(out["traj"][:, :h].float().cpu().numpy(), batch["traj"][:, :h].cpu().numpy(),
+                            batch["traj_valid"][:, :h].cpu().numpy())
+    result: dict = {"split": split, "samples": n, "block_frames": block_frames, "horizons": {}}
     for h in horizons:
         if h > avail:
             result["horizons"][str(h)] = {"skipped": f"the store holds {avail} future frames"}
             continue
-        steps = -(-h // lay.frames_per_step)
-        row = {f"latent_{k}": v for k, v in latent_metrics(cat["future_hat"][:, :steps], cat["future"][:, :steps]).items()}
-        if "traj_hat" in cat:
-            m = trajectory_metrics(cat["traj_hat"][:, :h], cat["traj"][:, :h], cat["traj_valid"][:, :h])
+        row = {f"latent_{k}": v for k, v in lat[h].result().items()}
+        if traj[h].count:
+            m = traj[h].result()
             row.update({"A": m["ade"], "F": m["fde"], "Acc": m["acc"]})
         result["horizons"][str(h)] = row
     return result

@@ -87,3 +87,60 @@ def contact_metrics(labels: np.ndarray, probs: np.ndarray, threshold: float = 0.
 
 # Which metric picks the best checkpoint, and whether higher is better.
 SELECTION = {"contact": ("auc", True), "trajectory": ("ade", False), "rollout": ("fd", False)}
+
+
+class LatentSums:
+    """latent_metrics over batches in bounded memory: sums of per-token FD and CD and of per-element
+    smooth L1, plus per-sample FD (the mean over a sample's tokens); equal to latent_metrics on the
+    concatenated arrays up to float summation order."""
+
+    def __init__(self):
+        self.fd = self.cd = self.sl1 = 0.0
+        self.tokens = self.elements = 0
+        self.per_sample_fd: list[np.ndarray] = []
+
+    def add(self, pred: np.ndarray, target: np.ndarray) -> None:
+        p, t = np.asarray(pred, np.float32), np.asarray(target, np.float32)
+        if p.shape != t.shape:
+            raise ValueError(f"latents differ in shape: {p.shape} vs {t.shape}")
+        diff = p - t
+        fd = np.linalg.norm(diff, axis=-1)  # [B, ...tokens]
+        a = np.abs(diff)
+        eps = np.float32(1e-8)
+        cos = (p * t).sum(-1) / np.maximum(np.linalg.norm(p, axis=-1) * np.linalg.norm(t, axis=-1), eps)
+        self.fd += float(fd.sum(dtype=np.float64))
+        self.cd += float((1.0 - cos).sum(dtype=np.float64))
+        self.sl1 += float(np.where(a < 1.0, 0.5 * diff * diff, a - 0.5).sum(dtype=np.float64))
+        self.tokens += fd.size
+        self.elements += diff.size
+        self.per_sample_fd.append(fd.reshape(len(fd), -1).mean(1))
+
+    def result(self) -> dict[str, float]:
+        return {"fd": self.fd / self.tokens, "sl1": self.sl1 / self.elements, "cd": self.cd / self.tokens}
+
+
+class TrajectorySums:
+    """trajectory_metrics over batches in bounded memory (per-sample ADE/FDE kept, one float each)."""
+
+    def __init__(self):
+        self.ade: list[np.ndarray] = []
+        self.fde: list[np.ndarray] = []
+        self.hits = self.count = 0
+
+    def add(self, pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> None:
+        pred, gt = np.asarray(pred, np.float64), np.asarray(gt, np.float64)
+        if pred.shape != gt.shape or pred.ndim != 4 or pred.shape[-1] != 3:
+            raise ValueError(f"trajectories must both be [B, T, J, 3], got {pred.shape} and {gt.shape}")
+        err = np.linalg.norm(pred - gt, axis=-1)  # [B, T, J]
+        v = np.ones(err.shape, bool) if valid is None else np.asarray(valid, bool)
+        n = v.reshape(len(v), -1).sum(1)
+        self.ade.append(np.where(n > 0, np.where(v, err, 0).reshape(len(err), -1).sum(1) / np.maximum(n, 1), np.nan))
+        nl = v[:, -1].sum(1)
+        self.fde.append(np.where(nl > 0, np.where(v[:, -1], err[:, -1], 0).sum(1) / np.maximum(nl, 1), np.nan))
+        self.hits += int((err < ACC_THRESHOLD_M)[v].sum())
+        self.count += int(v.sum())
+
+    def result(self) -> dict[str, float]:
+        ade, fde = np.concatenate(self.ade), np.concatenate(self.fde)
+        return {"ade": float(np.nanmean(ade)), "fde": float(np.nanmean(fde)),
+                "acc": float(self.hits / self.count) if self.count else float("nan")}

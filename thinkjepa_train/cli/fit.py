@@ -18,7 +18,7 @@ def fit(
     sources: str = typer.Option("enc,ar", help="VLM streams: enc (prefill), ar (thinking tokens) or enc,ar."),
     layers: str = typer.Option("all", help="all | last | mid | comma list of stored layer numbers."),
     enc_tokens: int = typer.Option(0, help="Use only the first N prefill tokens (the release's trainer: 480); 0 = all."),
-    drop_tokens: str = typer.Option("", help="think (drop <think> markers) or a comma list of token ids to leave out."),
+    drop_tokens: str = typer.Option("", help="think (the <think> markers), think-span (every token from <think> to </think>) or token ids to leave out."),
     contact_head: str = typer.Option("full", help="full (observed + predicted latents) | observed (observed only)."),
     past_steps: int = typer.Option(0, help="Context latent steps (0 = all stored)."),
     future_steps: int = typer.Option(0, help="Predicted latent steps per block (0 = all stored; rollout: = past)."),

@@ -19,7 +19,6 @@ def predict(
     device: str = typer.Option("auto"),
 ) -> None:
     """One row per sample with its sample_id: prob and label (contact) or pred/true trajectories (flattened)."""
-    import numpy as np
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -39,8 +38,7 @@ def predict(
         cols.update(trajectory=arrays["traj_hat"].reshape(len(idx), -1).tolist(),
                     target=arrays["traj"].reshape(len(idx), -1).tolist())
     if data.task == "rollout":
-        fd = np.linalg.norm(arrays["future_hat"] - arrays["future"], axis=-1)  # [N, steps, P]
-        cols.update(latent_fd=fd.reshape(len(idx), -1).mean(1).tolist())
+        cols.update(latent_fd=arrays["latent_fd"].tolist())  # per sample: FD averaged over its tokens
     table = pa.table(cols)
     if data.task == "trajectory":
         table = table.replace_schema_metadata({b"trajectory_shape": f"{t},{j},3".encode()})
