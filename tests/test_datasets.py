@@ -82,7 +82,9 @@ def egodex_episode(root: Path, split: str, task: str, n: int, frames: int, seed:
             f[f"transforms/{name}"] = m
             f[f"confidences/{name}"] = rng.random(frames).astype(np.float32)
         cam = np.tile(np.eye(4, dtype=np.float32), (frames, 1, 1))
-        cam[:, :3, 3] = np.arange(frames)[:, None]  # camera moves: frame t at x = t
+        a = 0.05 * np.arange(frames)  # camera turns about y and moves: frame t at x = t
+        cam[:, 0, 0], cam[:, 0, 2], cam[:, 2, 0], cam[:, 2, 2] = np.cos(a), np.sin(a), -np.sin(a), np.cos(a)
+        cam[:, :3, 3] = np.arange(frames)[:, None]
         f["transforms/camera"] = cam
         f["camera/intrinsic"] = np.array([[700, 0, 960], [0, 700, 540], [0, 0, 1]], np.float32)
         f.attrs["task"] = task
@@ -111,6 +113,13 @@ def test_egodex_targets_joint_order_world_frame_and_failures(tmp_path, cache_cli
     for sid, i in done.items():
         idx = np.concatenate([st.read("frames/past", i), st.read("frames/future", i)])
         np.testing.assert_array_equal(st.read("targets/trajectory", i), poses[sid][idx])  # paper joint order
+        with h5py.File(root / f"{sid}.hdf5", "r") as f:  # each frame's joints in that frame's camera frame
+            c2w = f["transforms/camera"][:][idx].astype(np.float64)
+        homo = np.concatenate([poses[sid][idx], np.ones((len(idx), 52, 1))], -1)
+        expect = np.einsum("tij,tkj->tki", np.linalg.inv(c2w), homo)[..., :3]
+        cam_traj = st.read("targets/trajectory_camera", i)
+        np.testing.assert_allclose(cam_traj, expect, atol=1e-4)
+        assert np.abs(cam_traj - poses[sid][idx]).max() > 1.0  # the two frames differ on this fixture
         cam = st.read("targets/camera_past", i)
         np.testing.assert_array_equal(cam[:, 0, 3], st.read("frames/past", i))  # observed frames' poses only
     assert st.read("targets/trajectory", 0).shape == (16, 52, 3)
@@ -127,7 +136,7 @@ def test_egodex_targets_joint_order_world_frame_and_failures(tmp_path, cache_cli
 
 # ---- EgoExo4D -------------------------------------------------------------------------------
 def egoexo_take(root: Path, split: str, uid: str, name: str, annotated: list[int], n_video: int, seed: int,
-                few_views_at=None, drop_3d_at=None) -> dict:
+                few_views_at=None, drop_3d_at=None, with_poses: bool = True) -> dict:
     video(root / "takes" / name / "frame_aligned_videos" / "aria01_214-1.mp4", n_video, seed)
     rng = np.random.default_rng(seed)
     ann, truth = {}, {}
@@ -142,24 +151,38 @@ def egoexo_take(root: Path, split: str, uid: str, name: str, annotated: list[int
     path = root / "annotations/ego_pose" / split / "hand/annotation" / f"{uid}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(ann))
+    if with_poses:  # the Aria camera's world-to-camera [R | t] per frame, turning and moving
+        extr = {}
+        for fr in annotated:
+            a = 0.02 * fr
+            r = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+            extr[str(fr)] = np.concatenate([r, [[0.1 * fr], [0.0], [1.0]]], 1).round(6).tolist()
+            truth[("extrinsic", fr)] = np.asarray(extr[str(fr)])
+        poses = {"aria01": {"camera_extrinsics": extr, "camera_intrinsics": np.eye(3).tolist()},
+                 "cam01": {"camera_extrinsics": np.eye(4)[:3].tolist()}}
+        cp = root / "annotations/ego_pose" / split / "camera_pose" / f"{uid}.json"
+        cp.parent.mkdir(parents=True, exist_ok=True)
+        cp.write_text(json.dumps(poses))
     return truth
 
 
 def test_egoexo4d_joint_mapping_masks_and_failures(tmp_path, cache_cli):
     root = tmp_path / "egoexo"
-    takes = [("u1", "cooking_1"), ("u2", "cooking_2"), ("u3", "bike_1"), ("u4", "bike_2"), ("u5", "bad_short")]
+    takes = [("u1", "cooking_1"), ("u2", "cooking_2"), ("u3", "bike_1"), ("u4", "bike_2"), ("u5", "bad_short"),
+             ("u6", "no_poses")]
     (root).mkdir()
     (root / "takes.json").write_text(json.dumps([{"take_uid": u, "take_name": n} for u, n in takes]))
     annotated = list(range(0, 60, 3))  # sparse: every third frame
     truth = {u: egoexo_take(root, "train" if k < 3 else "val", u, n, annotated, 60, k, few_views_at=30)
              for k, (u, n) in enumerate(takes[:4])}
     egoexo_take(root, "val", "u5", "bad_short", annotated, 40, 9)  # video shorter than its annotation
+    egoexo_take(root, "train", "u6", "no_poses", annotated, 60, 8, with_poses=False)  # no camera_pose file
     pipe = small_pipeline(tmp_path, "egoexo4d", {"past_frames = 32": "past_frames = 8", "future_frames = 32": "future_frames = 8",
                                                  "vlm_frames = 32": "vlm_frames = 4"})
     store = tmp_path / "egoexo.zarr"
     code, log = build(cache_cli, pipe, root, store)
     assert code == 3, log
-    assert_failed_with(store, "annotation reaches frame 57")
+    assert_failed_with(store, "annotation reaches frame 57", "cannot read camera poses")
     st = Store.open(store)
     done = committed(store)
     assert set(done) == {"u1", "u2", "u3", "u4"}
@@ -173,6 +196,9 @@ def test_egoexo4d_joint_mapping_masks_and_failures(tmp_path, cache_cli):
                     assert not valid[t, j]  # metacarpals and forearms: no EgoExo4D joint
                     continue
                 np.testing.assert_allclose(traj[t, j], truth[uid][(fr, inv[j])], rtol=1e-6)
+                e = truth[uid][("extrinsic", fr)]
+                np.testing.assert_allclose(st.read("targets/trajectory_camera", i)[t, j], e[:, :3] @ traj[t, j] + e[:, 3],
+                                           atol=1e-5)
                 assert valid[t, j] == (not (fr == 30 and inv[j] == "left_wrist"))  # one view: masked
     assert Store.open(store).array("meta/split")[done["u4"]] == "test"  # val annotations are the test set
 

@@ -161,3 +161,29 @@ def test_think_span_removal_hard_zeroes_the_span(syn, cond):
         assert not item["enc_tok"][:, n_enc - 1].any() and not item["ar_tok"][:, :2].any()  # hard zeros
         assert item["ar_tok"][:, 2:n_ar].abs().sum() > 0
         assert item["ar_mask"].tolist() == [False, False] + [True] * (n_ar - 2) + [False] * (len(item["ar_mask"]) - n_ar)
+
+
+def test_trajectory_targets_default_to_each_frames_camera_frame(tmp_path):
+    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.store import Store
+    from thinkjepa_train.loop import evaluate, fit, load_run
+
+    store = write_synthetic_store(tmp_path / "traj.zarr", task="trajectory")
+    st = Store.open(store)
+    small = dict(dim=32, depth=2, heads=2, log_every=1000, epochs=1)
+    data = StoreData(TrainConfig(store=str(store), **small))
+    item = data.dataset("train")[0]
+    i = int(data.dataset("train").indices[0])
+    cam, world = st.read("targets/trajectory_camera", i), st.read("targets/trajectory", i)
+    np.testing.assert_array_equal(item["traj"].numpy(), cam[4:])  # the future frames, camera frame
+    world_item = StoreData(TrainConfig(store=str(store), traj_frame="world", **small)).dataset("train")[0]
+    np.testing.assert_array_equal(world_item["traj"].numpy(), world[4:])
+    ade = {}
+    for frame in ("camera", "world"):
+        fit(TrainConfig(store=str(store), traj_frame=frame, **small), tmp_path / frame, progress=False, echo=lambda *a: None)
+        model, d, cfg = load_run(tmp_path / frame, "last", torch.device("cpu"))
+        ade[frame] = evaluate(model, d, "test", torch.device("cpu"), cfg)["ade"]
+    assert ade["camera"] != pytest.approx(ade["world"], rel=1e-3)  # different quantities on moving cameras
+    world_only = write_synthetic_store(tmp_path / "old.zarr", task="trajectory", world_only=True)
+    with pytest.raises(UserError, match="--traj-frame world"):
+        StoreData(TrainConfig(store=str(world_only), task="trajectory"))

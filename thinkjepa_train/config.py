@@ -27,6 +27,7 @@ class TrainConfig:
     layers: str = "all"  # all | last | mid | comma list of stored layer numbers
     enc_tokens: int = 0  # use only the first N prefill tokens per sample (the release's trainer: 480); 0 = all
     drop_tokens: str = ""  # "" | think (markers) | think-span (the whole thinking span) | token ids: left out of guidance
+    traj_frame: str = "camera"  # camera (each frame's camera frame: the paper's ADE/FDE/Acc) | world
     contact_head: str = "full"  # full (observed + predicted latents) | observed (observed latents only)
     past_steps: int = 0  # latent steps of context (0 = all stored past); a step is one tubelet
     future_steps: int = 0  # latent steps predicted per block (0 = all stored future)
@@ -78,6 +79,7 @@ class TrainConfig:
              f"--sources must be enc, ar, enc,ar or vision (alone), got {','.join(self.sources)!r}")
         need(self.contact_head in ("full", "observed"), f"--contact-head must be full or observed, got {self.contact_head!r}")
         need(self.guidance_init in GUIDANCE_INITS, f"--guidance-init must be zero or tanh-gate, got {self.guidance_init!r}")
+        need(self.traj_frame in ("camera", "world"), f"--traj-frame must be camera or world, got {self.traj_frame!r}")
         need(self.attention in ("causal", "full"), f"--attention must be causal or full, got {self.attention!r}")
         need(self.enc_tokens >= 0, f"--enc-tokens must be >= 0 (0 = all), got {self.enc_tokens}")
         need(self.select in SELECT, f"--select must be best or last, got {self.select!r}")
@@ -108,8 +110,9 @@ class TrainConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise UserError(f"checkpoint config has unknown keys {unknown}: written by a newer thinkjepa?")
-        if "guidance_init" not in d:  # a run saved before guidance_init: tanh gates, and vlm-only was the MLP
-            d = {**d, "guidance_init": "tanh-gate", "model": "vlm-mlp" if d.get("model") == "vlm-only" else d.get("model", "jepa")}
+        if "guidance_init" not in d:  # saved before guidance_init: tanh gates, world-frame targets, vlm-only = MLP
+            d = {**d, "guidance_init": "tanh-gate", "traj_frame": "world",
+                 "model": "vlm-mlp" if d.get("model") == "vlm-only" else d.get("model", "jepa")}
         return cls(**d)
 
     def __str__(self) -> str:

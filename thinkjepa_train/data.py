@@ -65,8 +65,13 @@ def required_arrays(cfg: TrainConfig, task: str) -> list[str]:
     if uses_vlm(cfg):
         for s in cfg.sources:
             need += [f"vlm/{s}"] if s == "vision" else [f"vlm/{s}", f"vlm/{s}_len", f"vlm/{s}_ids"]
-    need += {"contact": ["targets/contact"], "trajectory": ["targets/trajectory"], "rollout": ["targets/actions"]}[task]
+    need += {"contact": ["targets/contact"], "trajectory": [trajectory_array(cfg)], "rollout": ["targets/actions"]}[task]
     return need
+
+
+def trajectory_array(cfg: TrainConfig) -> str:
+    """The trajectory target: each frame's camera frame (default, the paper's quantity) or the world frame."""
+    return "targets/trajectory_camera" if cfg.traj_frame == "camera" else "targets/trajectory"
 
 
 def select_layers(spec: str, stored: list[int]) -> list[int]:
@@ -134,6 +139,9 @@ class StoreData:
         if "vlm/vision" in missing:
             raise UserError(f"{self.path}: --sources vision needs vlm/vision, which this store lacks; "
                             "rebuild it with vlm.keep_vision = true in the pipeline")
+        if missing == ["targets/trajectory_camera"] and store.has("targets/trajectory"):
+            raise UserError(f"{self.path}: the store has world-frame trajectories only (built before camera-frame "
+                            "targets); rebuild it for the paper's camera-frame metrics, or pass --traj-frame world")
         if missing:
             raise UserError(f"{self.path}: task {self.task!r} with model {cfg.model!r} needs arrays {missing}, "
                             f"which this store lacks; rebuild it with a pipeline for this task")
@@ -306,7 +314,7 @@ class SampleDataset(Dataset):
         if self.task == "contact":
             item["contact"] = torch.tensor(self.small["contact"][i])
         if self.task == "trajectory":
-            traj = np.asarray(self.row("targets/trajectory", i), np.float32)  # [Tp+Tf frames, J, 3]
+            traj = np.asarray(self.row(trajectory_array(self.cfg), i), np.float32)  # [Tp+Tf frames, J, 3]
             item["traj_past"] = torch.from_numpy(traj[lo:self.tp_all * f])
             item["traj"] = torch.from_numpy(traj[self.tp_all * f:hi])
             valid = (np.asarray(self.row("targets/trajectory_valid", i), bool) if self.has_valid

@@ -20,7 +20,9 @@ THINK_IDS = [7, 8]  # stand-ins for <think>, </think>
 def write_synthetic_store(path: Path, n: int = 64, past_steps: int = 2, future_steps: int = 2, grid: int = 2,
                           dim: int = 32, vlm_dim: int = 16, layers=(0, 4, 8), enc_tokens: int = 12, ar_tokens: int = 6,
                           joints: int = 4, action_dim: int = 4, task: str = "contact", seed: int = 0,
-                          signal: float = 3.0, permute_vlm: bool = False, shard_samples: int = 8) -> Path:
+                          signal: float = 3.0, permute_vlm: bool = False, shard_samples: int = 8,
+                          world_only: bool = False) -> Path:
+    """world_only: no camera-frame trajectories, as stores built before they existed."""
     rng = np.random.default_rng(seed)
     fps = 2  # dense frames per latent step (the tubelet)
     p, L = grid * grid, len(layers)
@@ -35,6 +37,7 @@ def write_synthetic_store(path: Path, n: int = 64, past_steps: int = 2, future_s
              ArraySpec("meta/sample_id", (), "str"), ArraySpec("meta/split", (), "str"),
              ArraySpec("targets/contact", (), "int8"),
              ArraySpec("targets/trajectory", (tp_f + tf_f, joints, 3), "float32"),
+             *([] if world_only else [ArraySpec("targets/trajectory_camera", (tp_f + tf_f, joints, 3), "float32")]),
              ArraySpec("targets/actions", (tp_f + tf_f, action_dim), "float32"),
              ArraySpec("done", (), "bool"), ArraySpec("failed", (), "bool"), ArraySpec("failure", (), "str")]
     attrs = {"dataset": "synthetic", "task": task, "layers": list(layers), "prompt": "Describe this video.",
@@ -73,6 +76,13 @@ def write_synthetic_store(path: Path, n: int = 64, past_steps: int = 2, future_s
     for t in range(1, steps):
         z[:, t] = 0.9 * z[:, t - 1] + (a_step[:, t] @ mix)[:, None, :]
     traj = np.cumsum(rng.standard_normal((n, tp_f + tf_f, joints, 3)).astype(np.float32) * 0.01, axis=1)
+    # each frame's camera frame: a camera that turns about y and moves, so world and camera frames differ
+    ang = np.linspace(0.0, 0.6, tp_f + tf_f)[None, :] + rng.uniform(-1, 1, (n, 1))  # [n, T]
+    c, s_ = np.cos(ang), np.sin(ang)
+    rot = np.zeros((n, tp_f + tf_f, 3, 3), np.float32)
+    rot[..., 0, 0], rot[..., 0, 2], rot[..., 1, 1], rot[..., 2, 0], rot[..., 2, 2] = c, s_, 1.0, -s_, c
+    shift = np.cumsum(rng.standard_normal((n, tp_f + tf_f, 1, 3)).astype(np.float32) * 0.02, axis=1)
+    traj_cam = np.einsum("ntij,ntkj->ntki", rot, traj) + shift
     split = np.array(["train"] * n, dtype=object)
     split[int(0.6 * n):int(0.8 * n)] = "val"
     split[int(0.8 * n):] = "test"
@@ -83,7 +93,10 @@ def write_synthetic_store(path: Path, n: int = 64, past_steps: int = 2, future_s
             "frames/past": np.tile(np.arange(tp_f, dtype=np.int32), (n, 1)),
             "frames/future": np.tile(np.arange(tp_f, tp_f + tf_f, dtype=np.int32), (n, 1)),
             "meta/sample_id": np.array([f"s{i:04d}" for i in range(n)], dtype=object), "meta/split": split,
-            "targets/contact": label.astype(np.int8), "targets/trajectory": traj, "targets/actions": actions}
+            "targets/contact": label.astype(np.int8), "targets/trajectory": traj,
+            "targets/trajectory_camera": traj_cam.astype(np.float32), "targets/actions": actions}
+    if world_only:
+        del data["targets/trajectory_camera"]
     for sh in range(store.num_shards):
         lo, hi = store.shard_range(sh)
         store.write_shard(sh, {k: v[lo:hi] for k, v in data.items()}, np.ones(hi - lo, bool), np.zeros(hi - lo, bool),

@@ -43,3 +43,11 @@ class DatasetAdapter:
 
     def targets(self, row: dict, root: Path, clip: SampledClip, pipe: Pipeline) -> dict[str, np.ndarray]:
         return {}
+
+
+def to_camera_frame(points: np.ndarray, world_to_camera: np.ndarray) -> np.ndarray:
+    """Joints [T, J, 3] in the world frame -> each frame's own camera frame, with per-frame rigid maps
+    [T, 3 or 4, 4] (rows [R | t]): p_cam = R p + t. A target only: it needs the future frames' camera
+    poses, which are labels and never reach a model."""
+    r, t = world_to_camera[:, :3, :3], world_to_camera[:, :3, 3]  # [T, 3, 3], [T, 3]
+    return np.einsum("tij,tkj->tki", r, points) + t[:, None, :]  # [T, J, 3]

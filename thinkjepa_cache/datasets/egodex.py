@@ -3,8 +3,10 @@
 HDF5: transforms/<joint> (T, 4, 4) world-frame poses in metres (ARKit, y up), transforms/camera
 (T, 4, 4) camera-to-world, camera/intrinsic (3, 3), confidences/<joint> (T,), attributes such as
 task, description, llm_description. Targets: the paper's 52 joints (JOINTS, right hand first) at
-every dense frame, their confidences, the camera poses of the observed frames only (never the
-future's) and the intrinsics. Splits are grouped by task.
+every dense frame in the world frame (`trajectory`) and in that frame's own camera frame
+(`trajectory_camera`, the paper's and the release's quantity: the future camera poses are used for this
+label only), their confidences, the camera poses of the observed frames only (never the future's) and
+the intrinsics. Splits are grouped by task.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from ..errors import SampleError, UserError
 from ..pipeline import Pipeline
 from ..sampling import SampledClip
 from ..video import probe
-from .base import DatasetAdapter
+from .base import DatasetAdapter, to_camera_frame
 
 FINGERS = ("LittleFinger", "RingFinger", "MiddleFinger", "IndexFinger")
 FINGER_PARTS = ("Metacarpal", "Knuckle", "IntermediateBase", "IntermediateTip", "Tip")
@@ -88,7 +90,8 @@ class EgoDexAdapter(DatasetAdapter):
     def target_specs(self, pipe: Pipeline):
         s = pipe.sampling
         n = s.past_frames + s.future_frames
-        return {"trajectory": ((n, 52, 3), "float32"), "confidence": ((n, 52), "float32"),
+        return {"trajectory": ((n, 52, 3), "float32"), "trajectory_camera": ((n, 52, 3), "float32"),
+                "confidence": ((n, 52), "float32"),
                 "camera_past": ((s.past_frames, 4, 4), "float32"), "intrinsics": ((3, 3), "float32")}
 
     def targets(self, row: dict, root: Path, clip: SampledClip, pipe: Pipeline):
@@ -99,7 +102,8 @@ class EgoDexAdapter(DatasetAdapter):
             with h5py.File(root / row["annotation"], "r") as f:
                 traj = np.stack([_read(f, f"transforms/{j}", row)[idx, :3, 3] for j in JOINTS], axis=1)  # [T, 52, 3]
                 conf = np.stack([_read(f, f"confidences/{j}", row)[idx] for j in JOINTS], axis=1)  # [T, 52]
-                cam = _read(f, "transforms/camera", row)[clip.past]  # observed frames only
+                cam_all = _read(f, "transforms/camera", row)[idx]  # [T, 4, 4] camera-to-world
+                cam = cam_all[:len(clip.past)]  # stored as an input: the observed frames only
                 intr = _read(f, "camera/intrinsic", row)
         except OSError as e:
             raise SampleError(f"{row['annotation']}: cannot read HDF5 ({e})") from None
@@ -107,7 +111,10 @@ class EgoDexAdapter(DatasetAdapter):
         if bad.any():
             t, j = np.argwhere(bad)[0]
             raise SampleError(f"{row['annotation']}: non-finite pose of {JOINTS[j]} at frame {int(idx[t])}")
-        if not (np.isfinite(cam).all() and np.isfinite(intr).all()):
+        if not (np.isfinite(cam_all).all() and np.isfinite(intr).all()):
             raise SampleError(f"{row['annotation']}: non-finite camera pose or intrinsics")
-        return {"trajectory": traj.astype(np.float32), "confidence": conf.astype(np.float32),
+        world_to_cam = np.linalg.inv(cam_all.astype(np.float64))  # [T, 4, 4]
+        return {"trajectory": traj.astype(np.float32),
+                "trajectory_camera": to_camera_frame(traj.astype(np.float64), world_to_cam).astype(np.float32),
+                "confidence": conf.astype(np.float32),
                 "camera_past": cam.astype(np.float32), "intrinsics": intr.astype(np.float32)}

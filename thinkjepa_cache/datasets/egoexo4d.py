@@ -12,7 +12,13 @@ Joint mapping (docs/datasets.md): {side}_wrist -> {side}Hand; {side}_{index,midd
 -> Thumb Knuckle, IntermediateBase, IntermediateTip, Tip. Metacarpals and forearms have no EgoExo4D
 joint and are masked. A joint triangulated from fewer than MIN_VIEWS views, or missing at a frame,
 is masked as well (targets/trajectory_valid), as the EgoExo4D hand-pose baseline leaves such joints
-out of its metrics. Camera poses are not read.
+out of its metrics.
+
+Camera poses: <root>/annotations/ego_pose/{train,val}/camera_pose/<take_uid>.json, read as
+{camera name: {"camera_extrinsics": ...}} with the Aria camera's (the key starting with "aria")
+extrinsics given per frame number as a 3x4 world-to-camera matrix [R | t]. They make
+`trajectory_camera`, each frame's joints in its own camera frame (the default training target); a
+take without them, or without the pose of a sampled frame, is a recorded failure.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from ..errors import SampleError, UserError
 from ..pipeline import Pipeline
 from ..sampling import SampledClip
 from ..video import read_frames
-from .base import DatasetAdapter
+from .base import DatasetAdapter, to_camera_frame
 from .egodex import JOINTS
 
 MIN_VIEWS = 2
@@ -78,6 +84,29 @@ def _annotation(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.asarray(frames), pos, valid
 
 
+def aria_extrinsics(annotation: Path, numbers: np.ndarray) -> np.ndarray:
+    """World-to-camera [T, 3, 4] of the Aria camera at the given frame numbers, from the take's
+    camera_pose file beside the hand annotation folder; a SampleError names what is missing."""
+    path = annotation.parent.parent.parent / "camera_pose" / annotation.name
+    try:
+        poses = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise SampleError(f"{path}: cannot read camera poses ({type(e).__name__}: {e})") from None
+    aria = next((v for k, v in sorted(poses.items()) if k.lower().startswith("aria") and isinstance(v, dict)), None)
+    if aria is None or not isinstance(aria.get("camera_extrinsics"), dict):
+        raise SampleError(f"{path}: no Aria camera with per-frame 'camera_extrinsics'")
+    out = []
+    for fr in numbers.tolist():
+        m = aria["camera_extrinsics"].get(str(fr))
+        if m is None:
+            raise SampleError(f"{path}: no Aria camera pose at frame {fr}")
+        m = np.asarray(m, np.float64)
+        if m.shape != (3, 4) or not np.isfinite(m).all():
+            raise SampleError(f"{path}: the Aria camera pose at frame {fr} is not a finite 3x4 matrix")
+        out.append(m)
+    return np.stack(out)
+
+
 class EgoExo4DAdapter(DatasetAdapter):
     name = "egoexo4d"
     split_by = "preset"  # EgoExo4D's val annotations are the test set; train is split train/val
@@ -121,12 +150,15 @@ class EgoExo4DAdapter(DatasetAdapter):
 
     def target_specs(self, pipe: Pipeline):
         n = pipe.sampling.past_frames + pipe.sampling.future_frames
-        return {"trajectory": ((n, 52, 3), "float32"), "trajectory_valid": ((n, 52), "bool"),
-                "frame_numbers": ((n,), "int32")}
+        return {"trajectory": ((n, 52, 3), "float32"), "trajectory_camera": ((n, 52, 3), "float32"),
+                "trajectory_valid": ((n, 52), "bool"), "frame_numbers": ((n,), "int32")}
 
     def targets(self, row: dict, root: Path, clip: SampledClip, pipe: Pipeline):
         frames, pos, valid = self._ann(row, root)
         idx = np.concatenate([clip.past, clip.future])
         if not valid[clip.future].any():
             raise SampleError(f"{row['sample_id']}: no valid joint in the future window")
-        return {"trajectory": pos[idx], "trajectory_valid": valid[idx], "frame_numbers": frames[idx].astype(np.int32)}
+        numbers = frames[idx]
+        extr = aria_extrinsics(root / row["annotation"], numbers)  # [T, 3, 4] world -> camera
+        return {"trajectory": pos[idx], "trajectory_camera": to_camera_frame(pos[idx].astype(np.float64), extr).astype(np.float32),
+                "trajectory_valid": valid[idx], "frame_numbers": numbers.astype(np.int32)}
