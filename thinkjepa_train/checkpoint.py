@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 from pathlib import Path
 
@@ -14,20 +13,10 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.jsonio import json_safe
 
 FORMAT = "thinkjepa-checkpoint"
 VERSION = 1
-
-
-def json_safe(obj):
-    """NaN (e.g. AUC of a one-class split) and infinities become null: strict JSON for every reader."""
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [json_safe(v) for v in obj]
-    return obj
 
 
 def _sha256(path: Path) -> str:

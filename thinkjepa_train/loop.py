@@ -21,10 +21,10 @@ import torch
 
 from thinkjepa_cache.devices import pick_device
 from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.jsonio import json_safe
 from thinkjepa_cache.progress import progress_bar
 
 from . import checkpoint
-from .checkpoint import json_safe
 from .config import TrainConfig
 from .data import Layout, StoreData, make_loader, uses_vlm
 from .losses import total_loss

@@ -64,10 +64,10 @@ def build(
     """Cache V-JEPA 2 latents and Qwen3-VL hidden states. Exit 0: all done; 3: some samples failed."""
     from ..pipeline import resolve_pipeline
 
+    if limit is not None and limit < 1:  # options first: nothing is simulated or read for a bad one
+        raise UserError("--limit must be >= 1")
     pipe = resolve_pipeline(dataset)
     root, rows = load_rows(pipe, root, manifest)
-    if limit is not None and limit < 1:
-        raise UserError("--limit must be >= 1")
     from ..build import Models, pick_dtype, run_build
     from ..devices import pick_device
     from ..encoders.resolve import resolve_models

@@ -130,13 +130,13 @@ class QwenThinker:
         return self.tok(template.replace(self.wrapper, video), add_special_tokens=False)["input_ids"]
 
     @torch.inference_mode()
-    def run(self, frames: torch.Tensor, indices: list[np.ndarray], fps: list[float],
-            texts: list[str | None] | None = None) -> list[VLMOutput]:
-        """Batch of observed VLM frames [B, T, H, W, 3] uint8 -> one VLMOutput per clip (`texts`: per-clip
-        prompts, None for the pipeline's)."""
+    def generate(self, frames: torch.Tensor, indices: list[np.ndarray], fps: list[float], texts: list[str | None],
+                 max_new_tokens: int) -> dict:
+        """Greedy generation for a batch of observed VLM frames [B, T, H, W, 3] uint8 with per-clip prompts
+        (None: the pipeline's). Returns the left-padded prompt ids and mask, the generated sequences, each
+        clip's generated length (up to and including EOS) and the vision inputs, for a teacher-forced pass."""
         b = frames.shape[0]
         px, grid = self.pixels(frames)
-        texts = texts or [None] * b
         prompts = [self.prompt_ids(indices[i], fps[i], grid, texts[i]) for i in range(b)]
         for p in prompts:
             self._check_length(len(p))
@@ -151,14 +151,31 @@ class QwenThinker:
         pixel_values = px.reshape(-1, px.shape[-1])  # [B*S_vis, C*tp*p*p]
         mm = (ids == self.video_id).int() * 2  # token types: 0 text, 2 video
         gen = self.model.generate(input_ids=ids, attention_mask=mask, pixel_values_videos=pixel_values,
-                                  video_grid_thw=grid_thw, mm_token_type_ids=mm, max_new_tokens=self.cfg.max_new_tokens,
+                                  video_grid_thw=grid_thw, mm_token_type_ids=mm, max_new_tokens=max_new_tokens,
                                   do_sample=False, num_beams=1, pad_token_id=self.pad_id)
-        new = gen[:, width:]  # [B, A]
         lengths = []
-        for i in range(b):
-            row = new[i].tolist()
+        for row in gen[:, width:].tolist():
             stop = next((k for k, t in enumerate(row) if t in self.eos), None)
             lengths.append(len(row) if stop is None else stop + 1)
+        return {"gen": gen, "mask": mask, "width": width, "prompts": prompts, "lengths": lengths,
+                "pixel_values": pixel_values, "grid_thw": grid_thw}
+
+    def generate_text(self, frames: torch.Tensor, indices: list[np.ndarray], fps: list[float], prompt: str,
+                      max_new_tokens: int) -> list[str]:
+        """The decoded generations (special tokens kept) of one prompt over a batch of clips."""
+        g = self.generate(frames, indices, fps, [prompt] * frames.shape[0], max_new_tokens)
+        w = g["width"]
+        return [self.tok.decode(g["gen"][i, w:w + n].tolist(), skip_special_tokens=False) for i, n in enumerate(g["lengths"])]
+
+    @torch.inference_mode()
+    def run(self, frames: torch.Tensor, indices: list[np.ndarray], fps: list[float],
+            texts: list[str | None] | None = None) -> list[VLMOutput]:
+        """Batch of observed VLM frames [B, T, H, W, 3] uint8 -> one VLMOutput per clip (`texts`: per-clip
+        prompts, None for the pipeline's)."""
+        b = frames.shape[0]
+        g = self.generate(frames, indices, fps, texts or [None] * b, self.cfg.max_new_tokens)
+        gen, mask, width, prompts, lengths = g["gen"], g["mask"], g["width"], g["prompts"], g["lengths"]
+        pixel_values, grid_thw = g["pixel_values"], g["grid_thw"]
         fed = [n - 1 for n in lengths]  # generated tokens that were fed back: all but the last
         text_ids = gen[:, :width + max(lengths)]
         gen = gen[:, :width + max(fed)]
