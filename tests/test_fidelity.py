@@ -187,3 +187,20 @@ def test_trajectory_targets_default_to_each_frames_camera_frame(tmp_path):
     world_only = write_synthetic_store(tmp_path / "old.zarr", task="trajectory", world_only=True)
     with pytest.raises(UserError, match="--traj-frame world"):
         StoreData(TrainConfig(store=str(world_only), task="trajectory"))
+
+
+def test_short_window_rollout_recipe_reports_every_horizon(tmp_path):
+    """The paper's long-horizon setting in small: train on 1+1-step windows of a 2+2-step store, roll
+    out recursively, and report A/F/Acc and the latent distances at each horizon."""
+    from thinkjepa_train.loop import fit, load_run, rollout_eval
+
+    store = write_synthetic_store(tmp_path / "traj.zarr", task="trajectory")
+    cfg = TrainConfig(store=str(store), past_steps=1, future_steps=1, epochs=1, dim=32, depth=2, heads=2, log_every=1000)
+    fit(cfg, tmp_path / "r", progress=False, echo=lambda *a: None)
+    model, data, c = load_run(tmp_path / "r", None, torch.device("cpu"))
+    res = rollout_eval(model, data, "test", [2, 4, 8], torch.device("cpu"), c)
+    assert res["block_frames"] == 2
+    for h in ("2", "4"):
+        assert set(res["horizons"][h]) == {"A", "F", "Acc", "latent_fd", "latent_sl1", "latent_cd"}
+    assert res["horizons"]["4"]["A"] != res["horizons"]["2"]["A"]  # the second block is scored too
+    assert "skipped" in res["horizons"]["8"]

@@ -14,19 +14,9 @@ def trajectory_metrics(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | Non
     at the last frame per sample, then over samples. Acc: fraction of (sample, frame, joint) with err < 5 cm.
     With a mask, each mean runs over the valid entries; samples with none valid are left out.
     """
-    pred, gt = np.asarray(pred, np.float64), np.asarray(gt, np.float64)
-    if pred.shape != gt.shape or pred.ndim != 4 or pred.shape[-1] != 3:
-        raise ValueError(f"trajectories must both be [B, T, J, 3], got {pred.shape} and {gt.shape}")
-    err = np.linalg.norm(pred - gt, axis=-1)  # [B, T, J]
-    v = np.ones(err.shape, bool) if valid is None else np.asarray(valid, bool)
-    per_sample = v.reshape(len(v), -1).sum(1)
-    keep = per_sample > 0
-    ade = (np.where(v, err, 0).reshape(len(err), -1).sum(1)[keep] / per_sample[keep]).mean()
-    last, vlast = err[:, -1], v[:, -1]  # [B, J]
-    kl = vlast.sum(1) > 0
-    fde = (np.where(vlast, last, 0).sum(1)[kl] / vlast.sum(1)[kl]).mean()
-    acc = (err < ACC_THRESHOLD_M)[v].mean()
-    return {"ade": float(ade), "fde": float(fde), "acc": float(acc)}
+    sums = TrajectorySums()
+    sums.add(pred, gt, valid)
+    return sums.result()
 
 
 def latent_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
@@ -35,16 +25,9 @@ def latent_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
     FD: L2 distance along D, averaged over tokens. SL1: smooth L1 (beta 1), mean over elements.
     CD: 1 - cosine similarity along D, averaged over tokens.
     """
-    p, t = np.asarray(pred, np.float32), np.asarray(target, np.float32)
-    if p.shape != t.shape:
-        raise ValueError(f"latents differ in shape: {p.shape} vs {t.shape}")
-    diff = p - t
-    fd = np.linalg.norm(diff, axis=-1).mean()
-    a = np.abs(diff)
-    sl1 = np.where(a < 1.0, 0.5 * diff * diff, a - 0.5).mean()
-    eps = np.float32(1e-8)
-    cos = (p * t).sum(-1) / np.maximum(np.linalg.norm(p, axis=-1) * np.linalg.norm(t, axis=-1), eps)
-    return {"fd": float(fd), "sl1": float(sl1), "cd": float((1.0 - cos).mean())}
+    sums = LatentSums()
+    sums.add(pred, target)
+    return sums.result()
 
 
 def roc_auc(labels: np.ndarray, scores: np.ndarray) -> float:
@@ -91,8 +74,8 @@ SELECTION = {"contact": ("auc", True), "trajectory": ("ade", False), "rollout": 
 
 class LatentSums:
     """latent_metrics over batches in bounded memory: sums of per-token FD and CD and of per-element
-    smooth L1, plus per-sample FD (the mean over a sample's tokens); equal to latent_metrics on the
-    concatenated arrays up to float summation order."""
+    smooth L1, plus per-sample FD (the mean over a sample's tokens). One batch is latent_metrics itself;
+    over many, the result equals it on the concatenated arrays up to float summation order."""
 
     def __init__(self):
         self.fd = self.cd = self.sl1 = 0.0
@@ -121,6 +104,9 @@ class LatentSums:
 
 class TrajectorySums:
     """trajectory_metrics over batches in bounded memory (per-sample ADE/FDE kept, one float each)."""
+
+    # per sample: ADE = mean over its valid (frame, joint), FDE = mean over its valid joints at the last
+    # frame (NaN, then left out, when it has none); Acc counts every valid (sample, frame, joint)
 
     def __init__(self):
         self.ade: list[np.ndarray] = []
