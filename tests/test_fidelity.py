@@ -204,3 +204,14 @@ def test_short_window_rollout_recipe_reports_every_horizon(tmp_path):
         assert set(res["horizons"][h]) == {"A", "F", "Acc", "latent_fd", "latent_sl1", "latent_cd"}
     assert res["horizons"]["4"]["A"] != res["horizons"]["2"]["A"]  # the second block is scored too
     assert "skipped" in res["horizons"]["8"]
+
+
+def test_bad_predictor_sizes_and_rates_are_one_line_user_errors(syn, tmp_path, capsys):
+    from conftest import run_main
+    from thinkjepa_train.cli import main
+
+    for argv, fragment in ((["--dim", "30", "--heads", "4"], "heads of even width"), (["--lr", "-1"], "--lr"),
+                           (["--model", "vlm-only", "--conditioning", "none"], "--conditioning film"),
+                           (["--traj-frame", "pixels"], "--traj-frame")):
+        code, _, err = run_main(main, ["fit", "--store", syn, "--out", tmp_path / "r", "--no-progress", *argv], capsys)
+        assert code == 2 and fragment in err and len(err.strip().splitlines()) == 1, (argv, err)
