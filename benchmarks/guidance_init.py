@@ -20,12 +20,12 @@ VARIANTS = {  # name -> fit options
     "vlm-mlp": dict(model="vlm-mlp"),
     "film zero (default)": dict(conditioning="film"),
     "film tanh-gate": dict(conditioning="film", guidance_init="tanh-gate"),
-    "film tanh-gate, guidance lr 1e-3": dict(conditioning="film", guidance_init="tanh-gate", guidance_lr=1e-3),
-    "film zero, guidance lr 1e-3": dict(conditioning="film", guidance_lr=1e-3),
+    "film tanh-gate + guidance lr 1e-3": dict(conditioning="film", guidance_init="tanh-gate", guidance_lr=1e-3),
+    "film zero + guidance lr 1e-3": dict(conditioning="film", guidance_lr=1e-3),
     "adaln (default)": dict(conditioning="adaln"),
     "xattn zero (default)": dict(conditioning="xattn"),
     "xattn tanh-gate": dict(conditioning="xattn", guidance_init="tanh-gate"),
-    "xattn zero, guidance lr 1e-3": dict(conditioning="xattn", guidance_lr=1e-3),
+    "xattn zero + guidance lr 1e-3": dict(conditioning="xattn", guidance_lr=1e-3),
 }
 
 
@@ -64,7 +64,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=96)
     ap.add_argument("--seeds", type=int, default=1)
-    ap.add_argument("--only", default="", help="comma list of variant names (default: all)")
+    ap.add_argument("--only", default="", help="comma list of variant names (default: all; see VARIANTS)")
     args = ap.parse_args()
     names = [n for n in VARIANTS if not args.only or n in args.only.split(",")]
     with tempfile.TemporaryDirectory() as tmp:

@@ -57,12 +57,15 @@ class Attention(nn.Module):
 
 class CrossAttention(nn.Module):
     """Predictor tokens attend to projected VLM tokens; padding and dropped tokens are masked out.
-    zero_out: the output layer starts at zero (the ungated, zero-initialised guidance)."""
+    Both sides are layer-normed: raw decoder-layer states grow with depth (layer 27 before the final
+    RMSNorm is far larger than layer 0), and unnormalised keys saturate the softmax. zero_out: the
+    output layer starts at zero (the ungated, zero-initialised guidance)."""
 
     def __init__(self, dim: int, heads: int, zero_out: bool = False):
         super().__init__()
         self.heads = heads
         self.norm = nn.LayerNorm(dim)
+        self.ctx_norm = nn.LayerNorm(dim)
         self.q = nn.Linear(dim, dim)
         self.kv = nn.Linear(dim, 2 * dim)
         self.proj = nn.Linear(dim, dim)
@@ -74,7 +77,7 @@ class CrossAttention(nn.Module):
         b, n, d = x.shape
         s, hd = ctx.shape[1], d // self.heads
         q = self.q(self.norm(x)).reshape(b, n, self.heads, hd).transpose(1, 2)  # [B, H, N, hd]
-        kv = self.kv(ctx).reshape(b, s, 2, self.heads, hd).permute(2, 0, 3, 1, 4)  # [2, B, H, S, hd]
+        kv = self.kv(self.ctx_norm(ctx)).reshape(b, s, 2, self.heads, hd).permute(2, 0, 3, 1, 4)  # [2, B, H, S, hd]
         mask = ctx_mask[:, None, None, :]  # [B, 1, 1, S]
         out = F.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=mask)
         # a sample with no VLM token left attends to nothing: its output is zero, not NaN
