@@ -372,3 +372,21 @@ def test_vision_tokens_and_deepstack_features_when_kept(sim_root, sim_store, pip
         assert len(m["guidance"]) == 2
     with pytest.raises(UserError, match="vlm.keep_vision"):
         StoreData(TrainConfig(store=str(sim_store), sources=["vision"]))
+
+
+def test_vlm_without_deepstack_changes_layers_after_the_injection_only(sim_root, sim_store, pipe, tmp_path):
+    """vlm.deepstack = false: decoder layer 0's output (computed before any deepstack addition) is
+    unchanged, later layers differ, V-JEPA is untouched; the store records the setting."""
+    import dataclasses
+
+    off = dataclasses.replace(pipe, vlm=dataclasses.replace(pipe.vlm, deepstack=False))
+    models = Models(resolve_models(off, "tiny"), off, torch.device("cpu"), torch.float32)
+    store = tmp_path / "nodeep.zarr"
+    run_build(off, sim_rows(sim_root, off), sim_root, store, models, limit=8, decode_workers=0)
+    st, ref = Store.open(store), Store.open(sim_store)
+    assert pipe.vlm.layers[0] == 0
+    a, b = st.read("vlm/enc", slice(0, 8)), ref.read("vlm/enc", slice(0, 8))  # [8, L, S, Dc]
+    assert np.array_equal(a[:, 0], b[:, 0])
+    assert not np.array_equal(a[:, 1], b[:, 1])
+    assert np.array_equal(st.read("vjepa/past", slice(0, 8)), ref.read("vjepa/past", slice(0, 8)))
+    assert st.attrs["build"]["pipeline"]["vlm"]["deepstack"] is False

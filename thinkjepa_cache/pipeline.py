@@ -84,6 +84,7 @@ class VLMSection:
     batch_size: int = 2
     prompt_context: str = ""  # a key of the manifest's `extra` appended to the prompt per sample ("description")
     keep_vision: bool = False  # also store the vision tower's merged tokens and deepstack features
+    deepstack: bool = True  # false: run the VLM without its deepstack injection (the paper's "drop deepstack")
 
 
 @dataclass

@@ -14,7 +14,8 @@ fed back into the model: greedy generation of n tokens feeds back the first n - 
 the max_new_tokens-th, is never an input), so "ar" holds n - 1 states, as the release's 15 for
 max_new_tokens = 16. The generated text keeps all n tokens.
 With vlm.keep_vision the vision tower's merged tokens and deepstack features of that same forward
-are kept too (a forward hook on the tower).
+are kept too (a forward hook on the tower). With vlm.deepstack = false a forward hook zeroes the
+tower's deepstack features, so decoder layers 0-2 add nothing (generation and the stored forward).
 """
 
 from __future__ import annotations
@@ -39,6 +40,12 @@ class VLMOutput:
     text: str
     vision: torch.Tensor | None = None  # [S_vis, Dc] the vision tower's merged tokens (vlm.keep_vision)
     deepstack: torch.Tensor | None = None  # [K, S_vis, Dc] its deepstack features
+
+
+def _without_deepstack(module, args, out):
+    """Forward hook on the vision tower: its deepstack features become zeros, so adding them is a no-op."""
+    out.deepstack_features = [torch.zeros_like(f) for f in out.deepstack_features]
+    return out
 
 
 def frame_timestamps(indices: np.ndarray, fps: float, temporal: int) -> list[float]:
@@ -79,6 +86,8 @@ class QwenThinker:
             "video": [self.video_id],
             "vision_markers": [i for i in self.tok.convert_tokens_to_ids(["<|vision_start|>", "<|vision_end|>"]) if i is not None],
         }
+        if not cfg.deepstack:
+            self.model.model.visual.register_forward_hook(_without_deepstack)
         self.wrapper = "<|vision_start|><|video_pad|><|vision_end|>"
         if self.template.count(self.wrapper) != 1:
             raise SampleError(f"{name_or_path}: chat template has no single video placeholder")
