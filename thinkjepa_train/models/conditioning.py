@@ -21,9 +21,6 @@ import torch
 from torch import nn
 
 
-GUIDANCE_INITS = ("zero", "tanh-gate")
-
-
 def zero_linear(fan_in: int, fan_out: int) -> nn.Linear:
     """A Linear whose weight and bias start at zero: its output is 0 at init, its weight's gradient is not."""
     lin = nn.Linear(fan_in, fan_out)
