@@ -17,52 +17,60 @@ GUIDANCE_INITS = ("zero", "tanh-gate")
 SELECT = ("best", "last")
 
 
+def opt(default, help: str):
+    """A config field with its help text: the dataclass is the one place for names, defaults and help,
+    and `thinkjepa-train fit` derives its options from it (cli/fit.py)."""
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata={"help": help})
+    return field(default=default, metadata={"help": help})
+
+
 @dataclass
 class TrainConfig:
-    store: str = "cache.zarr"
-    task: str = ""  # "" = the store's dataset default (contact for Physion, trajectory for EgoDex/EgoExo4D, ...)
-    model: str = "jepa"  # jepa | vlm-only (jepa with the V-JEPA input zeroed) | vlm-mlp (MLP on VLM means) | persistence
-    conditioning: str = "film"  # film | xattn | adaln | none (the V-JEPA predictor baseline)
-    sources: list[str] = field(default_factory=lambda: ["enc", "ar"])
-    layers: str = "all"  # all | last | mid | comma list of stored layer numbers
-    enc_tokens: int = 0  # use only the first N prefill tokens per sample (the release's trainer: 480); 0 = all
-    drop_tokens: str = ""  # "" | think (markers) | think-span (the whole thinking span) | token ids: left out of guidance
-    traj_frame: str = "camera"  # camera (each frame's camera frame: the paper's ADE/FDE/Acc) | world
-    contact_head: str = "full"  # full (observed + predicted latents) | observed (observed latents only)
-    past_steps: int = 0  # latent steps of context (0 = all stored past); a step is one tubelet
-    future_steps: int = 0  # latent steps predicted per block (0 = all stored future)
-    # predictor (0 = auto: the paper's 384/12/6 for V-JEPA L-size latents, smaller for tiny stores)
-    dim: int = 0
-    depth: int = 0
-    heads: int = 0
-    mlp_ratio: float = 4.0
-    attention: str = "causal"  # causal (frame-block-causal) | full (bidirectional over context + queries, the release)
-    cond_hidden: int = 0  # hidden width of the per-block FiLM/adaLN MLP (0 = auto: 512 at dim 384)
-    guidance_init: str = "zero"  # zero (zero-initialised output layers) | tanh-gate (the release's tanh(g), g = 0)
-    dropout: float = 0.0
-    # losses
-    latent_loss: str = "mse"  # mse | l1
-    latent_weight: float = 1.0
-    task_weight: float = 1.0
-    # optimisation
-    epochs: int = 20
-    batch_size: int = 8
-    lr: float = 1e-4  # predictor
-    guidance_lr: float = 0.0  # conditioning (FiLM/adaLN MLPs, cross-attention, signature); 0 = --lr
-    head_lr: float = 1e-3
-    weight_decay: float = 1e-4
-    schedule: str = "cosine"  # cosine | step | constant
-    warmup_steps: int = 0  # 0 = 5% of all steps
-    step_every: int = 0  # step schedule: decay by 10x every this many steps (0 = a third of all steps)
-    clip: float = 1.0
-    seed: int = 0
-    device: str = "auto"
-    workers: int = 0  # DataLoader worker processes
-    prefetch: int = 2
-    eval_split: str = "val"
-    select: str = "best"  # best (by the task's val metric, ties by val loss) | last: the checkpoint eval uses
-    checkpoint_every: int = 0  # also checkpoint every N steps within an epoch (0 = at epoch ends only)
-    log_every: int = 10
+    """Every setting of a run. Printed at the start, saved as config.json in the run folder and inside
+    every checkpoint; `fit --config` reads it back (or a TOML file of the same keys)."""
+
+    store: str = opt("cache.zarr", "Stage-one store.")
+    task: str = opt("", "contact | trajectory | rollout (default: the store's task).")
+    model: str = opt("jepa", "jepa | vlm-only (the guided predictor, V-JEPA input zeroed) | vlm-mlp | persistence.")
+    conditioning: str = opt("film", "film | xattn | adaln | none (the V-JEPA predictor baseline).")
+    sources: list[str] = opt(["enc", "ar"], "VLM streams: enc (prefill), ar (thinking tokens), enc,ar, or vision (alone).")
+    layers: str = opt("all", "all | last | mid | comma list of stored layer numbers.")
+    enc_tokens: int = opt(0, "Use only the first N prefill tokens (the release's trainer: 480); 0 = all.")
+    drop_tokens: str = opt("", "think (the markers) | think-span (<think> through </think>) | token ids, left out of guidance.")
+    traj_frame: str = opt("camera", "Trajectory target: camera (each frame's camera frame, the paper's) | world.")
+    contact_head: str = opt("full", "full (observed + predicted latents) | observed (observed latents only).")
+    past_steps: int = opt(0, "Context latent steps (0 = all stored); a step is one tubelet.")
+    future_steps: int = opt(0, "Predicted latent steps per block (0 = all stored; rollout: = past).")
+    dim: int = opt(0, "Predictor width (0 = auto: 384 for V-JEPA L-size latents, 64 for tiny stores).")
+    depth: int = opt(0, "Predictor depth (0 = auto: 12, or 4 for tiny stores).")
+    heads: int = opt(0, "Predictor heads (0 = auto: 6, or 4 for tiny stores).")
+    mlp_ratio: float = opt(4.0, "Predictor MLP width / dim.")
+    attention: str = opt("causal", "causal (frame-block-causal) | full (bidirectional over context + queries, the release).")
+    cond_hidden: int = opt(0, "Hidden width of the per-block FiLM/adaLN MLP (0 = auto: 512 at dim 384, else 2 dim).")
+    guidance_init: str = opt("zero", "zero (zero-initialised output layers) | tanh-gate (the release's tanh(g), g = 0).")
+    dropout: float = opt(0.0, "Dropout in the predictor's attention and MLP.")
+    latent_loss: str = opt("mse", "mse | l1")
+    latent_weight: float = opt(1.0, "Weight of the latent loss.")
+    task_weight: float = opt(1.0, "Weight of the task loss.")
+    epochs: int = opt(20, "Epochs.")
+    batch_size: int = opt(8, "Samples per step.")
+    lr: float = opt(1e-4, "Predictor learning rate.")
+    guidance_lr: float = opt(0.0, "Guidance (conditioning) learning rate; 0 = --lr.")
+    head_lr: float = opt(1e-3, "Task head learning rate.")
+    weight_decay: float = opt(1e-4, "AdamW weight decay.")
+    schedule: str = opt("cosine", "cosine | step | constant, after linear warmup.")
+    warmup_steps: int = opt(0, "Linear warmup steps (0 = 5% of all steps).")
+    step_every: int = opt(0, "Step schedule: decay 10x every N steps (0 = a third of all steps).")
+    clip: float = opt(1.0, "Gradient-norm clipping (0 = off).")
+    seed: int = opt(0, "Seed of initialisation and epoch order.")
+    device: str = opt("auto", "auto | cpu | cuda[:N]")
+    workers: int = opt(0, "DataLoader worker processes.")
+    prefetch: int = opt(2, "Batches prefetched per DataLoader worker.")
+    eval_split: str = opt("val", "Split evaluated each epoch (and used for best-checkpoint selection).")
+    select: str = opt("best", "best (val metric, ties by val loss) | last: the checkpoint eval uses.")
+    checkpoint_every: int = opt(0, "Also checkpoint every N steps within an epoch (0 = at epoch ends).")
+    log_every: int = opt(10, "Log a training row every N steps.")
 
     def validate(self) -> "TrainConfig":
         def need(ok: bool, msg: str):
@@ -105,6 +113,25 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     @classmethod
+    def defaults(cls) -> dict:
+        return cls().to_dict()
+
+    @classmethod
+    def from_file(cls, path) -> dict:
+        """The settings in a TOML file of TrainConfig keys, or in a run folder's config.json (its
+        "config" object); an unknown key or a value of the wrong type is a UserError naming both."""
+        import tomllib
+        from pathlib import Path
+
+        path = Path(path)
+        try:
+            raw = json.loads(path.read_text()) if path.suffix == ".json" else tomllib.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            raise UserError(f"--config {path}: cannot read it ({type(e).__name__}: {e})") from None
+        values = raw.get("config", raw) if path.suffix == ".json" else raw
+        return check_values(values, f"--config {path}")
+
+    @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
@@ -117,3 +144,23 @@ class TrainConfig:
 
     def __str__(self) -> str:
         return json.dumps(self.to_dict(), indent=1)
+
+
+def check_values(values: dict, where: str) -> dict:
+    """values, checked against TrainConfig's keys and the types of their defaults (ints pass as floats;
+    a list field takes a list or a comma string)."""
+    defaults = TrainConfig.defaults()
+    out = {}
+    for key, value in values.items():
+        if key not in defaults:
+            raise UserError(f"{where}: unknown setting {key!r} (known: {', '.join(defaults)})")
+        want = defaults[key]
+        if isinstance(want, list) and isinstance(value, str):
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        ok = (isinstance(value, list) and all(isinstance(v, str) for v in value)) if isinstance(want, list) else \
+            isinstance(value, (int, float)) and not isinstance(value, bool) if isinstance(want, float) else \
+            isinstance(value, type(want)) and not (isinstance(value, bool) and not isinstance(want, bool))
+        if not ok:
+            raise UserError(f"{where}: {key} must be a {type(want).__name__}, got {value!r}")
+        out[key] = float(value) if isinstance(want, float) else value
+    return out

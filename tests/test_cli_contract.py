@@ -1,0 +1,117 @@
+"""The CLI contract: one run config (flags, --config files, a run's config.json fed back), one-line
+errors with exit 2 for bad input, and docs that name every option of every command."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from conftest import run_main
+from thinkjepa_train.synthetic import write_synthetic_store
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = ["--dim", "32", "--depth", "2", "--heads", "2", "--epochs", "2", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def syn(tmp_path_factory):
+    return write_synthetic_store(tmp_path_factory.mktemp("contract") / "syn.zarr")
+
+
+@pytest.fixture
+def train_cli(capsys):
+    from thinkjepa_train.cli import main
+
+    return lambda *args: run_main(main, list(args), capsys)
+
+
+def test_a_runs_config_json_fed_back_reproduces_the_run(syn, tmp_path, train_cli):
+    x, y = tmp_path / "x", tmp_path / "y"
+    code, _, err = train_cli("fit", "--store", syn, "--lr", "3e-4", "--guidance-init", "tanh-gate", "--sources", "enc",
+                             "--warmup-steps", "3", "--out", x, *SMALL)
+    assert code == 0, err
+    code, _, err = train_cli("fit", "--config", x / "config.json", "--out", y, "--no-progress")
+    assert code == 0, err
+    cx, cy = (json.loads((r / "config.json").read_text())["config"] for r in (x, y))
+    assert cx == cy and cx["lr"] == 3e-4 and cx["sources"] == ["enc"] and cx["warmup_steps"] == 3
+    a, b = load_file(x / "last.safetensors"), load_file(y / "last.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a if k.startswith("model."))
+
+
+def test_toml_config_and_flags_override_it(syn, tmp_path, train_cli):
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(f'store = "{syn}"\nconditioning = "adaln"\nlr = 2e-4\nepochs = 1\ndim = 32\ndepth = 2\nheads = 2\n')
+    code, _, err = train_cli("fit", "--config", cfg, "--lr", "5e-4", "--out", tmp_path / "r", "--no-progress")
+    assert code == 0, err
+    saved = json.loads((tmp_path / "r" / "config.json").read_text())["config"]
+    assert saved["conditioning"] == "adaln" and saved["lr"] == 5e-4 and saved["epochs"] == 1
+
+
+BAD_INPUTS = [  # argv -> exit code, fragment of the one-line error
+    (["fit", "--lr", "-1"], 2, "--lr"),
+    (["fit", "--dim", "30", "--heads", "4"], 2, "heads of even width"),
+    (["fit", "--model", "vlm-only", "--conditioning", "none"], 2, "--conditioning film"),
+    (["fit", "--conditioning", "sideways"], 2, "--conditioning must be"),
+    (["fit", "--sources", "enc,vision"], 2, "vision (alone)"),
+    (["fit", "--guidance-init", "ones"], 2, "--guidance-init"),
+    (["fit", "--select", "worst"], 2, "--select"),
+    (["fit", "--attention", "sideways"], 2, "--attention"),
+    (["fit", "--traj-frame", "pixels"], 2, "--traj-frame"),
+    (["fit", "--enc-tokens", "-3"], 2, "--enc-tokens"),
+    (["fit", "--layers", "3"], 2, "not in the store"),
+    (["fit", "--sources", "vision"], 2, "vlm.keep_vision"),
+    (["fit", "--task", "trajectory", "--store", "{world_only}"], 2, "--traj-frame world"),
+    (["fit", "--config", "{bad_key}"], 2, "unknown setting 'learning_rate'"),
+    (["fit", "--config", "{bad_type}"], 2, "lr must be a float"),
+    (["fit", "--config", "{missing}"], 2, "cannot read it"),
+    (["eval", "--run", "{nothing}"], 2, "no checkpoint"),
+    (["fit", "--store", "{nothing}"], 2, "not a thinkjepa store"),
+]
+
+
+@pytest.mark.parametrize("argv,code,fragment", BAD_INPUTS, ids=[" ".join(a[:3]) for a, _, _ in BAD_INPUTS])
+def test_bad_input_is_one_line_and_exit_2(syn, tmp_path, train_cli, argv, code, fragment):
+    (tmp_path / "bad_key.toml").write_text("learning_rate = 1e-3\n")
+    (tmp_path / "bad_type.toml").write_text('lr = "fast"\n')
+    world_only = tmp_path / "world.zarr"
+    if "{world_only}" in argv:  # a store from before camera-frame targets
+        write_synthetic_store(world_only, task="trajectory", world_only=True)
+    names = {"bad_key": tmp_path / "bad_key.toml", "bad_type": tmp_path / "bad_type.toml",
+             "missing": tmp_path / "missing.toml", "nothing": tmp_path / "nothing", "world_only": world_only}
+    args = [a.format(**names) for a in argv]
+    if args[0] == "fit" and "--store" not in args:
+        args += ["--store", str(syn)]
+    if args[0] == "fit":
+        args += ["--out", str(tmp_path / "r"), "--no-progress"]
+    got, out, err = train_cli(*args)
+    assert got == code, (args, out, err)
+    assert fragment in err and len(err.strip().splitlines()) == 1 and err.startswith("error: "), err
+
+
+def _options(app) -> dict[str, list[str]]:
+    """Every command's long options, from the typer app itself."""
+    import typer.main
+
+    group = typer.main.get_command(app)
+    return {name: sorted(o for p in cmd.params for o in p.opts if o.startswith("--"))  # --no-x twins implied
+            for name, cmd in group.commands.items()}
+
+
+def test_docs_name_every_option_of_every_command():
+    from thinkjepa_cache.cli import app as cache_app
+    from thinkjepa_train.cli import app as train_app
+
+    docs = {"thinkjepa-cache": (REPO / "docs" / "cli.md").read_text(),
+            "thinkjepa-train": (REPO / "docs" / "train.md").read_text()}
+    missing = []
+    for tool, app in (("thinkjepa-cache", cache_app), ("thinkjepa-train", train_app)):
+        for cmd, opts in _options(app).items():
+            if f"`{cmd}" not in docs[tool]:
+                missing.append(f"{tool} {cmd}")
+            missing += [f"{tool} {cmd} {o}" for o in opts if o not in ("--help",) and not re.search(re.escape(o) + r"\b", docs[tool])]
+    assert not missing, missing
