@@ -66,7 +66,7 @@ def measure(samples: int = 48, workers: int = 1, rounds: int = 3, paper_steps: i
                   "train_samples": len(ds), "workers": workers, "rounds": rounds}
 
         paper = TrainConfig(dim=384, depth=12, heads=6)
-        from thinkjepa_train.data import Layout
+        from thinkjepa_train.layout import Layout
         from thinkjepa_train.models.world import WorldModel
 
         lay = Layout(16, 16, 16, 256, (16, 16), 1024, 2, (0, 4, 8, 12, 16, 20, 24, 27), 2048, 1536, 16)

@@ -11,7 +11,8 @@ import torch
 
 from thinkjepa_cache.errors import UserError
 from thinkjepa_train.config import TrainConfig
-from thinkjepa_train.data import Layout, ShardShuffleSampler, StoreData
+from thinkjepa_train.data import ShardShuffleSampler, StoreData
+from thinkjepa_train.layout import Layout
 from thinkjepa_train.loop import evaluate, fit, load_run
 from thinkjepa_train.models.conditioning import pyramid_level
 from thinkjepa_train.models.predictor import Predictor, frame_causal_mask

@@ -33,12 +33,10 @@ class ModelsPlugin(WorkerPlugin):
     def setup(self, worker) -> None:
         import torch
 
-        device = self.device
-        if device == "auto":
-            index = worker.name if isinstance(worker.name, int) else 0
-            device = f"cuda:{index % torch.cuda.device_count()}" if torch.cuda.is_available() else "cpu"
+        from .devices import pick_device
+
         torch.set_num_threads(max(1, int(worker.state.nthreads)))
-        dev = torch.device(device)
+        dev = pick_device(self.device, worker.name if isinstance(worker.name, int) else 0)  # GPU k mod count
         self.models = Models(self.choice, self.pipe, dev, pick_dtype(self.dtype, dev))
 
 
@@ -50,16 +48,18 @@ def _create(pipe: Pipeline, rows: list[dict], store_path: str, overwrite: bool) 
     open_or_create(Path(store_path), pipe, _models(), rows, overwrite)
 
 
-def _build_shard(pipe: Pipeline, rows: list[dict], root: str, store_path: str, shard: int, retry_failed: bool) -> int:
+def _build_shard(pipe: Pipeline, rows: list[dict], root: str, store_path: str, shard: int, retry_failed: bool,
+                 decode_workers: int) -> int:
     res = run_build(pipe, rows, Path(root), Path(store_path), _models(), retry_failed=retry_failed,
-                    decode_workers=0, shards=[shard], finalize=False)
+                    decode_workers=decode_workers, shards=[shard], finalize=False)
     return res.committed
 
 
 def run_distributed_build(pipe: Pipeline, rows: list[dict], root: Path, store_path: Path, choice: ModelChoice, *,
                           device: str = "auto", dtype: str = "auto", workers: int | None = None,
                           scheduler: str | None = None, overwrite: bool = False, retry_failed: bool = False,
-                          limit: int | None = None, progress=lambda n=1: None) -> BuildResult:
+                          limit: int | None = None, decode_workers: int = 0, progress=lambda n=1: None) -> BuildResult:
+    """Build on a dask cluster: one task per shard; `decode_workers` decode processes per task (0: inline)."""
     from distributed import Client, LocalCluster, as_completed
 
     cluster = None
@@ -74,7 +74,7 @@ def run_distributed_build(pipe: Pipeline, rows: list[dict], root: Path, store_pa
         todo, skipped = pending_shards(store, rows, limit, retry_failed)
         progress(skipped)
         futures = {client.submit(_build_shard, pipe, rows_f, str(root), str(store_path), sh, retry_failed,
-                                 pure=False, key=f"thinkjepa-shard-{sh}-{store_path.name}"): sh for sh in todo}
+                                 decode_workers, pure=False, key=f"thinkjepa-shard-{sh}-{store_path.name}"): sh for sh in todo}
         committed = 0
         for fut in as_completed(futures):
             committed += fut.result()  # a task's exception surfaces here

@@ -24,13 +24,16 @@ def store_info(path: Path) -> str:
              f"models: {json.dumps(a.get('models'))}",
              f"layers: {a.get('layers')}  prompt: {a.get('prompt')!r}  dtype: {a.get('dtype')}",
              f"created {a.get('created')} by thinkjepa {a.get('package_version')}", "arrays:"]
+    rows = []
     for name, arr in st.arrays().items():
         disk = _disk_bytes(st.path / name)
         raw = int(np.prod(arr.shape)) * arr.dtype.itemsize if arr.dtype.kind not in "OTU" else 0
-        ratio = f"{raw / disk:5.2f}x" if disk and raw else "   - "
         logical = arr.attrs.get("logical_dtype", "")
-        lines.append(f"  {name:18s} {str(arr.shape):26s} {str(arr.dtype):8s}{('(' + logical + ')') if logical else '':11s}"
-                     f" {disk / 1e6:10.3f} MB  {ratio}")
+        dtype = "string" if arr.dtype.kind in "OTU" else str(arr.dtype) + (f" ({logical})" if logical else "")
+        rows.append((name, str(arr.shape), dtype, f"{disk / 1e6:.3f} MB", f"{raw / disk:.2f}x" if disk and raw else "-"))
+    widths = [max(len(r[k]) for r in rows) for k in range(5)]  # columns as wide as their longest entry
+    for r in rows:
+        lines.append("  " + "  ".join(c.ljust(w) if k < 3 else c.rjust(w) for k, (c, w) in enumerate(zip(r, widths))))
     for i, r in sorted(failures.items())[:20]:
         lines.append(f"failed [{i}] {r}")
     return "\n".join(lines)

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import UserError
+from .simulate.options import SimOptions as SimulateSection  # [simulate]: the simulator's own options
 
 PAPER_VJEPA = "facebook/vjepa2-vitl-fpc64-256"
 PAPER_VLM = "Qwen/Qwen3-VL-2B-Thinking"
@@ -94,18 +95,6 @@ class StoreSection:
     dtype: str = "bfloat16"  # bfloat16 | float16 | float32
     shard_samples: int = 8
     clevel: int = 3
-
-
-@dataclass
-class SimulateSection:
-    """Defaults for `thinkjepa-cache simulate` when this pipeline makes its own data."""
-
-    scenarios: list[str] = field(default_factory=lambda: ["collide", "roll", "drop", "dominoes", "support", "contain"])
-    per_scenario: int = 8
-    frames: int = 48
-    fps: int = 30
-    size: int = 64
-    seed: int = 0
 
 
 @dataclass

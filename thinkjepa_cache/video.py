@@ -89,7 +89,8 @@ def rgb_to_yuv420p(img: np.ndarray) -> np.ndarray:
 
 
 def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: int, crf: int = 18, lossless: bool = False) -> None:
-    """Write [T, H, W, 3] uint8 frames as h264 yuv420p; bit-exact flags make reruns byte-identical.
+    """Write [T, H, W, 3] uint8 frames as h264 yuv420p, one thread, bit-exact flags. The decoded frames of a
+    rerun are identical with `lossless`; the mp4 bytes can still differ between processes (docs/simulate.md).
 
     lossless: qp 0 with no B-frames, so each decoded frame depends on that frame alone (tests use it).
     """

@@ -8,7 +8,6 @@ the data path hands them [L, Dc] means; cross-attention gets the tokens and thei
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -19,37 +18,13 @@ from thinkjepa_cache.errors import UserError
 from thinkjepa_cache.store import Store, fingerprint
 
 from .config import PREDICTOR_MODELS, TrainConfig
-
-TASK_BY_DATASET = {"physion": "contact", "physion-sim": "contact", "egodex": "trajectory",
-                   "egoexo4d": "trajectory", "bair": "rollout"}
-
-
-@dataclass(frozen=True)
-class Layout:
-    """Shapes of what the model sees, from the store and the config."""
-
-    past_steps: int  # latent steps of context
-    future_steps: int  # latent steps per predicted block
-    stored_future_steps: int
-    patches: int
-    grid: tuple[int, int]
-    dim: int  # V-JEPA latent width D
-    frames_per_step: int  # dense frames per latent step (the tubelet)
-    vlm_layers: tuple[int, ...]  # selected stored layer numbers
-    vlm_dim: int
-    enc_tokens: int
-    ar_tokens: int
-    joints: int = 0
-    action_dim: int = 0  # per latent step (frames_per_step x per-frame action)
-
-    def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+from .layout import Layout
 
 
 def resolve_task(cfg: TrainConfig, store: Store) -> str:
     if cfg.task:
         return cfg.task
-    stored = store.attrs.get("task") or TASK_BY_DATASET.get(store.attrs.get("dataset", ""), "")
+    stored = store.attrs.get("task", "")  # every store records its pipeline's task
     if stored not in ("contact", "trajectory", "rollout"):
         raise UserError(f"{store.path}: cannot tell the task from the store (dataset {store.attrs.get('dataset')!r}); pass --task")
     return stored

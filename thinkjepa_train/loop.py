@@ -26,7 +26,8 @@ from thinkjepa_cache.progress import progress_bar
 
 from . import checkpoint
 from .config import TrainConfig
-from .data import Layout, StoreData, make_loader, uses_vlm
+from .data import StoreData, make_loader, uses_vlm
+from .layout import Layout
 from .losses import total_loss
 from .metrics import SELECTION, LatentSums, TrajectorySums, contact_metrics
 from .models.predictor import GuidanceProbe

@@ -19,12 +19,10 @@ def load_rows(pipe, root: Path | None, manifest: Path | None, simulate_ok: bool 
     root = Path(root) if root else pipe.default_root()
     if not root.is_dir():
         if pipe.dataset.simulate_if_missing and simulate_ok and manifest is None:
-            from ..simulate.dataset import SimOptions, simulate_dataset
+            from ..simulate.dataset import simulate_dataset
 
-            sim = pipe.simulate
             typer.echo(f"no data at {root}: simulating the default {pipe.dataset.name} dataset there", err=True)
-            simulate_dataset(root, SimOptions(scenarios=sim.scenarios, per_scenario=sim.per_scenario, frames=sim.frames,
-                                              fps=sim.fps, size=sim.size, seed=sim.seed), workers=2)
+            simulate_dataset(root, pipe.simulate, workers=2)  # pipe.simulate is a SimOptions
         else:
             raise UserError(f"dataset folder {root} not found; pass --root or set {pipe.root_env_var()} "
                             f"(get the data: {pipe.dataset.source})")
@@ -54,7 +52,7 @@ def build(
     device: str = typer.Option("auto", help="auto | cpu | cuda[:N]."),
     dtype: str = typer.Option("auto", help="Compute dtype: auto (bf16 on GPU, fp32 on CPU) | float32 | bfloat16 | float16."),
     limit: int = typer.Option(None, help="Only the first N samples (rounded up to whole shards); rerun without it to finish."),
-    decode_workers: int = typer.Option(None, help="Decode worker processes (0: decode inline; default: the cores the models leave free)."),
+    decode_workers: int = typer.Option(None, help="Decode worker processes (0: decode inline; default: the cores the models leave free; with --workers/--scheduler: per dask worker, default 0)."),
     workers: int = typer.Option(None, help="Build on a local dask cluster of N workers (models loaded once per worker)."),
     scheduler: str = typer.Option(None, help="Build on an existing dask cluster at this scheduler address."),
     overwrite: bool = typer.Option(False, help="Replace an existing store built with another config."),
@@ -86,7 +84,7 @@ def build(
             pick_device(device)  # a bad --device fails here, not on every worker
             res = run_distributed_build(pipe, rows, root, store, choice, device=device, dtype=dtype, workers=workers,
                                         scheduler=scheduler, overwrite=overwrite, retry_failed=retry_failed,
-                                        limit=limit, progress=advance)
+                                        limit=limit, decode_workers=decode_workers or 0, progress=advance)
         else:
             from ..build import auto_decode_workers
 

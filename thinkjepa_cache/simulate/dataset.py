@@ -19,7 +19,7 @@ import os
 import shutil
 import zlib
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -27,21 +27,10 @@ import numpy as np
 from ..errors import UserError
 from ..video import write_mp4
 from .engine import run_trial
+from .options import SimOptions
 from .scenarios import SCENARIOS, sample_params
 
 MAX_ATTEMPTS = 200
-
-
-@dataclass
-class SimOptions:
-    """Options of one simulated dataset; the same options give byte-identical files."""
-
-    scenarios: list[str] = field(default_factory=lambda: list(SCENARIOS))
-    per_scenario: int = 8
-    frames: int = 48
-    fps: int = 30
-    size: int = 64
-    seed: int = 0
 
 
 def trial_name(scenario: str, index: int) -> str:

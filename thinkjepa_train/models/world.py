@@ -13,7 +13,7 @@ from torch import nn
 from thinkjepa_cache.errors import UserError
 
 from ..config import PREDICTOR_MODELS, TrainConfig
-from ..data import Layout
+from ..layout import Layout
 from .conditioning import Signature, make_conditioner
 from .heads import ContactHead, TrajectoryHead, VLMOnlyHead
 from .predictor import Predictor
@@ -73,7 +73,7 @@ class WorldModel(nn.Module):
         guided = {id(p) for p in self.guidance_parameters()}
         return [p for p in self.predictor.parameters() if id(p) not in guided] if self.predictor is not None else []
 
-    def predict_block(self, past: torch.Tensor, steps: int, batch: dict, guidance, actions=None) -> torch.Tensor:
+    def predict_block(self, past: torch.Tensor, steps: int, guidance, actions=None) -> torch.Tensor:
         """Next `steps` latents [B, steps, P, D] from the context [B, tp, P, D]."""
         if self.cfg.model == "persistence":
             if self.task == "rollout" and past.shape[1] >= steps:
@@ -100,7 +100,7 @@ class WorldModel(nn.Module):
         if self.task == "rollout":
             return self.rollout_teacher_forced(batch)
         if self.predictor is not None or self.cfg.model == "persistence":
-            out["future_hat"] = self.predict_block(past, tf, batch, self.guidance(batch))
+            out["future_hat"] = self.predict_block(past, tf, self.guidance(batch))
         if self.task == "contact":
             seq = past if "future_hat" not in out else torch.cat([past, out["future_hat"]], dim=1)
             out["logit"] = self.head(seq)
@@ -124,7 +124,7 @@ class WorldModel(nn.Module):
         seq = self.visual(torch.cat([batch["past"], batch["future"]], dim=1))  # [B, tp + n*tf, P, D]
         n = batch["future"].shape[1] // tf
         guidance = self.guidance(batch)
-        preds = [self.predict_block(seq[:, k * tf:k * tf + tp], tf, batch, guidance, self._actions(batch, k, tp, tf))
+        preds = [self.predict_block(seq[:, k * tf:k * tf + tp], tf, guidance, self._actions(batch, k, tp, tf))
                  for k in range(n)]
         return {"future_hat": torch.cat(preds, dim=1)}
 
@@ -135,7 +135,7 @@ class WorldModel(nn.Module):
         ctx, guidance = self.visual(batch["past"]), self.guidance(batch)
         preds, trajs = [], []
         for k in range(blocks):
-            block = self.predict_block(ctx, tf, batch, guidance, self._actions(batch, k, tp, tf))
+            block = self.predict_block(ctx, tf, guidance, self._actions(batch, k, tp, tf))
             if self.task == "trajectory":
                 if self.cfg.model == "persistence":
                     trajs.append(batch["traj_past"][:, -1:].expand(-1, tf * f, -1, -1))
