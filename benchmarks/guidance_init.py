@@ -33,7 +33,7 @@ def build_cue_store(tmp: Path, trials: int) -> Path:
     import torch
 
     from thinkjepa_cache.build import Models, run_build
-    from thinkjepa_cache.cli.build import load_rows
+    from thinkjepa_cache.manifest import load_rows
     from thinkjepa_cache.encoders.resolve import resolve_models
     from thinkjepa_cache.pipeline import resolve_pipeline
     from thinkjepa_cache.simulate.cue import write_cue_dataset

@@ -64,7 +64,7 @@ def tiny_models(pipe):
 
 
 def sim_rows(root, pipe):
-    from thinkjepa_cache.cli.build import load_rows
+    from thinkjepa_cache.manifest import load_rows
 
     return load_rows(pipe, root, None)[1]
 

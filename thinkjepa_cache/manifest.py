@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -157,3 +158,31 @@ def assign_splits(rows: list[dict], ratios: dict[str, float], seed: int, by: str
     for i in (i for _, _, i in sorted(spread)):
         out[i]["split"] = pick(("all", ("label", out[i]["label"]), (out[i]["group"], out[i]["label"])))
     return out
+
+
+def load_rows(pipe, root: Path | None, manifest: Path | None, simulate_ok: bool = True):
+    """The dataset root and validated manifest rows for a build or a baseline: the given manifest, else
+    <root>/manifest.parquet, else a walk of the root with the pipeline's splits; makes physion-sim's
+    data on first use."""
+    from .datasets import get_adapter
+
+    root = Path(root) if root else pipe.default_root()
+    if not root.is_dir():
+        if pipe.dataset.simulate_if_missing and simulate_ok and manifest is None:
+            from .simulate.dataset import simulate_dataset
+
+            print(f"no data at {root}: simulating the default {pipe.dataset.name} dataset there", file=sys.stderr)
+            simulate_dataset(root, pipe.simulate, workers=2)  # pipe.simulate is a SimOptions
+        else:
+            raise UserError(f"dataset folder {root} not found; pass --root or set {pipe.root_env_var()} "
+                            f"(get the data: {pipe.dataset.source})")
+    if manifest is not None:
+        return root, read_manifest(Path(manifest), root)
+    default = root / "manifest.parquet"
+    if default.is_file():
+        return root, read_manifest(default, root)
+    adapter = get_adapter(pipe.dataset.adapter)
+    sp = pipe.split
+    rows = assign_splits(adapter.walk(root), {"train": sp.train, "val": sp.val, "test": sp.test}, sp.seed,
+                         adapter.split_by)
+    return root, validate_rows(rows, str(root), root)

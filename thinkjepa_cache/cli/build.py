@@ -8,36 +8,8 @@ import typer
 
 from ..errors import UserError
 from ..progress import progress_bar
+from ..manifest import load_rows
 from . import app
-
-
-def load_rows(pipe, root: Path | None, manifest: Path | None, simulate_ok: bool = True):
-    """The dataset root and validated manifest rows for a build; makes physion-sim's data on first use."""
-    from ..datasets import get_adapter
-    from ..manifest import assign_splits, read_manifest
-
-    root = Path(root) if root else pipe.default_root()
-    if not root.is_dir():
-        if pipe.dataset.simulate_if_missing and simulate_ok and manifest is None:
-            from ..simulate.dataset import simulate_dataset
-
-            typer.echo(f"no data at {root}: simulating the default {pipe.dataset.name} dataset there", err=True)
-            simulate_dataset(root, pipe.simulate, workers=2)  # pipe.simulate is a SimOptions
-        else:
-            raise UserError(f"dataset folder {root} not found; pass --root or set {pipe.root_env_var()} "
-                            f"(get the data: {pipe.dataset.source})")
-    if manifest is not None:
-        return root, read_manifest(Path(manifest), root)
-    default = root / "manifest.parquet"
-    if default.is_file():
-        return root, read_manifest(default, root)
-    adapter = get_adapter(pipe.dataset.adapter)
-    sp = pipe.split
-    rows = assign_splits(adapter.walk(root), {"train": sp.train, "val": sp.val, "test": sp.test}, sp.seed,
-                         adapter.split_by)
-    from ..manifest import validate_rows
-
-    return root, validate_rows(rows, str(root), root)
 
 
 @app.command()

@@ -44,7 +44,7 @@ def prompt_baseline(
     from ..encoders.resolve import resolve_models
     from ..pipeline import resolve_pipeline
     from ..prompt_baseline import PROMPT, parse_waypoints, score
-    from .build import load_rows
+    from ..manifest import load_rows
 
     pipe = resolve_pipeline(dataset)
     if pipe.dataset.task != "trajectory":
