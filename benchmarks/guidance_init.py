@@ -54,7 +54,7 @@ def run_variant(store: Path, out: Path, seed: int, **options) -> dict:
     cfg = TrainConfig(store=str(store), seed=seed, select="last", **options)
     fit(cfg, out, progress=False, echo=lambda *a: None)
     model, data, c = load_run(out, "last", torch.device("cpu"))
-    m = evaluate(model, data, "test", torch.device("cpu"), c)
+    m = evaluate(model, data, "test", torch.device("cpu"), c).row()
     gain = guidance_gain(model, data, "test", torch.device("cpu"), c, m)
     return {"acc": m["acc"], "auc": m["auc"], "permuted_auc": gain["permuted"] if gain else float("nan"),
             "ratio": m["guidance"][-1]["ratio"] if m.get("guidance") else float("nan")}

@@ -58,6 +58,6 @@ def test_two_process_gloo_ddp_trains_and_its_checkpoint_loads(tmp_path):
     from thinkjepa_train.loop import evaluate, load_run
 
     model, data, cfg = load_run(run, "last", torch.device("cpu"))
-    again = evaluate(model, data, cfg.eval_split, torch.device("cpu"), cfg)  # the checkpoint is the model rank 0 scored
+    again = evaluate(model, data, cfg.eval_split, torch.device("cpu"), cfg).row()  # the checkpoint is the model rank 0 scored
     for k in ("loss", "latent_fd", "acc", "auc"):
         assert again[k] == pytest.approx(meta["metrics"][k], rel=1e-5), k

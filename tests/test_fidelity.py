@@ -117,7 +117,7 @@ def test_evaluate_streams_and_matches_metrics_of_the_concatenated_outputs(syn, t
     fit(TrainConfig(store=str(syn), epochs=1, **small), tmp_path / "r", progress=False, echo=lambda *a: None)
     model, data, cfg = load_run(tmp_path / "r", "last", torch.device("cpu"))
     got = evaluate(model, data, "all", torch.device("cpu"), cfg, keep=True)
-    assert "future_hat" not in got["_arrays"] and len(got["_arrays"]["latent_fd"]) == got["samples"]
+    assert "future_hat" not in got.arrays and len(got.arrays["latent_fd"]) == got.samples
     preds, trues = [], []
     with torch.no_grad():
         for batch in make_loader(data.dataset("all"), cfg, shuffle=False)[0]:
@@ -125,7 +125,7 @@ def test_evaluate_streams_and_matches_metrics_of_the_concatenated_outputs(syn, t
             trues.append(batch["future"].numpy())
     ref = latent_metrics(np.concatenate(preds), np.concatenate(trues))
     for k, v in ref.items():
-        assert got[f"latent_{k}"] == pytest.approx(v, rel=1e-5), k
+        assert got.metrics[f"latent_{k}"] == pytest.approx(v, rel=1e-5), k
 
 
 def test_thinking_span_is_found_across_the_prompt_and_the_generated_tokens():
@@ -182,7 +182,7 @@ def test_trajectory_targets_default_to_each_frames_camera_frame(tmp_path):
     for frame in ("camera", "world"):
         fit(TrainConfig(store=str(store), traj_frame=frame, **small), tmp_path / frame, progress=False, echo=lambda *a: None)
         model, d, cfg = load_run(tmp_path / frame, "last", torch.device("cpu"))
-        ade[frame] = evaluate(model, d, "test", torch.device("cpu"), cfg)["ade"]
+        ade[frame] = evaluate(model, d, "test", torch.device("cpu"), cfg).metrics["ade"]
     assert ade["camera"] != pytest.approx(ade["world"], rel=1e-3)  # different quantities on moving cameras
     world_only = write_synthetic_store(tmp_path / "old.zarr", task="trajectory", world_only=True)
     with pytest.raises(UserError, match="--traj-frame world"):

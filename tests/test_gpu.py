@@ -36,6 +36,6 @@ def test_fit_on_cuda_with_bf16_autocast_and_load_on_cpu(tmp_path):
     fit(cfg, tmp_path / "run", progress=False, echo=lambda *a: None)
     model, data, c = load_run(tmp_path / "run", "last", torch.device("cpu"))
     meta = json.loads((tmp_path / "run" / "last.json").read_text())  # scored on CUDA under bf16 autocast
-    again = evaluate(model, data, c.eval_split, torch.device("cpu"), c)  # the same weights on CPU in float32
+    again = evaluate(model, data, c.eval_split, torch.device("cpu"), c).row()  # the same weights on CPU in float32
     assert again["latent_fd"] == pytest.approx(meta["metrics"]["latent_fd"], rel=0.02)
     assert abs(again["auc"] - meta["metrics"]["auc"]) <= 0.1

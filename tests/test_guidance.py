@@ -122,7 +122,7 @@ def test_film_reads_a_cue_only_the_vlm_sees_at_the_default_settings(cue_store, t
         cfg = TrainConfig(store=str(cue_store), **kw)
         fit(cfg, tmp_path / name, **QUIET)
         model, data, c = load_run(tmp_path / name, None, torch.device("cpu"))
-        acc[name] = evaluate(model, data, "test", torch.device("cpu"), c)["acc"]
+        acc[name] = evaluate(model, data, "test", torch.device("cpu"), c).metrics["acc"]
     assert acc["film"] >= acc["none"] + 0.25, acc
     assert acc["film"] >= acc["vlm-only"] - 0.1, acc
     assert gain["own"] > 0.9 and gain["permuted"] < 0.7 and gain["gain"] > 0.25, gain

@@ -147,10 +147,10 @@ def test_film_beats_none_and_permuted_vlm_features_remove_the_gain(syn, tmp_path
         cfg = TrainConfig(store=str(syn), conditioning=cond, epochs=12, lr=1e-3, **SMALL)
         fit(cfg, tmp_path / cond, **QUIET)
         model, data, c = load_run(tmp_path / cond, "last", torch.device("cpu"))
-        acc[cond] = evaluate(model, data, "all", torch.device("cpu"), c)["acc"]
+        acc[cond] = evaluate(model, data, "all", torch.device("cpu"), c).metrics["acc"]
         if cond == "film":
             model, data, c = load_run(tmp_path / cond, "last", torch.device("cpu"), str(permuted))
-            acc["film-permuted"] = evaluate(model, data, "all", torch.device("cpu"), c)["acc"]
+            acc["film-permuted"] = evaluate(model, data, "all", torch.device("cpu"), c).metrics["acc"]
     assert acc["film"] > 0.85, acc
     assert acc["none"] < 0.7, acc
     assert acc["film-permuted"] < 0.7, acc

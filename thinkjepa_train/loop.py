@@ -14,6 +14,7 @@ import os
 import random
 import time
 from contextlib import nullcontext
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -91,9 +92,27 @@ class Log:
             f.write(json.dumps(json_safe(row), allow_nan=False) + "\n")
 
 
+@dataclass(frozen=True)
+class EvalResult:
+    """One split's evaluation: the paper's metrics (task metrics and latent distances), the mean loss,
+    per-block guidance statistics of a guided model, and with keep=True the per-sample outputs."""
+
+    split: str
+    samples: int
+    loss: float
+    metrics: dict[str, float]
+    guidance: list[dict] | None = None
+    arrays: dict[str, np.ndarray] | None = None
+
+    def row(self) -> dict:
+        """What metrics.jsonl, the checkpoints and eval-<split>.json hold."""
+        out = {"split": self.split, "samples": self.samples, "loss": self.loss, **self.metrics}
+        return {**out, "guidance": self.guidance} if self.guidance else out
+
+
 @torch.no_grad()
 def evaluate(model: WorldModel, data: StoreData, split: str, device: torch.device, cfg: TrainConfig,
-             keep: bool = False, permute_vlm: int | None = None) -> dict:
+             keep: bool = False, permute_vlm: int | None = None) -> EvalResult:
     """Metrics for one split (REFERENCE section 2), the mean loss and, for a guided model, per-block
     guidance statistics; with keep=True also the per-sample outputs. `permute_vlm` (a seed) feeds every
     sample the VLM features of another sample of the split: the control for the guidance gain."""
@@ -127,13 +146,15 @@ def evaluate(model: WorldModel, data: StoreData, split: str, device: torch.devic
         for k, v in rows.items():
             kept.setdefault(k, []).append(v.cpu().numpy())
     cat = {k: np.concatenate(v) for k, v in kept.items()}
-    metrics: dict = {"split": split, "samples": int(len(cat["index"])), "loss": loss_sum / len(cat["index"])}
+    metrics: dict[str, float] = {}
+    guidance = None
     if guided:
-        metrics["guidance"] = model.predictor.probe.summary()
+        guidance = model.predictor.probe.summary()
         model.predictor.probe = None
     if latents.tokens:
-        metrics.update({f"latent_{k}": v for k, v in latents.result().items()})
         cat["latent_fd"] = np.concatenate(latents.per_sample_fd)
+        if data.task != "rollout":  # rollout reports them as its task metrics, fd/sl1/cd, below
+            metrics.update({f"latent_{k}": v for k, v in latents.result().items()})
     if data.task == "contact":
         metrics.update(contact_metrics(cat["label"], cat["prob"]))
     elif data.task == "trajectory":
@@ -141,9 +162,8 @@ def evaluate(model: WorldModel, data: StoreData, split: str, device: torch.devic
     elif data.task == "rollout":
         metrics.update(latents.result())
     model.train(was_training)
-    if keep:
-        metrics["_arrays"] = cat
-    return metrics
+    n = int(len(cat["index"]))
+    return EvalResult(split, n, loss_sum / n, metrics, guidance, cat if keep else None)
 
 
 def selection_value(task: str, metrics: dict) -> tuple[float, float]:
@@ -162,11 +182,35 @@ def guidance_gain(model: WorldModel, data: StoreData, split: str, device: torch.
     the split); None for a model that reads no VLM features."""
     if not uses_vlm(cfg) or cfg.model == "persistence":
         return None
-    permuted = evaluate(model, data, split, device, cfg, permute_vlm=seed)
+    permuted = evaluate(model, data, split, device, cfg, permute_vlm=seed).row()
     key, higher = SELECTION[data.task]
     gain = own[key] - permuted[key] if higher else permuted[key] - own[key]
     return {"metric": key, "higher_is_better": higher, "own": own[key], "permuted": permuted[key], "gain": gain,
             "permuted_metrics": {k: v for k, v in permuted.items() if isinstance(v, float)}}
+
+
+def open_run_folder(out: Path, resume: bool) -> bool:
+    """Make the run folder; True when there is a run in it to resume. A folder holding a run is refused
+    without --resume; --resume on a folder with no checkpoint starts the run."""
+    if (out / "last.json").exists() and not resume:
+        raise UserError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    return resume and (out / "last.json").exists()
+
+
+def restore_run(out: Path, model: WorldModel, opt, cfg: TrainConfig, data: StoreData):
+    """Weights, optimizer and RNG from `last`, after checking that the config (but RESUME_MAY_CHANGE)
+    and the store are the run's; returns (step, epoch, batch in epoch, best, metrics)."""
+    doc = checkpoint.load(out, "last", model, opt, restore_rng=True)
+    saved, now = TrainConfig.from_dict(doc["config"]).to_dict(), cfg.to_dict()
+    diff = [k for k in now if k not in RESUME_MAY_CHANGE and now[k] != saved[k]]
+    if diff:
+        raise UserError(f"--resume: the config differs from the run's ({diff[0]}: run has {saved[diff[0]]!r}, "
+                        f"now {now[diff[0]]!r}); only {', '.join(sorted(RESUME_MAY_CHANGE))} may change")
+    if doc["store"]["build"] != data.fingerprint["build"]:
+        raise UserError(f"--resume: {cfg.store} is not the store this run was trained on")
+    best = None if doc["best"] is None else tuple(doc["best"])  # null: no epoch evaluated yet
+    return doc["step"], doc["epoch"], doc["batch_in_epoch"], best, doc["metrics"]
 
 
 def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True, stop_after: int | None = None,
@@ -176,11 +220,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     device = pick_device(cfg.device, int(os.environ.get("LOCAL_RANK", 0)))
     data = StoreData(cfg)
     out = Path(out)
-    last = out / "last.json"
-    if last.exists() and not resume:
-        raise UserError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
-    resume = resume and last.exists()  # --resume on a folder with no checkpoint starts the run
-    out.mkdir(parents=True, exist_ok=True)
+    resume = open_run_folder(out, resume)
     model = build_model(cfg, data.layout, data.task, device)
     ddp_model = model
     if world > 1:
@@ -194,17 +234,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     total = per_epoch * cfg.epochs
     step, epoch0, start_in_epoch, best, metrics = 0, 0, 0, None, {}
     if resume:
-        doc = checkpoint.load(out, "last", model, opt, restore_rng=True)
-        saved, now = TrainConfig.from_dict(doc["config"]).to_dict(), cfg.to_dict()
-        diff = [k for k in now if k not in RESUME_MAY_CHANGE and now[k] != saved[k]]
-        if diff:
-            raise UserError(f"--resume: the config differs from the run's ({diff[0]}: run has {saved[diff[0]]!r}, "
-                            f"now {now[diff[0]]!r}); only {', '.join(sorted(RESUME_MAY_CHANGE))} may change")
-        if doc["store"]["build"] != data.fingerprint["build"]:
-            raise UserError(f"--resume: {cfg.store} is not the store this run was trained on")
-        step, epoch0, start_in_epoch = doc["step"], doc["epoch"], doc["batch_in_epoch"]
-        best = None if doc["best"] is None else tuple(doc["best"])  # null: no epoch evaluated yet
-        metrics = doc["metrics"]
+        step, epoch0, start_in_epoch, best, metrics = restore_run(out, model, opt, cfg, data)
     elif rank == 0:
         (out / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "layout": data.layout.to_dict(),
                                                      "task": data.task, "dims": model.dims}, indent=1) + "\n")
@@ -224,7 +254,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
                 "store": data.fingerprint}
 
     if opt is None:  # persistence on trajectories: nothing to train, evaluate only
-        metrics = evaluate(model, data, cfg.eval_split, device, cfg)
+        metrics = evaluate(model, data, cfg.eval_split, device, cfg).row()
         checkpoint.save(out, "last", model, None, meta(cfg.epochs, 0, metrics))
         checkpoint.save(out, "best", model, None, meta(cfg.epochs, 0, metrics))
         log.write(step=0, epoch=cfg.epochs, kind="eval", **metrics)
@@ -258,7 +288,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
                     return {"stopped_at": step}
             start_in_epoch = 0
             if rank == 0:
-                metrics = evaluate(model, data, cfg.eval_split, device, cfg)
+                metrics = evaluate(model, data, cfg.eval_split, device, cfg).row()
                 log.write(step=step, epoch=epoch, kind="eval", **metrics)
                 value = selection_value(data.task, metrics)
                 if best is None or value > best:

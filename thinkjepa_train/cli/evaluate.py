@@ -39,8 +39,8 @@ def evaluate_cmd(
 
     dev = pick_device(device)
     model, data, cfg = load_run(run, checkpoint, dev, str(store) if store else None)
-    metrics = evaluate(model, data, split, dev, cfg, keep=True)
-    arrays = metrics.pop("_arrays")
+    result = evaluate(model, data, split, dev, cfg, keep=True)
+    metrics, arrays = result.row(), result.arrays
     gain = guidance_gain(model, data, split, dev, cfg, metrics)
     metrics.update({"run": str(run), "checkpoint": checkpoint or cfg.select, "store": cfg.store, "task": data.task,
                     "model": cfg.model, "conditioning": cfg.conditioning})

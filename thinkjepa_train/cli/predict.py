@@ -28,7 +28,7 @@ def predict(
 
     dev = pick_device(device)
     model, data, cfg = load_run(run, checkpoint, dev, str(store) if store else None)
-    arrays = evaluate(model, data, split, dev, cfg, keep=True)["_arrays"]
+    arrays = evaluate(model, data, split, dev, cfg, keep=True).arrays
     idx = arrays["index"]
     cols = {"sample_id": data.sample_id[idx].tolist(), "index": idx.tolist()}
     if data.task == "contact":
