@@ -126,3 +126,23 @@ def test_info_table_columns_line_up_with_string_arrays(syn, capsys):
     table = [line for line in table if not line.startswith("failed")]
     assert any("string" in line for line in table) and any("bfloat16" in line for line in table)
     assert len({line.index(" MB") for line in table}) == 1  # one column for sizes, whatever the dtype's name
+
+
+def test_missing_paper_models_stop_before_any_work_with_how_to_get_them(tmp_path, monkeypatch, capsys):
+    """An offline node without the weights: one line naming the model, the cache looked in and the ways
+    to get it, and nothing simulated or read first."""
+    from huggingface_hub import constants
+
+    from thinkjepa_cache.cli import main
+
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "empty-cache"))
+    data = tmp_path / "nodata"
+    code, _, err = run_main(main, ["build", "--dataset", "physion-sim", "--root", data, "--models", "paper",
+                                   "--store", tmp_path / "s.zarr"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    for fragment in ("facebook/vjepa2-vitl-fpc64-256", "empty-cache", "HF_HUB_OFFLINE", "--models DIR", "--vjepa"):
+        assert fragment in err, fragment
+    assert not data.exists() and not (tmp_path / "s.zarr").exists()  # nothing simulated, no store begun
+    code, _, err = run_main(main, ["build", "--dataset", "physion-sim", "--vjepa", str(tmp_path), "--models", "tiny"], capsys)
+    assert code == 2 and "no config.json" in err

@@ -36,17 +36,18 @@ def build(
 
     if limit is not None and limit < 1:  # options first: nothing is simulated or read for a bad one
         raise UserError("--limit must be >= 1")
-    pipe = resolve_pipeline(dataset)
-    root, rows = load_rows(pipe, root, manifest)
-    from ..build import Models, pick_dtype, run_build
-    from ..devices import pick_device
-    from ..encoders.resolve import resolve_models
-
     if workers is not None and workers < 1:
         raise UserError("--workers must be >= 1")
     if workers is not None and scheduler:
         raise UserError("pass --workers (a local cluster) or --scheduler (an existing one), not both")
+    from ..build import Models, pick_dtype, run_build
+    from ..devices import pick_device
+    from ..encoders.resolve import check_available, resolve_models
+
+    pipe = resolve_pipeline(dataset)
     choice = resolve_models(pipe, models, vjepa, vlm)
+    check_available(choice)  # a missing model stops here, before any data is simulated or read
+    root, rows = load_rows(pipe, root, manifest)
     shard = pipe.store.shard_samples
     n = len(rows) if limit is None else min(-(-limit // shard) * shard, len(rows))
     with progress_bar("build", n, not no_progress) as advance:

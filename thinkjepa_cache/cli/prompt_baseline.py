@@ -41,7 +41,7 @@ def prompt_baseline(
     from ..decode import prepare_sample
     from ..devices import pick_device
     from ..encoders.qwen import QwenThinker
-    from ..encoders.resolve import resolve_models
+    from ..encoders.resolve import check_available, resolve_models
     from ..pipeline import resolve_pipeline
     from ..prompt_baseline import PROMPT, parse_waypoints, score
     from ..manifest import load_rows
@@ -50,12 +50,14 @@ def prompt_baseline(
     if pipe.dataset.task != "trajectory":
         raise UserError(f"--dataset {pipe.dataset.name}: the prompt-only baseline predicts hand trajectories "
                         f"(egodex, egoexo4d), not {pipe.dataset.task}")
+    choice = resolve_models(pipe, models, None, vlm)
+    check_available(choice, ("vlm",))
     root, rows = load_rows(pipe, root, manifest)
     picked = [(i, r) for i, r in enumerate(rows) if split == "all" or r["split"] == split][:limit]
     if not picked:
         raise UserError(f"no manifest rows in split {split!r}")
     dev = pick_device(device)
-    thinker = QwenThinker(resolve_models(pipe, models, None, vlm).vlm, pipe.vlm, dev, pick_dtype("auto", dev))
+    thinker = QwenThinker(choice.vlm, pipe.vlm, dev, pick_dtype("auto", dev))
     prompt = PROMPT.format(frames=pipe.sampling.future_frames, waypoints=waypoints)
     answers, targets, valid, records, failures = [], [], [], [], {}
     with progress_bar("prompt-baseline", len(picked), not no_progress) as advance:
