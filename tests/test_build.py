@@ -300,7 +300,8 @@ def test_missing_chunk_fails_verify(sim_store, tmp_path, cache_cli):
 
 
 def test_missing_root_and_default_simulation(tmp_path, cache_cli, monkeypatch):
-    code, _, err = cache_cli("build", "--dataset", "physion", "--root", tmp_path / "none", "--store", tmp_path / "s.zarr")
+    code, _, err = cache_cli("build", "--dataset", "physion", "--root", tmp_path / "none", "--store", tmp_path / "s.zarr",
+                             "--models", "tiny")  # (paper models that are missing would be reported first)
     assert code == 2 and "THINKJEPA_DATA_PHYSION" in err and "Physion" in err
     text = (REPO / "pipelines" / "physion-sim.toml").read_text().replace("per_scenario = 32", "per_scenario = 1")
     text = text.replace('scenarios = ["collide", "roll", "drop", "dominoes", "support", "contain"]', 'scenarios = ["drop", "roll"]')
