@@ -146,3 +146,22 @@ def test_missing_paper_models_stop_before_any_work_with_how_to_get_them(tmp_path
     assert not data.exists() and not (tmp_path / "s.zarr").exists()  # nothing simulated, no store begun
     code, _, err = run_main(main, ["build", "--dataset", "physion-sim", "--vjepa", str(tmp_path), "--models", "tiny"], capsys)
     assert code == 2 and "no config.json" in err
+
+
+def test_a_tokenizer_without_a_video_chat_template_is_a_user_error(tmp_path, pipe):
+    """A bad checkpoint is the user's to fix: one line at model load, not a per-sample failure."""
+    import shutil
+
+    from thinkjepa_cache.encoders.qwen import QwenThinker
+    from thinkjepa_cache.encoders.resolve import resolve_models
+    from thinkjepa_cache.errors import UserError
+
+    folder = tmp_path / "vlm"
+    shutil.copytree(resolve_models(pipe, "tiny").vlm, folder)
+    cfg = json.loads((folder / "tokenizer_config.json").read_text())
+    cfg["chat_template"] = "{% for m in messages %}{{ m['role'] }}{% endfor %}"
+    (folder / "tokenizer_config.json").write_text(json.dumps(cfg))
+    for extra in folder.glob("chat_template.*"):
+        extra.unlink()
+    with pytest.raises(UserError, match="video placeholder"):
+        QwenThinker(str(folder), pipe.vlm, torch.device("cpu"), torch.float32)

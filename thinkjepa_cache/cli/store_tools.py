@@ -19,7 +19,8 @@ def info(store: Path = typer.Argument(..., help="A thinkjepa Zarr store.")) -> N
 
 @app.command()
 def verify(store: Path = typer.Argument(..., help="A thinkjepa Zarr store.")) -> None:
-    """Check every committed sample: readable, finite, right shapes. Exit 0 if all good, 1 otherwise."""
+    """Check every committed sample: readable, finite, shards present, first-axis lengths, token lengths
+    and frame indices sane. Exit 0 if all good, 1 otherwise."""
     from ..inspection import verify_store
 
     problems, checked = verify_store(store)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..errors import SampleError
+from ..errors import SampleError, UserError
 from ..pipeline import VLMSection
 from ..preprocess import qwen_pixels
 from .resolve import weights_identity
@@ -71,8 +71,6 @@ class QwenThinker:
         self.num_layers = c.text_config.num_hidden_layers
         bad = [l for l in cfg.layers if l >= self.num_layers]
         if bad:
-            from ..errors import UserError
-
             raise UserError(f"vlm.layers {bad} out of range: {name_or_path} has {self.num_layers} decoder layers (0-{self.num_layers - 1})")
         self.video_id = c.video_token_id
         self.eos = {c.text_config.eos_token_id} if isinstance(c.text_config.eos_token_id, int) else set(c.text_config.eos_token_id or [])
@@ -90,7 +88,8 @@ class QwenThinker:
             self.model.model.visual.register_forward_hook(_without_deepstack)
         self.wrapper = "<|vision_start|><|video_pad|><|vision_end|>"
         if self.template.count(self.wrapper) != 1:
-            raise SampleError(f"{name_or_path}: chat template has no single video placeholder")
+            raise UserError(f"{name_or_path}: its chat template does not render one video placeholder "
+                            f"({self.wrapper}) for a video message; use a Qwen3-VL checkpoint's tokenizer")
 
     def template_for(self, prompt: str) -> str:
         """The chat template text for one prompt (one video, then the prompt), cached per prompt."""
