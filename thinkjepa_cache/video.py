@@ -7,6 +7,8 @@ indexed the same way and its timestamps are reported in errors, not used for sam
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
+from contextlib import contextmanager
 from pathlib import Path
 
 import av
@@ -15,24 +17,31 @@ import numpy as np
 from .errors import SampleError
 
 
-def probe(path: str | os.PathLike) -> tuple[int, float, int, int]:
-    """(num_frames, fps, height, width) without decoding; counts packets when the header has no count."""
+@contextmanager
+def _video(path: str | os.PathLike, failure: Callable[[Exception], str]):
+    """(container, first video stream) of `path`; a missing file, no video stream or an FFmpeg error
+    becomes a SampleError naming the file (`failure` words the last one)."""
     try:
         with av.open(str(path)) as c:
             if not c.streams.video:
                 raise SampleError(f"{path}: no video stream")
-            s = c.streams.video[0]
-            fps = float(s.average_rate or s.guessed_rate or 0.0)
-            n = s.frames
-            if n <= 0:
-                n = sum(1 for p in c.demux(s) if p.size)
-            return int(n), fps, int(s.codec_context.height), int(s.codec_context.width)
+            yield c, c.streams.video[0]
     except SampleError:
         raise
     except FileNotFoundError:
         raise SampleError(f"{path}: file not found") from None
     except (av.error.FFmpegError, ValueError, OSError) as e:
-        raise SampleError(f"{path}: cannot open video ({type(e).__name__}: {e})") from None
+        raise SampleError(f"{path}: {failure(e)}") from None
+
+
+def probe(path: str | os.PathLike) -> tuple[int, float, int, int]:
+    """(num_frames, fps, height, width) without decoding; counts packets when the header has no count."""
+    with _video(path, lambda e: f"cannot open video ({type(e).__name__}: {e})") as (c, s):
+        fps = float(s.average_rate or s.guessed_rate or 0.0)
+        n = s.frames
+        if n <= 0:
+            n = sum(1 for p in c.demux(s) if p.size)
+        return int(n), fps, int(s.codec_context.height), int(s.codec_context.width)
 
 
 def read_frames(path: str | os.PathLike, indices: np.ndarray) -> np.ndarray:
@@ -46,23 +55,17 @@ def read_frames(path: str | os.PathLike, indices: np.ndarray) -> np.ndarray:
     last = wanted[-1]
     got: dict[int, np.ndarray] = {}
     k, t = -1, 0.0
-    try:
-        with av.open(str(path)) as c:
-            if not c.streams.video:
-                raise SampleError(f"{path}: no video stream")
-            s = c.streams.video[0]
-            for k, frame in enumerate(c.decode(s)):
-                t = float(frame.time or 0.0)
-                if k in wanted:
-                    got[k] = frame.to_ndarray(format="rgb24")
-                if k >= last:
-                    break
-    except SampleError:
-        raise
-    except FileNotFoundError:
-        raise SampleError(f"{path}: file not found") from None
-    except (av.error.FFmpegError, ValueError, OSError) as e:
-        raise SampleError(f"{path}: decode error after frame {k} (t={t:.3f}s): {type(e).__name__}: {e}") from None
+
+    def failure(e: Exception) -> str:  # names the last frame decoded and its timestamp
+        return f"decode error after frame {k} (t={t:.3f}s): {type(e).__name__}: {e}"
+
+    with _video(path, failure) as (c, s):
+        for k, frame in enumerate(c.decode(s)):
+            t = float(frame.time or 0.0)
+            if k in wanted:
+                got[k] = frame.to_ndarray(format="rgb24")
+            if k >= last:
+                break
     if last not in got:
         raise SampleError(f"{path}: video ends at frame {k} (t={t:.3f}s) but the sampling needs frame {last}")
     shapes = {got[i].shape for i in wanted}

@@ -7,18 +7,19 @@ from pathlib import Path
 import typer
 
 from ..errors import UserError
-from ..progress import progress_bar
 from ..manifest import load_rows
+from ..progress import progress_bar
 from . import app
+from .data_options import Dataset, Manifest, Models, Root
 
 
 @app.command()
 def build(
-    dataset: str = typer.Option(..., help="Dataset name (pipelines/NAME.toml) or a pipeline .toml."),
-    root: Path = typer.Option(None, help="Dataset folder (default: the pipeline's data folder or $THINKJEPA_DATA_<NAME>)."),
-    manifest: Path = typer.Option(None, help="Manifest file; default <root>/manifest.parquet, else walk the root."),
+    dataset: Dataset,
+    root: Root = None,
+    manifest: Manifest = None,
     store: Path = typer.Option(Path("cache.zarr"), help="Output Zarr store."),
-    models: str = typer.Option(None, help="paper | tiny | DIR (default: the pipeline's)."),
+    models: Models = None,
     vjepa: str = typer.Option(None, help="Override the V-JEPA 2 checkpoint (hub id or folder)."),
     vlm: str = typer.Option(None, help="Override the Qwen3-VL checkpoint (hub id or folder)."),
     device: str = typer.Option("auto", help="auto | cpu | cuda[:N]."),

@@ -12,12 +12,13 @@ from ..errors import UserError
 from ..manifest import assign_splits, write_manifest
 from ..pipeline import check_split_ratios, resolve_pipeline
 from . import app
+from .data_options import Dataset, Root
 
 
 @app.command()
 def manifest(
-    dataset: str = typer.Option(..., help="Dataset name (a pipeline in pipelines/) or a pipeline .toml."),
-    root: Path = typer.Option(None, help="Dataset folder; default: the pipeline's data folder."),
+    dataset: Dataset,
+    root: Root = None,
     out: Path = typer.Option(None, help="Manifest file (.parquet, .csv, .jsonl); default: <root>/manifest.parquet."),
     train: float = typer.Option(None, help="Train ratio (default from the pipeline)."),
     val: float = typer.Option(None, help="Val ratio."),

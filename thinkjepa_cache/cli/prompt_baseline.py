@@ -10,14 +10,15 @@ import typer
 from ..errors import SampleError, UserError
 from ..progress import progress_bar
 from . import app
+from .data_options import Dataset, Manifest, Models, Root
 
 
 @app.command("prompt-baseline")
 def prompt_baseline(
-    dataset: str = typer.Option(..., help="A trajectory dataset (egodex, egoexo4d) or its pipeline .toml."),
-    root: Path = typer.Option(None, help="Dataset folder (default: the pipeline's data folder)."),
-    manifest: Path = typer.Option(None, help="Manifest file; default <root>/manifest.parquet, else walk the root."),
-    models: str = typer.Option(None, help="paper | tiny | DIR (default: the pipeline's); only the VLM is loaded."),
+    dataset: Dataset,
+    root: Root = None,
+    manifest: Manifest = None,
+    models: Models = None,
     vlm: str = typer.Option(None, help="Override the Qwen3-VL checkpoint (hub id or folder)."),
     split: str = typer.Option("test", help="Manifest split to score: train | val | test | all."),
     limit: int = typer.Option(None, help="Only the first N samples of the split."),

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import typer
 
 from . import app
+from .run_options import Checkpoint, Device, Run, Split, Store, open_run
 
 
 def metrics_table(metrics: dict) -> str:
@@ -24,21 +23,14 @@ def gain_line(gain: dict) -> str:
 
 @app.command("eval")
 def evaluate_cmd(
-    run: Path = typer.Option(..., help="Run folder written by `fit`."),
-    split: str = typer.Option("test", help="train | val | test | all"),
-    checkpoint: str = typer.Option(None, help="best | last (default: the run's --select)."),
-    store: Path = typer.Option(None, help="Another store of the same layout (default: the run's)."),
-    device: str = typer.Option("auto"),
+    run: Run, split: Split = "test", checkpoint: Checkpoint = None, store: Store = None, device: Device = "auto",
 ) -> None:
     """Evaluate with the paper's metrics (docs/metrics.md) and the guidance gain; ROC or trajectory plots."""
-    from thinkjepa_cache.devices import pick_device
-
-    from ..loop import evaluate, guidance_gain, load_run, write_json
+    from ..loop import evaluate, guidance_gain, write_json
     from ..metrics import roc_curve
     from ..plots import roc_plot, trajectory_plot
 
-    dev = pick_device(device)
-    model, data, cfg = load_run(run, checkpoint, dev, str(store) if store else None)
+    model, data, cfg, dev = open_run(run, checkpoint, store, device)
     result = evaluate(model, data, split, dev, cfg, keep=True)
     metrics, arrays = result.row(), result.arrays
     gain = guidance_gain(model, data, split, dev, cfg, metrics)

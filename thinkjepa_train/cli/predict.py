@@ -7,27 +7,22 @@ from pathlib import Path
 import typer
 
 from . import app
+from .run_options import Checkpoint, Device, Run, Split, Store, open_run
 
 
 @app.command()
 def predict(
-    run: Path = typer.Option(..., help="Run folder written by `fit`."),
-    split: str = typer.Option("test", help="train | val | test | all"),
+    run: Run, split: Split = "test",
     out: Path = typer.Option(None, help="Parquet file (default RUN/predictions-<split>.parquet)."),
-    checkpoint: str = typer.Option(None, help="best | last (default: the run's --select)."),
-    store: Path = typer.Option(None, help="Another store of the same layout (default: the run's)."),
-    device: str = typer.Option("auto"),
+    checkpoint: Checkpoint = None, store: Store = None, device: Device = "auto",
 ) -> None:
     """One row per sample with its sample_id: prob and label (contact) or pred/true trajectories (flattened)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from thinkjepa_cache.devices import pick_device
+    from ..loop import evaluate
 
-    from ..loop import evaluate, load_run
-
-    dev = pick_device(device)
-    model, data, cfg = load_run(run, checkpoint, dev, str(store) if store else None)
+    model, data, cfg, dev = open_run(run, checkpoint, store, device)
     arrays = evaluate(model, data, split, dev, cfg, keep=True).arrays
     idx = arrays["index"]
     cols = {"sample_id": data.sample_id[idx].tolist(), "index": idx.tolist()}
