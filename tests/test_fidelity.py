@@ -38,16 +38,16 @@ def test_enc_tokens_uses_only_the_first_n_prefill_tokens(syn):
 
 def test_full_attention_is_the_release_bidirectional_form():
     torch.manual_seed(0)
-    causal = Predictor(in_dim=16, dim=32, depth=2, heads=2, grid=(2, 2)).eval()
-    full = Predictor(in_dim=16, dim=32, depth=2, heads=2, grid=(2, 2), attention="full").eval()
+    causal = Predictor(in_dim=16, dim=32, depth=2, heads=2, grid=(2, 2), action_dim=3).eval()
+    full = Predictor(in_dim=16, dim=32, depth=2, heads=2, grid=(2, 2), action_dim=3, attention="full").eval()
     full.load_state_dict(causal.state_dict())
-    past = torch.randn(2, 3, 4, 16)
-    later = past.clone()
-    later[:, 2] += 5.0  # only the last context step changes
+    past, actions = torch.randn(2, 2, 4, 16), torch.randn(2, 5, 3)
+    later = actions.clone()
+    later[:, 4] += 5.0  # only the last predicted step's action changes
     with torch.no_grad():
-        c0, c1 = causal(past, 2, all_positions=True), causal(later, 2, all_positions=True)
-        f0, f1 = full(past, 2, all_positions=True), full(later, 2, all_positions=True)
-    assert torch.allclose(c0[:, :2], c1[:, :2], atol=1e-6)  # causal: steps 0-1 never see step 2
+        c0, c1 = causal(past, 3, actions=actions), causal(past, 3, actions=later)
+        f0, f1 = full(past, 3, actions=actions), full(past, 3, actions=later)
+    assert torch.allclose(c0[:, :2], c1[:, :2], atol=1e-6)  # causal: earlier predictions never see step 4
     assert not torch.allclose(f0[:, :2], f1[:, :2], atol=1e-3)  # full: every token sees every step
     with pytest.raises(Exception, match="--attention"):
         TrainConfig(attention="sideways").validate()

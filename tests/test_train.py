@@ -104,21 +104,21 @@ def open_guidance(m: WorldModel) -> None:
                 torch.nn.init.normal_(prm, std=0.1)
 
 
-def test_causality_prediction_at_step_t_ignores_later_context():
+def test_causality_prediction_at_step_t_ignores_later_steps():
+    """The prediction for step t is a function of steps <= t: later actions (the only inputs after the
+    context) change only the predictions from their own step on."""
     torch.manual_seed(0)
     p = Predictor(in_dim=16, dim=32, depth=2, heads=2, grid=(2, 2), action_dim=3).eval()
-    past = torch.randn(2, 4, 4, 16)
+    past = torch.randn(2, 2, 4, 16)  # 2 context steps, then 4 predicted ones (absolute steps 2-5)
     actions = torch.randn(2, 6, 3)
     with torch.no_grad():
-        ref = p(past, 2, actions=actions, all_positions=True)  # [B, 6, P, D]
-        for t in range(5):
-            later = past.clone()
-            later[:, t + 1:] += torch.randn_like(later[:, t + 1:]) * 5  # context after step t changes
+        ref = p(past, 4, actions=actions)  # [B, 4, P, D]
+        for t in range(2, 5):
             acts = actions.clone()
-            acts[:, t + 1:] = torch.randn_like(acts[:, t + 1:])
-            out = p(later, 2, actions=acts, all_positions=True)
-            assert torch.allclose(out[:, :t + 1], ref[:, :t + 1], atol=1e-5), f"step <= {t} saw the future"
-            assert not torch.allclose(out[:, t + 1:], ref[:, t + 1:])
+            acts[:, t + 1:] = torch.randn_like(acts[:, t + 1:])  # actions after step t change
+            out = p(past, 4, actions=acts)
+            assert torch.allclose(out[:, :t - 1], ref[:, :t - 1], atol=1e-5), f"step <= {t} saw a later step"
+            assert not torch.allclose(out[:, t - 1:], ref[:, t - 1:])
     mask = frame_causal_mask(3, 2)
     assert mask.tolist()[2] == [True, True, True, True, False, False]  # token 2 is at step 1: sees steps 0-1
 

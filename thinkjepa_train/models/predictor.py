@@ -177,8 +177,8 @@ class Predictor(nn.Module):
         self.out_proj = nn.Linear(dim, in_dim)
         self.probe: GuidanceProbe | None = None  # set during evaluation to record guidance statistics
 
-    def forward(self, past: torch.Tensor, future_steps: int, guidance=None, actions: torch.Tensor | None = None,
-                all_positions: bool = False) -> torch.Tensor:
+    def forward(self, past: torch.Tensor, future_steps: int, guidance=None, actions: torch.Tensor | None = None
+                ) -> torch.Tensor:
         b, tp, p, _ = past.shape
         steps = tp + future_steps
         x = self.in_proj(past).reshape(b, tp * p, self.dim)  # [B, tp*P, dim]
@@ -199,4 +199,4 @@ class Predictor(nn.Module):
             if stats:
                 self.probe.add(i, stats)
         out = self.out_proj(self.norm(x)).reshape(b, steps, p, -1)  # [B, steps, P, D]
-        return out if all_positions else out[:, tp:]
+        return out[:, tp:]  # [B, tf, P, D]
