@@ -165,3 +165,24 @@ def test_a_tokenizer_without_a_video_chat_template_is_a_user_error(tmp_path, pip
         extra.unlink()
     with pytest.raises(UserError, match="video placeholder"):
         QwenThinker(str(folder), pipe.vlm, torch.device("cpu"), torch.float32)
+
+
+CACHE_BAD_INPUTS = [  # stage one: argv -> exit code, fragment; none of them may simulate or write anything
+    (["build", "--dataset", "physion-sim", "--limit", "0"], 2, "--limit must be >= 1"),
+    (["build", "--dataset", "physion-sim", "--workers", "0"], 2, "--workers must be >= 1"),
+    (["build", "--dataset", "physion-sim", "--workers", "2", "--scheduler", "tcp://127.0.0.1:1"], 2, "not both"),
+    (["build", "--dataset", "nosuchdataset"], 2, "nosuchdataset"),
+    (["prompt-baseline", "--dataset", "egodex", "--waypoints", "0"], 2, "--waypoints"),
+    (["prompt-baseline", "--dataset", "egodex", "--split", "holdout"], 2, "--split"),
+]
+
+
+@pytest.mark.parametrize("argv,code,fragment", CACHE_BAD_INPUTS, ids=[" ".join(a[:4]) for a, _, _ in CACHE_BAD_INPUTS])
+def test_stage_one_bad_input_is_one_line_before_any_work(tmp_path, capsys, argv, code, fragment):
+    from thinkjepa_cache.cli import main
+
+    data = tmp_path / "data"
+    got, out, err = run_main(main, [*argv, "--root", data, *(["--store", tmp_path / "s.zarr"] if argv[0] == "build" else [])],
+                             capsys)
+    assert got == code and fragment in err and len(err.strip().splitlines()) == 1, (argv, out, err)
+    assert not data.exists() and not (tmp_path / "s.zarr").exists()  # nothing simulated, no store begun

@@ -189,6 +189,30 @@ def guidance_gain(model: WorldModel, data: StoreData, split: str, device: torch.
             "permuted_metrics": {k: v for k, v in permuted.items() if isinstance(v, float)}}
 
 
+def wrap_ddp(model: WorldModel, device: torch.device, world: int) -> torch.nn.Module:
+    """The model as the training step calls it: DDP-wrapped under torchrun, itself otherwise."""
+    if world == 1:
+        return model
+    from torch.nn.parallel import DistributedDataParallel
+
+    return DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+
+def announce(echo, cfg: TrainConfig, data: StoreData, model: WorldModel, n_train: int, total: int,
+             device: torch.device) -> None:
+    """The run in one line (echo None: say nothing), and a warning when the eval split is too small to
+    pick a best epoch on. An empty eval split stops here, on every rank, before any training."""
+    n_eval = len(data.indices(cfg.eval_split))
+    if echo is None:
+        return
+    n_params = sum(p.numel() for p in model.parameters())
+    echo(f"task {data.task}, model {cfg.model}, conditioning {cfg.conditioning}, {n_params / 1e6:.2f}M parameters, "
+         f"{n_train} train samples, {total} steps on {device}")
+    if n_eval < SMALL_EVAL_SPLIT and cfg.select == "best":
+        echo(f"warning: the {cfg.eval_split} split has {n_eval} samples (< {SMALL_EVAL_SPLIT}): choosing the best "
+             "epoch on it is noisy (ties go to the lower val loss); --select last uses the final weights")
+
+
 def open_run_folder(out: Path, resume: bool) -> bool:
     """Make the run folder; True when there is a run in it to resume. A folder holding a run is refused
     without --resume; --resume on a folder with no checkpoint starts the run."""
@@ -222,11 +246,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     out = Path(out)
     resume = open_run_folder(out, resume)
     model = build_model(cfg, data.layout, data.task, device)
-    ddp_model = model
-    if world > 1:
-        from torch.nn.parallel import DistributedDataParallel
-
-        ddp_model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    ddp_model = wrap_ddp(model, device, world)
     opt = make_optimizer(model, cfg)
     train_ds = data.dataset("train", full_future=data.task == "rollout")
     loader, sampler = make_loader(train_ds, cfg, shuffle=True, rank=rank, world=world)
@@ -239,14 +259,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
         (out / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "layout": data.layout.to_dict(),
                                                      "task": data.task, "dims": model.dims}, indent=1) + "\n")
     log = Log(out / "metrics.jsonl")
-    n_params = sum(p.numel() for p in model.parameters())
-    n_eval = len(data.indices(cfg.eval_split))  # an empty eval split stops here, before any training
-    if rank == 0:
-        echo(f"task {data.task}, model {cfg.model}, conditioning {cfg.conditioning}, {n_params / 1e6:.2f}M parameters, "
-             f"{len(train_ds)} train samples, {total} steps on {device}")
-        if n_eval < SMALL_EVAL_SPLIT and cfg.select == "best":
-            echo(f"warning: the {cfg.eval_split} split has {n_eval} samples (< {SMALL_EVAL_SPLIT}): choosing the best "
-                 "epoch on it is noisy (ties go to the lower val loss); --select last uses the final weights")
+    announce(echo if rank == 0 else None, cfg, data, model, len(train_ds), total, device)
 
     def meta(epoch: int, batch_in_epoch: int, metrics: dict | None = None) -> dict:
         return {"config": cfg.to_dict(), "task": data.task, "layout": data.layout.to_dict(), "world_size": world, "step": step,
