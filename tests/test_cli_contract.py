@@ -172,6 +172,7 @@ CACHE_BAD_INPUTS = [  # stage one: argv -> exit code, fragment; none of them may
     (["build", "--dataset", "physion-sim", "--workers", "0"], 2, "--workers must be >= 1"),
     (["build", "--dataset", "physion-sim", "--workers", "2", "--scheduler", "tcp://127.0.0.1:1"], 2, "not both"),
     (["build", "--dataset", "nosuchdataset"], 2, "nosuchdataset"),
+    (["build", "--dataset", "physion-sim", "--workers", "2", "--decode-workers", "1"], 2, "--decode-workers is for a single"),
     (["prompt-baseline", "--dataset", "egodex", "--waypoints", "0"], 2, "--waypoints"),
     (["prompt-baseline", "--dataset", "egodex", "--split", "holdout"], 2, "--split"),
 ]

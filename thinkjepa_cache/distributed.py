@@ -48,18 +48,18 @@ def _create(pipe: Pipeline, rows: list[dict], store_path: str, overwrite: bool) 
     open_or_create(Path(store_path), pipe, _models(), rows, overwrite)
 
 
-def _build_shard(pipe: Pipeline, rows: list[dict], root: str, store_path: str, shard: int, retry_failed: bool,
-                 decode_workers: int) -> int:
+def _build_shard(pipe: Pipeline, rows: list[dict], root: str, store_path: str, shard: int, retry_failed: bool) -> int:
+    # decode inline: a dask worker is a daemonic process, which may not start decode processes of its own
     res = run_build(pipe, rows, Path(root), Path(store_path), _models(), retry_failed=retry_failed,
-                    decode_workers=decode_workers, shards=[shard], finalize=False)
+                    decode_workers=0, shards=[shard], finalize=False)
     return res.committed
 
 
 def run_distributed_build(pipe: Pipeline, rows: list[dict], root: Path, store_path: Path, choice: ModelChoice, *,
                           device: str = "auto", dtype: str = "auto", workers: int | None = None,
                           scheduler: str | None = None, overwrite: bool = False, retry_failed: bool = False,
-                          limit: int | None = None, decode_workers: int = 0, progress=lambda n=1: None) -> BuildResult:
-    """Build on a dask cluster: one task per shard; `decode_workers` decode processes per task (0: inline)."""
+                          limit: int | None = None, progress=lambda n=1: None) -> BuildResult:
+    """Build on a dask cluster: one task per shard, decoded inline by the worker that runs it."""
     from distributed import Client, LocalCluster, as_completed
 
     cluster = None
@@ -74,7 +74,7 @@ def run_distributed_build(pipe: Pipeline, rows: list[dict], root: Path, store_pa
         todo, skipped = pending_shards(store, rows, limit, retry_failed)
         progress(skipped)
         futures = {client.submit(_build_shard, pipe, rows_f, str(root), str(store_path), sh, retry_failed,
-                                 decode_workers, pure=False, key=f"thinkjepa-shard-{sh}-{store_path.name}"): sh for sh in todo}
+                                 pure=False, key=f"thinkjepa-shard-{sh}-{store_path.name}"): sh for sh in todo}
         committed = 0
         for fut in as_completed(futures):
             committed += fut.result()  # a task's exception surfaces here

@@ -25,7 +25,7 @@ def build(
     device: str = typer.Option("auto", help="auto | cpu | cuda[:N]."),
     dtype: str = typer.Option("auto", help="Compute dtype: auto (bf16 on GPU, fp32 on CPU) | float32 | bfloat16 | float16."),
     limit: int = typer.Option(None, help="Only the first N samples (rounded up to whole shards); rerun without it to finish."),
-    decode_workers: int = typer.Option(None, help="Decode worker processes (0: decode inline; default: the cores the models leave free; with --workers/--scheduler: per dask worker, default 0)."),
+    decode_workers: int = typer.Option(None, help="Decode worker processes (0: decode inline; default: the cores the models leave free; not with --workers/--scheduler, whose workers decode inline)."),
     workers: int = typer.Option(None, help="Build on a local dask cluster of N workers (models loaded once per worker)."),
     scheduler: str = typer.Option(None, help="Build on an existing dask cluster at this scheduler address."),
     overwrite: bool = typer.Option(False, help="Replace an existing store built with another config."),
@@ -41,6 +41,9 @@ def build(
         raise UserError("--workers must be >= 1")
     if workers is not None and scheduler:
         raise UserError("pass --workers (a local cluster) or --scheduler (an existing one), not both")
+    if (workers is not None or scheduler) and decode_workers:
+        raise UserError("--decode-workers is for a single-process build: dask workers decode inline (a worker process "
+                        "may not start processes of its own); scale with --workers instead")
     from ..build import Models, pick_dtype, run_build
     from ..devices import pick_device
     from ..encoders.resolve import check_available, resolve_models
@@ -58,7 +61,7 @@ def build(
             pick_device(device)  # a bad --device fails here, not on every worker
             res = run_distributed_build(pipe, rows, root, store, choice, device=device, dtype=dtype, workers=workers,
                                         scheduler=scheduler, overwrite=overwrite, retry_failed=retry_failed,
-                                        limit=limit, decode_workers=decode_workers or 0, progress=advance)
+                                        limit=limit, progress=advance)
         else:
             from ..build import auto_decode_workers
 
