@@ -146,6 +146,17 @@ class TrainConfig:
         return json.dumps(self.to_dict(), indent=1)
 
 
+def _fits(value, want) -> bool:
+    """Whether `value` may set a field whose default is `want` (bools are never numbers here)."""
+    if isinstance(want, list):
+        return isinstance(value, list) and all(isinstance(v, str) for v in value)
+    if isinstance(value, bool) != isinstance(want, bool):
+        return False
+    if isinstance(want, float):
+        return isinstance(value, (int, float))
+    return isinstance(value, type(want))
+
+
 def check_values(values: dict, where: str) -> dict:
     """values, checked against TrainConfig's keys and the types of their defaults (ints pass as floats;
     a list field takes a list or a comma string)."""
@@ -157,10 +168,7 @@ def check_values(values: dict, where: str) -> dict:
         want = defaults[key]
         if isinstance(want, list) and isinstance(value, str):
             value = [v.strip() for v in value.split(",") if v.strip()]
-        ok = (isinstance(value, list) and all(isinstance(v, str) for v in value)) if isinstance(want, list) else \
-            isinstance(value, (int, float)) and not isinstance(value, bool) if isinstance(want, float) else \
-            isinstance(value, type(want)) and not (isinstance(value, bool) and not isinstance(want, bool))
-        if not ok:
+        if not _fits(value, want):
             raise UserError(f"{where}: {key} must be a {type(want).__name__}, got {value!r}")
         out[key] = float(value) if isinstance(want, float) else value
     return out

@@ -64,10 +64,10 @@ def select_layers(spec: str, stored: list[int]) -> list[int]:
     return [stored.index(l) for l in wanted]
 
 
-def think_ids(store: Store) -> list[int]:
-    """[<think>, </think>] ids from the store's special_ids attribute."""
+def think_ids(store: Store, pair: bool = False) -> list[int]:
+    """The <think>/</think> ids from the store's special_ids attribute (pair: both, in that order)."""
     ids = (store.attrs.get("special_ids") or {}).get("think")
-    if not ids or len(ids) != 2:
+    if not ids or (pair and len(ids) != 2):
         raise UserError(f"{store.path}: the store does not record the <think> and </think> token ids; "
                         "pass --drop-tokens as ids")
     return [int(i) for i in ids]
@@ -96,10 +96,7 @@ def drop_ids(spec: str, store: Store) -> list[int]:
     if spec in ("", "think-span"):
         return []
     if spec == "think":
-        ids = (store.attrs.get("special_ids") or {}).get("think")
-        if not ids:
-            raise UserError(f"{store.path}: the store does not record the <think> token ids; pass --drop-tokens as ids")
-        return [int(i) for i in ids]
+        return think_ids(store)
     return [int(x) for x in spec.split(",")]
 
 
@@ -155,7 +152,7 @@ class StoreData:
             self.layer_index = select_layers(cfg.layers, stored_layers)
             self.drop = drop_ids(cfg.drop_tokens, store)
             if cfg.drop_tokens == "think-span":
-                self.span = think_ids(store)
+                self.span = think_ids(store, pair=True)
             dc = store.array(f"vlm/{cfg.sources[0]}").shape[-1]
             s_enc = store.array("vlm/enc").shape[2] if "enc" in cfg.sources else 0
             s_ar = store.array("vlm/ar").shape[2] if "ar" in cfg.sources else 0
@@ -244,9 +241,15 @@ class SampleDataset(Dataset):
             self._shard[name] = cached
         return cached[1][i - sh * self.shard_samples]
 
-    def vlm(self, i: int, stream: str) -> dict[str, torch.Tensor]:
+    def spans(self, i: int) -> dict[str, np.ndarray]:
+        """Per stream, the tokens of sample i inside a thinking span (--drop-tokens think-span)."""
+        sm = self.small
+        enc, ar = thinking_span(sm["enc_ids"][i], int(sm["enc_len"][i]), sm["ar_ids"][i], int(sm["ar_len"][i]), *self.span)
+        return {"enc": enc, "ar": ar}
+
+    def vlm(self, i: int, stream: str, span: np.ndarray | None = None) -> dict[str, torch.Tensor]:
         """Masked per-layer token means [L, Dc] (or tokens [L, S, Dc] and mask [S] for xattn); the vision
-        stream is one level of every vision-tower token."""
+        stream is one level of every vision-tower token. `span`: tokens to leave out (think-span)."""
         if stream == "vision":
             states = torch.from_numpy(self.row("vlm/vision", i))[None]  # [1, S_vis, Dc]
             return self._reduce(stream, states, torch.ones(states.shape[1], dtype=torch.bool))
@@ -257,19 +260,17 @@ class SampleDataset(Dataset):
             keep &= np.arange(len(ids)) < self.cfg.enc_tokens  # --enc-tokens N: the first N prefill tokens
         if self.drop:
             keep &= ~np.isin(ids, self.drop)
-        if self.span:
-            sm = self.small
-            spans = thinking_span(sm["enc_ids"][i], int(sm["enc_len"][i]), sm["ar_ids"][i], int(sm["ar_len"][i]), *self.span)
-            keep &= ~spans[0 if stream == "enc" else 1]
+        if span is not None:
+            keep &= ~span
         states = torch.from_numpy(self.row(f"vlm/{stream}", i)[self.layer_index])  # [L, S, Dc]
-        states = states * torch.from_numpy(keep)[None, :, None].to(states.dtype)  # dropped tokens hard-zeroed
         return self._reduce(stream, states, torch.from_numpy(keep))
 
     def _reduce(self, stream: str, states: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Tokens and mask for xattn, else the masked mean per level [L, Dc]."""
-        if self.cfg.conditioning == "xattn" and self.cfg.model in PREDICTOR_MODELS:
-            return {f"{stream}_tok": states, f"{stream}_mask": mask}
+        """Tokens and mask for xattn (tokens left out are hard-zeroed, not only masked), else the masked
+        mean per level [L, Dc]."""
         w = mask.to(states.dtype)
+        if self.cfg.conditioning == "xattn" and self.cfg.model in PREDICTOR_MODELS:
+            return {f"{stream}_tok": states * w[None, :, None], f"{stream}_mask": mask}
         mean = (states * w[None, :, None]).sum(1) / w.sum().clamp(min=1.0)  # [L, Dc]
         return {f"{stream}_mean": mean}
 
@@ -282,8 +283,9 @@ class SampleDataset(Dataset):
         item["future"] = torch.from_numpy(self.row("vjepa/future", i)[:tf])  # [tf, P, D]
         if uses_vlm(self.cfg):
             j = i if self.vlm_from is None else int(self.vlm_from[k])
+            spans = self.spans(j) if self.span else {}
             for s in self.cfg.sources:
-                item.update(self.vlm(j, s))
+                item.update(self.vlm(j, s, spans.get(s)))
         f = lay.frames_per_step
         lo, hi = (self.tp_all - tp) * f, (self.tp_all + tf) * f  # dense frames of this window
         if self.task == "contact":

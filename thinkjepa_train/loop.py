@@ -356,13 +356,14 @@ def rollout_eval(model: WorldModel, data: StoreData, split: str, horizons: list[
         with autocast(device):
             out = model.rollout(batch, blocks)
         pred, true = out["future_hat"].float().cpu().numpy(), batch["future"].float().cpu().numpy()
+        paths = (out["traj"].float().cpu().numpy(), batch["traj"].cpu().numpy(), batch["traj_valid"].cpu().numpy()) \
+            if "traj" in out else None  # moved to the host once per batch, then cut per horizon
         n += len(pred)
         for h in inside:
             steps = -(-h // lay.frames_per_step)
             lat[h].add(pred[:, :steps], true[:, :steps])
-            if "traj" in out:
-                traj[h].add(out["traj"][:, :h].float().cpu().numpy(), batch["traj"][:, :h].cpu().numpy(),
-                            batch["traj_valid"][:, :h].cpu().numpy())
+            if paths is not None:
+                traj[h].add(*(a[:, :h] for a in paths))
     result: dict = {"split": split, "samples": n, "block_frames": block_frames, "horizons": {}}
     for h in horizons:
         if h > avail:

@@ -9,6 +9,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from thinkjepa_cache.errors import UserError
+
+from .conditioning import zero_linear
+
 
 def rope_tables(steps: int, grid: tuple[int, int], head_dim: int, base: float = 10000.0) -> tuple[torch.Tensor, torch.Tensor]:
     """cos/sin [N, head_dim/2] for N = steps*h*w tokens in (t, y, x) order; 1/3 of the pairs per axis.
@@ -68,10 +72,7 @@ class CrossAttention(nn.Module):
         self.ctx_norm = nn.LayerNorm(dim)
         self.q = nn.Linear(dim, dim)
         self.kv = nn.Linear(dim, 2 * dim)
-        self.proj = nn.Linear(dim, dim)
-        if zero_out:
-            nn.init.zeros_(self.proj.weight)
-            nn.init.zeros_(self.proj.bias)
+        self.proj = zero_linear(dim, dim) if zero_out else nn.Linear(dim, dim)
 
     def forward(self, x: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor) -> torch.Tensor:
         b, n, d = x.shape
@@ -165,7 +166,7 @@ class Predictor(nn.Module):
                  attention: str = "causal"):
         super().__init__()
         if dim % heads or (dim // heads) % 2:
-            raise ValueError(f"predictor dim {dim} must split into {heads} heads of even width")
+            raise UserError(f"--dim {dim} must split into --heads {heads} heads of even width (e.g. --dim {heads * 16})")
         self.dim, self.depth, self.heads, self.grid = dim, depth, heads, grid
         self.causal = attention == "causal"
         self.in_proj = nn.Linear(in_dim, dim)

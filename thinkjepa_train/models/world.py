@@ -24,8 +24,6 @@ def resolve_dims(cfg: TrainConfig, layout: Layout) -> dict:
     paper = layout.dim >= 768
     dim = cfg.dim or (384 if paper else 64)
     heads = cfg.heads or (6 if paper else 4)
-    if dim % heads or (dim // heads) % 2:
-        raise UserError(f"--dim {dim} must split into --heads {heads} heads of even width (e.g. --dim {heads * 16})")
     return {"dim": dim, "depth": cfg.depth or (12 if paper else 4), "heads": heads,
             "cond_hidden": cfg.cond_hidden or (512 if dim == 384 else 2 * dim)}
 
