@@ -17,6 +17,8 @@ import torch
 import zarr
 
 from conftest import sim_rows
+from storeutil import assert_same as _assert_same_arrays
+from storeutil import contents as _arrays
 from thinkjepa_cache.build import Models, run_build
 from thinkjepa_cache.encoders.resolve import resolve_models
 from thinkjepa_cache.inspection import verify_store
@@ -29,16 +31,6 @@ from thinkjepa_cache.video import read_frames, write_mp4
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _arrays(path):
-    st = Store.open(path)
-    return {name: arr[:] for name, arr in st.arrays().items()}
-
-
-def _assert_same_arrays(a, b, skip=()):
-    assert a.keys() == b.keys()
-    for k in a:
-        if k not in skip:
-            assert np.array_equal(a[k], b[k]), k
 
 
 def test_store_verifies_and_reads_with_dask(sim_store, cache_cli):
@@ -47,14 +39,12 @@ def test_store_verifies_and_reads_with_dask(sim_store, cache_cli):
     st = Store.open(sim_store)
     assert st.attrs["layers"] == [0, 4, 8, 12, 16, 20, 24, 27]
     assert st.attrs["models"]["vlm"]["sha256"]
-    for name, arr in st.arrays().items():
-        if arr.dtype.kind in "OTU":
-            continue
+    for name in st.array_names():
         raw = da.from_zarr(zarr.open_group(str(sim_store), mode="r")[name])
-        assert raw.shape == arr.shape
+        assert raw.shape == st.shape(name)
         x = dask_array(sim_store, name).compute()
-        assert x.shape == arr.shape
-        if arr.attrs.get("logical_dtype") == "bfloat16":
+        assert x.shape == st.shape(name)
+        if st.on_disk(name)[1] == "bfloat16":
             assert x.dtype == np.float32 and np.isfinite(x).all()
     past = dask_array(sim_store, "vjepa/past")
     assert past.shape == (24, 4, 16, 96)  # [N, Tp/2, P, D]
@@ -253,7 +243,7 @@ def test_broken_videos_are_recorded_failures(sim_root, sim_store, pipe, tiny_mod
     assert "20 samples written" in out and "4 failed" in out
     st = Store.open(store)
     fails = st.failures()
-    ids = st.read("meta/sample_id", slice(None))
+    ids = st.strings("sample_id")
     assert sorted(ids[i] for i in fails) == [f"Collide/collide_000{k}" for k in range(4)]
     assert "collide_0000.mp4" in fails[int(np.flatnonzero(ids == "Collide/collide_0000")[0])]
     assert "frames" in fails[int(np.flatnonzero(ids == "Collide/collide_0003")[0])]
@@ -343,7 +333,7 @@ def test_vision_tokens_and_deepstack_features_when_kept(sim_root, sim_store, pip
     st, ref = Store.open(store), Store.open(sim_store)
     vlm = models.vlm
     s_vis, k = vlm.vision_shape(keep.sampling.vlm_frames)
-    assert st.array("vlm/vision").shape[1:] == (s_vis, vlm.dim) and st.array("vlm/deepstack").shape[1:] == (k, s_vis, vlm.dim)
+    assert st.shape("vlm/vision")[1:] == (s_vis, vlm.dim) and st.shape("vlm/deepstack")[1:] == (k, s_vis, vlm.dim)
     for name in ("vjepa/past", "vlm/enc", "vlm/ar", "vlm/enc_ids"):
         assert np.array_equal(st.read(name, slice(0, 8)), ref.read(name, slice(0, 8))), name
     frames = read_frames(sim_root / sim_rows(sim_root, keep)[0]["video"], st.read("frames/vlm", 0))

@@ -117,14 +117,14 @@ def test_docs_name_every_option_of_every_command():
     assert not missing, missing
 
 
-def test_info_table_columns_line_up_with_string_arrays(syn, capsys):
+def test_info_table_columns_line_up_whatever_the_dtype_names(syn, capsys):
     from thinkjepa_cache.cli import main
 
     code, out, _ = run_main(main, ["info", syn], capsys)
-    assert code == 0
+    assert code == 0 and "tables/samples.parquet" in out
     table = out.split("arrays:\n")[1].splitlines()
-    table = [line for line in table if not line.startswith("failed")]
-    assert any("string" in line for line in table) and any("bfloat16" in line for line in table)
+    table = [line for line in table if not line.startswith(("failed", "tables"))]
+    assert any(" bool " in line for line in table) and any("uint16 (bfloat16)" in line for line in table)
     assert len({line.index(" MB") for line in table}) == 1  # one column for sizes, whatever the dtype's name
 
 

@@ -61,7 +61,7 @@ def assert_failed_with(store: Path, *fragments: str) -> None:
 
 def committed(store: Path) -> dict[str, int]:
     st = Store.open(store)
-    ids = st.array("meta/sample_id")[:].tolist()
+    ids = st.strings("sample_id").tolist()
     return {ids[i]: i for i in np.flatnonzero(st.done_mask())}
 
 
@@ -200,7 +200,7 @@ def test_egoexo4d_joint_mapping_masks_and_failures(tmp_path, cache_cli):
                 np.testing.assert_allclose(st.read("targets/trajectory_camera", i)[t, j], e[:, :3] @ traj[t, j] + e[:, 3],
                                            atol=1e-5)
                 assert valid[t, j] == (not (fr == 30 and inv[j] == "left_wrist"))  # one view: masked
-    assert Store.open(store).array("meta/split")[done["u4"]] == "test"  # val annotations are the test set
+    assert Store.open(store).strings("split")[done["u4"]] == "test"  # val annotations are the test set
 
 
 # ---- BAIR -----------------------------------------------------------------------------------
@@ -309,7 +309,7 @@ def test_bair_frames_actions_and_broken_records(tmp_path, cache_cli):
         np.testing.assert_array_equal(st.read("targets/actions", i), act[:20])
         np.testing.assert_array_equal(st.read("targets/endeffector", i), ee[:20])
         assert st.read("vjepa/past", i).shape[0] == 5  # each frame repeated into one tubelet
-    split = st.array("meta/split")[:].tolist()
+    split = st.strings("split").tolist()
     assert split[done["test/traj_256_to_511/000"]] == "test"
     assert all(split[i] in ("train", "val") for s, i in done.items() if s.startswith("train/"))
 

@@ -12,16 +12,12 @@ import numpy as np
 import pytest
 import torch
 
+from storeutil import assert_same, contents
 from thinkjepa_cache.store import Store
 
 
 def assert_same_arrays(a, b):
-    sa, sb = Store.open(a), Store.open(b)
-    names = set(sa.arrays())
-    assert names == set(sb.arrays())
-    for name in sorted(names):
-        x, y = sa.array(name)[:], sb.array(name)[:]
-        assert np.array_equal(np.asarray(x), np.asarray(y)), name
+    assert_same(contents(a), contents(b))
 
 
 def test_two_dask_workers_build_what_one_process_builds(sim_root, sim_store, tmp_path, cache_cli):

@@ -26,9 +26,11 @@ def test_enc_tokens_uses_only_the_first_n_prefill_tokens(syn):
     k = 0
     i = int(full.indices[k])
     enc = st.read("vlm/enc", i)  # [L, S, Dc]
-    n = int(st.array("vlm/enc_len")[i])
+    n = int(st.read("vlm/enc_len", i))
     assert n > 4  # the cut matters for this sample
-    np.testing.assert_allclose(full[k]["enc_mean"].numpy(), enc[:, :n].mean(1), rtol=1e-5, atol=1e-6)
+    assert full.plan["enc"] == "vlm/enc_mean" and cut.plan["enc"] == "vlm/enc"  # no cached mean serves a cut
+    # the cached mean is over the unrounded states; the stored tokens are their bf16 rounding
+    np.testing.assert_allclose(full[k]["enc_mean"].numpy(), enc[:, :n].mean(1), rtol=0, atol=2e-2)
     np.testing.assert_allclose(cut[k]["enc_mean"].numpy(), enc[:, :4].mean(1), rtol=1e-5, atol=1e-6)
     assert torch.equal(full[k]["ar_mean"], cut[k]["ar_mean"])  # the thinking stream is not cut
     cfg = TrainConfig(store=str(syn), enc_tokens=4, conditioning="xattn")
@@ -110,7 +112,7 @@ def test_streamed_metrics_equal_the_concatenated_ones():
 
 def test_evaluate_streams_and_matches_metrics_of_the_concatenated_outputs(syn, tmp_path):
     from thinkjepa_train.data import make_loader
-    from thinkjepa_train.loop import evaluate, fit, load_run
+    from thinkjepa_train.loop import evaluate, fit, load_run, to_device
     from thinkjepa_train.metrics import latent_metrics
 
     small = dict(dim=32, depth=2, heads=2, log_every=1000, batch_size=3)  # batches that split the shards unevenly
@@ -121,6 +123,7 @@ def test_evaluate_streams_and_matches_metrics_of_the_concatenated_outputs(syn, t
     preds, trues = [], []
     with torch.no_grad():
         for batch in make_loader(data.dataset("all"), cfg, shuffle=False)[0]:
+            batch = to_device(batch, torch.device("cpu"))  # bf16 latents -> float32, as the loop does
             preds.append(model(batch)["future_hat"].numpy())
             trues.append(batch["future"].numpy())
     ref = latent_metrics(np.concatenate(preds), np.concatenate(trues))
@@ -129,7 +132,7 @@ def test_evaluate_streams_and_matches_metrics_of_the_concatenated_outputs(syn, t
 
 
 def test_thinking_span_is_found_across_the_prompt_and_the_generated_tokens():
-    from thinkjepa_train.data import thinking_span
+    from thinkjepa_cache.store import thinking_span
 
     enc, ar = np.array([1, 2, 7, 0]), np.array([3, 4, 8, 5, 6, 0])  # prompt ends with <think>=7; </think>=8
     m_enc, m_ar = thinking_span(enc, 3, ar, 5, 7, 8)
@@ -138,12 +141,28 @@ def test_thinking_span_is_found_across_the_prompt_and_the_generated_tokens():
     assert thinking_span(np.array([1]), 1, np.array([8, 5]), 2, 7, 8)[1].tolist() == [True, False]  # a lone closer
 
 
-@pytest.mark.parametrize("cond", ["film", "xattn"])
-def test_think_span_removal_hard_zeroes_the_span(syn, cond):
-    from thinkjepa_cache.store import Store
+def test_think_span_removal_reads_the_cached_span_free_means_for_film(syn):
+    from thinkjepa_cache.store import Store, thinking_span
     from thinkjepa_train.synthetic import THINK_IDS
 
-    data = StoreData(TrainConfig(store=str(syn), drop_tokens="think-span", conditioning=cond))
+    data = StoreData(TrainConfig(store=str(syn), drop_tokens="think-span"))
+    assert data.plan == {"enc": "vlm/enc_mean_nospan", "ar": "vlm/ar_mean_nospan"} and "vlm/enc" not in data.reads
+    ds, st = data.dataset("train"), Store.open(syn)
+    for k in range(4):
+        i = int(ds.indices[k])
+        n_enc, n_ar = int(st.read("vlm/enc_len", i)), int(st.read("vlm/ar_len", i))
+        span_enc, span_ar = thinking_span(st.read("vlm/enc_ids", i), n_enc, st.read("vlm/ar_ids", i), n_ar, *THINK_IDS)
+        assert span_ar[0] and not span_ar[1:].any()  # the synthetic thinking stream closes the span at token 0
+        item = ds[k]
+        for stream, span, n in (("enc", span_enc, n_enc), ("ar", span_ar, n_ar)):
+            tokens = st.read(f"vlm/{stream}", i)[:, :n][:, ~span[:n]]  # [L, kept, Dc], bf16-rounded
+            np.testing.assert_allclose(item[f"{stream}_mean"].numpy(), tokens.mean(1), rtol=0, atol=2e-2)
+
+
+def test_think_span_removal_hard_zeroes_the_span_for_xattn(syn):
+    from thinkjepa_train.synthetic import THINK_IDS
+
+    data = StoreData(TrainConfig(store=str(syn), drop_tokens="think-span", conditioning="xattn"))
     ds = data.dataset("train")
     k = next(k for k, i in enumerate(ds.indices) if data.small["ar_len"][i] > 2)
     i = int(ds.indices[k])
@@ -152,15 +171,9 @@ def test_think_span_removal_hard_zeroes_the_span(syn, cond):
     data.small["ar_ids"][i, :] = 50
     data.small["ar_ids"][i, 1] = THINK_IDS[1]  # generation closes the span at its second token
     item = ds[k]
-    st = Store.open(syn)
-    enc, ar = st.read("vlm/enc", i), st.read("vlm/ar", i)  # [L, S, Dc]
-    if cond == "film":
-        np.testing.assert_allclose(item["enc_mean"].numpy(), enc[:, :n_enc - 1].mean(1), rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(item["ar_mean"].numpy(), ar[:, 2:n_ar].mean(1), rtol=1e-5, atol=1e-6)
-    else:
-        assert not item["enc_tok"][:, n_enc - 1].any() and not item["ar_tok"][:, :2].any()  # hard zeros
-        assert item["ar_tok"][:, 2:n_ar].abs().sum() > 0
-        assert item["ar_mask"].tolist() == [False, False] + [True] * (n_ar - 2) + [False] * (len(item["ar_mask"]) - n_ar)
+    assert not item["enc_tok"][:, n_enc - 1].any() and not item["ar_tok"][:, :2].any()  # hard zeros
+    assert item["ar_tok"][:, 2:n_ar].abs().sum() > 0
+    assert item["ar_mask"].tolist() == [False, False] + [True] * (n_ar - 2) + [False] * (len(item["ar_mask"]) - n_ar)
 
 
 def test_trajectory_targets_default_to_each_frames_camera_frame(tmp_path):

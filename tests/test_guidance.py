@@ -91,7 +91,7 @@ def cue_store(tmp_path_factory, pipe, tiny_models):
     from thinkjepa_cache.store import Store
 
     st = Store.open(path)
-    past, vlm = st.array("frames/past")[:], st.array("frames/vlm")[:]
+    past, vlm = st.read("frames/past", slice(None)), st.read("frames/vlm", slice(None))
     assert not set(marked) & set(past.ravel().tolist())  # the dense window never shows the cue
     assert set(marked) <= set(vlm[0].tolist())  # the VLM does
     return path

@@ -70,9 +70,9 @@ def test_one_sample_at_paper_scale(tmp_path):
     peak_gib = max(before, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 2**20
     assert proc.returncode == 0, proc.stderr[-3000:]
     st = Store.open(store)
-    assert st.array("vjepa/past").shape == (1, 16, 256, 1024)  # 32 frames -> 16 tubelets x 256 patches
-    assert st.array("vjepa/future").shape == (1, 16, 256, 1024)
-    assert st.array("vlm/enc").shape == (1, 8, 1536, 2048) and st.array("vlm/ar").shape == (1, 8, 16, 2048)
+    assert st.shape("vjepa/past") == (1, 16, 256, 1024)  # 32 frames -> 16 tubelets x 256 patches
+    assert st.shape("vjepa/future") == (1, 16, 256, 1024)
+    assert st.shape("vlm/enc") == (1, 8, 1536, 2048) and st.shape("vlm/ar") == (1, 8, 16, 2048)
     n_enc = int(st.read("vlm/enc_len", 0))
     assert 1000 < n_enc <= 1536  # 16 temporal groups x 64 merged tokens + text (about 1166 in the release)
     ids = st.read("vlm/enc_ids", 0)[:n_enc]

@@ -13,7 +13,7 @@ import pytest
 import zarr
 
 from thinkjepa_cache.errors import UserError
-from thinkjepa_cache.store import Store
+from thinkjepa_cache.store import FORMAT_VERSION, Store
 from thinkjepa_train.config import TrainConfig
 from thinkjepa_train.data import StoreData
 
@@ -48,7 +48,7 @@ def test_odd_resolution_and_variable_frame_rate_videos_build(sim_root, tmp_path,
                                "--decode-workers", "0")
     assert code == 0, out + err
     st = Store.open(store)
-    ids = st.array("meta/sample_id")[:].tolist()
+    ids = st.strings("sample_id").tolist()
     for sid in ("Roll/roll_0000", "Roll/roll_0001"):
         i = ids.index(sid)
         assert st.done_mask()[i]
@@ -81,16 +81,16 @@ def test_a_missing_chunk_stops_the_trainer(tampered):
     bad = tampered("holes.zarr")
     shard = next((bad / "vlm" / "enc" / "c").iterdir())
     shutil.rmtree(shard)
-    with pytest.raises(UserError, match="vlm/enc: shard . .* missing on disk.*thinkjepa-cache verify"):
-        StoreData(TrainConfig(store=str(bad)))
-    StoreData(TrainConfig(store=str(bad), conditioning="none"))  # the baseline does not read vlm/enc
+    with pytest.raises(UserError, match="vlm/enc: shard . .* missing from the store.*thinkjepa-cache verify"):
+        StoreData(TrainConfig(store=str(bad), conditioning="xattn"))
+    StoreData(TrainConfig(store=str(bad)))  # film reads the cached means, not vlm/enc
+    StoreData(TrainConfig(store=str(bad), conditioning="none"))  # the baseline reads no VLM array
 
 
 def test_a_newer_store_version_stops_the_trainer(tampered):
     bad = tampered("newer.zarr")
     meta = json.loads((bad / "zarr.json").read_text())
-    meta["attributes"]["format_version"] = 2
-    meta.pop("consolidated_metadata", None)
+    meta["attributes"]["format_version"] = FORMAT_VERSION + 1
     (bad / "zarr.json").write_text(json.dumps(meta))
     with pytest.raises(UserError, match="newer than this thinkjepa supports"):
         StoreData(TrainConfig(store=str(bad)))

@@ -191,7 +191,7 @@ def test_vlm_token_means_mask_padding_and_dropped_tokens(syn):
     i = int(ds.indices[3])
     st = Store.open(syn)
     ar = st.read("vlm/ar", i)[[0, 2]]  # [2, A, Dc]
-    ids, n = st.array("vlm/ar_ids")[i], int(st.array("vlm/ar_len")[i])
+    ids, n = st.read("vlm/ar_ids", i), int(st.read("vlm/ar_len", i))
     keep = (np.arange(len(ids)) < n) & ~np.isin(ids, THINK_IDS)
     assert not keep[0]  # the </think> marker is left out
     np.testing.assert_allclose(item["ar_mean"].numpy(), ar[:, keep].mean(1), rtol=1e-6)

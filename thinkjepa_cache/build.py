@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import queue
-import shutil
 import threading
 from collections import deque
 from dataclasses import dataclass, field
@@ -19,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import __version__
 from .datasets import get_adapter
 from .decode import PreparedSample, prepare_sample
 from .encoders.qwen import QwenThinker
@@ -27,12 +25,13 @@ from .encoders.resolve import ModelChoice
 from .encoders.vjepa import VJEPAEncoder
 from .errors import SampleError, UserError
 from .pipeline import Pipeline
-from .store import ArraySpec, Store, config_difference, encode, fingerprint, storage_dtype
+from .store import (ArraySpec, Store, StoreDims, config_difference, delete, encode, exists, fingerprint, location,
+                    store_schema, thinking_span)
 
 
 @dataclass
 class BuildResult:
-    store: Path
+    store: str  # the store's location (a path or a URL)
     committed: int  # samples written by this run
     failed: dict[int, str] = field(default_factory=dict)  # every failure recorded in the store
     skipped: int = 0  # samples already committed before this run
@@ -72,41 +71,23 @@ class Models:
         return {"vjepa": self.vjepa.identity, "vlm": self.vlm.identity, "compute_dtype": str(self.dtype).split(".")[-1]}
 
 
-def array_specs(pipe: Pipeline, models: Models) -> list[ArraySpec]:
-    s, v, logical = pipe.sampling, pipe.vlm, pipe.store.dtype
-    sd = storage_dtype(logical)
-    p, d, dc, L = models.vjepa.patches, models.vjepa.dim, models.vlm.dim, len(v.layers)
+def store_dims(pipe: Pipeline, models: Models) -> StoreDims:
+    """The schema's inputs from the pipeline, the loaded models and the dataset adapter."""
+    s, v = pipe.sampling, pipe.vlm
     tub, rep = models.vjepa.tubelet, pipe.vjepa.repeat_frames
-    specs = [
-        ArraySpec("vjepa/past", (s.past_frames * rep // tub, p, d), sd, logical),
-        ArraySpec("vjepa/future", (s.future_frames * rep // tub, p, d), sd, logical),
-        ArraySpec("vlm/enc", (L, v.max_enc_tokens, dc), sd, logical),
-        ArraySpec("vlm/enc_len", (), "int32"),
-        ArraySpec("vlm/enc_ids", (v.max_enc_tokens,), "int32"),
-        ArraySpec("vlm/ar", (L, v.max_new_tokens - 1, dc), sd, logical),  # the fed-back tokens: all but the last
-        ArraySpec("vlm/ar_len", (), "int32"),
-        ArraySpec("vlm/ar_ids", (v.max_new_tokens - 1,), "int32"),
-        ArraySpec("vlm/text", (), "str"),
-        ArraySpec("frames/past", (s.past_frames,), "int32"),
-        ArraySpec("frames/future", (s.future_frames,), "int32"),
-        ArraySpec("frames/vlm", (s.vlm_frames,), "int32"),
-        ArraySpec("frames/boundary", (), "int32"),
-        ArraySpec("meta/sample_id", (), "str"),
-        ArraySpec("meta/split", (), "str"),
-        ArraySpec("meta/source", (), "str"),
-        ArraySpec("meta/num_frames", (), "int32"),
-        ArraySpec("meta/fps", (), "float32"),
-        ArraySpec("done", (), "bool"),
-        ArraySpec("failed", (), "bool"),
-        ArraySpec("failure", (), "str"),
-    ]
-    if v.keep_vision:
-        s_vis, k = models.vlm.vision_shape(s.vlm_frames)
-        specs += [ArraySpec("vlm/vision", (s_vis, dc), sd, logical), ArraySpec("vlm/deepstack", (k, s_vis, dc), sd, logical)]
-    adapter = get_adapter(pipe.dataset.adapter)
-    for name, (shape, dtype) in adapter.target_specs(pipe).items():
-        specs.append(ArraySpec(f"targets/{name}", tuple(shape), dtype))
-    return specs
+    return StoreDims(
+        past_steps=s.past_frames * rep // tub, future_steps=s.future_frames * rep // tub,
+        patches=models.vjepa.patches, dim=models.vjepa.dim, layers=len(v.layers), vlm_dim=models.vlm.dim,
+        enc_tokens=v.max_enc_tokens, ar_tokens=v.max_new_tokens - 1,  # the fed-back tokens: all but the last
+        past_frames=s.past_frames, future_frames=s.future_frames, vlm_frames=s.vlm_frames,
+        logical_dtype=pipe.store.dtype, keep_tokens=pipe.store.keep_tokens, compress_features=pipe.store.compress_features,
+        span_means=len(models.vlm.special_ids.get("think", [])) == 2,
+        vision=models.vlm.vision_shape(s.vlm_frames) if v.keep_vision else None,
+        targets=get_adapter(pipe.dataset.adapter).target_specs(pipe))
+
+
+def array_specs(pipe: Pipeline, models: Models) -> list[ArraySpec]:
+    return store_schema(store_dims(pipe, models))
 
 
 def build_config(pipe: Pipeline, models: Models, rows: list[dict]) -> dict:
@@ -115,29 +96,28 @@ def build_config(pipe: Pipeline, models: Models, rows: list[dict]) -> dict:
             "manifest": fingerprint([[r["sample_id"], r["split"], r["video"], r["label"], r["annotation"]] for r in rows])}
 
 
-def open_or_create(path: Path, pipe: Pipeline, models: Models, rows: list[dict], overwrite: bool) -> Store:
+def open_or_create(loc: str, pipe: Pipeline, models: Models, rows: list[dict], overwrite: bool) -> Store:
     config = build_config(pipe, models, rows)
-    if path.exists() and overwrite:
-        shutil.rmtree(path)
-    if path.exists():
-        store = Store.open(path, mode="r+")
+    if overwrite or Store.is_creating(loc):  # a store half-made by a killed build is ours to recreate
+        delete(loc)
+    if exists(loc):
+        store = Store.open(loc, mode="r+")
         diff = config_difference(store.attrs.get("build", {}), config)
         if diff:
-            raise UserError(f"{path} was built with a different config ({diff[0]}"
+            raise UserError(f"{loc} was built with a different config ({diff[0]}"
                             f"{f'; and {len(diff) - 1} more' if len(diff) > 1 else ''}); pass --overwrite or use another --store")
         return store
     v = pipe.vlm
     attrs = {"dataset": pipe.dataset.name, "task": pipe.dataset.task, "build": config, "layers": v.layers,
              "prompt": v.prompt, "dtype": pipe.store.dtype, "models": models.identity(),
              "special_ids": models.vlm.special_ids,
-             "layer_semantics": "vlm layer l = hidden_states[l+1]: output of decoder layer l; the last is after the final norm",
-             "thinkjepa_version": __version__}
-    def init(store: Store) -> None:
-        for name, key in (("meta/sample_id", "sample_id"), ("meta/split", "split"), ("meta/source", "video")):
-            store.array(name)[:] = np.asarray([r[key] for r in rows], dtype=object)
-
-    return Store.create(path, array_specs(pipe, models), len(rows), pipe.store.shard_samples, pipe.store.clevel,
-                        attrs, init=init)
+             "layer_semantics": "vlm layer l = the raw output of decoder layer l (a forward hook), before any final norm",
+             "means": "vlm/<stream>_mean: float32 mean over the sample's valid tokens of the unrounded states; "
+                      "_nospan: the same with the thinking span (<think> .. </think>, markers included) left out"}
+    samples = {"sample_id": [r["sample_id"] for r in rows], "split": [r["split"] for r in rows],
+               "source": [r["video"] for r in rows]}
+    return Store.create(loc, array_specs(pipe, models), len(rows), pipe.store.shard_samples, pipe.store.clevel,
+                        attrs, samples=samples)
 
 
 class DecodeAhead:
@@ -193,12 +173,20 @@ def _batches(items: list, size: int):
         yield batch
 
 
-def shard_arrays(store_specs: dict[str, ArraySpec], pipe: Pipeline, n: int, results: dict[int, tuple]) -> dict:
-    """Dense numpy rows for one shard from per-sample results (zeros where a sample failed)."""
-    out = {name: np.zeros((n, *sp.shape), dtype=sp.dtype) for name, sp in store_specs.items()
-           if sp.dtype != "str" and name not in ("done", "failed")}
-    out["vlm/enc_ids"][:] = -1
-    out["vlm/ar_ids"][:] = -1
+def masked_means(states: torch.Tensor, keep: np.ndarray | None = None) -> np.ndarray:
+    """[L, S, Dc] states -> [L, Dc] float32 mean over the kept tokens (all when keep is None)."""
+    x = states.detach().float().cpu()
+    if keep is not None:
+        x = x[:, torch.from_numpy(keep)]
+    return (x.sum(1) / max(1, x.shape[1])).numpy()  # [L, Dc]
+
+
+def shard_arrays(specs: dict[str, ArraySpec], pipe: Pipeline, n: int, results: dict[int, tuple],
+                 think: list[int]) -> tuple[dict, list[str]]:
+    """(dense numpy rows for one shard, generated texts) from per-sample results: pad values where a
+    sample is shorter or failed; the per-layer means from the unrounded states."""
+    out = {name: np.full((n, *sp.shape), sp.pad, dtype=sp.dtype) for name, sp in specs.items()
+           if name not in ("done", "failed")}
     text = [""] * n
     logical = pipe.store.dtype
     for k, (prep, enc) in results.items():
@@ -206,11 +194,17 @@ def shard_arrays(store_specs: dict[str, ArraySpec], pipe: Pipeline, n: int, resu
         s_len, a_len = v.enc.shape[1], v.ar.shape[1]
         out["vjepa/past"][k] = encode(enc["past"], logical)
         out["vjepa/future"][k] = encode(enc["future"], logical)
-        out["vlm/enc"][k, :, :s_len] = encode(v.enc, logical)
-        out["vlm/ar"][k, :, :a_len] = encode(v.ar, logical)
+        if "vlm/enc" in out:
+            out["vlm/enc"][k, :, :s_len] = encode(v.enc, logical)
+            out["vlm/ar"][k, :, :a_len] = encode(v.ar, logical)
         out["vlm/enc_len"][k], out["vlm/ar_len"][k] = s_len, a_len
-        out["vlm/enc_ids"][k, :s_len] = v.enc_ids.cpu().numpy()
-        out["vlm/ar_ids"][k, :a_len] = v.ar_ids.cpu().numpy()
+        enc_ids, ar_ids = v.enc_ids.cpu().numpy(), v.ar_ids.cpu().numpy()
+        out["vlm/enc_ids"][k, :s_len], out["vlm/ar_ids"][k, :a_len] = enc_ids, ar_ids
+        out["vlm/enc_mean"][k], out["vlm/ar_mean"][k] = masked_means(v.enc), masked_means(v.ar)
+        if "vlm/enc_mean_nospan" in out:
+            span_enc, span_ar = thinking_span(enc_ids, s_len, ar_ids, a_len, *think)
+            out["vlm/enc_mean_nospan"][k] = masked_means(v.enc, ~span_enc)
+            out["vlm/ar_mean_nospan"][k] = masked_means(v.ar, ~span_ar)
         text[k] = v.text
         if v.vision is not None:
             out["vlm/vision"][k], out["vlm/deepstack"][k] = encode(v.vision, logical), encode(v.deepstack, logical)
@@ -219,8 +213,7 @@ def shard_arrays(store_specs: dict[str, ArraySpec], pipe: Pipeline, n: int, resu
         for name, value in prep.targets.items():
             out[f"targets/{name}"][k] = value
         out["meta/num_frames"][k], out["meta/fps"][k] = prep.num_frames, prep.fps
-    out["vlm/text"] = np.asarray(text, dtype=object)
-    return out
+    return out, text
 
 
 class ShardWriter:
@@ -270,24 +263,24 @@ def pending_shards(store: Store, rows: list[dict], limit: int | None, retry_fail
     return todo, skipped
 
 
-def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path: Path, models: Models, *, overwrite: bool = False,
+def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path, models: Models, *, overwrite: bool = False,
               retry_failed: bool = False, limit: int | None = None, decode_workers: int = 1,
-              progress=lambda n=1: None, shards: list[int] | None = None, finalize: bool = True) -> BuildResult:
+              progress=lambda n=1: None, shards: list[int] | None = None) -> BuildResult:
     """Build (or resume) the store for `rows`; returns counts and the failures of this run.
 
     The store always holds the whole manifest; `limit` builds only the shards holding the first
-    `limit` samples. `shards` restricts the work to those shards (a distributed task's share);
-    `finalize=False` leaves consolidating the metadata to the caller (one writer of zarr.json).
+    `limit` samples. `shards` restricts the work to those shards (a distributed task's share).
     """
-    store = open_or_create(Path(store_path), pipe, models, rows, overwrite)
-    specs = {sp.name: sp for sp in array_specs(pipe, models)}
+    store = open_or_create(location(store_path), pipe, models, rows, overwrite)
+    specs = store.schema()
+    think = models.vlm.special_ids.get("think", [])
     todo, skipped = pending_shards(store, rows, limit, retry_failed, shards)
     progress(skipped)
     jobs = [(i, rows[i]) for sh in todo for i in range(*store.shard_range(sh))]
     bs = max(1, min(pipe.vjepa.batch_size, pipe.vlm.batch_size))
     feeder = DecodeAhead(jobs, root, pipe, decode_workers, ahead=2 * bs + decode_workers)
     writer = ShardWriter(store)
-    result = BuildResult(Path(store_path), 0, skipped=skipped)
+    result = BuildResult(location(store_path), 0, skipped=skipped)
     try:
         for sh in todo:
             lo, hi = store.shard_range(sh)
@@ -308,13 +301,12 @@ def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path: Path, mo
                     results[prep.index - lo] = (prep, enc)
             done_rows = np.array([k in results for k in range(hi - lo)])
             failed_rows = np.array([bool(r) for r in reasons])
-            writer.put(sh, shard_arrays(specs, pipe, hi - lo, results), done_rows, failed_rows, reasons)
+            arrays, texts = shard_arrays(specs, pipe, hi - lo, results, think)
+            writer.put(sh, arrays, done_rows, failed_rows, reasons, texts)
             result.committed += int(done_rows.sum())
             progress(hi - lo)
     finally:
         feeder.close()
         writer.close()
-    if finalize:
-        store.finalize()
     result.failed = store.failures()  # this run's and earlier ones: the exit code reports them all
     return result

@@ -3,8 +3,8 @@
 A worker plugin loads the frozen models once per worker (on GPU machines worker k takes GPU
 k mod count); each task builds whole shards, so every shard has exactly one writer. The store is
 created (or checked against the config) by one task before any shard task starts; shard tasks
-skip committed shards exactly as a single-process build does, so a rerun resumes. The client
-consolidates the metadata once at the end. Progress counts completed shard tasks.
+skip committed shards exactly as a single-process build does, so a rerun resumes. The store may be a
+URL (s3://...): every worker writes its shards there directly. Progress counts completed shard tasks.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from distributed import WorkerPlugin, get_worker
 from .build import BuildResult, Models, open_or_create, pending_shards, pick_dtype, run_build
 from .encoders.resolve import ModelChoice
 from .pipeline import Pipeline
-from .store import Store
+from .store import Store, fingerprint, location
 
 PLUGIN = "thinkjepa-models"
 
@@ -45,17 +45,17 @@ def _models() -> Models:
 
 
 def _create(pipe: Pipeline, rows: list[dict], store_path: str, overwrite: bool) -> None:
-    open_or_create(Path(store_path), pipe, _models(), rows, overwrite)
+    open_or_create(store_path, pipe, _models(), rows, overwrite)
 
 
 def _build_shard(pipe: Pipeline, rows: list[dict], root: str, store_path: str, shard: int, retry_failed: bool) -> int:
     # decode inline: a dask worker is a daemonic process, which may not start decode processes of its own
-    res = run_build(pipe, rows, Path(root), Path(store_path), _models(), retry_failed=retry_failed,
-                    decode_workers=0, shards=[shard], finalize=False)
+    res = run_build(pipe, rows, Path(root), store_path, _models(), retry_failed=retry_failed,
+                    decode_workers=0, shards=[shard])
     return res.committed
 
 
-def run_distributed_build(pipe: Pipeline, rows: list[dict], root: Path, store_path: Path, choice: ModelChoice, *,
+def run_distributed_build(pipe: Pipeline, rows: list[dict], root: Path, store_path, choice: ModelChoice, *,
                           device: str = "auto", dtype: str = "auto", workers: int | None = None,
                           scheduler: str | None = None, overwrite: bool = False, retry_failed: bool = False,
                           limit: int | None = None, progress=lambda n=1: None) -> BuildResult:
@@ -66,15 +66,17 @@ def run_distributed_build(pipe: Pipeline, rows: list[dict], root: Path, store_pa
     if scheduler is None:
         cluster = LocalCluster(n_workers=workers or 1, threads_per_worker=1, processes=True, dashboard_address=None)
     client = Client(scheduler or cluster)
+    store_path = location(store_path)
     try:
         client.register_plugin(ModelsPlugin(choice, pipe, device, dtype))
         rows_f = client.scatter(rows, broadcast=True)
-        client.submit(_create, pipe, rows_f, str(store_path), overwrite, pure=False).result()
-        store = Store.open(Path(store_path))
+        client.submit(_create, pipe, rows_f, store_path, overwrite, pure=False).result()
+        store = Store.open(store_path)
         todo, skipped = pending_shards(store, rows, limit, retry_failed)
         progress(skipped)
-        futures = {client.submit(_build_shard, pipe, rows_f, str(root), str(store_path), sh, retry_failed,
-                                 pure=False, key=f"thinkjepa-shard-{sh}-{store_path.name}"): sh for sh in todo}
+        tag = fingerprint(store_path)
+        futures = {client.submit(_build_shard, pipe, rows_f, str(root), store_path, sh, retry_failed,
+                                 pure=False, key=f"thinkjepa-shard-{sh}-{tag}"): sh for sh in todo}
         committed = 0
         for fut in as_completed(futures):
             committed += fut.result()  # a task's exception surfaces here
@@ -84,6 +86,4 @@ def run_distributed_build(pipe: Pipeline, rows: list[dict], root: Path, store_pa
         client.close()
         if cluster is not None:
             cluster.close()
-    store = Store.open(Path(store_path), mode="r+")
-    store.finalize()
-    return BuildResult(Path(store_path), committed, store.failures(), skipped)
+    return BuildResult(store_path, committed, Store.open(store_path).failures(), skipped)

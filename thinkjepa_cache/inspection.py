@@ -1,62 +1,88 @@
-"""Read-only views of a store: info (sizes, provenance), verify (committed samples sane), inspect (Dask)."""
+"""Read-only views of a store: info (sizes, provenance), verify (the store matches its schema and its
+committed samples are sane), inspect (the lines that open it with Dask and xarray)."""
 
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 
 from .store import Store, dask_array
+from .store.schema import STRING_ARRAYS_V1
 
 
-def _disk_bytes(path: Path) -> int:
-    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file() and p.name != "zarr.json")
-
-
-def store_info(path: Path) -> str:
-    st = Store.open(Path(path))
+def store_info(loc) -> str:
+    st = Store.open(loc)
     done, failures = st.done_mask(), st.failures()
     a = st.attrs
-    lines = [f"{path}: {a['format']} v{a['format_version']}, dataset {a.get('dataset')}, task {a.get('task')}",
+    lines = [f"{st.location}: {a['format']} v{a['format_version']}, dataset {a.get('dataset')}, task {a.get('task')}",
              f"samples: {st.num_samples} total, {int(done.sum())} done, {len(failures)} failed, "
              f"{st.num_samples - int(done.sum()) - len(failures)} pending; shard {st.shard_samples} samples",
              f"models: {json.dumps(a.get('models'))}",
-             f"layers: {a.get('layers')}  prompt: {a.get('prompt')!r}  dtype: {a.get('dtype')}",
-             f"created {a.get('created')} by thinkjepa {a.get('package_version')}", "arrays:"]
+             f"layers: {a.get('layers')}  prompt: {a.get('prompt')!r}  dtype: {a.get('dtype')}"
+             f"  tokens: {'kept' if st.has('vlm/enc') else 'not stored (means only)'}",
+             f"created {a.get('created')} by thinkjepa {a.get('thinkjepa_version', a.get('package_version'))}", "arrays:"]
+    if st.version < 2:
+        lines.insert(1, f"format v1: readable; `thinkjepa-cache upgrade {st.location}` adds the cached guidance means")
     rows = []
-    for name, arr in st.arrays().items():
-        disk = _disk_bytes(st.path / name)
-        raw = int(np.prod(arr.shape)) * arr.dtype.itemsize if arr.dtype.kind not in "OTU" else 0
-        logical = arr.attrs.get("logical_dtype", "")
-        dtype = "string" if arr.dtype.kind in "OTU" else str(arr.dtype) + (f" ({logical})" if logical else "")
-        rows.append((name, str(arr.shape), dtype, f"{disk / 1e6:.3f} MB", f"{raw / disk:.2f}x" if disk and raw else "-"))
-    widths = [max(len(r[k]) for r in rows) for k in range(5)]  # columns as wide as their longest entry
+    for name in st.array_names():
+        shape = st.shape(name)
+        stored, logical, dims, _ = st.on_disk(name)
+        disk = st.stored_bytes(name)
+        raw = int(np.prod(shape)) * np.dtype(stored).itemsize
+        dtype = stored + (f" ({logical})" if logical else "")
+        rows.append((name, str(shape), dtype, ",".join(dims or ()), f"{disk / 1e6:.3f} MB",
+                     f"{raw / disk:.2f}x" if disk else "-"))
+    widths = [max(len(r[k]) for r in rows) for k in range(6)]  # columns as wide as their longest entry
     for r in rows:
-        lines.append("  " + "  ".join(c.ljust(w) if k < 3 else c.rjust(w) for k, (c, w) in enumerate(zip(r, widths))))
+        lines.append("  " + "  ".join(c.ljust(w) if k < 4 else c.rjust(w) for k, (c, w) in enumerate(zip(r, widths))))
+    if st.version >= 2:
+        lines.append("tables: tables/samples.parquet (sample_id, split, source), tables/shards/*.parquet (text, failure)")
     for i, r in sorted(failures.items())[:20]:
         lines.append(f"failed [{i}] {r}")
     return "\n".join(lines)
 
 
-def verify_store(path: Path) -> tuple[list[str], int]:
-    """(problems, samples checked). Reads every committed sample of every per-sample array."""
-    st = Store.open(Path(path))
-    problems: list[str] = []
+def schema_problems(st: Store) -> list[str]:
+    """Every array of the schema is present with the schema's shape on every axis, its dtype and (v2) its
+    dimension names; no array outside the schema."""
+    problems = []
+    schema = st.schema()
+    present = set(st.array_names())
+    n = st.num_samples
+    for name, sp in schema.items():
+        if name not in present:
+            problems.append(f"{name}: in the schema but missing from the store")
+            continue
+        want, got = (n, *sp.shape), st.shape(name)
+        if got != want:
+            axis = next((k for k in range(max(len(want), len(got))) if k >= len(want) or k >= len(got) or want[k] != got[k]))
+            problems.append(f"{name}: shape {got} != schema {want} (axis {axis})")
+        stored, logical, dims, _ = st.on_disk(name)
+        if stored != sp.dtype or logical != sp.logical_dtype:
+            problems.append(f"{name}: dtype {stored}/{logical or '-'} != schema {sp.dtype}/{sp.logical_dtype or '-'}")
+        if st.version >= 2 and tuple(dims or ()) != sp.dimension_names:
+            problems.append(f"{name}: dimension names {dims} != schema {sp.dimension_names}")
+    if st.version >= 2:
+        problems += [f"{name}: not in the store's schema" for name in sorted(present - set(schema))
+                     if name not in STRING_ARRAYS_V1]
+    return problems
+
+
+def verify_store(loc) -> tuple[list[str], int]:
+    """(problems, samples checked). Checks the schema, then reads every committed sample of every array."""
+    st = Store.open(loc)
+    problems = schema_problems(st)
+    if problems:  # reading arrays of the wrong shape would only repeat the same finding per sample
+        return problems, 0
     done = st.done_mask()
     idx = np.flatnonzero(done)
-    n = st.num_samples
-    arrays = st.arrays()
-    for name, arr in arrays.items():
-        if arr.shape[0] != n:
-            problems.append(f"{name}: first axis {arr.shape[0]} != num_samples {n}")
-    problems += st.integrity_problems(["vjepa/past", "vjepa/future", "vlm/enc", "vlm/ar", "done"])
-    enc_len = st.read("vlm/enc_len", slice(None))
-    ar_len = st.read("vlm/ar_len", slice(None))
+    names = [n for n in st.array_names() if n not in ("done", "failed")]
+    problems += st.integrity_problems([n for n in names if n.startswith(("vjepa/", "vlm/"))] + ["done"])
+    enc_len, ar_len = st.read("vlm/enc_len", slice(None)), st.read("vlm/ar_len", slice(None))
+    s_enc, s_ar = st.shape("vlm/enc_ids")[1], st.shape("vlm/ar_ids")[1]
     for i in idx:
-        for name, arr in arrays.items():
-            if arr.dtype.kind in "OTU" or name in ("done", "failed"):
-                continue
+        for name in names:
             try:
                 x = st.read(name, int(i))
             except Exception as e:  # a missing or corrupt chunk
@@ -64,7 +90,7 @@ def verify_store(path: Path) -> tuple[list[str], int]:
                 continue
             if x.dtype.kind == "f" and not np.isfinite(x).all():
                 problems.append(f"sample {i} {name}: non-finite values")
-        if not 0 < enc_len[i] <= arrays["vlm/enc"].shape[2] or not 0 < ar_len[i] <= arrays["vlm/ar"].shape[2]:
+        if not 0 < enc_len[i] <= s_enc or not 0 < ar_len[i] <= s_ar:
             problems.append(f"sample {i}: token lengths out of range (enc {enc_len[i]}, ar {ar_len[i]})")
         b = st.read("frames/boundary", int(i))
         if st.read("frames/past", int(i)).max() >= b or st.read("frames/vlm", int(i)).max() >= b:
@@ -72,18 +98,20 @@ def verify_store(path: Path) -> tuple[list[str], int]:
     return problems, len(idx)
 
 
-def inspect_text(path: Path) -> str:
-    st = Store.open(Path(path))
-    lines = [f"# {path}: open any array lazily as floats (bf16 decoded) with the helper:",
-             "from thinkjepa_cache.store import dask_array",
-             f"past = dask_array('{path}', 'vjepa/past')   # then e.g. past[:8].mean().compute()", "",
-             "# or with Dask directly (bf16 arrays come back as uint16 bits):",
-             "import dask.array as da, zarr",
-             f"raw = da.from_zarr(zarr.open_group('{path}', mode='r')['vjepa/past'])", "", "# arrays:"]
-    for name, arr in st.arrays().items():
-        if arr.dtype.kind in "OTU":
-            lines.append(f"{name:18s} {arr.shape} text")
-            continue
+def inspect_text(loc) -> str:
+    st = Store.open(loc)
+    q = repr(st.location)
+    lines = [f"# {st.location}: open any array lazily as floats (bf16 decoded) with the helpers:",
+             "from thinkjepa_cache.store import dask_array, open_xarray",
+             f"past = dask_array({q}, 'vjepa/past')   # then e.g. past[:8].mean().compute()",
+             f"vlm = open_xarray({q}, 'vlm')          # an xarray Dataset with labelled dimensions", "",
+             "# or with xarray directly (bf16 arrays come back as uint16 bits):",
+             "import xarray as xr",
+             f"ds = xr.open_zarr({q}, group='vjepa', zarr_format=3, consolidated=False)",
+             "# per-sample strings: tables/samples.parquet and tables/shards/*.parquet (pandas.read_parquet)", "",
+             "# arrays:"]
+    for name in st.array_names():
         d = dask_array(st, name)
-        lines.append(f"{name:18s} {d.shape} {d.dtype} chunks={d.chunksize}")
+        dims = st.on_disk(name)[2]
+        lines.append(f"{name:22s} {d.shape} {d.dtype} chunks={d.chunksize} dims={tuple(dims) if dims else '-'}")
     return "\n".join(lines)

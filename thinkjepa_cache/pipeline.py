@@ -90,11 +90,14 @@ class VLMSection:
 
 @dataclass
 class StoreSection:
-    """Store layout: dtype of features, samples per shard (one writer owns a shard), compression level."""
+    """Store layout: dtype of features, samples per shard (one writer owns a shard), compression level,
+    and whether the VLM tokens are kept (cross-attention needs them; FiLM/adaLN read only the means)."""
 
     dtype: str = "bfloat16"  # bfloat16 | float16 | float32
     shard_samples: int = 8
     clevel: int = 3
+    keep_tokens: bool = True  # false: vlm/enc and vlm/ar are not stored (about 50 MB per sample at paper size)
+    compress_features: bool = False  # zstd on the bf16 features: fewer bytes, slower reads (docs/benchmarks.md)
 
 
 @dataclass
@@ -225,6 +228,13 @@ def load_pipeline_file(path: Path) -> Pipeline:
     if not p.dataset.name:
         raise UserError(f"{file}: 'dataset.name' is required")
     return validate(p, file)
+
+
+def pipeline_from_dict(raw: dict, where: str = "store") -> Pipeline:
+    """A Pipeline from its recorded plain data (a store's build.pipeline); keys it lacks take defaults."""
+    hints = typing.get_type_hints(Pipeline)
+    kwargs = {k: _build_section(hints[k], v, k, where) for k, v in raw.items() if k in hints and k != "source_file"}
+    return Pipeline(**kwargs)
 
 
 def pipeline_dir():

@@ -30,7 +30,7 @@ class TrainConfig:
     """Every setting of a run. Printed at the start, saved as config.json in the run folder and inside
     every checkpoint; `fit --config` reads it back (or a TOML file of the same keys)."""
 
-    store: str = opt("cache.zarr", "Stage-one store.")
+    store: str = opt("cache.zarr", "Stage-one store: a path or an fsspec URL (s3://, gs://, memory://).")
     task: str = opt("", "contact | trajectory | rollout (default: the store's task).")
     model: str = opt("jepa", "jepa | vlm-only (the guided predictor, V-JEPA input zeroed) | vlm-mlp | persistence.")
     conditioning: str = opt("film", "film | xattn | adaln | none (the V-JEPA predictor baseline).")
@@ -67,6 +67,8 @@ class TrainConfig:
     device: str = opt("auto", "auto | cpu | cuda[:N]")
     workers: int = opt(0, "DataLoader worker processes.")
     prefetch: int = opt(2, "Batches prefetched per DataLoader worker.")
+    in_memory: bool = opt(False, "Hold the training split in host memory (read once; pinned batches on CUDA); "
+                                 "refused when it does not fit.")
     eval_split: str = opt("val", "Split evaluated each epoch (and used for best-checkpoint selection).")
     select: str = opt("best", "best (val metric, ties by val loss) | last: the checkpoint eval uses.")
     checkpoint_every: int = opt(0, "Also checkpoint every N steps within an epoch (0 = at epoch ends).")

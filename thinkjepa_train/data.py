@@ -1,21 +1,21 @@
-"""Stage-one store -> training batches: lazy per-sample reads, split selection, shard-aware shuffling.
+"""Stage-one store -> training batches: lazy whole-shard reads, split selection, shard-aware shuffling.
 
-Only the per-sample latents and VLM states are read lazily; the small per-sample arrays (lengths,
-token ids, targets, splits) are loaded once. FiLM, adaLN and the VLM-only head need only the masked
-token mean of each VLM layer (a bias-free linear map of a mean is the mean of the mapped tokens), so
-the data path hands them [L, Dc] means; cross-attention gets the tokens and their mask.
+Only the per-sample latents and VLM features are read lazily, a shard at a time; the small per-sample
+arrays (lengths, token ids, targets, splits) are loaded once. FiLM, adaLN and the VLM-only head need
+only the masked token mean of each VLM layer (a bias-free linear map of a mean is the mean of the
+mapped tokens): a v2 store caches those means, so they read [L, Dc] per sample and never the tokens;
+cross-attention, and token filters no cached mean serves, read the tokens. `guidance_plan` decides.
+bf16 latents stay bf16 tensors until they reach the device.
 """
 
 from __future__ import annotations
-
-from pathlib import Path
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
 from thinkjepa_cache.errors import UserError
-from thinkjepa_cache.store import Store, fingerprint
+from thinkjepa_cache.store import Store, fingerprint, location, thinking_span
 
 from .config import PREDICTOR_MODELS, TrainConfig
 from .layout import Layout
@@ -34,12 +34,31 @@ def uses_vlm(cfg: TrainConfig) -> bool:
     return cfg.model == "vlm-mlp" or (cfg.model in PREDICTOR_MODELS and cfg.conditioning != "none")
 
 
-def required_arrays(cfg: TrainConfig, task: str) -> list[str]:
+def guidance_plan(cfg: TrainConfig, store: Store) -> dict[str, str]:
+    """Per VLM stream the cheapest array that serves the options: the cached mean (all valid tokens, or
+    with the thinking span left out) for FiLM/adaLN/vlm-mlp, the tokens for cross-attention and for
+    filters no cached mean serves (--enc-tokens, --drop-tokens think or ids), and v1 stores."""
+    if not uses_vlm(cfg):
+        return {}
+    plan = {}
+    xattn = cfg.conditioning == "xattn" and cfg.model in PREDICTOR_MODELS
+    cached = store.version >= 2  # a v1 store mid-upgrade has means for some shards only
+    for s in cfg.sources:
+        if s == "vision":
+            plan[s] = "vlm/vision"
+            continue
+        suffix = {"": "_mean", "think-span": "_mean_nospan"}.get(cfg.drop_tokens)
+        mean = f"vlm/{s}{suffix}" if suffix else None
+        cut = s == "enc" and cfg.enc_tokens > 0
+        plan[s] = mean if mean and cached and not xattn and not cut and store.has(mean) else f"vlm/{s}"
+    return plan
+
+
+def required_arrays(cfg: TrainConfig, task: str, plan: dict[str, str]) -> list[str]:
     """The store arrays this task, model and conditioning read; checked before training starts."""
-    need = ["vjepa/past", "vjepa/future", "done", "meta/split", "meta/sample_id", "frames/past"]
-    if uses_vlm(cfg):
-        for s in cfg.sources:
-            need += [f"vlm/{s}"] if s == "vision" else [f"vlm/{s}", f"vlm/{s}_len", f"vlm/{s}_ids"]
+    need = ["vjepa/past", "vjepa/future", "done", "frames/past"]
+    for s, name in plan.items():
+        need += [name] if s == "vision" or name.endswith(("_mean", "_nospan")) else [name, f"vlm/{s}_len", f"vlm/{s}_ids"]
     need += {"contact": ["targets/contact"], "trajectory": [trajectory_array(cfg)], "rollout": ["targets/actions"]}[task]
     return need
 
@@ -73,25 +92,6 @@ def think_ids(store: Store, pair: bool = False) -> list[int]:
     return [int(i) for i in ids]
 
 
-def thinking_span(enc_ids: np.ndarray, enc_n: int, ar_ids: np.ndarray, ar_n: int, open_id: int, close_id: int
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Per stream, True for tokens inside a thinking span, markers included. The two streams are read as
-    one sequence (prompt, then generated tokens): the Thinking chat template opens <think> at the end of
-    the prompt, so generation starts inside the span and leaves it at </think>."""
-    inside = False
-    masks = []
-    for ids, n in ((enc_ids, enc_n), (ar_ids, ar_n)):
-        m = np.zeros(len(ids), bool)
-        for k in range(n):
-            if ids[k] == open_id:
-                inside = True
-            m[k] = inside or ids[k] == close_id
-            if ids[k] == close_id:
-                inside = False
-        masks.append(m)
-    return masks[0], masks[1]
-
-
 def drop_ids(spec: str, store: Store) -> list[int]:
     if spec in ("", "think-span"):
         return []
@@ -104,10 +104,16 @@ class StoreData:
     """One store opened for training: checks, layout, split indices and the small arrays in memory."""
 
     def __init__(self, cfg: TrainConfig):
-        self.path = Path(cfg.store)
+        self.path = location(cfg.store)
         store = Store.open(self.path)
         self.cfg, self.task = cfg, resolve_task(cfg, store)
-        missing = [a for a in required_arrays(cfg, self.task) if not store.has(a)]
+        self.plan = guidance_plan(cfg, store)
+        self.reads = required_arrays(cfg, self.task, self.plan)
+        missing = [a for a in self.reads if not store.has(a)]
+        if any(a in ("vlm/enc", "vlm/ar") for a in missing) and store.has("vlm/enc_mean"):
+            why = "--conditioning xattn" if cfg.conditioning == "xattn" else f"--drop-tokens {cfg.drop_tokens!r} / --enc-tokens"
+            raise UserError(f"{self.path}: the store was built without VLM tokens (means only), which {why} needs; "
+                            "use --conditioning film or adaln, or rebuild with --tokens")
         if "vlm/vision" in missing:
             raise UserError(f"{self.path}: --sources vision needs vlm/vision, which this store lacks; "
                             "rebuild it with vlm.keep_vision = true in the pipeline")
@@ -117,7 +123,7 @@ class StoreData:
         if missing:
             raise UserError(f"{self.path}: task {self.task!r} with model {cfg.model!r} needs arrays {missing}, "
                             f"which this store lacks; rebuild it with a pipeline for this task")
-        bad = store.integrity_problems([a for a in required_arrays(cfg, self.task) if a.startswith(("vjepa/", "vlm/"))
+        bad = store.integrity_problems([a for a in self.reads if a.startswith(("vjepa/", "vlm/"))
                                         and not a.endswith(("_len", "_ids"))])
         if bad:
             raise UserError(f"{self.path}: {bad[0]}{f' (and {len(bad) - 1} more)' if len(bad) > 1 else ''}; "
@@ -126,13 +132,12 @@ class StoreData:
         self.fingerprint = {"path": str(self.path), "created": self.attrs.get("created"),
                             "build": fingerprint(self.attrs.get("build", {}))}
         self.done = store.done_mask()
-        self.split = np.array(store.array("meta/split")[:].tolist(), dtype=str)
-        self.sample_id = np.array(store.array("meta/sample_id")[:].tolist(), dtype=str)
+        self.split = store.strings("split")
+        self.sample_id = store.strings("sample_id")
         self.shard_samples = store.shard_samples
-        past, fut = store.array("vjepa/past"), store.array("vjepa/future")
-        tp_all, p, d = past.shape[1], past.shape[2], past.shape[3]
-        tf_all = fut.shape[1]
-        fps = store.array("frames/past").shape[1] // tp_all
+        _, tp_all, p, d = store.shape("vjepa/past")
+        tf_all = store.shape("vjepa/future")[1]
+        fps = store.shape("frames/past")[1] // tp_all
         tp = cfg.past_steps or tp_all
         tf = cfg.future_steps or (tp if self.task == "rollout" else tf_all)  # rollout: blocks as long as the context
         if tp > tp_all or tf > tf_all:
@@ -153,28 +158,29 @@ class StoreData:
             self.drop = drop_ids(cfg.drop_tokens, store)
             if cfg.drop_tokens == "think-span":
                 self.span = think_ids(store, pair=True)
-            dc = store.array(f"vlm/{cfg.sources[0]}").shape[-1]
-            s_enc = store.array("vlm/enc").shape[2] if "enc" in cfg.sources else 0
-            s_ar = store.array("vlm/ar").shape[2] if "ar" in cfg.sources else 0
+            dc = store.shape(self.plan[cfg.sources[0]])[-1]
+            s_enc = store.shape("vlm/enc_ids")[1] if "enc" in cfg.sources else 0
+            s_ar = store.shape("vlm/ar_ids")[1] if "ar" in cfg.sources else 0
         elif uses_vlm(cfg):  # one level of vision-tower tokens [S_vis, Dc]
-            dc, s_enc = store.array("vlm/vision").shape[-1], store.array("vlm/vision").shape[1]
+            _, s_enc, dc = store.shape("vlm/vision")
         self.small: dict[str, np.ndarray] = {}
         # token ids of the streams guidance reads; both streams with think-span, which is found across them
-        streams = [] if not uses_vlm(cfg) or vision else ["enc", "ar"] if self.span else cfg.sources
+        token_streams = [s for s, name in self.plan.items() if name == f"vlm/{s}"]
+        streams = [] if vision or not token_streams else ["enc", "ar"] if self.span else token_streams
         for s in streams:
-            self.small[f"{s}_len"] = np.asarray(store.array(f"vlm/{s}_len")[:])
-            self.small[f"{s}_ids"] = np.asarray(store.array(f"vlm/{s}_ids")[:])
+            self.small[f"{s}_len"] = store.read(f"vlm/{s}_len", slice(None))
+            self.small[f"{s}_ids"] = store.read(f"vlm/{s}_ids", slice(None))
         joints = action_dim = 0
         if self.task == "contact":
-            self.small["contact"] = np.asarray(store.array("targets/contact")[:], dtype=np.float32)
+            self.small["contact"] = np.asarray(store.read("targets/contact", slice(None)), dtype=np.float32)
         if store.has("targets/trajectory"):
-            traj = store.array("targets/trajectory")
-            if traj.shape[1] != (tp_all + tf_all) * fps:
-                raise UserError(f"{self.path}: targets/trajectory has {traj.shape[1]} frames, expected past + future "
+            traj = store.shape("targets/trajectory")
+            if traj[1] != (tp_all + tf_all) * fps:
+                raise UserError(f"{self.path}: targets/trajectory has {traj[1]} frames, expected past + future "
                                 f"= {(tp_all + tf_all) * fps}")
-            joints = traj.shape[2]
+            joints = traj[2]
         if store.has("targets/actions"):
-            action_dim = store.array("targets/actions").shape[-1] * fps
+            action_dim = store.shape("targets/actions")[-1] * fps
         self.layout = Layout(tp, tf, tf_all, p, (g, g), d, fps, tuple(stored_layers[i] for i in self.layer_index), dc,
                              s_enc, s_ar, joints, action_dim if self.task == "rollout" else 0)
         self.tp_all = tp_all
@@ -206,7 +212,8 @@ class StoreData:
 
 
 class SampleDataset(Dataset):
-    """One sample per item as float32 tensors; the store is opened lazily in each worker process."""
+    """One sample per item as tensors (latents in the store's dtype, bf16 stays bf16; the rest float32);
+    the store is opened lazily in each worker process."""
 
     def __init__(self, data: StoreData, indices: np.ndarray, full_future: bool = False,
                  vlm_from: np.ndarray | None = None):
@@ -214,10 +221,12 @@ class SampleDataset(Dataset):
         self.indices = indices
         self.vlm_from = vlm_from  # per position: the sample whose VLM features it reads (None = its own)
         self.small, self.layer_index, self.drop, self.span = data.small, data.layer_index, data.drop, data.span
+        self.plan, self.reads = data.plan, data.reads
         self.tp_all, self.shard_samples = data.tp_all, data.shard_samples
         self.full_future = full_future  # rollout evaluation reads every stored future step
         self._store: Store | None = None
-        self._shard: dict[str, tuple[int, np.ndarray]] = {}  # per array: (shard, its decoded rows)
+        self._shard: dict[str, tuple[int, torch.Tensor]] = {}  # per array: (shard, its rows)
+        self.memory: dict[str, dict[int, torch.Tensor]] | None = None  # hold_in_memory: every shard, per array
         self.has_valid = data.has_valid
 
     def __len__(self) -> int:
@@ -229,17 +238,46 @@ class SampleDataset(Dataset):
             self._store = Store.open(self.path)
         return self._store
 
-    def row(self, name: str, i: int) -> np.ndarray:
-        """Sample i of one array as floats. The shard holding it is read whole and kept until the next
-        shard is asked for: the shard-aware sampler visits a shard's samples together, so each shard
-        is read once per epoch in one call instead of one call per sample."""
+    def _read_shard(self, name: str, sh: int) -> torch.Tensor:
+        lo = sh * self.shard_samples
+        return self.store.read_tensor(name, lo, lo + self.shard_samples)
+
+    def row(self, name: str, i: int) -> torch.Tensor:
+        """Sample i of one array. The shard holding it is read whole and kept until the next shard is
+        asked for: the shard-aware sampler visits a shard's samples together, so each shard is read once
+        per epoch in one call instead of one call per sample (with hold_in_memory: read once, kept)."""
         sh = i // self.shard_samples
+        if self.memory is not None:
+            per = self.memory.setdefault(name, {})
+            if sh not in per:
+                per[sh] = self._read_shard(name, sh)
+            return per[sh][i - sh * self.shard_samples]
         cached = self._shard.get(name)
         if cached is None or cached[0] != sh:
-            lo = sh * self.shard_samples
-            cached = (sh, self.store.read(name, slice(lo, lo + self.shard_samples)))
+            cached = (sh, self._read_shard(name, sh))
             self._shard[name] = cached
         return cached[1][i - sh * self.shard_samples]
+
+    def lazy_arrays(self) -> list[str]:
+        """The arrays read per sample through `row` (the small ones are loaded once by StoreData)."""
+        return [n for n in self.reads if n.startswith(("vjepa/", "vlm/", "targets/"))
+                and not n.endswith(("_len", "_ids")) and n != "targets/contact"]
+
+    def memory_bytes(self) -> int:
+        """Bytes the split's lazily read arrays take when held whole (for --in-memory)."""
+        st, shards = self.store, np.unique(self.indices // self.shard_samples)
+        total = 0
+        for name in self.lazy_arrays():
+            shape = st.shape(name)
+            rows = sum(min(self.shard_samples, shape[0] - int(sh) * self.shard_samples) for sh in shards)
+            total += rows * int(np.prod(shape[1:])) * np.dtype(st.on_disk(name)[0]).itemsize
+        return total
+
+    def hold_in_memory(self) -> None:
+        """Read every shard of the split once and keep it (host memory; pinned by the loader on CUDA)."""
+        self.memory = {}
+        for k in range(len(self)):
+            self[k]
 
     def spans(self, i: int) -> dict[str, np.ndarray]:
         """Per stream, the tokens of sample i inside a thinking span (--drop-tokens think-span)."""
@@ -247,12 +285,15 @@ class SampleDataset(Dataset):
         enc, ar = thinking_span(sm["enc_ids"][i], int(sm["enc_len"][i]), sm["ar_ids"][i], int(sm["ar_len"][i]), *self.span)
         return {"enc": enc, "ar": ar}
 
-    def vlm(self, i: int, stream: str, span: np.ndarray | None = None) -> dict[str, torch.Tensor]:
-        """Masked per-layer token means [L, Dc] (or tokens [L, S, Dc] and mask [S] for xattn); the vision
-        stream is one level of every vision-tower token. `span`: tokens to leave out (think-span)."""
+    def vlm(self, i: int, stream: str, spans: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        """Per-layer means [L, Dc] (cached in the store, or reduced here from the tokens), or tokens
+        [L, S, Dc] and mask [S] for xattn; the vision stream is one level of every vision-tower token."""
+        name = self.plan[stream]
         if stream == "vision":
-            states = torch.from_numpy(self.row("vlm/vision", i))[None]  # [1, S_vis, Dc]
+            states = self.row(name, i).float()[None]  # [1, S_vis, Dc]
             return self._reduce(stream, states, torch.ones(states.shape[1], dtype=torch.bool))
+        if name != f"vlm/{stream}":  # a cached mean
+            return {f"{stream}_mean": self.row(name, i)[self.layer_index].float()}  # [L, Dc]
         n = int(self.small[f"{stream}_len"][i])
         ids = self.small[f"{stream}_ids"][i]
         keep = np.arange(len(ids)) < n
@@ -260,9 +301,9 @@ class SampleDataset(Dataset):
             keep &= np.arange(len(ids)) < self.cfg.enc_tokens  # --enc-tokens N: the first N prefill tokens
         if self.drop:
             keep &= ~np.isin(ids, self.drop)
-        if span is not None:
-            keep &= ~span
-        states = torch.from_numpy(self.row(f"vlm/{stream}", i)[self.layer_index])  # [L, S, Dc]
+        if stream in spans:
+            keep &= ~spans[stream]
+        states = self.row(name, i)[self.layer_index].float()  # [L, S, Dc]
         return self._reduce(stream, states, torch.from_numpy(keep))
 
     def _reduce(self, stream: str, states: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -279,27 +320,28 @@ class SampleDataset(Dataset):
         lay = self.layout
         tp, tf = lay.past_steps, (lay.stored_future_steps if self.full_future else lay.future_steps)
         item: dict[str, torch.Tensor] = {"index": torch.tensor(i)}
-        item["past"] = torch.from_numpy(self.row("vjepa/past", i)[self.tp_all - tp:])  # [tp, P, D]
-        item["future"] = torch.from_numpy(self.row("vjepa/future", i)[:tf])  # [tf, P, D]
+        item["past"] = self.row("vjepa/past", i)[self.tp_all - tp:].clone()  # [tp, P, D], a copy: not a view of the shard
+        item["future"] = self.row("vjepa/future", i)[:tf].clone()  # [tf, P, D]
         if uses_vlm(self.cfg):
             j = i if self.vlm_from is None else int(self.vlm_from[k])
-            spans = self.spans(j) if self.span else {}
+            token_filter = self.span and any(self.plan[s] == f"vlm/{s}" for s in self.cfg.sources)
+            spans = self.spans(j) if token_filter else {}
             for s in self.cfg.sources:
-                item.update(self.vlm(j, s, spans.get(s)))
+                item.update(self.vlm(j, s, spans))
         f = lay.frames_per_step
         lo, hi = (self.tp_all - tp) * f, (self.tp_all + tf) * f  # dense frames of this window
         if self.task == "contact":
             item["contact"] = torch.tensor(self.small["contact"][i])
         if self.task == "trajectory":
-            traj = np.asarray(self.row(trajectory_array(self.cfg), i), np.float32)  # [Tp+Tf frames, J, 3]
+            traj = self.row(trajectory_array(self.cfg), i).numpy().astype(np.float32)  # [Tp+Tf frames, J, 3]
             item["traj_past"] = torch.from_numpy(traj[lo:self.tp_all * f])
             item["traj"] = torch.from_numpy(traj[self.tp_all * f:hi])
-            valid = (np.asarray(self.row("targets/trajectory_valid", i), bool) if self.has_valid
+            valid = (self.row("targets/trajectory_valid", i).numpy().astype(bool) if self.has_valid
                      else np.isfinite(traj).all(-1))
             item["traj_valid"] = torch.from_numpy(valid[self.tp_all * f:hi])
             item["traj"] = torch.nan_to_num(item["traj"])
         if self.task == "rollout":
-            act = np.asarray(self.row("targets/actions", i), np.float32)[lo:hi]  # [frames, A]
+            act = self.row("targets/actions", i).numpy().astype(np.float32)[lo:hi]  # [frames, A]
             item["actions"] = torch.from_numpy(act.reshape(tp + tf, -1))  # [tp+tf steps, f*A]
         return item
 
@@ -338,13 +380,15 @@ class ShardShuffleSampler(Sampler[int]):
 
 
 def make_loader(ds: SampleDataset, cfg: TrainConfig, shuffle: bool, rank: int = 0, world: int = 1,
-                batch_size: int | None = None):
-    """A DataLoader over `ds` with the shard-aware sampler; returns (loader, sampler)."""
+                batch_size: int | None = None, device: torch.device | None = None):
+    """A DataLoader over `ds` with the shard-aware sampler; returns (loader, sampler). Batches are pinned
+    for non-blocking copies to a CUDA device; a split held in memory is served from this process."""
     from torch.utils.data import DataLoader
 
     sampler = ShardShuffleSampler(ds.indices // ds.shard_samples, cfg.seed, shuffle, rank, world)
-    kw = dict(num_workers=cfg.workers, persistent_workers=False)
-    if cfg.workers > 0:
+    workers = 0 if ds.memory is not None else cfg.workers
+    kw = dict(num_workers=workers, persistent_workers=False, pin_memory=device is not None and device.type == "cuda")
+    if workers > 0:
         kw.update(prefetch_factor=cfg.prefetch, multiprocessing_context="spawn")
     loader = DataLoader(ds, batch_size=batch_size or cfg.batch_size, sampler=sampler, drop_last=False,
                         generator=torch.Generator().manual_seed(cfg.seed), **kw)

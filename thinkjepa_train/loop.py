@@ -38,7 +38,7 @@ from .models.world import WorldModel
 SMALL_EVAL_SPLIT = 30  # below this many val samples, `best` selection gets a warning
 
 # Settings a resumed run may change: they do not change what is computed (epochs extends the schedule).
-RESUME_MAY_CHANGE = {"epochs", "device", "workers", "prefetch", "log_every", "checkpoint_every", "select"}
+RESUME_MAY_CHANGE = {"epochs", "device", "workers", "prefetch", "in_memory", "log_every", "checkpoint_every", "select"}
 
 
 def seed_everything(seed: int) -> None:
@@ -61,7 +61,9 @@ def lr_factor(step: int, total: int, cfg: TrainConfig) -> float:
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
-    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+    """Copy a (pinned, on CUDA) batch to the device; bf16 latents become float32 there, not on the host."""
+    moved = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+    return {k: v.float() if v.dtype == torch.bfloat16 else v for k, v in moved.items()}
 
 
 def autocast(device: torch.device):
@@ -119,7 +121,7 @@ def evaluate(model: WorldModel, data: StoreData, split: str, device: torch.devic
     was_training = model.training
     model.eval()
     ds = data.dataset(split, full_future=data.task == "rollout", permute_vlm=permute_vlm)
-    loader, _ = make_loader(ds, cfg, shuffle=False)
+    loader, _ = make_loader(ds, cfg, shuffle=False, device=device)
     guided = model.predictor is not None and (model.conditioner is not None)
     if guided:
         model.predictor.probe = GuidanceProbe()
@@ -208,9 +210,22 @@ def announce(echo, cfg: TrainConfig, data: StoreData, model: WorldModel, n_train
     n_params = sum(p.numel() for p in model.parameters())
     echo(f"task {data.task}, model {cfg.model}, conditioning {cfg.conditioning}, {n_params / 1e6:.2f}M parameters, "
          f"{n_train} train samples, {total} steps on {device}")
+    echo(f"reads {', '.join(data.reads)}")
     if n_eval < SMALL_EVAL_SPLIT and cfg.select == "best":
         echo(f"warning: the {cfg.eval_split} split has {n_eval} samples (< {SMALL_EVAL_SPLIT}): choosing the best "
              "epoch on it is noisy (ties go to the lower val loss); --select last uses the final weights")
+
+
+def hold_in_memory(ds, echo) -> None:
+    """--in-memory: read the training split once into host memory, after checking that it fits."""
+    need = ds.memory_bytes()
+    avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    if need > 0.8 * avail:
+        raise UserError(f"--in-memory: the training split takes {need / 1e9:.2f} GB, more than 80% of the "
+                        f"{avail / 1e9:.2f} GB of free memory; train without --in-memory (it streams shards)")
+    ds.hold_in_memory()
+    if echo is not None:
+        echo(f"training split held in memory: {need / 1e9:.3f} GB; batches served from this process")
 
 
 def open_run_folder(out: Path, resume: bool) -> bool:
@@ -249,7 +264,9 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     ddp_model = wrap_ddp(model, device, world)
     opt = make_optimizer(model, cfg)
     train_ds = data.dataset("train", full_future=data.task == "rollout")
-    loader, sampler = make_loader(train_ds, cfg, shuffle=True, rank=rank, world=world)
+    if cfg.in_memory:
+        hold_in_memory(train_ds, echo if rank == 0 else None)
+    loader, sampler = make_loader(train_ds, cfg, shuffle=True, rank=rank, world=world, device=device)
     per_epoch = -(-len(sampler.order()) // cfg.batch_size)
     total = per_epoch * cfg.epochs
     step, epoch0, start_in_epoch, best, metrics = 0, 0, 0, None, {}
@@ -345,7 +362,7 @@ def rollout_eval(model: WorldModel, data: StoreData, split: str, horizons: list[
     block_frames = lay.future_steps * lay.frames_per_step
     avail = lay.stored_future_steps * lay.frames_per_step
     ds = data.dataset(split, full_future=True)
-    loader, _ = make_loader(ds, cfg, shuffle=False)
+    loader, _ = make_loader(ds, cfg, shuffle=False, device=device)
     blocks = -(-max(min(h, avail) for h in horizons) // block_frames)
     inside = [h for h in horizons if h <= avail]
     lat = {h: LatentSums() for h in inside}  # streamed per horizon: bounded memory on a full test split

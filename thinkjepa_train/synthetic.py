@@ -3,47 +3,45 @@
 The contact label is planted in the VLM states only (a label-dependent direction added to every
 token); the V-JEPA latents are label-independent noise. A predictor that uses per-sample guidance can
 beat chance; one without guidance, with guidance averaged over the batch, or with the VLM features
-permuted across samples cannot. Written through thinkjepa_cache.store, like a real build.
+permuted across samples cannot. Its arrays come from the store schema (`store_schema`), the one
+the build uses, and it is written through thinkjepa_cache.store like a real build, means included.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-from thinkjepa_cache.store import ArraySpec, Store, encode
+from thinkjepa_cache.store import Store, StoreDims, TargetSpec, encode, store_schema, thinking_span
 
 THINK_IDS = [7, 8]  # stand-ins for <think>, </think>
 
 
-def write_synthetic_store(path: Path, n: int = 64, past_steps: int = 2, future_steps: int = 2, grid: int = 2,
+def write_synthetic_store(path, n: int = 64, past_steps: int = 2, future_steps: int = 2, grid: int = 2,
                           dim: int = 32, vlm_dim: int = 16, layers=(0, 4, 8), enc_tokens: int = 12, ar_tokens: int = 6,
                           joints: int = 4, action_dim: int = 4, task: str = "contact", seed: int = 0,
                           signal: float = 3.0, permute_vlm: bool = False, shard_samples: int = 8,
-                          world_only: bool = False) -> Path:
-    """world_only: no camera-frame trajectories, as stores built before they existed."""
+                          world_only: bool = False, keep_tokens: bool = True, compress_features: bool = False) -> str:
+    """world_only: no camera-frame trajectories, as stores built before they existed; keep_tokens: as the
+    build's --tokens/--no-tokens; compress_features: zstd on the bf16 arrays (benchmarks). `path` may be a URL."""
     rng = np.random.default_rng(seed)
     fps = 2  # dense frames per latent step (the tubelet)
     p, L = grid * grid, len(layers)
     tp_f, tf_f = past_steps * fps, future_steps * fps
-    specs = [ArraySpec("vjepa/past", (past_steps, p, dim), "uint16", "bfloat16"),
-             ArraySpec("vjepa/future", (future_steps, p, dim), "uint16", "bfloat16"),
-             ArraySpec("vlm/enc", (L, enc_tokens, vlm_dim), "uint16", "bfloat16"),
-             ArraySpec("vlm/enc_len", (), "int32"), ArraySpec("vlm/enc_ids", (enc_tokens,), "int32"),
-             ArraySpec("vlm/ar", (L, ar_tokens, vlm_dim), "uint16", "bfloat16"),
-             ArraySpec("vlm/ar_len", (), "int32"), ArraySpec("vlm/ar_ids", (ar_tokens,), "int32"),
-             ArraySpec("frames/past", (tp_f,), "int32"), ArraySpec("frames/future", (tf_f,), "int32"),
-             ArraySpec("meta/sample_id", (), "str"), ArraySpec("meta/split", (), "str"),
-             ArraySpec("targets/contact", (), "int8"),
-             ArraySpec("targets/trajectory", (tp_f + tf_f, joints, 3), "float32"),
-             *([] if world_only else [ArraySpec("targets/trajectory_camera", (tp_f + tf_f, joints, 3), "float32")]),
-             ArraySpec("targets/actions", (tp_f + tf_f, action_dim), "float32"),
-             ArraySpec("done", (), "bool"), ArraySpec("failed", (), "bool"), ArraySpec("failure", (), "str")]
+    joint_dims, n_frames = ("frame", "joint", "xyz"), tp_f + tf_f
+    targets = {"contact": TargetSpec((), "int8", ()),
+               "trajectory": TargetSpec((n_frames, joints, 3), "float32", joint_dims),
+               **({} if world_only else {"trajectory_camera": TargetSpec((n_frames, joints, 3), "float32", joint_dims)}),
+               "actions": TargetSpec((n_frames, action_dim), "float32", ("frame", "action_dim"))}
+    dims = StoreDims(past_steps, future_steps, p, dim, L, vlm_dim, enc_tokens, ar_tokens, tp_f, tf_f, tp_f,
+                     keep_tokens=keep_tokens, targets=targets, compress_features=compress_features)
     attrs = {"dataset": "synthetic", "task": task, "layers": list(layers), "prompt": "Describe this video.",
              "dtype": "bfloat16", "special_ids": {"think": THINK_IDS},
              "build": {"synthetic": dict(n=n, seed=seed, signal=signal, permute_vlm=permute_vlm)}}
-    store = Store.create(Path(path), specs, n, shard_samples, 3, attrs)
+    split = np.array(["train"] * n, dtype=object)
+    split[int(0.6 * n):int(0.8 * n)] = "val"
+    split[int(0.8 * n):] = "test"
+    samples = {"sample_id": [f"s{i:04d}" for i in range(n)], "split": split.tolist(), "source": [""] * n}
+    store = Store.create(str(path), store_schema(dims), n, shard_samples, 3, attrs, samples=samples)
     label = np.arange(n) % 2
     rng.shuffle(label)
     direction = rng.standard_normal(vlm_dim).astype(np.float32)
@@ -83,23 +81,31 @@ def write_synthetic_store(path: Path, n: int = 64, past_steps: int = 2, future_s
     rot[..., 0, 0], rot[..., 0, 2], rot[..., 1, 1], rot[..., 2, 0], rot[..., 2, 2] = c, s_, 1.0, -s_, c
     shift = np.cumsum(rng.standard_normal((n, tp_f + tf_f, 1, 3)).astype(np.float32) * 0.02, axis=1)
     traj_cam = np.einsum("ntij,ntkj->ntki", rot, traj) + shift
-    split = np.array(["train"] * n, dtype=object)
-    split[int(0.6 * n):int(0.8 * n)] = "val"
-    split[int(0.8 * n):] = "test"
-    data = {"vjepa/past": encode(z[:, :past_steps], "bfloat16"), "vjepa/future": encode(z[:, past_steps:], "bfloat16"),
+    means = {}
+    for name, x, ln, ids in (("enc", enc, enc_len, enc_ids), ("ar", ar, ar_len, ar_ids)):
+        valid = np.arange(x.shape[2])[None] < ln[:, None]  # [n, S]
+        span = np.stack([thinking_span(enc_ids[k], enc_len[k], ar_ids[k], ar_len[k], *THINK_IDS)[name == "ar"]
+                         for k in range(n)])
+        for suffix, m in (("", valid), ("_nospan", valid & ~span)):
+            w = m[:, None, :, None].astype(np.float32)
+            means[f"vlm/{name}_mean{suffix}"] = (x * w).sum(2) / np.maximum(w.sum(2), 1.0)  # [n, L, Dc] unrounded
+    data = {**means, "vjepa/past": encode(z[:, :past_steps], "bfloat16"), "vjepa/future": encode(z[:, past_steps:], "bfloat16"),
             "vlm/enc": encode(enc, "bfloat16"), "vlm/ar": encode(ar, "bfloat16"),
             "vlm/enc_len": enc_len.astype(np.int32), "vlm/ar_len": ar_len.astype(np.int32),
             "vlm/enc_ids": enc_ids.astype(np.int32), "vlm/ar_ids": ar_ids.astype(np.int32),
             "frames/past": np.tile(np.arange(tp_f, dtype=np.int32), (n, 1)),
             "frames/future": np.tile(np.arange(tp_f, tp_f + tf_f, dtype=np.int32), (n, 1)),
-            "meta/sample_id": np.array([f"s{i:04d}" for i in range(n)], dtype=object), "meta/split": split,
+            "frames/vlm": np.tile(np.arange(tp_f, dtype=np.int32), (n, 1)),
+            "frames/boundary": np.full(n, tp_f, np.int32), "meta/num_frames": np.full(n, tp_f + tf_f, np.int32),
+            "meta/fps": np.full(n, 4.0, np.float32),
             "targets/contact": label.astype(np.int8), "targets/trajectory": traj,
             "targets/trajectory_camera": traj_cam.astype(np.float32), "targets/actions": actions}
     if world_only:
         del data["targets/trajectory_camera"]
+    if not keep_tokens:
+        del data["vlm/enc"], data["vlm/ar"]
     for sh in range(store.num_shards):
         lo, hi = store.shard_range(sh)
         store.write_shard(sh, {k: v[lo:hi] for k, v in data.items()}, np.ones(hi - lo, bool), np.zeros(hi - lo, bool),
                           [""] * (hi - lo))
-    store.finalize()
-    return Path(path)
+    return str(path)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import typer
 
 from ..errors import UserError
@@ -18,7 +16,7 @@ def build(
     dataset: Dataset,
     root: Root = None,
     manifest: Manifest = None,
-    store: Path = typer.Option(Path("cache.zarr"), help="Output Zarr store."),
+    store: str = typer.Option("cache.zarr", help="Output Zarr store: a path or an fsspec URL (s3://bucket/x.zarr, gs://, memory://)."),
     models: Models = None,
     vjepa: str = typer.Option(None, help="Override the V-JEPA 2 checkpoint (hub id or folder)."),
     vlm: str = typer.Option(None, help="Override the Qwen3-VL checkpoint (hub id or folder)."),
@@ -30,6 +28,7 @@ def build(
     scheduler: str = typer.Option(None, help="Build on an existing dask cluster at this scheduler address."),
     overwrite: bool = typer.Option(False, help="Replace an existing store built with another config."),
     retry_failed: bool = typer.Option(False, help="Retry samples recorded as failed."),
+    tokens: bool = typer.Option(None, "--tokens/--no-tokens", help="Keep the VLM token states (default: the pipeline's store.keep_tokens); without them only FiLM/adaLN can train (from the stored means)."),
     no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
 ) -> None:
     """Cache V-JEPA 2 latents and Qwen3-VL hidden states. Exit 0: all done; 3: some samples failed."""
@@ -49,6 +48,8 @@ def build(
     from ..encoders.resolve import check_available, resolve_models
 
     pipe = resolve_pipeline(dataset)
+    if tokens is not None:
+        pipe.store.keep_tokens = tokens
     choice = resolve_models(pipe, models, vjepa, vlm)
     check_available(choice)  # a missing model stops here, before any data is simulated or read
     root, rows = load_rows(pipe, root, manifest)

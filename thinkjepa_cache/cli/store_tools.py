@@ -1,8 +1,6 @@
-"""`info`, `verify` and `inspect`: look into a store without writing to it."""
+"""`info`, `verify` and `inspect`: look into a store without writing to it; `upgrade`: v1 -> v2 in place."""
 
 from __future__ import annotations
-
-from pathlib import Path
 
 import typer
 
@@ -10,7 +8,7 @@ from . import app
 
 
 @app.command()
-def info(store: Path = typer.Argument(..., help="A thinkjepa Zarr store.")) -> None:
+def info(store: str = typer.Argument(..., help="A thinkjepa Zarr store: a path or an fsspec URL.")) -> None:
     """Samples done and failed, arrays (shape, dtype, bytes on disk, compression ratio), provenance."""
     from ..inspection import store_info
 
@@ -18,7 +16,7 @@ def info(store: Path = typer.Argument(..., help="A thinkjepa Zarr store.")) -> N
 
 
 @app.command()
-def verify(store: Path = typer.Argument(..., help="A thinkjepa Zarr store.")) -> None:
+def verify(store: str = typer.Argument(..., help="A thinkjepa Zarr store: a path or an fsspec URL.")) -> None:
     """Check every committed sample: readable, finite, shards present, first-axis lengths, token lengths
     and frame indices sane. Exit 0 if all good, 1 otherwise."""
     from ..inspection import verify_store
@@ -32,8 +30,22 @@ def verify(store: Path = typer.Argument(..., help="A thinkjepa Zarr store.")) ->
 
 
 @app.command()
-def inspect(store: Path = typer.Argument(..., help="A thinkjepa Zarr store.")) -> None:
+def inspect(store: str = typer.Argument(..., help="A thinkjepa Zarr store: a path or an fsspec URL.")) -> None:
     """The store's arrays as Dask arrays, and the lines of Python that open them."""
     from ..inspection import inspect_text
 
     typer.echo(inspect_text(store))
+
+
+@app.command()
+def upgrade(store: str = typer.Argument(..., help="A format v1 thinkjepa store (a path or an fsspec URL)."),
+            no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar.")) -> None:
+    """Upgrade a v1 store to v2 in place: add the cached guidance means (from the stored tokens), move
+    per-sample strings to Parquet tables, label dimensions. Resumable: rerun after an interruption."""
+    from ..progress import progress_bar
+    from ..store import Store
+    from ..store.upgrade import upgrade_store
+
+    with progress_bar("upgrade", Store.open(store).num_shards, not no_progress) as advance:
+        done = upgrade_store(store, progress=advance)
+    typer.echo(f"{store}: format v2 ({done} shards of means computed by this run)")

@@ -17,6 +17,7 @@ import numpy as np
 from ..errors import SampleError, UserError
 from ..pipeline import Pipeline
 from ..sampling import SampledClip
+from ..store.schema import TargetSpec
 from .base import DatasetAdapter
 from .tfrecord import parse_example, read_record, record_offsets
 
@@ -80,7 +81,8 @@ class BAIRAdapter(DatasetAdapter):
 
     def target_specs(self, pipe: Pipeline):
         n = pipe.sampling.past_frames + pipe.sampling.future_frames
-        return {"actions": ((n, 4), "float32"), "endeffector": ((n, 3), "float32")}
+        return {"actions": TargetSpec((n, 4), "float32", ("frame", "action_dim")),
+                "endeffector": TargetSpec((n, 3), "float32", ("frame", "xyz"))}
 
     def targets(self, row: dict, root: Path, clip: SampledClip, pipe: Pipeline):
         ex = self._ex(row, root)

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..pipeline import Pipeline
 from ..sampling import SampledClip
+from ..store.schema import TargetSpec
 from ..video import probe, read_frames
 
 
@@ -37,8 +38,8 @@ class DatasetAdapter:
         n, fps, _, _ = probe(self.video_path(row, root))
         return n, fps
 
-    def target_specs(self, pipe: Pipeline) -> dict[str, tuple[tuple[int, ...], str]]:
-        """name -> (per-sample shape, numpy dtype) of the arrays under targets/."""
+    def target_specs(self, pipe: Pipeline) -> dict[str, TargetSpec]:
+        """name -> per-sample shape, dtype and dimension names of the arrays under targets/."""
         return {}
 
     def targets(self, row: dict, root: Path, clip: SampledClip, pipe: Pipeline) -> dict[str, np.ndarray]:

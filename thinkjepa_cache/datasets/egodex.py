@@ -19,6 +19,7 @@ import numpy as np
 from ..errors import SampleError, UserError
 from ..pipeline import Pipeline
 from ..sampling import SampledClip
+from ..store.schema import TargetSpec
 from ..video import probe
 from .base import DatasetAdapter, to_camera_frame
 
@@ -90,9 +91,12 @@ class EgoDexAdapter(DatasetAdapter):
     def target_specs(self, pipe: Pipeline):
         s = pipe.sampling
         n = s.past_frames + s.future_frames
-        return {"trajectory": ((n, 52, 3), "float32"), "trajectory_camera": ((n, 52, 3), "float32"),
-                "confidence": ((n, 52), "float32"),
-                "camera_past": ((s.past_frames, 4, 4), "float32"), "intrinsics": ((3, 3), "float32")}
+        joints = ("frame", "joint", "xyz")
+        return {"trajectory": TargetSpec((n, 52, 3), "float32", joints),
+                "trajectory_camera": TargetSpec((n, 52, 3), "float32", joints),
+                "confidence": TargetSpec((n, 52), "float32", ("frame", "joint")),
+                "camera_past": TargetSpec((s.past_frames, 4, 4), "float32", ("past_frame", "pose_row", "pose_col")),
+                "intrinsics": TargetSpec((3, 3), "float32", ("k_row", "k_col"))}
 
     def targets(self, row: dict, root: Path, clip: SampledClip, pipe: Pipeline):
         import h5py

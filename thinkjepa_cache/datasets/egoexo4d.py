@@ -32,6 +32,7 @@ import numpy as np
 from ..errors import SampleError, UserError
 from ..pipeline import Pipeline
 from ..sampling import SampledClip
+from ..store.schema import TargetSpec
 from ..video import read_frames
 from .base import DatasetAdapter, to_camera_frame
 from .egodex import JOINTS
@@ -150,8 +151,11 @@ class EgoExo4DAdapter(DatasetAdapter):
 
     def target_specs(self, pipe: Pipeline):
         n = pipe.sampling.past_frames + pipe.sampling.future_frames
-        return {"trajectory": ((n, 52, 3), "float32"), "trajectory_camera": ((n, 52, 3), "float32"),
-                "trajectory_valid": ((n, 52), "bool"), "frame_numbers": ((n,), "int32")}
+        joints = ("frame", "joint", "xyz")
+        return {"trajectory": TargetSpec((n, 52, 3), "float32", joints),
+                "trajectory_camera": TargetSpec((n, 52, 3), "float32", joints),
+                "trajectory_valid": TargetSpec((n, 52), "bool", ("frame", "joint")),
+                "frame_numbers": TargetSpec((n,), "int32", ("frame",))}
 
     def targets(self, row: dict, root: Path, clip: SampledClip, pipe: Pipeline):
         frames, pos, valid = self._ann(row, root)

@@ -15,6 +15,7 @@ import numpy as np
 from ..errors import SampleError, UserError
 from ..pipeline import Pipeline
 from ..sampling import SampledClip
+from ..store.schema import TargetSpec
 from .base import DatasetAdapter
 
 VIDEO_DIR = "mp4s-redyellow"
@@ -76,7 +77,7 @@ class PhysionAdapter(DatasetAdapter):
         return rows
 
     def target_specs(self, pipe: Pipeline):
-        return {"contact": ((), "int8")}
+        return {"contact": TargetSpec((), "int8", ())}
 
     def targets(self, row: dict, root: Path, clip: SampledClip, pipe: Pipeline):
         if row["label"] == -1 and row["annotation"]:

@@ -10,11 +10,11 @@ import typer
 Run = Annotated[Path, typer.Option(help="Run folder written by `fit`.")]
 Split = Annotated[str, typer.Option(help="train | val | test | all")]
 Checkpoint = Annotated[Optional[str], typer.Option(help="best | last (default: the run's --select).")]
-Store = Annotated[Optional[Path], typer.Option(help="Another store of the same layout (default: the run's).")]
+Store = Annotated[Optional[str], typer.Option(help="Another store of the same layout, a path or an fsspec URL (default: the run's).")]
 Device = Annotated[str, typer.Option(help="auto | cpu | cuda[:N]")]
 
 
-def open_run(run: Path, checkpoint: str | None, store: Path | None, device: str):
+def open_run(run: Path, checkpoint: str | None, store: str | None, device: str):
     """(model, data, config, device) of a trained run, on the chosen device and store."""
     from thinkjepa_cache.devices import pick_device
     from thinkjepa_cache.errors import UserError
@@ -24,5 +24,5 @@ def open_run(run: Path, checkpoint: str | None, store: Path | None, device: str)
     if checkpoint not in (None, "best", "last"):
         raise UserError(f"--checkpoint must be best or last, got {checkpoint!r}")
     dev = pick_device(device)
-    model, data, cfg = load_run(run, checkpoint, dev, str(store) if store else None)
+    model, data, cfg = load_run(run, checkpoint, dev, store or None)
     return model, data, cfg, dev

@@ -1,0 +1,175 @@
+"""The store in the ecosystem: readers no one here wrote (xarray, tensorstore), no consolidated metadata,
+and stores on object storage through a real S3 API server (moto's server mode on 127.0.0.1)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zarr
+
+from storeutil import assert_same, contents
+from thinkjepa_cache.store import Store, open_xarray
+
+GROUPS = ("", "vjepa", "vlm", "frames", "meta", "targets")
+
+
+def test_xarray_opens_every_group_with_the_schema_dimension_names(sim_store):
+    import xarray as xr
+
+    st = Store.open(sim_store)
+    schema = st.schema()
+    seen = set()
+    for group in GROUPS:
+        ds = xr.open_zarr(str(sim_store), group=group or None, zarr_format=3, consolidated=False, decode_cf=False)
+        for var in ds.data_vars:
+            name = f"{group}/{var}" if group else var
+            seen.add(name)
+            assert ds[var].dims == schema[name].dimension_names, name
+            assert np.array_equal(ds[var].values, st.zarr_array(name)[:]), name  # the stored values, as stored
+        decoded = open_xarray(sim_store, group)
+        for var in decoded.data_vars:
+            name = f"{group}/{var}" if group else var
+            assert np.array_equal(decoded[var].values, st.read(name, slice(None))), name  # bf16 decoded like ours
+    assert seen == set(schema)
+    vlm = open_xarray(sim_store, "vlm")
+    assert vlm["layer"].values.tolist() == st.attrs["layers"] and vlm["split"].values.tolist() == st.strings("split").tolist()
+    assert float(vlm["enc_mean"].sel(layer=27).isel(sample=0).mean()) == pytest.approx(
+        float(st.read("vlm/enc_mean", 0)[-1].mean()))
+
+
+def test_tensorstore_reads_every_array_bit_for_bit(sim_store):
+    ts = pytest.importorskip("tensorstore")
+
+    st = Store.open(sim_store)
+    for name in st.array_names():
+        arr = ts.open({"driver": "zarr3", "kvstore": {"driver": "file", "path": str(sim_store / name)}}).result()
+        assert np.array_equal(arr.read().result(), st.zarr_array(name)[:]), name
+        assert tuple(arr.domain.labels) == st.schema()[name].dimension_names, name
+
+
+def test_no_consolidated_metadata_and_only_core_dtypes(sim_store):
+    root = json.loads((sim_store / "zarr.json").read_text())
+    assert "consolidated_metadata" not in root
+    core = {"bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64", "float16", "float32", "float64"}
+    for meta_file in sim_store.rglob("zarr.json"):
+        meta = json.loads(meta_file.read_text())
+        if meta["node_type"] == "array":
+            assert meta["data_type"] in core, meta_file
+    st = Store.open(sim_store)
+    assert len(set(st.strings("sample_id"))) == 24 and set(st.strings("split")) <= {"train", "val", "test"}
+
+
+# ---- object storage -----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def s3(tmp_path_factory):
+    """A moto S3 server on 127.0.0.1 and the environment a user would set for it (AWS_ENDPOINT_URL and keys);
+    yields a function making a fresh bucket URL."""
+    pytest.importorskip("s3fs")
+    from moto.server import ThreadedMotoServer
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    env = {"AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEFAULT_REGION": "us-east-1",
+           "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}"}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    import s3fs
+
+    count = iter(range(1000))
+
+    def bucket() -> str:
+        name = f"bucket-{next(count)}"
+        s3fs.S3FileSystem(skip_instance_cache=True).mkdir(name)
+        return f"s3://{name}/cache.zarr"
+
+    yield bucket
+    server.stop()
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
+def _build_cmd(sim_root, url, *extra):
+    return [sys.executable, "-m", "thinkjepa_cache", "build", "--dataset", "physion-sim", "--root", str(sim_root),
+            "--store", url, "--models", "tiny", "--no-progress", *extra]
+
+
+def test_sigkill_mid_build_to_s3_then_resume_equals_a_local_build(s3, sim_root, sim_store):
+    url = s3()
+    cmd = _build_cmd(sim_root, url, "--decode-workers", "0")
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=os.environ.copy())
+    deadline, killed = time.time() + 180, False
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            done = Store.open(url).done_mask()
+            if 8 <= done.sum() < 24:
+                os.kill(proc.pid, signal.SIGKILL)
+                killed = True
+                break
+        except Exception:  # not created yet
+            pass
+        time.sleep(0.05)
+    proc.wait()
+    assert killed, "the build finished before it could be killed"
+    partial = int(Store.open(url).done_mask().sum())
+    res = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
+    assert res.returncode == 0, res.stderr
+    assert f"{partial} already done" in res.stdout
+    assert_same(contents(url), contents(sim_store))
+
+
+def test_two_dask_workers_build_to_s3(s3, sim_root, sim_store):
+    url = s3()
+    res = subprocess.run(_build_cmd(sim_root, url, "--workers", "2"), capture_output=True, text=True, env=os.environ.copy())
+    assert res.returncode == 0, res.stderr
+    assert_same(contents(url), contents(sim_store))
+
+
+def test_verify_info_inspect_and_fit_read_from_s3_and_verify_catches_a_missing_shard(s3, sim_store, tmp_path, cache_cli):
+    import s3fs
+
+    url = s3()
+    fs = s3fs.S3FileSystem(skip_instance_cache=True)
+    fs.put(str(sim_store), url.removeprefix("s3://"), recursive=True)  # a store uploaded as it is (built locally)
+    code, out, err = cache_cli("verify", url)
+    assert code == 0 and "24 committed samples checked, 0 problem(s)" in out, err
+    for cmd in ("info", "inspect"):
+        code, out, err = cache_cli(cmd, url)
+        assert code == 0 and url in out, err
+    fit = subprocess.run([sys.executable, "-m", "thinkjepa_train", "fit", "--store", url, "--out", str(tmp_path / "run"),
+                          "--epochs", "1", "--dim", "32", "--depth", "2", "--heads", "2"],
+                         capture_output=True, text=True, env=os.environ.copy())
+    assert fit.returncode == 0, fit.stderr
+    assert "reads vjepa/past, vjepa/future" in fit.stdout and "vlm/enc_mean" in fit.stdout
+    shard = sorted(fs.find(url.removeprefix("s3://") + "/vjepa/past/c"))[1]
+    fs.rm(shard)
+    code, out, _ = cache_cli("verify", url)
+    assert code == 1 and "vjepa/past: shard 1 (samples 8-15) is missing from the store" in out
+    code, _, err = cache_cli("info", "s3://" + url.removeprefix("s3://").split("/")[0] + "/nothing.zarr")
+    assert code == 2 and "not a thinkjepa store" in err
+
+
+def test_a_memory_url_store_builds_and_reads(sim_root, pipe, tiny_models, sim_store):
+    from conftest import sim_rows
+    from thinkjepa_cache.build import run_build
+
+    url = "memory://thinkjepa-test/cache.zarr"
+    res = run_build(pipe, sim_rows(sim_root, pipe), sim_root, url, tiny_models, decode_workers=0, limit=8)
+    assert res.committed == 8 and Store.open(url).done_mask().sum() == 8
+    a, b = contents(url), contents(sim_store)
+    assert np.array_equal(a["vjepa/past"][:8], b["vjepa/past"][:8]) and a.keys() == b.keys()
+    zarr.open_group(url, mode="r", zarr_format=3, use_consolidated=False)

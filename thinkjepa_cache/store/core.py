@@ -1,0 +1,393 @@
+"""The feature store: one Zarr v3 group per build, at a local path or any fsspec URL (s3://, gs://,
+memory://). The only module that knows Zarr; both stages use it, and readers get numpy or torch.
+
+Per-sample arrays have the sample on axis 0 with one chunk per sample, grouped into shards of
+`shard_samples` samples; a shard is always written whole by one writer (two writers of one shard lose
+data). `done[i]` is written after sample i's shard: it is the commit marker for resume and verify.
+Creation commits by one write of the root zarr.json with the full attributes (an atomic PUT on object
+storage, like a file replace locally): until then the root says `thinkjepa_creating` and a rerun
+recreates it. Layout and attributes: docs/store.md.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+from typing import Any
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec
+from zarr.core.buffer import default_buffer_prototype
+from zarr.core.sync import sync
+
+from .. import __version__
+from ..errors import UserError
+from . import tables
+from .codec import decode, to_tensor
+from .schema import (FORMAT, FORMAT_VERSION, SAMPLE_COLUMNS, SMALL_BYTES, STRING_ARRAYS_V1, ArraySpec,
+                     schema_from_json, schema_to_json)
+
+CREATING = "thinkjepa_creating"
+# Zarr skips chunks equal to the fill value; a committed shard must exist as an object (a missing one is
+# how verify and the trainer find a lost shard), so every chunk is written, zeros included.
+WRITE_EVERY_CHUNK = {"array.write_empty_chunks": True}
+
+
+def fingerprint(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(d, dict):
+        out = {}
+        for k, v in d.items():
+            out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+        return out
+    return {prefix: d}
+
+
+def config_difference(old: dict, new: dict) -> list[str]:
+    """Human-readable keys that differ between two build configs."""
+    a, b = _flatten(old), _flatten(new)
+    return [f"{k}: store has {a.get(k)!r}, this build has {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+def location(store) -> str:
+    """A store location as a string: local paths as given, URLs unchanged (pathlib would mangle s3://)."""
+    return str(store.location if isinstance(store, Store) else store)
+
+
+def is_url(loc: str) -> bool:
+    return "://" in loc and not loc.startswith("file://")
+
+
+def kv_store(loc: str, read_only: bool):
+    """The Zarr key-value store at a location: fsspec for URLs (credentials from that filesystem's usual
+    environment and config files), the local filesystem otherwise."""
+    if is_url(loc):
+        try:
+            return zarr.storage.FsspecStore.from_url(loc, read_only=read_only)
+        except (ImportError, ValueError) as e:  # e.g. s3:// without s3fs installed
+            raise UserError(f"{loc}: cannot open this URL ({e}); install the fsspec filesystem for it (s3fs, gcsfs)") from None
+    return zarr.storage.LocalStore(loc.removeprefix("file://"), read_only=read_only)
+
+
+async def _list(kv, prefix: str) -> list[str]:
+    return [k async for k in kv.list_prefix(prefix)]
+
+
+def keys(kv, prefix: str = "") -> list[str]:
+    return sync(_list(kv, prefix))
+
+
+def get_bytes(kv, key: str) -> bytes | None:
+    buf = sync(kv.get(key, prototype=default_buffer_prototype()))
+    return None if buf is None else buf.to_bytes()
+
+
+def put_bytes(kv, key: str, data: bytes) -> None:
+    sync(kv.set(key, default_buffer_prototype().buffer.from_bytes(data)))
+
+
+def exists(loc) -> bool:
+    """Whether anything is stored at the location (a store, a half-made one, or foreign files)."""
+    loc = location(loc)
+    if not is_url(loc):
+        import os
+
+        p = loc.removeprefix("file://")
+        return os.path.isfile(p) or os.path.isdir(p) and bool(os.listdir(p))
+    try:
+        return bool(keys(kv_store(loc, read_only=True)))
+    except FileNotFoundError:
+        return False
+
+
+def delete(loc: str) -> None:
+    """Remove everything at a location (--overwrite, or a half-made store before it is recreated)."""
+    loc = location(loc)
+    if is_url(loc):
+        kv = kv_store(loc, read_only=False)
+        sync(kv.delete_dir(""))
+    else:
+        import shutil
+        from pathlib import Path
+
+        p = Path(loc.removeprefix("file://"))
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+
+
+class Store:
+    """A store opened for writing (build, upgrade) or reading (train, verify, info)."""
+
+    def __init__(self, loc: str, group: zarr.Group):
+        self.location = loc
+        self.root = group
+        self.kv = group.store
+        self._arrays: dict[str, zarr.Array] = {}
+
+    def __repr__(self) -> str:
+        return f"Store({self.location!r})"
+
+    @property
+    def path(self) -> str:  # the location, for messages
+        return self.location
+
+    # ---- creation and opening -------------------------------------------------------------
+    @classmethod
+    def create(cls, loc, specs: list[ArraySpec], num_samples: int, shard_samples: int, clevel: int,
+               attrs: dict, samples: dict[str, list[str]] | None = None) -> "Store":
+        """Allocate every array (no sample written yet), write the per-sample table, and commit the
+        root attributes (build config, provenance, schema) last: a build killed while creating leaves
+        a root marked `thinkjepa_creating`, which a rerun recreates."""
+        loc = location(loc)
+        root = zarr.open_group(store=kv_store(loc, read_only=False), mode="w", zarr_format=3,
+                               attributes={CREATING: True})
+        codec = BloscCodec(cname="zstd", clevel=clevel, shuffle="shuffle")
+        s = min(shard_samples, num_samples)
+        for sp in specs:  # allocation only: rows are written through _array, which writes every chunk
+            small = int(np.prod(sp.shape)) * np.dtype(sp.dtype).itemsize < SMALL_BYTES  # indices, lengths, labels
+            chunks = (s if small else 1, *sp.shape)
+            root.create_array(sp.name, shape=(num_samples, *sp.shape), dtype=sp.dtype, chunks=chunks,
+                              shards=None if small else (s, *sp.shape), fill_value=sp.pad,
+                              compressors=[codec] if sp.compress or small else None,
+                              dimension_names=sp.dimension_names,
+                              attributes={"logical_dtype": sp.logical_dtype} if sp.logical_dtype else None)
+        samples = samples or {c: [""] * num_samples for c in SAMPLE_COLUMNS}
+        root.create_group("tables", attributes=tables.GROUP_ATTRS)  # a group node, so Zarr readers pass it quietly
+        put_bytes(root.store, tables.SAMPLES, tables.encode_table({"sample": np.arange(num_samples), **samples}))
+        full = json.loads(json.dumps({
+            "format": FORMAT, "format_version": FORMAT_VERSION, "thinkjepa_version": __version__,
+            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "num_samples": num_samples, "shard_samples": s, **attrs, "schema": schema_to_json(specs),
+        }, default=str))
+        root.attrs.put({**full, "attrs_sha256": fingerprint(full)})  # the commit of creation
+        return cls(loc, root)
+
+    @classmethod
+    def open(cls, loc, mode: str = "r") -> "Store":
+        """Open and check format and version; a foreign, half-made or newer store is a UserError saying
+        what to do. Format v1 stores open for reading; writing needs v2 (`thinkjepa-cache upgrade`)."""
+        loc = location(loc)
+        try:
+            kv = kv_store(loc, read_only=mode == "r")
+            root = zarr.open_group(store=kv, mode=mode, zarr_format=3, use_consolidated=False)
+            attrs = dict(root.attrs)
+        except UserError:
+            raise
+        except (FileNotFoundError, zarr.errors.GroupNotFoundError, KeyError):
+            raise UserError(f"{loc}: not a thinkjepa store (no zarr.json); build one with `thinkjepa-cache build`") from None
+        except Exception as e:  # a corrupt zarr.json
+            raise UserError(f"{loc}: cannot open store ({type(e).__name__}: {e})") from None
+        if attrs.get(CREATING):
+            raise UserError(f"{loc}: a build was killed while creating this store; rerun the build to recreate it")
+        if attrs.get("format") != FORMAT:
+            raise UserError(f"{loc}: not a thinkjepa store (format {attrs.get('format')!r})")
+        version = attrs.get("format_version")
+        if not isinstance(version, int) or version > FORMAT_VERSION:
+            raise UserError(f"{loc}: store format version {version!r} is newer than this thinkjepa supports "
+                            f"({FORMAT_VERSION}); upgrade thinkjepa")
+        if version < 1:
+            raise UserError(f"{loc}: store format version {version} is no longer supported; rebuild it")
+        st = cls(loc, root)
+        if mode != "r" and version < FORMAT_VERSION and not attrs.get("upgrading"):
+            raise UserError(f"{loc}: store format v{version} can be read but not written; run "
+                            f"`thinkjepa-cache upgrade {loc}` or rebuild with --overwrite")
+        return st
+
+    @staticmethod
+    def is_creating(loc) -> bool:
+        """A root left by a build killed while creating (safe to delete and recreate)."""
+        try:
+            root = zarr.open_group(store=kv_store(location(loc), read_only=True), mode="r", zarr_format=3,
+                                   use_consolidated=False)
+            return bool(root.attrs.get(CREATING))
+        except Exception:
+            return False
+
+    # ---- attributes and schema ----------------------------------------------------------
+    @property
+    def attrs(self) -> dict:
+        return dict(self.root.attrs)
+
+    def put_attrs(self, attrs: dict) -> None:
+        """Replace the root attributes (with their hash): one write of the root zarr.json."""
+        attrs = {k: v for k, v in attrs.items() if k != "attrs_sha256"}
+        self.root.attrs.put({**attrs, "attrs_sha256": fingerprint(attrs)})
+
+    @property
+    def version(self) -> int:
+        return int(self.root.attrs["format_version"])
+
+    @property
+    def num_samples(self) -> int:
+        return int(self.root.attrs["num_samples"])
+
+    @property
+    def shard_samples(self) -> int:
+        return int(self.root.attrs["shard_samples"])
+
+    def schema(self) -> dict[str, ArraySpec]:
+        """The schema the store was built with (v2), or for a v1 store the arrays' own shapes and dtypes."""
+        if "schema" in self.root.attrs:
+            return {sp.name: sp for sp in schema_from_json(self.root.attrs["schema"])}
+        out = {}
+        for name, arr in self._walk().items():
+            if arr.dtype.kind in "OTU" or name in STRING_ARRAYS_V1:
+                continue
+            out[name] = ArraySpec(name, tuple(arr.shape[1:]), str(arr.dtype), tuple(f"axis{k}" for k in range(1, arr.ndim)),
+                                  arr.attrs.get("logical_dtype", ""))
+        return out
+
+    def _walk(self) -> dict[str, zarr.Array]:
+        import warnings
+
+        out: dict[str, zarr.Array] = {}
+
+        def walk(g: zarr.Group, prefix: str):
+            with warnings.catch_warnings():  # tables/ holds Parquet, not Zarr: zarr says so, rightly
+                warnings.simplefilter("ignore")
+                members = sorted(g.members())
+            for name, node in members:
+                path = f"{prefix}{name}"
+                if isinstance(node, zarr.Array):
+                    out[path] = node
+                else:
+                    walk(node, path + "/")
+
+        walk(self.root, "")
+        return out
+
+    def array_names(self) -> list[str]:
+        """Every numeric array present, e.g. 'vjepa/past' (strings are table columns: `strings`)."""
+        return [n for n, a in self._walk().items() if a.dtype.kind not in "OTU" and n not in STRING_ARRAYS_V1]
+
+    def has(self, name: str) -> bool:
+        try:
+            self._array(name)
+            return True
+        except UserError:
+            return False
+
+    def _array(self, name: str) -> zarr.Array:
+        if name not in self._arrays:
+            try:
+                with zarr.config.set(WRITE_EVERY_CHUNK):
+                    self._arrays[name] = self.root[name]
+            except KeyError:
+                raise UserError(f"{self.location}: store has no array '{name}' (was it built for this task?)") from None
+        return self._arrays[name]
+
+    def shape(self, name: str) -> tuple[int, ...]:
+        return tuple(self._array(name).shape)
+
+    def on_disk(self, name: str) -> tuple[str, str, tuple[str, ...] | None, bool]:
+        """(stored dtype, logical dtype, dimension names, compressed) of an array as its metadata says."""
+        arr = self._array(name)
+        dims = arr.metadata.dimension_names if arr.metadata.zarr_format == 3 else None
+        return str(arr.dtype), arr.attrs.get("logical_dtype", ""), dims, bool(arr.compressors)
+
+    def stored_bytes(self, name: str) -> int:
+        return int(self._array(name).nbytes_stored())
+
+    def integrity_problems(self, names: list[str]) -> list[str]:
+        """Cheap checks before reading: the root attributes are as written (their sha256 is kept beside
+        them), and every committed shard of `names` exists in the store (Zarr would read a missing one as
+        its fill value). Through the store API, so it works on object storage."""
+        problems = []
+        attrs = self.attrs
+        recorded = attrs.pop("attrs_sha256", None)
+        if recorded is not None and fingerprint(attrs) != recorded:
+            problems.append("root attributes were edited after the build (attrs_sha256 does not match)")
+        done = self.done_mask()
+        shards = sorted({int(i) // self.shard_samples for i in np.flatnonzero(done)})
+        for name in names:
+            arr = self._array(name)
+            per_chunk = (arr.shards or arr.chunks)[0]  # samples per stored object along axis 0
+            stored = set(keys(self.kv, f"{name}/c/"))
+            for sh in shards:
+                lo, hi = self.shard_range(sh)
+                for obj in sorted({i // per_chunk for i in range(lo, hi)}):
+                    key = f"{name}/c/" + "/".join([str(obj)] + ["0"] * (arr.ndim - 1))
+                    if key not in stored:
+                        problems.append(f"{name}: shard {sh} (samples {lo}-{hi - 1}) is missing from the store ({key})")
+        return problems
+
+    # ---- writing ------------------------------------------------------------------------
+    def shard_range(self, shard: int) -> tuple[int, int]:
+        s = self.shard_samples
+        return shard * s, min((shard + 1) * s, self.num_samples)
+
+    @property
+    def num_shards(self) -> int:
+        return -(-self.num_samples // self.shard_samples)
+
+    def write(self, name: str, lo: int, values: np.ndarray) -> None:
+        """Rows lo:lo+len(values) of one array (whole shards only: one writer per shard)."""
+        self._array(name)[lo:lo + len(values)] = values
+
+    def write_shard(self, shard: int, data: dict[str, np.ndarray], done: np.ndarray, failed: np.ndarray,
+                    reasons: list[str], texts: list[str] | None = None) -> None:
+        """Write one whole shard (every array's rows lo:hi and its table of strings), then its failed and
+        done markers: the commit."""
+        lo, hi = self.shard_range(shard)
+        for name, values in data.items():
+            if values.shape[0] != hi - lo:
+                raise ValueError(f"{name}: shard {shard} needs {hi - lo} rows, got {values.shape[0]}")
+            self.write(name, lo, values)
+        texts = texts if texts is not None else [""] * (hi - lo)
+        put_bytes(self.kv, tables.shard_key(shard),
+                  tables.encode_table({"sample": np.arange(lo, hi), "text": texts, "failure": list(reasons)}))
+        self.write("failed", lo, failed)
+        self.write("done", lo, done)  # last: the commit marker
+
+    # ---- reading --------------------------------------------------------------------------
+    def done_mask(self) -> np.ndarray:
+        return np.asarray(self._array("done")[:], dtype=bool)
+
+    def strings(self, column: str, shards: list[int] | None = None) -> np.ndarray:
+        """A per-sample string column (sample_id, split, source: all samples; text, failure: the given
+        shards' samples, '' elsewhere), from the Parquet tables (v2) or the string arrays (v1)."""
+        if self.version < 2 and not self._has_tables():
+            name = {v: k for k, v in STRING_ARRAYS_V1.items()}[column]
+            return np.array(self._array(name)[:].tolist(), dtype=str)
+        if column in SAMPLE_COLUMNS:
+            return tables.decode_table(get_bytes(self.kv, tables.SAMPLES))[column].astype(str)
+        out = np.full(self.num_samples, "", dtype=object)
+        for sh in range(self.num_shards) if shards is None else shards:
+            raw = get_bytes(self.kv, tables.shard_key(sh))
+            if raw is not None:
+                t = tables.decode_table(raw)
+                out[t["sample"]] = t[column]
+        return out.astype(str)
+
+    def _has_tables(self) -> bool:
+        return bool(sync(self.kv.exists(tables.SAMPLES)))
+
+    def failures(self) -> dict[int, str]:
+        failed = np.asarray(self._array("failed")[:], dtype=bool)
+        idx = np.flatnonzero(failed)
+        if not len(idx):
+            return {}
+        reasons = self.strings("failure", sorted({int(i) // self.shard_samples for i in idx}))
+        return {int(i): str(reasons[i]) for i in idx}
+
+    def read(self, name: str, index) -> np.ndarray:
+        """Rows of an array as numbers (bf16 bits decoded to float32: exact)."""
+        arr = self._array(name)
+        return decode(arr[index], arr.attrs.get("logical_dtype", ""))
+
+    def read_tensor(self, name: str, lo: int, hi: int):
+        """Rows lo:hi as a torch tensor in the logical dtype: bf16 bits become torch.bfloat16 without a
+        float32 round trip (half the bytes through the loader and to the GPU)."""
+        arr = self._array(name)
+        return to_tensor(arr[lo:hi], arr.attrs.get("logical_dtype", ""))
+
+    def zarr_array(self, name: str) -> zarr.Array:
+        """The raw Zarr array, for the store package's own views (Dask, xarray) and its upgrade."""
+        return self._array(name)

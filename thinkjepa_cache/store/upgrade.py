@@ -1,0 +1,142 @@
+"""`thinkjepa-cache upgrade`: a format v1 store becomes v2 in place, resumably.
+
+Steps, each safe to redo: (1) the guidance means are computed shard by shard from the stored bf16
+tokens (progress kept in the root attribute `upgrading`, so a killed upgrade continues at the next
+shard); (2) per-sample strings are copied into the Parquet tables; (3) every array's zarr.json gets its
+dimension names; (4) the root attributes are rewritten once as v2 with the schema (the commit); (5) the
+v1 string arrays are removed. v1 means come from bf16-rounded tokens, a v2 build's from the unrounded
+states: they agree within bf16 rounding (tests/test_store.py).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import zarr
+from zarr.core.sync import sync
+
+from .. import __version__
+from ..errors import UserError
+from . import tables
+from .core import Store, get_bytes, kv_store, location, put_bytes
+from .schema import FORMAT_VERSION, STRING_ARRAYS_V1, ArraySpec, StoreDims, TargetSpec, schema_to_json, store_schema, \
+    thinking_span
+
+
+def _targets(st: Store) -> dict[str, TargetSpec]:
+    """The v1 store's targets with the adapter's dimension names when its recorded pipeline gives the same
+    shapes, else names made from the array's own name (unique, so xarray never sees a size clash)."""
+    names = [n for n in st.array_names() if n.startswith("targets/")]
+    specs = {}
+    try:
+        from ..datasets import get_adapter
+        from ..pipeline import pipeline_from_dict
+
+        pipe = pipeline_from_dict(st.attrs["build"]["pipeline"])
+        specs = get_adapter(pipe.dataset.adapter).target_specs(pipe)
+    except Exception:  # a store without a recorded pipeline (synthetic) or of a retired adapter
+        specs = {}
+    out = {}
+    for n in names:
+        key, shape, dtype = n.split("/", 1)[1], st.shape(n)[1:], st.on_disk(n)[0]
+        t = specs.get(key)
+        out[key] = t if t is not None and tuple(t.shape) == shape and t.dtype == dtype else \
+            TargetSpec(shape, dtype, tuple(f"{key}_{k}" for k in range(1, len(shape) + 1)))
+    return out
+
+
+def v2_schema(st: Store) -> list[ArraySpec]:
+    """The v2 schema of a v1 store, from its arrays' shapes (it always kept the tokens)."""
+    past, fut, enc, ar = (st.shape(n) for n in ("vjepa/past", "vjepa/future", "vlm/enc", "vlm/ar"))
+    vision = (st.shape("vlm/vision")[1], st.shape("vlm/deepstack")[1]) if st.has("vlm/vision") else None
+    think = (st.attrs.get("special_ids") or {}).get("think", [])
+    dims = StoreDims(past[1], fut[1], past[2], past[3], enc[1], enc[3], enc[2], ar[2],
+                     st.shape("frames/past")[1], st.shape("frames/future")[1], st.shape("frames/vlm")[1],
+                     logical_dtype=st.on_disk("vjepa/past")[1] or st.on_disk("vjepa/past")[0],
+                     keep_tokens=True, span_means=len(think) == 2, vision=vision, targets=_targets(st))
+    return store_schema(dims)
+
+
+def _means(st: Store, lo: int, hi: int, think: list[int]) -> dict[str, np.ndarray]:
+    out = {}
+    enc_len, ar_len = st.read("vlm/enc_len", slice(lo, hi)), st.read("vlm/ar_len", slice(lo, hi))
+    enc_ids, ar_ids = st.read("vlm/enc_ids", slice(lo, hi)), st.read("vlm/ar_ids", slice(lo, hi))
+    for s, lens in (("enc", enc_len), ("ar", ar_len)):
+        x = st.read(f"vlm/{s}", slice(lo, hi))  # [n, L, S, Dc] float32 from bf16
+        valid = np.arange(x.shape[2])[None] < lens[:, None]  # [n, S]
+        masks = {"": valid}
+        if think:
+            span = np.stack([thinking_span(enc_ids[k], enc_len[k], ar_ids[k], ar_len[k], *think)[s == "ar"]
+                             for k in range(hi - lo)])
+            masks["_nospan"] = valid & ~span
+        for suffix, m in masks.items():
+            w = m[:, None, :, None].astype(np.float32)
+            out[f"vlm/{s}_mean{suffix}"] = ((x * w).sum(2) / np.maximum(w.sum(2), 1.0)).astype(np.float32)  # [n, L, Dc]
+    return out
+
+
+def upgrade_store(loc, progress=lambda n=1: None) -> int:
+    """Upgrade in place; returns the shards whose means this run computed (0: already v2)."""
+    loc = location(loc)
+    st = Store.open(loc)
+    if st.version >= FORMAT_VERSION and not st.attrs.get("upgrading"):
+        _drop_v1_strings(st)
+        return 0
+    st = Store(loc, zarr.open_group(store=kv_store(loc, read_only=False), mode="r+", zarr_format=3, use_consolidated=False))
+    if not st.has("vlm/enc"):
+        raise UserError(f"{loc}: a v1 store without vlm/enc cannot be upgraded; rebuild it")
+    specs = v2_schema(st)
+    attrs = st.attrs
+    state = attrs.get("upgrading") or {"from": int(attrs["format_version"]), "shards_done": 0}
+    st.put_attrs({**attrs, "upgrading": state})  # also drops v1's consolidated metadata (now stale)
+    by_name = {sp.name: sp for sp in specs}
+    think = [int(i) for i in (attrs.get("special_ids") or {}).get("think", [])]
+    think = think if len(think) == 2 else []
+    s = st.shard_samples
+    for name in [n for n in by_name if "_mean" in n]:
+        if not st.has(name):
+            sp = by_name[name]
+            st.root.create_array(name, shape=(st.num_samples, *sp.shape), dtype=sp.dtype, chunks=(s, *sp.shape),
+                                 fill_value=0, dimension_names=sp.dimension_names)
+    done = st.done_mask()
+    computed = 0
+    for sh in range(int(state["shards_done"]), st.num_shards):
+        lo, hi = st.shard_range(sh)
+        if done[lo:hi].any():
+            for name, values in _means(st, lo, hi, think).items():  # through Store.write: every chunk is stored
+                st.write(name, lo, values)
+        computed += 1
+        state = {**state, "shards_done": sh + 1}
+        st.put_attrs({**st.attrs, "upgrading": state})  # progress: a rerun continues at the next shard
+        progress(1)
+    _write_tables(st)
+    for sp in specs:
+        key = f"{sp.name}/zarr.json"
+        meta = json.loads(get_bytes(st.kv, key))
+        meta["dimension_names"] = list(sp.dimension_names)
+        put_bytes(st.kv, key, json.dumps(meta, indent=2).encode())
+    final = {k: v for k, v in st.attrs.items() if k not in ("upgrading", "package_version", "attrs_sha256")}
+    final.update(format_version=FORMAT_VERSION, thinkjepa_version=__version__, schema=schema_to_json(specs),
+                 upgraded_from=state["from"])
+    st.put_attrs(final)  # the commit: from here on the store is v2
+    _drop_v1_strings(Store.open(loc))
+    return computed
+
+
+def _write_tables(st: Store) -> None:
+    col = {v: st.zarr_array(k)[:] for k, v in STRING_ARRAYS_V1.items()}
+    if "tables" not in st.root:
+        st.root.create_group("tables", attributes=tables.GROUP_ATTRS)
+    put_bytes(st.kv, tables.SAMPLES, tables.encode_table(
+        {"sample": np.arange(st.num_samples), **{c: col[c] for c in ("sample_id", "split", "source")}}))
+    for sh in range(st.num_shards):
+        lo, hi = st.shard_range(sh)
+        put_bytes(st.kv, tables.shard_key(sh), tables.encode_table(
+            {"sample": np.arange(lo, hi), "text": col["text"][lo:hi], "failure": col["failure"][lo:hi]}))
+
+
+def _drop_v1_strings(st: Store) -> None:
+    kv = kv_store(st.location, read_only=False)
+    for name in STRING_ARRAYS_V1:
+        sync(kv.delete_dir(name))
