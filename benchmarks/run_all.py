@@ -55,7 +55,7 @@ def storage(store_path: Path, tmp: Path, reads: int = 40) -> dict:
     big = ["vjepa/past", "vjepa/future", "vlm/enc", "vlm/ar"]
     n = st.num_samples
     store_bytes = sum(f.stat().st_size for f in store_path.rglob("*") if f.is_file())
-    raw16 = sum(int(np.prod(st.array(k).shape)) * 2 for k in big)
+    raw16 = sum(int(np.prod(st.shape(k))) * 2 for k in big)
     npz_dir = tmp / "npz"
     npz_dir.mkdir()
     for i in range(n):

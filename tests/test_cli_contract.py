@@ -94,12 +94,20 @@ def test_bad_input_is_one_line_and_exit_2(syn, tmp_path, train_cli, argv, code, 
 
 
 def _options(app) -> dict[str, list[str]]:
-    """Every command's long options, from the typer app itself."""
+    """Every command's long options, from the typer app itself (sub-commands as 'grid run')."""
+    import click
     import typer.main
 
-    group = typer.main.get_command(app)
-    return {name: sorted(o for p in cmd.params for o in p.opts if o.startswith("--"))  # --no-x twins implied
-            for name, cmd in group.commands.items()}
+    def walk(group, prefix=""):
+        out = {}
+        for name, cmd in group.commands.items():
+            if isinstance(cmd, click.Group):
+                out.update(walk(cmd, f"{prefix}{name} "))
+            else:  # --no-x twins implied
+                out[f"{prefix}{name}"] = sorted(o for p in cmd.params for o in p.opts if o.startswith("--"))
+        return out
+
+    return walk(typer.main.get_command(app))
 
 
 def test_docs_name_every_option_of_every_command():

@@ -39,3 +39,18 @@ def test_fit_on_cuda_with_bf16_autocast_and_load_on_cpu(tmp_path):
     again = evaluate(model, data, c.eval_split, torch.device("cpu"), c).row()  # the same weights on CPU in float32
     assert again["latent_fd"] == pytest.approx(meta["metrics"]["latent_fd"], rel=0.02)
     assert abs(again["auc"] - meta["metrics"]["auc"]) <= 0.1
+
+
+def test_loader_pins_batches_for_cuda_and_latents_arrive_as_float32(tmp_path):
+    from thinkjepa_train.config import TrainConfig
+    from thinkjepa_train.data import StoreData, make_loader
+    from thinkjepa_train.loop import to_device
+    from thinkjepa_train.synthetic import write_synthetic_store
+
+    syn = write_synthetic_store(tmp_path / "syn.zarr", n=16)
+    cfg = TrainConfig(store=syn)
+    loader, _ = make_loader(StoreData(cfg).dataset("train"), cfg, shuffle=False, device=torch.device("cuda"))
+    batch = next(iter(loader))
+    assert batch["past"].is_pinned() and batch["past"].dtype == torch.bfloat16
+    moved = to_device(batch, torch.device("cuda"))
+    assert moved["past"].is_cuda and moved["past"].dtype == torch.float32

@@ -179,3 +179,49 @@ def test_a_foreign_folder_is_never_overwritten(sim_root, pipe, tiny_models, tmp_
     with pytest.raises(UserError, match="not a thinkjepa store"):
         run_build(pipe, sim_rows(sim_root, pipe), sim_root, path, tiny_models, decode_workers=0)
     assert (path / "notes.txt").read_text() == "not a store"
+
+
+def test_latents_reach_the_loader_as_bf16_bits_and_become_float32_on_the_device(tmp_path):
+    import torch
+
+    from thinkjepa_train.loop import to_device
+
+    syn = write_synthetic_store(tmp_path / "syn.zarr", n=16)
+    ds = StoreData(TrainConfig(store=syn)).dataset("train")
+    item, st = ds[0], Store.open(syn)
+    i = int(ds.indices[0])
+    assert item["past"].dtype == torch.bfloat16 and item["enc_mean"].dtype == torch.float32
+    assert np.array_equal(item["past"].float().numpy(), st.read("vjepa/past", i))  # the same numbers, exactly
+    assert item["past"].untyped_storage().nbytes() == item["past"].numel() * 2  # a copy of the row, not the shard
+    moved = to_device({k: v[None] for k, v in item.items()}, torch.device("cpu"))
+    assert moved["past"].dtype == torch.float32 and moved["index"].dtype == item["index"].dtype
+
+
+def test_in_memory_reads_each_shard_once_and_trains_the_same(tmp_path, monkeypatch):
+    from thinkjepa_train.loop import fit
+
+    syn = write_synthetic_store(tmp_path / "syn.zarr", n=32)
+    calls = []
+    real = Store.read_tensor
+    monkeypatch.setattr(Store, "read_tensor", lambda self, name, lo, hi: calls.append((name, lo)) or real(self, name, lo, hi))
+    streamed = fit(TrainConfig(store=syn, **SMALL), tmp_path / "a", progress=False, echo=lambda *a: None)
+    streamed_calls = list(calls)
+    calls.clear()
+    said = []
+    held = fit(TrainConfig(store=syn, in_memory=True, **SMALL), tmp_path / "b", progress=False, echo=said.append)
+    assert held == streamed  # the same batches, the same model
+    assert any("held in memory" in line for line in said)
+    for shard_start in (0, 8):  # shards holding training samples only (the val split starts at sample 19)
+        assert streamed_calls.count(("vjepa/past", shard_start)) == SMALL["epochs"]  # streamed: once per epoch
+        assert calls.count(("vjepa/past", shard_start)) == 1  # held: read once
+
+
+def test_in_memory_refuses_a_split_that_does_not_fit(tmp_path, monkeypatch):
+    import os
+
+    from thinkjepa_train.loop import fit
+
+    syn = write_synthetic_store(tmp_path / "syn.zarr", n=16)
+    monkeypatch.setattr(os, "sysconf", lambda name: 1 if name == "SC_AVPHYS_PAGES" else 4096)
+    with pytest.raises(UserError, match="--in-memory: the training split takes .* GB, more than 80%"):
+        fit(TrainConfig(store=syn, in_memory=True, **SMALL), tmp_path / "r", progress=False, echo=lambda *a: None)

@@ -14,6 +14,7 @@ from pathlib import Path
 from distributed import WorkerPlugin, get_worker
 
 from .build import BuildResult, Models, open_or_create, pending_shards, pick_dtype, run_build
+from .cluster import dask_client
 from .encoders.resolve import ModelChoice
 from .pipeline import Pipeline
 from .store import Store, fingerprint, location
@@ -60,14 +61,10 @@ def run_distributed_build(pipe: Pipeline, rows: list[dict], root: Path, store_pa
                           scheduler: str | None = None, overwrite: bool = False, retry_failed: bool = False,
                           limit: int | None = None, progress=lambda n=1: None) -> BuildResult:
     """Build on a dask cluster: one task per shard, decoded inline by the worker that runs it."""
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import as_completed
 
-    cluster = None
-    if scheduler is None:
-        cluster = LocalCluster(n_workers=workers or 1, threads_per_worker=1, processes=True, dashboard_address=None)
-    client = Client(scheduler or cluster)
     store_path = location(store_path)
-    try:
+    with dask_client(workers, scheduler) as client:
         client.register_plugin(ModelsPlugin(choice, pipe, device, dtype))
         rows_f = client.scatter(rows, broadcast=True)
         client.submit(_create, pipe, rows_f, store_path, overwrite, pure=False).result()
@@ -82,8 +79,4 @@ def run_distributed_build(pipe: Pipeline, rows: list[dict], root: Path, store_pa
             committed += fut.result()  # a task's exception surfaces here
             lo, hi = store.shard_range(futures[fut])
             progress(hi - lo)
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
     return BuildResult(store_path, committed, Store.open(store_path).failures(), skipped)

@@ -250,7 +250,8 @@ def pipeline_dir():
 
 
 def available_datasets() -> list[str]:
-    return sorted(p.name[:-5] for p in pipeline_dir().iterdir() if p.name.endswith(".toml"))
+    """The shipped pipelines (grid-*.toml beside them are stage two's experiment grids, not datasets)."""
+    return sorted(p.name[:-5] for p in pipeline_dir().iterdir() if p.name.endswith(".toml") and not p.name.startswith("grid-"))
 
 
 def resolve_pipeline(dataset: str) -> Pipeline:

@@ -1,0 +1,65 @@
+"""`grid run` and `grid table`: the paper's tables as resumable experiment grids (docs/grids.md)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from thinkjepa_cache.errors import UserError
+
+from . import app
+
+grid_app = typer.Typer(no_args_is_help=True, help="Experiment grids: rows of fit options x seeds over one store.")
+app.add_typer(grid_app, name="grid")
+
+
+def resolve_grid_file(grid: str) -> Path:
+    """A path to a grid TOML, or the name of one in pipelines/ (grid-main-egodex = pipelines/grid-main-egodex.toml)."""
+    from thinkjepa_cache.pipeline import pipeline_dir
+
+    p = Path(grid)
+    if p.is_file():
+        return p
+    shipped = Path(str(pipeline_dir())) / (grid if grid.endswith(".toml") else f"{grid}.toml")
+    if shipped.is_file():
+        return shipped
+    names = sorted(f.stem for f in Path(str(pipeline_dir())).glob("grid-*.toml"))
+    raise UserError(f"grid {grid!r}: no such file, and not one of the shipped grids ({', '.join(names)})")
+
+
+@grid_app.command("run")
+def run(
+    grid: str = typer.Argument(..., help="A grid TOML file, or a shipped grid's name (pipelines/grid-*.toml)."),
+    store: str = typer.Option(..., help="The stage-one store every row trains on (a path or an fsspec URL)."),
+    out: Path = typer.Option(..., help="Output folder: one run folder per row and seed, grid.json, grid.jsonl."),
+    device: str = typer.Option("auto", help="auto | cpu | cuda[:N]; on a cluster each worker takes GPU k mod count."),
+    workers: int = typer.Option(None, help="Run cells on a local dask cluster of N workers (one cell per task)."),
+    scheduler: str = typer.Option(None, help="Run cells on an existing dask cluster at this scheduler address."),
+) -> None:
+    """Run every row x seed not finished yet (resuming interrupted ones, retrying failed ones). Exit 0: all
+    finished; 1: some cells failed (listed; the others ran); 2: a bad grid, stopped before any run."""
+    from ..grid import load_grid, run_grid
+
+    if workers is not None and workers < 1:
+        raise UserError("--workers must be >= 1")
+    if workers is not None and scheduler:
+        raise UserError("pass --workers (a local cluster) or --scheduler (an existing one), not both")
+    spec = load_grid(resolve_grid_file(grid))
+    states = run_grid(spec, store, out, device, workers, scheduler, echo=typer.echo)
+    failed = [f"{row} seed {seed}" for (row, seed), s in states.items() if s != "finished"]
+    typer.echo(f"{out}: {len(states) - len(failed)}/{len(states)} cells finished; `thinkjepa-train grid table {out}` "
+               "makes the table")
+    if failed:
+        typer.echo("failed: " + ", ".join(failed))
+        raise typer.Exit(1)
+
+
+@grid_app.command("table")
+def table(out: Path = typer.Argument(..., help="A grid output folder (of `grid run --out`).")) -> None:
+    """The grid's table in the paper's layout (markdown and CSV, best per column marked, the paper's numbers
+    beside ours) and a PNG; reads only the run folders, so it works while the grid runs."""
+    from ..grid_table import write_table
+
+    typer.echo(write_table(out))
+    typer.echo(f"wrote {out / 'table.md'}, {out / 'table.csv'}, {out / 'table.png'}")

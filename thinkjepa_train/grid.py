@@ -1,0 +1,251 @@
+"""Experiment grids: a TOML file of named rows of `fit` options, run per seed over one store, resumably.
+
+A grid file (pipelines/grid-*.toml, docs/grids.md) has `[grid]` (title, the paper table, seeds, the
+metrics and split the table reports, optional rollout horizons), `[base]` (fit options of every row)
+and `[rows.<name>]` (a label, the row's fit options, and the paper's numbers for it under `paper`).
+Every option is checked as `fit` checks it before anything runs. A cell (row x seed) is one run
+folder `<out>/runs/<row>/seed<k>`: `fit --resume` then the evaluation of the table's split; it is
+finished when its `result.json` exists (written last, by rename), failed when `failed.json` does.
+Rerunning skips finished cells, resumes interrupted ones and retries failed ones. With --workers or
+--scheduler the cells run as tasks on a dask cluster (thinkjepa_cache.cluster, the build's engine).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+import tomllib
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from thinkjepa_cache.errors import UserError
+
+from .config import TrainConfig, check_values
+
+GRID_KEYS = {"title", "paper_table", "dataset", "seeds", "metrics", "split", "rollout"}
+ROW_KEYS = {"label", "paper"}
+NOT_PER_ROW = {"store": "the grid's store is `grid run --store`", "seed": "seeds are [grid] seeds"}
+LOWER_IS_BETTER = ("ade", "fde", "latent_", "fd", "sl1", "cd", "A@", "F@", "loss")
+# what evaluation reports: task metrics, latent distances, the loss, and `gain` (the guidance gain: the
+# selection metric with own minus permuted VLM features, guided rows only); rollout grids report <m>@H
+METRICS = {"acc", "balanced_acc", "auc", "ade", "fde", "latent_fd", "latent_sl1", "latent_cd", "fd", "sl1", "cd",
+           "loss", "gain"}
+ROLLOUT_METRICS = {"A", "F", "Acc", "latent_fd", "latent_sl1", "latent_cd"}
+
+
+def lower_is_better(metric: str) -> bool:
+    return metric.startswith(LOWER_IS_BETTER) and not metric.startswith("Acc")
+
+
+@dataclass
+class Row:
+    name: str
+    label: str
+    options: dict  # fit options over the base
+    paper: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class Grid:
+    file: str
+    title: str
+    paper_table: str
+    dataset: str
+    seeds: list[int]
+    metrics: list[str]
+    split: str
+    rollout: list[int]
+    base: dict
+    rows: list[Row]
+
+    def config(self, row: Row, seed: int, store: str, device: str) -> TrainConfig:
+        return TrainConfig(**{**self.base, **row.options, "seed": seed, "store": store, "device": device})
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def load_grid(path) -> Grid:
+    """Parse and validate a grid file; any bad key or value is a UserError naming the row and key."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise UserError(f"{path}: cannot read the grid ({type(e).__name__}: {e})") from None
+    unknown = sorted(set(raw) - {"grid", "base", "rows"})
+    if unknown:
+        raise UserError(f"{path}: unknown section [{unknown[0]}] (a grid has [grid], [base] and [rows.NAME])")
+    g = raw.get("grid", {})
+    bad = sorted(set(g) - GRID_KEYS)
+    if bad:
+        raise UserError(f"{path}: [grid] has unknown key {bad[0]!r} (known: {', '.join(sorted(GRID_KEYS))})")
+    seeds, metrics, rollout = g.get("seeds", [0]), g.get("metrics", []), g.get("rollout", [])
+    for key, value in (("seeds", seeds), ("metrics", metrics), ("rollout", rollout)):
+        kind = str if key == "metrics" else int
+        if not isinstance(value, list) or not all(isinstance(v, kind) and not isinstance(v, bool) for v in value):
+            raise UserError(f"{path}: [grid] {key} must be a list of {kind.__name__}s, got {value!r}")
+    if not seeds or not metrics:
+        raise UserError(f"{path}: [grid] needs at least one seed and one metric")
+    for m in metrics:
+        name, _, h = m.partition("@")
+        ok = (name in ROLLOUT_METRICS and h.isdigit() and int(h) in rollout) if rollout else m in METRICS
+        if not ok:
+            known = "<m>@H with m in " + ", ".join(sorted(ROLLOUT_METRICS)) + " and H in [grid] rollout" if rollout \
+                else ", ".join(sorted(METRICS))
+            raise UserError(f"{path}: [grid] metric {m!r} is not one evaluation reports ({known})")
+    base = _options(raw.get("base", {}), f"{path}: [base]")
+    rows = []
+    for name, spec in (raw.get("rows") or {}).items():
+        if not isinstance(spec, dict):
+            raise UserError(f"{path}: rows.{name} must be a table of fit options")
+        where = f"{path}: row {name!r}"
+        paper = spec.get("paper", {})
+        if not isinstance(paper, dict) or not all(isinstance(v, (int, float)) for v in paper.values()):
+            raise UserError(f"{where}: paper must be a table of metric = number")
+        extra = sorted(set(paper) - set(metrics))
+        if extra:
+            raise UserError(f"{where}: paper.{extra[0]} is not one of the grid's metrics ({', '.join(metrics)})")
+        row = Row(name, str(spec.get("label", name)), _options({k: v for k, v in spec.items() if k not in ROW_KEYS}, where),
+                  {k: float(v) for k, v in paper.items()})
+        try:
+            TrainConfig(**{**base, **row.options}).validate()
+        except UserError as e:
+            raise UserError(f"{where}: {e}") from None
+        rows.append(row)
+    if not rows:
+        raise UserError(f"{path}: the grid has no rows ([rows.NAME] tables)")
+    return Grid(str(path), str(g.get("title", path.stem)), str(g.get("paper_table", "")), str(g.get("dataset", "")),
+                seeds, metrics, str(g.get("split", "test")), rollout, base, rows)
+
+
+def _options(values: dict, where: str) -> dict:
+    for key, why in NOT_PER_ROW.items():
+        if key in values:
+            raise UserError(f"{where}: {key!r} may not be set here ({why})")
+    return check_values(values, where)
+
+
+# ---- running ---------------------------------------------------------------------------------------
+def cell_dir(out: Path, row: str, seed: int) -> Path:
+    return Path(out) / "runs" / row / f"seed{seed}"
+
+
+def cell_state(out: Path, row: str, seed: int) -> str:
+    d = cell_dir(out, row, seed)
+    if (d / "result.json").exists():
+        return "finished"
+    if (d / "failed.json").exists():
+        return "failed"
+    return "pending"
+
+
+def log_event(out: Path, **event) -> None:
+    """One line per cell start/finish/failure in <out>/grid.jsonl (appends of one short line)."""
+    with open(Path(out) / "grid.jsonl", "a") as f:
+        f.write(json.dumps({"time": round(time.time(), 3), **event}) + "\n")
+
+
+def run_cell(grid: Grid, row: Row, seed: int, store: str, out: str, device: str) -> dict:
+    """Fit (resuming) and evaluate one cell; failures are recorded, not raised. Returns the record."""
+    from .loop import evaluate, fit, guidance_gain, load_run, rollout_eval, write_json
+
+    out_p = Path(out)
+    d = cell_dir(out_p, row.name, seed)
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "failed.json").unlink(missing_ok=True)
+    log_event(out_p, event="start", row=row.name, seed=seed, pid=os.getpid())
+    t0 = time.time()
+    try:
+        cfg = grid.config(row, seed, store, device)
+        fit(cfg, d, resume=True, progress=False, echo=lambda *a: None)
+        import torch
+
+        from thinkjepa_cache.devices import pick_device
+
+        dev = pick_device(device)
+        model, data, run_cfg = load_run(d, None, dev)
+        if grid.rollout:
+            res = rollout_eval(model, data, grid.split, grid.rollout, dev, run_cfg)
+            metrics = {f"{k}@{h}": v for h, m in res["horizons"].items() for k, v in m.items() if isinstance(v, float)}
+        else:
+            metrics = {k: v for k, v in evaluate(model, data, grid.split, dev, run_cfg).row().items()
+                       if isinstance(v, float)}
+            gain = guidance_gain(model, data, grid.split, dev, run_cfg, metrics) if "gain" in grid.metrics else None
+            if gain is not None:
+                metrics["gain"] = gain["gain"]
+        record = {"row": row.name, "seed": seed, "config": cfg.to_dict(), "split": grid.split, "metrics": metrics,
+                  "wall_s": round(time.time() - t0, 2), "torch_threads": torch.get_num_threads()}
+        write_json(d / "result.json", record)  # the commit of the cell
+        log_event(out_p, event="finish", row=row.name, seed=seed)
+        return record
+    except Exception as e:  # recorded, so the other cells go on
+        line = str(e).splitlines()[0] if str(e) else type(e).__name__
+        record = {"row": row.name, "seed": seed, "error": f"{type(e).__name__}: {line}" if not isinstance(e, UserError) else line,
+                  "traceback": traceback.format_exc(limit=8)}
+        write_json(d / "failed.json", record)
+        log_event(out_p, event="fail", row=row.name, seed=seed, error=record["error"])
+        return record
+
+
+def _dask_cell(grid: Grid, row: Row, seed: int, store: str, out: str, device: str) -> dict:
+    """A cell as a dask task: the worker's one thread for torch, worker k on GPU k mod count."""
+    import torch
+    from distributed import get_worker
+
+    from thinkjepa_cache.devices import pick_device
+
+    worker = get_worker()
+    torch.set_num_threads(max(1, int(worker.state.nthreads)))
+    index = worker.name if isinstance(worker.name, int) else 0
+    return run_cell(grid, row, seed, store, out, str(pick_device(device, index)))
+
+
+def check_out(grid: Grid, out: Path, store: str) -> None:
+    """A finished cell must have been run with today's config: a grid edited after it ran is refused."""
+    for row in grid.rows:
+        for seed in grid.seeds:
+            f = cell_dir(out, row.name, seed) / "result.json"
+            if f.exists():
+                done = json.loads(f.read_text())["config"]
+                now = grid.config(row, seed, store, done.get("device", "auto")).to_dict()
+                diff = [k for k in now if k != "device" and now[k] != done.get(k)]
+                if diff:
+                    raise UserError(f"{out}: row {row.name!r} seed {seed} finished with {diff[0]} = {done.get(diff[0])!r}, "
+                                    f"the grid now says {now[diff[0]]!r}; remove {f.parent} or use another --out")
+
+
+def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | None = None,
+             scheduler: str | None = None, echo=print) -> dict[tuple[str, int], str]:
+    """Run every cell that is not finished; returns each cell's state afterwards."""
+    from .loop import write_json
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    check_out(grid, out, store)
+    write_json(out / "grid.json", {"grid": grid.to_dict(), "store": store})
+    todo = [(row, seed) for row in grid.rows for seed in grid.seeds if cell_state(out, row.name, seed) != "finished"]
+    echo(f"{grid.title}: {len(grid.rows)} rows x {len(grid.seeds)} seeds, {len(todo)} cells to run "
+         f"({len(grid.rows) * len(grid.seeds) - len(todo)} finished)")
+
+    def report(rec: dict) -> None:
+        status = f"failed: {rec['error']}" if "error" in rec else \
+            ", ".join(f"{m} {rec['metrics'][m]:.4g}" for m in grid.metrics if m in rec["metrics"])
+        echo(f"  {rec['row']} seed {rec['seed']}: {status}")
+
+    if workers or scheduler:
+        from thinkjepa_cache.cluster import dask_client
+
+        with dask_client(workers, scheduler) as client:
+            from distributed import as_completed
+
+            futures = [client.submit(_dask_cell, grid, row, seed, store, str(out), device, pure=False,
+                                     key=f"thinkjepa-grid-{row.name}-{seed}-{os.getpid()}") for row, seed in todo]
+            for fut in as_completed(futures):
+                report(fut.result())
+    else:
+        for row, seed in todo:
+            report(run_cell(grid, row, seed, store, str(out), device))
+    return {(row.name, seed): cell_state(out, row.name, seed) for row in grid.rows for seed in grid.seeds}
