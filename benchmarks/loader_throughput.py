@@ -14,6 +14,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 PAPER = dict(past_steps=16, future_steps=16, grid=16, dim=1024, vlm_dim=2048, layers=(0, 4, 8, 12, 16, 20, 24, 27),
@@ -89,6 +90,11 @@ def main() -> None:
         feats = ["vjepa/past", "vjepa/future"]
         b_full, b_lean = stored_bytes(full) / n, stored_bytes(lean) / n
         b_raw, b_zstd = stored_bytes(lean, feats) / n, stored_bytes(packed, feats) / n
+        tokens = ["vlm/enc", "vlm/ar"]
+        b_tok = stored_bytes(full, tokens) / n
+        from thinkjepa_cache.store import Store
+
+        raw_tok = sum(int(np.prod(Store.open(full).shape(t)[1:])) * 2 for t in tokens)
     est = h100_estimate()
     print(f"one loader process, median of {a.rounds} passes, torch {torch.__version__}, {torch.get_num_threads()} threads:")
     print(f"  latents only (--conditioning none):   {med['latents']:.2f} samples/s")
@@ -100,6 +106,8 @@ def main() -> None:
           f"{med['tokens'] / med['latents']:.3f})")
     print(f"bytes per sample: {b_full / 1e6:.1f} MB with tokens, {b_lean / 1e6:.1f} MB without "
           f"({b_lean / b_full:.3f} of it)")
+    print(f"VLM tokens per sample (zstd, padded to S_max): {b_tok / 1e6:.1f} MB stored of {raw_tok / 1e6:.1f} MB raw "
+          f"(ratio {raw_tok / b_tok:.2f})")
     print(f"V-JEPA latents per sample: {b_raw / 1e6:.2f} MB raw, {b_zstd / 1e6:.2f} MB with zstd "
           f"(ratio {b_raw / b_zstd:.2f}); read rate zstd / raw = {med['latents-zstd'] / med['latents']:.2f}")
     print(f"H100 estimate: paper predictor {est['params'] / 1e6:.1f}M parameters, {est['flops_per_sample'] / 1e12:.1f} "

@@ -222,6 +222,9 @@ def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | N
     """Run every cell that is not finished; returns each cell's state afterwards."""
     from .loop import write_json
 
+    from thinkjepa_cache.store import Store
+
+    Store.open(store)  # a missing or foreign store stops the grid here, not once per cell
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     check_out(grid, out, store)

@@ -74,8 +74,9 @@ class StoreDims:
     span_means: bool = True  # also the means with the thinking span left out (needs the think ids)
     vision: tuple[int, int] | None = None  # (S_vis, deepstack levels) with vlm.keep_vision
     targets: dict[str, TargetSpec] = field(default_factory=dict)
-    # bf16 activations compress about 1.3x with zstd + shuffle and decode slower than a local disk reads
-    # the saved bytes: benchmarks/loader_throughput.py measured it (docs/benchmarks.md), so they are stored raw
+    # dense bf16 activations (latents, vision tokens) compress about 1.5x and then read at 0.76 of the raw
+    # rate (benchmarks/loader_throughput.py, docs/benchmarks.md), so they are stored raw by default;
+    # the padded token arrays are always compressed: their zero tails cost nothing that way
     compress_features: bool = False
 
     def to_json(self) -> dict:
@@ -90,13 +91,14 @@ def store_schema(d: StoreDims) -> list[ArraySpec]:
     """Every array of a v2 store (token arrays only with keep_tokens)."""
     sd, lg = storage_dtype(d.logical_dtype), d.logical_dtype
     feat = dict(logical_dtype=lg, compress=d.compress_features)
+    padded = dict(logical_dtype=lg, compress=True)
     specs = [
         ArraySpec("vjepa/past", (d.past_steps, d.patches, d.dim), sd, ("past_step", "patch", "dim"), **feat),
         ArraySpec("vjepa/future", (d.future_steps, d.patches, d.dim), sd, ("future_step", "patch", "dim"), **feat),
     ]
     if d.keep_tokens:
-        specs += [ArraySpec("vlm/enc", (d.layers, d.enc_tokens, d.vlm_dim), sd, ("layer", "enc_token", "vlm_dim"), **feat),
-                  ArraySpec("vlm/ar", (d.layers, d.ar_tokens, d.vlm_dim), sd, ("layer", "ar_token", "vlm_dim"), **feat)]
+        specs += [ArraySpec("vlm/enc", (d.layers, d.enc_tokens, d.vlm_dim), sd, ("layer", "enc_token", "vlm_dim"), **padded),
+                  ArraySpec("vlm/ar", (d.layers, d.ar_tokens, d.vlm_dim), sd, ("layer", "ar_token", "vlm_dim"), **padded)]
     for s in ("enc", "ar"):
         specs += [ArraySpec(f"vlm/{s}_len", (), "int32"),
                   ArraySpec(f"vlm/{s}_ids", ((d.enc_tokens if s == "enc" else d.ar_tokens),), "int32", (f"{s}_token",), pad=-1),
