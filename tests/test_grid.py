@@ -132,6 +132,9 @@ def test_a_bad_row_stops_the_grid_before_anything_runs(store, tmp_path):
         res = train_cli("grid", "run", g, "--store", store, "--out", tmp_path / "bad")
         assert res.returncode == 2 and msg in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
         assert not (tmp_path / "bad").exists()  # nothing ran, nothing was written
+    g.write_text(GRID)  # a good grid on a store that is not there
+    res = train_cli("grid", "run", g, "--store", tmp_path / "nothing.zarr", "--out", tmp_path / "bad")
+    assert res.returncode == 2 and "not a thinkjepa store" in res.stderr and not (tmp_path / "bad").exists()
     g.write_text(GRID.replace('metrics = ["acc", "auc", "gain"]', 'metrics = ["acc", "accuracy"]'))
     res = train_cli("grid", "run", g, "--store", store, "--out", tmp_path / "bad")
     assert res.returncode == 2 and "metric 'accuracy' is not one evaluation reports" in res.stderr
