@@ -126,7 +126,8 @@ def test_sigkill_mid_row_then_rerun_finishes_every_cell_once_with_the_uninterrup
 def test_a_bad_row_stops_the_grid_before_anything_runs(store, tmp_path):
     for bad, msg in (('conditioning = "films"', "row 'film': --conditioning must be one of"),
                      ("colour = 3", "row 'film': unknown setting 'colour'"),
-                     ("seed = 4", "row 'film': 'seed' may not be set here")):
+                     ("seed = 4", "row 'film': 'seed' may not be set here"),
+                     ('[rows."a/b"]', "row 'a/b': a row name is a folder name")):
         g = tmp_path / "bad.toml"
         g.write_text(GRID.replace('label = "FiLM"', f'label = "FiLM"\n{bad}'))
         res = train_cli("grid", "run", g, "--store", store, "--out", tmp_path / "bad")

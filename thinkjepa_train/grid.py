@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import time
 import tomllib
 import traceback
@@ -102,6 +103,8 @@ def load_grid(path) -> Grid:
         if not isinstance(spec, dict):
             raise UserError(f"{path}: rows.{name} must be a table of fit options")
         where = f"{path}: row {name!r}"
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
+            raise UserError(f"{where}: a row name is a folder name: letters, digits, '_', '.', '-' only")
         paper = spec.get("paper", {})
         if not isinstance(paper, dict) or not all(isinstance(v, (int, float)) for v in paper.values()):
             raise UserError(f"{where}: paper must be a table of metric = number")
