@@ -26,7 +26,7 @@ from .encoders.vjepa import VJEPAEncoder
 from .errors import SampleError, UserError
 from .pipeline import Pipeline
 from .store import (ArraySpec, Store, StoreDims, config_difference, delete, encode, exists, fingerprint, location,
-                    store_schema, thinking_span)
+                    store_schema, stream_means)
 
 
 @dataclass
@@ -173,14 +173,6 @@ def _batches(items: list, size: int):
         yield batch
 
 
-def masked_means(states: torch.Tensor, keep: np.ndarray | None = None) -> np.ndarray:
-    """[L, S, Dc] states -> [L, Dc] float32 mean over the kept tokens (all when keep is None)."""
-    x = states.detach().float().cpu()
-    if keep is not None:
-        x = x[:, torch.from_numpy(keep)]
-    return (x.sum(1) / max(1, x.shape[1])).numpy()  # [L, Dc]
-
-
 def shard_arrays(specs: dict[str, ArraySpec], pipe: Pipeline, n: int, results: dict[int, tuple],
                  think: list[int]) -> tuple[dict, list[str]]:
     """(dense numpy rows for one shard, generated texts) from per-sample results: pad values where a
@@ -200,11 +192,9 @@ def shard_arrays(specs: dict[str, ArraySpec], pipe: Pipeline, n: int, results: d
         out["vlm/enc_len"][k], out["vlm/ar_len"][k] = s_len, a_len
         enc_ids, ar_ids = v.enc_ids.cpu().numpy(), v.ar_ids.cpu().numpy()
         out["vlm/enc_ids"][k, :s_len], out["vlm/ar_ids"][k, :a_len] = enc_ids, ar_ids
-        out["vlm/enc_mean"][k], out["vlm/ar_mean"][k] = masked_means(v.enc), masked_means(v.ar)
-        if "vlm/enc_mean_nospan" in out:
-            span_enc, span_ar = thinking_span(enc_ids, s_len, ar_ids, a_len, *think)
-            out["vlm/enc_mean_nospan"][k] = masked_means(v.enc, ~span_enc)
-            out["vlm/ar_mean_nospan"][k] = masked_means(v.ar, ~span_ar)
+        unrounded = [x.detach().float().cpu().numpy()[None] for x in (v.enc, v.ar)]  # [1, L, S, Dc] each
+        for name, mean in stream_means(*unrounded, [s_len], [a_len], enc_ids[None], ar_ids[None], think).items():
+            out[name][k] = mean[0]  # [L, Dc]
         text[k] = v.text
         if v.vision is not None:
             out["vlm/vision"][k], out["vlm/deepstack"][k] = encode(v.vision, logical), encode(v.deepstack, logical)

@@ -6,6 +6,16 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 
+from .errors import UserError
+
+
+def check_cluster_options(workers: int | None, scheduler: str | None) -> None:
+    """--workers N (a local cluster) or --scheduler ADDR (an existing one), as both CLIs take them."""
+    if workers is not None and workers < 1:
+        raise UserError("--workers must be >= 1")
+    if workers is not None and scheduler:
+        raise UserError("pass --workers (a local cluster) or --scheduler (an existing one), not both")
+
 
 @contextmanager
 def dask_client(workers: int | None, scheduler: str | None):

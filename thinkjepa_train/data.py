@@ -26,7 +26,7 @@ def resolve_task(cfg: TrainConfig, store: Store) -> str:
         return cfg.task
     stored = store.attrs.get("task", "")  # every store records its pipeline's task
     if stored not in ("contact", "trajectory", "rollout"):
-        raise UserError(f"{store.path}: cannot tell the task from the store (dataset {store.attrs.get('dataset')!r}); pass --task")
+        raise UserError(f"{store.location}: cannot tell the task from the store (dataset {store.attrs.get('dataset')!r}); pass --task")
     return stored
 
 
@@ -87,7 +87,7 @@ def think_ids(store: Store, pair: bool = False) -> list[int]:
     """The <think>/</think> ids from the store's special_ids attribute (pair: both, in that order)."""
     ids = (store.attrs.get("special_ids") or {}).get("think")
     if not ids or (pair and len(ids) != 2):
-        raise UserError(f"{store.path}: the store does not record the <think> and </think> token ids; "
+        raise UserError(f"{store.location}: the store does not record the <think> and </think> token ids; "
                         "pass --drop-tokens as ids")
     return [int(i) for i in ids]
 
@@ -153,10 +153,11 @@ class StoreData:
         dc = s_enc = s_ar = 0
         stored_layers = list(self.attrs.get("layers", []))
         vision = cfg.sources == ["vision"]
+        token_streams = [s for s, name in self.plan.items() if s != "vision" and name == f"vlm/{s}"]  # read as tokens
         if uses_vlm(cfg) and not vision:
             self.layer_index = select_layers(cfg.layers, stored_layers)
             self.drop = drop_ids(cfg.drop_tokens, store)
-            if cfg.drop_tokens == "think-span":
+            if cfg.drop_tokens == "think-span" and token_streams:  # the cached _nospan means need no span here
                 self.span = think_ids(store, pair=True)
             dc = store.shape(self.plan[cfg.sources[0]])[-1]
             s_enc = store.shape("vlm/enc_ids")[1] if "enc" in cfg.sources else 0
@@ -165,8 +166,7 @@ class StoreData:
             _, s_enc, dc = store.shape("vlm/vision")
         self.small: dict[str, np.ndarray] = {}
         # token ids of the streams guidance reads; both streams with think-span, which is found across them
-        token_streams = [s for s, name in self.plan.items() if name == f"vlm/{s}"]
-        streams = [] if vision or not token_streams else ["enc", "ar"] if self.span else token_streams
+        streams = ["enc", "ar"] if self.span else token_streams
         for s in streams:
             self.small[f"{s}_len"] = store.read(f"vlm/{s}_len", slice(None))
             self.small[f"{s}_ids"] = store.read(f"vlm/{s}_ids", slice(None))
@@ -324,8 +324,7 @@ class SampleDataset(Dataset):
         item["future"] = self.row("vjepa/future", i)[:tf].clone()  # [tf, P, D]
         if uses_vlm(self.cfg):
             j = i if self.vlm_from is None else int(self.vlm_from[k])
-            token_filter = self.span and any(self.plan[s] == f"vlm/{s}" for s in self.cfg.sources)
-            spans = self.spans(j) if token_filter else {}
+            spans = self.spans(j) if self.span else {}
             for s in self.cfg.sources:
                 item.update(self.vlm(j, s, spans))
         f = lay.frames_per_step

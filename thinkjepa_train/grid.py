@@ -223,9 +223,9 @@ def check_out(grid: Grid, out: Path, store: str) -> None:
 def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | None = None,
              scheduler: str | None = None, echo=print) -> dict[tuple[str, int], str]:
     """Run every cell that is not finished; returns each cell's state afterwards."""
-    from .loop import write_json
-
     from thinkjepa_cache.store import Store
+
+    from .loop import write_json
 
     Store.open(store)  # a missing or foreign store stops the grid here, not once per cell
     out = Path(out)

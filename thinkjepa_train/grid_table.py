@@ -38,9 +38,9 @@ def collect(out: Path) -> tuple[dict, list[dict]]:
                 errors.append(f"seed {seed}: {json.loads((d / 'failed.json').read_text())['error']}")
             else:
                 pending += 1
-        finished = sum((cell_dir(out, row["name"], s) / "result.json").exists() for s in grid["seeds"])
+        n = len(grid["seeds"])
         rows.append({"name": row["name"], "label": row["label"], "paper": row["paper"], "values": values,
-                     "errors": errors, "pending": pending, "seeds": len(grid["seeds"]), "finished": finished})
+                     "errors": errors, "pending": pending, "seeds": n, "finished": n - len(errors) - pending})
     return grid, rows
 
 

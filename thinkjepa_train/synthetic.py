@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from thinkjepa_cache.store import Store, StoreDims, TargetSpec, encode, store_schema, thinking_span
+from thinkjepa_cache.store import Store, StoreDims, TargetSpec, encode, store_schema, stream_means
 
 THINK_IDS = [7, 8]  # stand-ins for <think>, </think>
 
@@ -81,14 +81,7 @@ def write_synthetic_store(path, n: int = 64, past_steps: int = 2, future_steps: 
     rot[..., 0, 0], rot[..., 0, 2], rot[..., 1, 1], rot[..., 2, 0], rot[..., 2, 2] = c, s_, 1.0, -s_, c
     shift = np.cumsum(rng.standard_normal((n, tp_f + tf_f, 1, 3)).astype(np.float32) * 0.02, axis=1)
     traj_cam = np.einsum("ntij,ntkj->ntki", rot, traj) + shift
-    means = {}
-    for name, x, ln, ids in (("enc", enc, enc_len, enc_ids), ("ar", ar, ar_len, ar_ids)):
-        valid = np.arange(x.shape[2])[None] < ln[:, None]  # [n, S]
-        span = np.stack([thinking_span(enc_ids[k], enc_len[k], ar_ids[k], ar_len[k], *THINK_IDS)[name == "ar"]
-                         for k in range(n)])
-        for suffix, m in (("", valid), ("_nospan", valid & ~span)):
-            w = m[:, None, :, None].astype(np.float32)
-            means[f"vlm/{name}_mean{suffix}"] = (x * w).sum(2) / np.maximum(w.sum(2), 1.0)  # [n, L, Dc] unrounded
+    means = stream_means(enc, ar, enc_len, ar_len, enc_ids, ar_ids, THINK_IDS)  # from the unrounded states
     data = {**means, "vjepa/past": encode(z[:, :past_steps], "bfloat16"), "vjepa/future": encode(z[:, past_steps:], "bfloat16"),
             "vlm/enc": encode(enc, "bfloat16"), "vlm/ar": encode(ar, "bfloat16"),
             "vlm/enc_len": enc_len.astype(np.int32), "vlm/ar_len": ar_len.astype(np.int32),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import typer
 
+from ..cluster import check_cluster_options
 from ..errors import UserError
 from ..manifest import load_rows
 from ..progress import progress_bar
@@ -36,10 +37,7 @@ def build(
 
     if limit is not None and limit < 1:  # options first: nothing is simulated or read for a bad one
         raise UserError("--limit must be >= 1")
-    if workers is not None and workers < 1:
-        raise UserError("--workers must be >= 1")
-    if workers is not None and scheduler:
-        raise UserError("pass --workers (a local cluster) or --scheduler (an existing one), not both")
+    check_cluster_options(workers, scheduler)
     if (workers is not None or scheduler) and decode_workers:
         raise UserError("--decode-workers is for a single-process build: dask workers decode inline (a worker process "
                         "may not start processes of its own); scale with --workers instead")

@@ -4,10 +4,10 @@ stage one's data only through here."""
 
 from .codec import decode, encode, to_tensor
 from .core import Store, config_difference, delete, exists, fingerprint, is_url, location
-from .schema import (FORMAT, FORMAT_VERSION, ArraySpec, StoreDims, TargetSpec, storage_dtype, store_schema,
-                     thinking_span)
+from .schema import FORMAT, FORMAT_VERSION, ArraySpec, StoreDims, TargetSpec, storage_dtype, store_schema
+from .tokens import stream_means, thinking_span
 from .views import dask_array, open_xarray
 
 __all__ = ["ArraySpec", "FORMAT", "FORMAT_VERSION", "Store", "StoreDims", "TargetSpec", "config_difference", "dask_array",
            "decode", "delete", "encode", "exists", "fingerprint", "is_url", "location", "open_xarray", "storage_dtype",
-           "store_schema", "thinking_span", "to_tensor"]
+           "store_schema", "stream_means", "thinking_span", "to_tensor"]

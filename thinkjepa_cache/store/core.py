@@ -134,10 +134,6 @@ class Store:
     def __repr__(self) -> str:
         return f"Store({self.location!r})"
 
-    @property
-    def path(self) -> str:  # the location, for messages
-        return self.location
-
     # ---- creation and opening -------------------------------------------------------------
     @classmethod
     def create(cls, loc, specs: list[ArraySpec], num_samples: int, shard_samples: int, clevel: int,

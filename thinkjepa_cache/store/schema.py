@@ -137,23 +137,3 @@ def schema_to_json(specs: list[ArraySpec]) -> dict:
 
 def schema_from_json(d: dict) -> list[ArraySpec]:
     return [ArraySpec.from_json(name, v) for name, v in d.items()]
-
-
-def thinking_span(enc_ids, enc_n: int, ar_ids, ar_n: int, open_id: int, close_id: int):
-    """Per stream, True for tokens inside a thinking span, markers included. The two streams are read as
-    one sequence (prompt, then generated tokens): the Thinking chat template opens <think> at the end of
-    the prompt, so generation starts inside the span and leaves it at </think>."""
-    import numpy as np
-
-    inside = False
-    masks = []
-    for ids, n in ((enc_ids, enc_n), (ar_ids, ar_n)):
-        m = np.zeros(len(ids), bool)
-        for k in range(n):
-            if ids[k] == open_id:
-                inside = True
-            m[k] = inside or ids[k] == close_id
-            if ids[k] == close_id:
-                inside = False
-        masks.append(m)
-    return masks[0], masks[1]

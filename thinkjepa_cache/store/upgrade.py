@@ -20,8 +20,8 @@ from .. import __version__
 from ..errors import UserError
 from . import tables
 from .core import Store, get_bytes, kv_store, location, put_bytes
-from .schema import FORMAT_VERSION, STRING_ARRAYS_V1, ArraySpec, StoreDims, TargetSpec, schema_to_json, store_schema, \
-    thinking_span
+from .schema import FORMAT_VERSION, STRING_ARRAYS_V1, ArraySpec, StoreDims, TargetSpec, schema_to_json, store_schema
+from .tokens import stream_means
 
 
 def _targets(st: Store) -> dict[str, TargetSpec]:
@@ -59,21 +59,9 @@ def v2_schema(st: Store) -> list[ArraySpec]:
 
 
 def _means(st: Store, lo: int, hi: int, think: list[int]) -> dict[str, np.ndarray]:
-    out = {}
-    enc_len, ar_len = st.read("vlm/enc_len", slice(lo, hi)), st.read("vlm/ar_len", slice(lo, hi))
-    enc_ids, ar_ids = st.read("vlm/enc_ids", slice(lo, hi)), st.read("vlm/ar_ids", slice(lo, hi))
-    for s, lens in (("enc", enc_len), ("ar", ar_len)):
-        x = st.read(f"vlm/{s}", slice(lo, hi))  # [n, L, S, Dc] float32 from bf16
-        valid = np.arange(x.shape[2])[None] < lens[:, None]  # [n, S]
-        masks = {"": valid}
-        if think:
-            span = np.stack([thinking_span(enc_ids[k], enc_len[k], ar_ids[k], ar_len[k], *think)[s == "ar"]
-                             for k in range(hi - lo)])
-            masks["_nospan"] = valid & ~span
-        for suffix, m in masks.items():
-            w = m[:, None, :, None].astype(np.float32)
-            out[f"vlm/{s}_mean{suffix}"] = ((x * w).sum(2) / np.maximum(w.sum(2), 1.0)).astype(np.float32)  # [n, L, Dc]
-    return out
+    rows = slice(lo, hi)
+    return stream_means(st.read("vlm/enc", rows), st.read("vlm/ar", rows), st.read("vlm/enc_len", rows),
+                        st.read("vlm/ar_len", rows), st.read("vlm/enc_ids", rows), st.read("vlm/ar_ids", rows), think)
 
 
 def upgrade_store(loc, progress=lambda n=1: None) -> int:

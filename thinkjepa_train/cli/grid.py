@@ -6,6 +6,7 @@ from pathlib import Path
 
 import typer
 
+from thinkjepa_cache.cluster import check_cluster_options
 from thinkjepa_cache.errors import UserError
 
 from . import app
@@ -41,10 +42,7 @@ def run(
     finished; 1: some cells failed (listed; the others ran); 2: a bad grid, stopped before any run."""
     from ..grid import load_grid, run_grid
 
-    if workers is not None and workers < 1:
-        raise UserError("--workers must be >= 1")
-    if workers is not None and scheduler:
-        raise UserError("pass --workers (a local cluster) or --scheduler (an existing one), not both")
+    check_cluster_options(workers, scheduler)
     spec = load_grid(resolve_grid_file(grid))
     states = run_grid(spec, store, out, device, workers, scheduler, echo=typer.echo)
     failed = [f"{row} seed {seed}" for (row, seed), s in states.items() if s != "finished"]
