@@ -172,6 +172,8 @@ def test_vlm_parity_with_generation_raw_layer_outputs(exact_store, sim_root):
 def test_qwen_patchify_and_resize_match_transformers():
     import transformers.models.qwen3_vl.video_processing_qwen3_vl as vp
 
+    if not hasattr(vp.Qwen3VLVideoProcessor, "patchify"):
+        pytest.skip("this transformers inlines the patchify (transformers >= 5.15 has it as a function to compare with)")
     x = torch.randn(2, 5, 3, 64, 96)
     ours = qwen_patchify(x, 16, 2, 2)
     theirs, gt, gh, gw = vp.Qwen3VLVideoProcessor.patchify(None, x, patch_size=16, merge_size=2, temporal_patch_size=2)

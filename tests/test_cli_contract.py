@@ -95,13 +95,12 @@ def test_bad_input_is_one_line_and_exit_2(syn, tmp_path, train_cli, argv, code, 
 
 def _options(app) -> dict[str, list[str]]:
     """Every command's long options, from the typer app itself (sub-commands as 'grid run')."""
-    import click
     import typer.main
 
     def walk(group, prefix=""):
         out = {}
         for name, cmd in group.commands.items():
-            if isinstance(cmd, click.Group):
+            if hasattr(cmd, "commands"):  # a group, from whichever click the installed typer carries
                 out.update(walk(cmd, f"{prefix}{name} "))
             else:  # --no-x twins implied
                 out[f"{prefix}{name}"] = sorted(o for p in cmd.params for o in p.opts if o.startswith("--"))

@@ -63,7 +63,8 @@ def test_roc_curve_area_matches_auc():
     scores = rng.random(50) + 0.3 * labels
     fpr, tpr = roc_curve(labels, scores)
     assert fpr[0] == 0 and tpr[0] == 0 and fpr[-1] == 1 and tpr[-1] == 1
-    assert np.trapezoid(tpr, fpr) == pytest.approx(roc_auc(labels, scores))
+    area = float(np.sum(np.diff(fpr) * (tpr[1:] + tpr[:-1]) / 2))  # the trapezoid rule (np.trapezoid needs numpy 2)
+    assert area == pytest.approx(roc_auc(labels, scores))
 
 
 def test_shape_mismatch_is_an_error():

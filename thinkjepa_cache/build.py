@@ -24,6 +24,7 @@ from .encoders.qwen import QwenThinker
 from .encoders.resolve import ModelChoice
 from .encoders.vjepa import VJEPAEncoder
 from .errors import SampleError, UserError
+from .lease import store_lease
 from .pipeline import Pipeline
 from .store import (ArraySpec, Store, StoreDims, config_difference, delete, encode, exists, fingerprint, location,
                     store_schema, stream_means)
@@ -96,7 +97,49 @@ def build_config(pipe: Pipeline, models: Models, rows: list[dict]) -> dict:
             "manifest": fingerprint([[r["sample_id"], r["split"], r["video"], r["label"], r["annotation"]] for r in rows])}
 
 
+# which pipeline key sets the size of each kind of array (for the memory check's message)
+SIZED_BY = {"vjepa/past": "sampling.past_frames", "vjepa/future": "sampling.future_frames",
+            "vlm/enc": "vlm.max_enc_tokens", "vlm/ar": "vlm.max_new_tokens", "vlm/vision": "sampling.vlm_frames",
+            "vlm/deepstack": "sampling.vlm_frames", "frames/": "sampling.past_frames / future_frames",
+            "targets/": "sampling.past_frames / future_frames"}
+WORKING_COPIES = 3  # a shard in memory: the padded numpy rows, the models' outputs, their float32 copies for the means
+
+
+def check_shard_memory(pipe: Pipeline, models: Models) -> None:
+    """Refuse, before anything is created, a pipeline whose one shard cannot fit in memory (a typo such
+    as a huge token or frame count would otherwise fail in an allocation after the store was made)."""
+    sizes = {sp.name: int(np.prod(sp.shape, dtype=np.int64)) * np.dtype(sp.dtype).itemsize
+             for sp in array_specs(pipe, models)}
+    need = WORKING_COPIES * sum(sizes.values()) * pipe.store.shard_samples
+    avail = available_memory()
+    if need <= 0.8 * avail:
+        return
+    name = max(sizes, key=sizes.get)
+    key = next((v for k, v in SIZED_BY.items() if name.startswith(k)), "the pipeline")
+    section, _, field_name = key.partition(".")
+    value = getattr(getattr(pipe, section, None), field_name.split(" ")[0], None) if field_name else None
+    raise UserError(f"{pipe.dataset.name}: one shard needs about {need / 1e9:.1f} GB of memory (store.shard_samples = "
+                    f"{pipe.store.shard_samples}; the largest array, {name}, takes {sizes[name] / 1e6:.0f} MB a sample "
+                    f"and is sized by {key}{f' = {value}' if value is not None else ''}), more than the "
+                    f"{avail / 1e9:.1f} GB available; lower {key} or store.shard_samples")
+
+
+def available_memory() -> int:
+    """Bytes of memory available to a new allocation (Linux MemAvailable; free pages elsewhere)."""
+    import os
+
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
 def open_or_create(loc: str, pipe: Pipeline, models: Models, rows: list[dict], overwrite: bool) -> Store:
+    check_shard_memory(pipe, models)
     config = build_config(pipe, models, rows)
     if overwrite or Store.is_creating(loc):  # a store half-made by a killed build is ours to recreate
         delete(loc)
@@ -255,12 +298,19 @@ def pending_shards(store: Store, rows: list[dict], limit: int | None, retry_fail
 
 def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path, models: Models, *, overwrite: bool = False,
               retry_failed: bool = False, limit: int | None = None, decode_workers: int = 1,
-              progress=lambda n=1: None, shards: list[int] | None = None) -> BuildResult:
+              progress=lambda n=1: None, shards: list[int] | None = None, fence=None) -> BuildResult:
     """Build (or resume) the store for `rows`; returns counts and the failures of this run.
 
     The store always holds the whole manifest; `limit` builds only the shards holding the first
-    `limit` samples. `shards` restricts the work to those shards (a distributed task's share).
+    `limit` samples. `shards` restricts the work to those shards (a distributed task's share). The build
+    holds the store's lease (docs/store.md, single writer); a dask shard task works under its client's
+    lease instead and passes `fence`, called before each shard's commit.
     """
+    if fence is None:
+        with store_lease(location(store_path)) as lease:
+            return run_build(pipe, rows, root, store_path, models, overwrite=overwrite, retry_failed=retry_failed,
+                             limit=limit, decode_workers=decode_workers, progress=progress, shards=shards,
+                             fence=lease.check)
     store = open_or_create(location(store_path), pipe, models, rows, overwrite)
     specs = store.schema()
     think = models.vlm.special_ids.get("think", [])
@@ -292,6 +342,7 @@ def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path, models: 
             done_rows = np.array([k in results for k in range(hi - lo)])
             failed_rows = np.array([bool(r) for r in reasons])
             arrays, texts = shard_arrays(specs, pipe, hi - lo, results, think)
+            fence()  # still the store's one writer
             writer.put(sh, arrays, done_rows, failed_rows, reasons, texts)
             result.committed += int(done_rows.sum())
             progress(hi - lo)

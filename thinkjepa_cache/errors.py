@@ -1,8 +1,14 @@
-"""User-facing errors: one line that says what is wrong and what to do; the CLIs exit 2 on them."""
+"""The one error boundary of both CLIs: every expected failure is one line on stderr, never a traceback
+(`--debug` shows it).
+
+Exit codes: 0 done; 1 a runtime failure (disk full, storage unreachable, corrupt data, non-finite
+values, a busy store or run folder); 2 a usage or input error (click's usage line, or a UserError);
+3 a build with recorded sample failures; 130 interrupted.
+"""
 
 from __future__ import annotations
 
-import functools
+import errno
 import sys
 from typing import Callable, TypeVar
 
@@ -10,41 +16,98 @@ F = TypeVar("F", bound=Callable)
 
 
 class UserError(Exception):
-    """A problem with the user's input (config, manifest, store, paths), not a bug."""
+    """A problem with the user's input (config, manifest, store, paths), not a bug: exit 2."""
+
+
+class RuntimeFailure(Exception):
+    """An expected failure of the environment or the data (corrupt chunk, non-finite values, a store
+    held by another writer, storage unreachable): one line that says what to do, exit 1."""
+
+
+class CorruptData(RuntimeFailure):
+    """Stored bytes that fail their checksum or do not decode: the message names array, shard and samples."""
 
 
 class SampleError(Exception):
     """A per-sample failure (missing file, undecodable video, clip too short): recorded, build goes on."""
 
 
+def storage_problem(e: BaseException, where: str = "") -> str | None:
+    """One line for a failure to reach object storage (endpoint down, no such bucket, no credentials,
+    access denied), whichever library raised it; None for anything else. The same line from every
+    command, because every command reaches storage through the store package and this boundary."""
+    seen, cur = set(), e
+    while cur is not None and id(cur) not in seen:  # the root cause may be wrapped (s3fs, aiohttp)
+        seen.add(id(cur))
+        mod, name = type(cur).__module__ or "", type(cur).__name__
+        text = str(cur)
+        at = f"{where}: " if where else ""
+        if name in ("NoCredentialsError", "PartialCredentialsError", "CredentialRetrievalError") or \
+                "Unable to locate credentials" in text:
+            return (f"{at}object storage refused: no credentials found; set AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY "
+                    "(or AWS_PROFILE), or the filesystem's storage options")
+        if name in ("EndpointConnectionError", "ConnectTimeoutError", "ClientConnectorError", "ServerDisconnectedError") \
+                or (mod.startswith(("aiohttp", "botocore")) and "connect" in text.lower()):
+            return (f"{at}object storage unreachable ({text.splitlines()[0][:160]}); check the endpoint "
+                    "(AWS_ENDPOINT_URL) and the network, then rerun (committed work is kept)")
+        if "NoSuchBucket" in text or "specified bucket does not exist" in text:
+            return f"{at}object storage: the bucket does not exist; create it or fix the URL"
+        if name in ("InvalidAccessKeyId", "SignatureDoesNotMatch") or "InvalidAccessKeyId" in text or \
+                "SignatureDoesNotMatch" in text or ("AccessDenied" in text and mod.startswith(("botocore", "s3fs"))):
+            return f"{at}object storage refused the credentials ({text.splitlines()[0][:160]}); check them and the bucket's policy"
+        cur = cur.__cause__ or cur.__context__
+    return None
+
+
+def own_message(e: BaseException) -> str:
+    """The exception's own message; one re-raised by torch's DataLoader from a worker process carries the
+    worker's whole traceback, whose last line is the original `module.Class: message`."""
+    text = str(e)
+    if "Original Traceback" in text:
+        last = [ln for ln in text.splitlines() if ln.strip()][-1]
+        head, sep, rest = last.partition(": ")
+        return rest if sep and type(e).__name__ in head else last
+    return text
+
+
+def describe(e: BaseException) -> tuple[int, str]:
+    """(exit code, one line) for an exception that reached the boundary."""
+    if isinstance(e, UserError):
+        return 2, own_message(e)
+    if isinstance(e, RuntimeFailure):
+        return 1, own_message(e)
+    line = storage_problem(e)
+    if line:
+        return 1, line
+    if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+        where = f" writing {e.filename}" if e.filename else ""
+        return 1, (f"disk full{where}: free space (or point the output elsewhere) and rerun; committed work is kept "
+                   "and a build or fit resumes where it stopped")
+    if isinstance(e, OSError):
+        where = f": {e.filename}" if e.filename else ""
+        return 1, f"{e.strerror or type(e).__name__}{where}" + ("" if e.strerror else f" ({e})")
+    if isinstance(e, MemoryError):
+        return 1, "out of memory: use a smaller --batch-size (or shard_samples in the pipeline) and rerun"
+    first = str(e).splitlines()[0] if str(e) else ""
+    return 1, f"unexpected {type(e).__name__}: {first} (this is a bug: rerun with --debug for the traceback and report it)"
+
+
 def run_cli(app, debug_flag: str = "--debug") -> None:
-    """Run a typer app; turn UserError into one line on stderr and exit code 2 unless --debug."""
+    """Run a typer app in click's standalone mode (usage errors: click's usage line and exit 2, whichever
+    click the installed typer carries) and turn every other exception into one line (`describe`)."""
     debug = debug_flag in sys.argv
     if debug:
         sys.argv.remove(debug_flag)
     try:
-        rc = app(standalone_mode=False)  # returns the code of a typer.Exit in this mode
-    except UserError as e:
-        if debug:
-            raise
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+        app(standalone_mode=True)  # exits itself: typer.Exit(code), click usage errors (2), Abort (1)
     except SystemExit:
         raise
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         sys.exit(130)
-    except Exception as e:  # click's usage errors carry their own exit code
-        import click
-
-        if isinstance(e, click.exceptions.ClickException):
-            e.show()
-            sys.exit(e.exit_code)
-        if isinstance(e, click.exceptions.Exit):
-            sys.exit(e.exit_code)
-        if isinstance(e, click.exceptions.Abort):
-            print("aborted", file=sys.stderr)
-            sys.exit(1)
-        raise
-    if isinstance(rc, int) and rc:
-        sys.exit(rc)
+    except Exception as e:
+        if debug:
+            raise
+        code, line = describe(e)
+        print(f"error: {line}", file=sys.stderr)
+        sys.exit(code)

@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 
+from .errors import CorruptData
 from .store import Store, dask_array
 from .store.schema import STRING_ARRAYS_V1
 
@@ -85,8 +86,8 @@ def verify_store(loc) -> tuple[list[str], int]:
         for name in names:
             try:
                 x = st.read(name, int(i))
-            except Exception as e:  # a missing or corrupt chunk
-                problems.append(f"sample {i} {name}: unreadable ({type(e).__name__}: {e})")
+            except CorruptData as e:  # a chunk that fails its checksum or does not decode
+                problems.append(f"sample {i} {name}: unreadable ({str(e.__cause__ or e).splitlines()[0]})")
                 continue
             if x.dtype.kind == "f" and not np.isfinite(x).all():
                 problems.append(f"sample {i} {name}: non-finite values")

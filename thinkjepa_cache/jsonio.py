@@ -14,3 +14,22 @@ def json_safe(obj):
     if isinstance(obj, (list, tuple)):
         return [json_safe(v) for v in obj]
     return obj
+
+
+def atomic_write(path, data: bytes | str) -> None:
+    """Write a file by rename from a temporary name unique to this process and call, so two writers
+    never share a temporary file and a reader sees the old file or the new one, never half of one."""
+    import os
+    import uuid
+    from pathlib import Path
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        if isinstance(data, str):
+            tmp.write_text(data)
+        else:
+            tmp.write_bytes(data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -50,8 +50,10 @@ def read_table(path: Path) -> pa.Table:
     raise UserError(f"{path}: unknown manifest format '{suffix}' (use .parquet, .csv or .jsonl)")
 
 
-def validate_rows(rows: list[dict], source: str, root: Path | None) -> list[dict]:
-    """Check required columns, unique ids, known splits, files that exist under root; fill optional columns."""
+def validate_rows(rows: list[dict], source: str, root: Path | None, extra_roots: tuple[Path, ...] = ()) -> list[dict]:
+    """Check required columns, unique ids, known splits, and that every path names a file inside the
+    dataset root (or one of `extra_roots`: `build --extra-root`); fill optional columns."""
+    inside = [p.resolve() for p in ([root] if root is not None else []) + list(extra_roots)]
     if not rows:
         raise UserError(f"{source}: manifest has no rows")
     missing = [c for c in REQUIRED if c not in rows[0]]
@@ -79,15 +81,22 @@ def validate_rows(rows: list[dict], source: str, root: Path | None) -> list[dict
             raise UserError(f"{where} ({sid}): bad label or extra ({e})") from None
         if root is not None:
             for c in ("video", "annotation"):
-                if row[c] and not (root / row[c]).exists():
-                    raise UserError(f"{where} ({sid}): {c} file '{row[c]}' does not exist under {root}")
+                if not row[c]:
+                    continue
+                path = (root / row[c]).resolve()  # symlinks and '..' resolved: where the bytes really are
+                if not any(path.is_relative_to(r) for r in inside):
+                    raise UserError(f"{where} ({sid}): {c} path '{row[c]}' resolves to {path}, outside the dataset root "
+                                    f"{root}; fix the manifest, or allow that folder with --extra-root")
+                if not path.is_file():
+                    what = "is a folder, not a file" if path.is_dir() else "does not exist"
+                    raise UserError(f"{where} ({sid}): {c} file '{row[c]}' {what} under {root}")
         out.append(row)
     return out
 
 
-def read_manifest(path: Path, root: Path | None) -> list[dict]:
+def read_manifest(path: Path, root: Path | None, extra_roots: tuple[Path, ...] = ()) -> list[dict]:
     """Read and validate a manifest; `root` is where its relative paths live (None skips file checks)."""
-    return validate_rows(read_table(path).to_pylist(), str(path), root)
+    return validate_rows(read_table(path).to_pylist(), str(path), root, extra_roots)
 
 
 def write_manifest(rows: list[dict], path: Path) -> None:
@@ -160,7 +169,8 @@ def assign_splits(rows: list[dict], ratios: dict[str, float], seed: int, by: str
     return out
 
 
-def load_rows(pipe, root: Path | None, manifest: Path | None, simulate_ok: bool = True):
+def load_rows(pipe, root: Path | None, manifest: Path | None, simulate_ok: bool = True,
+              extra_roots: tuple[Path, ...] = ()):
     """The dataset root and validated manifest rows for a build or a baseline: the given manifest, else
     <root>/manifest.parquet, else a walk of the root with the pipeline's splits; makes physion-sim's
     data on first use."""
@@ -177,12 +187,12 @@ def load_rows(pipe, root: Path | None, manifest: Path | None, simulate_ok: bool 
             raise UserError(f"dataset folder {root} not found; pass --root or set {pipe.root_env_var()} "
                             f"(get the data: {pipe.dataset.source})")
     if manifest is not None:
-        return root, read_manifest(Path(manifest), root)
+        return root, read_manifest(Path(manifest), root, extra_roots)
     default = root / "manifest.parquet"
     if default.is_file():
-        return root, read_manifest(default, root)
+        return root, read_manifest(default, root, extra_roots)
     adapter = get_adapter(pipe.dataset.adapter)
     sp = pipe.split
     rows = assign_splits(adapter.walk(root), {"train": sp.train, "val": sp.val, "test": sp.test}, sp.seed,
                          adapter.split_by)
-    return root, validate_rows(rows, str(root), root)
+    return root, validate_rows(rows, str(root), root, extra_roots)

@@ -6,14 +6,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
+from safetensors.torch import save as serialize
 
-from thinkjepa_cache.errors import UserError
-from thinkjepa_cache.jsonio import json_safe
+from thinkjepa_cache.errors import RuntimeFailure, UserError
+from thinkjepa_cache.jsonio import atomic_write, json_safe
 
 FORMAT = "thinkjepa-checkpoint"
 VERSION = 1
@@ -30,6 +30,10 @@ def _sha256(path: Path) -> str:
 def save(run: Path, name: str, model: torch.nn.Module, optimizer: torch.optim.Optimizer | None, meta: dict) -> None:
     run.mkdir(parents=True, exist_ok=True)
     tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    bad = [k[6:] for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:  # never a checkpoint from a non-finite state: it would resume into NaN and evaluate to noise
+        raise RuntimeFailure(f"{run}: not saving checkpoint '{name}': {len(bad)} weight tensor(s) are non-finite "
+                             f"({', '.join(bad[:3])}); training diverged: lower --lr or set --clip")
     optim_meta = None
     if optimizer is not None:
         sd = optimizer.state_dict()
@@ -39,21 +43,22 @@ def save(run: Path, name: str, model: torch.nn.Module, optimizer: torch.optim.Op
         optim_meta = sd["param_groups"]
     tensors["rng.torch"] = torch.get_rng_state()
     weights = run / f"{name}.safetensors"
-    tmp = weights.with_suffix(".safetensors.tmp")
-    save_file(tensors, str(tmp))
-    os.replace(tmp, weights)
+    atomic_write(weights, serialize(tensors))
     doc = {"format": FORMAT, "version": VERSION, **meta, "optimizer_groups": optim_meta, "weights_sha256": _sha256(weights)}
-    tmpj = run / f"{name}.json.tmp"
-    tmpj.write_text(json.dumps(json_safe(doc), indent=1, default=str, allow_nan=False) + "\n")
-    os.replace(tmpj, run / f"{name}.json")
+    atomic_write(run / f"{name}.json", json.dumps(json_safe(doc), indent=1, default=str, allow_nan=False) + "\n")
 
 
 def load_meta(run: Path, name: str) -> dict:
     path = run / f"{name}.json"
     if not path.is_file():
         raise UserError(f"{run}: no checkpoint '{name}' (expected {path}); train one with `thinkjepa-train fit`")
-    doc = json.loads(path.read_text())
-    if doc.get("format") != FORMAT:
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:  # truncated by a full disk, or edited
+        other = "best" if name == "last" else "last"
+        raise UserError(f"{path}: damaged checkpoint record ({e}); use the other one (--checkpoint {other}), or "
+                        f"remove {path.name} and its .safetensors and rerun `fit --resume` to redo that epoch") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise UserError(f"{path}: not a thinkjepa checkpoint")
     if doc.get("version", 0) > VERSION:
         raise UserError(f"{path}: checkpoint version {doc.get('version')} is newer than this thinkjepa supports; upgrade")

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.errors import RuntimeFailure, UserError
 from thinkjepa_cache.store import Store, fingerprint, location, thinking_span
 
 from .config import PREDICTOR_MODELS, TrainConfig
@@ -211,6 +211,9 @@ class StoreData:
         return SampleDataset(self, idx, full_future, vlm_from)
 
 
+FINITE_INPUTS = ("targets/actions",)  # model inputs beyond the latents and VLM features (trajectories may hold NaN pads)
+
+
 class SampleDataset(Dataset):
     """One sample per item as tensors (latents in the store's dtype, bf16 stays bf16; the rest float32);
     the store is opened lazily in each worker process."""
@@ -224,6 +227,7 @@ class SampleDataset(Dataset):
         self.plan, self.reads = data.plan, data.reads
         self.tp_all, self.shard_samples = data.tp_all, data.shard_samples
         self.full_future = full_future  # rollout evaluation reads every stored future step
+        self.done, self.sample_id = data.done, data.sample_id
         self._store: Store | None = None
         self._shard: dict[str, tuple[int, torch.Tensor]] = {}  # per array: (shard, its rows)
         self.memory: dict[str, dict[int, torch.Tensor]] | None = None  # hold_in_memory: every shard, per array
@@ -240,7 +244,21 @@ class SampleDataset(Dataset):
 
     def _read_shard(self, name: str, sh: int) -> torch.Tensor:
         lo = sh * self.shard_samples
-        return self.store.read_tensor(name, lo, lo + self.shard_samples)
+        rows = self.store.read_tensor(name, lo, lo + self.shard_samples)
+        if rows.is_floating_point() and (name.startswith(("vjepa/", "vlm/")) or name in FINITE_INPUTS):
+            self._check_finite(name, lo, rows)
+        return rows
+
+    def _check_finite(self, name: str, lo: int, rows: torch.Tensor) -> None:
+        """Model inputs must be finite: a NaN would train every weight to NaN. Checked once per shard read,
+        on the committed rows (a failed sample's rows hold pad values and are never read)."""
+        bad = ~torch.isfinite(rows).flatten(1).all(1) & torch.from_numpy(self.done[lo:lo + len(rows)])
+        if bad.any():
+            idx = (torch.nonzero(bad).flatten() + lo).tolist()
+            ids = ", ".join(f"{i} ({self.sample_id[i]})" for i in idx[:5])
+            raise RuntimeFailure(f"{self.path}: {name} holds non-finite values in {len(idx)} committed sample(s): {ids}"
+                                 f"{' ...' if len(idx) > 5 else ''}; run `thinkjepa-cache verify {self.path}` and "
+                                 "rebuild those samples (nothing was trained on them)")
 
     def row(self, name: str, i: int) -> torch.Tensor:
         """Sample i of one array. The shard holding it is read whole and kept until the next shard is

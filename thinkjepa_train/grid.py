@@ -22,7 +22,7 @@ import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.errors import RuntimeFailure, UserError
 
 from .config import TrainConfig, check_values
 
@@ -152,18 +152,35 @@ def log_event(out: Path, **event) -> None:
 
 
 def run_cell(grid: Grid, row: Row, seed: int, store: str, out: str, device: str) -> dict:
-    """Fit (resuming) and evaluate one cell; failures are recorded, not raised. Returns the record."""
+    """Fit (resuming) and evaluate one cell under its run folder's lease; failures are recorded, not
+    raised. A finished cell (result.json) is never run again: its record is returned as it is, so a
+    task that dask reruns (the worker holding its result died) does no work twice. A cell another
+    process is running is left to it ({"busy": ...}). Returns the record."""
+    from thinkjepa_cache.lease import Busy, run_lease
+
+    d = cell_dir(Path(out), row.name, seed)
+    d.mkdir(parents=True, exist_ok=True)
+    try:
+        lease = run_lease(d)
+    except Busy as e:
+        return {"row": row.name, "seed": seed, "busy": str(e)}
+    with lease:
+        if (d / "result.json").exists():
+            log_event(Path(out), event="skip", row=row.name, seed=seed, pid=os.getpid())
+            return json.loads((d / "result.json").read_text())
+        return _run_cell(grid, row, seed, store, Path(out), device, lease)
+
+
+def _run_cell(grid: Grid, row: Row, seed: int, store: str, out_p: Path, device: str, lease) -> dict:
     from .loop import evaluate, fit, guidance_gain, load_run, rollout_eval, write_json
 
-    out_p = Path(out)
     d = cell_dir(out_p, row.name, seed)
-    d.mkdir(parents=True, exist_ok=True)
     (d / "failed.json").unlink(missing_ok=True)
     log_event(out_p, event="start", row=row.name, seed=seed, pid=os.getpid())
     t0 = time.time()
     try:
         cfg = grid.config(row, seed, store, device)
-        fit(cfg, d, resume=True, progress=False, echo=lambda *a: None)
+        fit(cfg, d, resume=True, progress=False, echo=lambda *a: None, lease=lease)
         import torch
 
         from thinkjepa_cache.devices import pick_device
@@ -181,16 +198,41 @@ def run_cell(grid: Grid, row: Row, seed: int, store: str, out: str, device: str)
                 metrics["gain"] = gain["gain"]
         record = {"row": row.name, "seed": seed, "config": cfg.to_dict(), "split": grid.split, "metrics": metrics,
                   "wall_s": round(time.time() - t0, 2), "torch_threads": torch.get_num_threads()}
+        lease.check()
         write_json(d / "result.json", record)  # the commit of the cell
         log_event(out_p, event="finish", row=row.name, seed=seed)
         return record
     except Exception as e:  # recorded, so the other cells go on
         line = str(e).splitlines()[0] if str(e) else type(e).__name__
-        record = {"row": row.name, "seed": seed, "error": f"{type(e).__name__}: {line}" if not isinstance(e, UserError) else line,
-                  "traceback": traceback.format_exc(limit=8)}
-        write_json(d / "failed.json", record)
-        log_event(out_p, event="fail", row=row.name, seed=seed, error=record["error"])
-        return record
+        error = line if isinstance(e, (UserError, RuntimeFailure)) else f"{type(e).__name__}: {line}"
+        return record_failure(out_p, row.name, seed, error, traceback.format_exc(limit=8))
+
+
+def record_failure(out: Path, row: str, seed: int, error: str, trace: str = "") -> dict:
+    """failed.json for a cell (the caller holds its lease, or its holder is dead) and a log line."""
+    from .loop import write_json
+
+    record = {"row": row, "seed": seed, "error": error, "traceback": trace}
+    write_json(cell_dir(out, row, seed) / "failed.json", record)
+    log_event(out, event="fail", row=row, seed=seed, error=error)
+    return record
+
+
+def worker_died(out: Path, row: Row, seed: int, e: BaseException) -> dict:
+    """A cell whose worker died every time it ran it (dask's KilledWorker after its allowed retries):
+    recorded as failed, under the cell's lease (its dead holder's lease is taken over)."""
+    from thinkjepa_cache.lease import Busy, run_lease
+
+    d = cell_dir(out, row.name, seed)
+    if (d / "result.json").exists():  # it finished before the last death
+        return json.loads((d / "result.json").read_text())
+    error = (f"the dask worker running this cell died each time it ran it ({type(e).__name__}: "
+             f"{str(e).splitlines()[0][:200] if str(e) else ''}); out of memory? rerun the grid to retry it")
+    try:
+        with run_lease(d):
+            return record_failure(out, row.name, seed, error)
+    except Busy as busy:
+        return {"row": row.name, "seed": seed, "busy": str(busy)}
 
 
 def _dask_cell(grid: Grid, row: Row, seed: int, store: str, out: str, device: str) -> dict:
@@ -237,8 +279,8 @@ def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | N
          f"({len(grid.rows) * len(grid.seeds) - len(todo)} finished)")
 
     def report(rec: dict) -> None:
-        status = f"failed: {rec['error']}" if "error" in rec else \
-            ", ".join(f"{m} {rec['metrics'][m]:.4g}" for m in grid.metrics if m in rec["metrics"])
+        status = f"failed: {rec['error']}" if "error" in rec else f"running elsewhere: {rec['busy']}" if "busy" in rec \
+            else ", ".join(f"{m} {rec['metrics'][m]:.4g}" for m in grid.metrics if m in rec["metrics"])
         echo(f"  {rec['row']} seed {rec['seed']}: {status}")
 
     if workers or scheduler:
@@ -247,10 +289,14 @@ def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | N
         with dask_client(workers, scheduler) as client:
             from distributed import as_completed
 
-            futures = [client.submit(_dask_cell, grid, row, seed, store, str(out), device, pure=False,
-                                     key=f"thinkjepa-grid-{row.name}-{seed}-{os.getpid()}") for row, seed in todo]
+            futures = {client.submit(_dask_cell, grid, row, seed, store, str(out), device, pure=False,
+                                     key=f"thinkjepa-grid-{row.name}-{seed}-{os.getpid()}"): (row, seed) for row, seed in todo}
             for fut in as_completed(futures):
-                report(fut.result())
+                row, seed = futures[fut]
+                try:
+                    report(fut.result())
+                except Exception as e:  # the task itself never raises: its worker died (KilledWorker) or left
+                    report(worker_died(out, row, seed, e))
     else:
         for row, seed in todo:
             report(run_cell(grid, row, seed, store, str(out), device))

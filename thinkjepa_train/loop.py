@@ -21,8 +21,9 @@ import numpy as np
 import torch
 
 from thinkjepa_cache.devices import pick_device
-from thinkjepa_cache.errors import UserError
-from thinkjepa_cache.jsonio import json_safe
+from thinkjepa_cache.errors import RuntimeFailure, UserError
+from thinkjepa_cache.jsonio import atomic_write, json_safe
+from thinkjepa_cache.lease import Lease, run_lease
 from thinkjepa_cache.progress import progress_bar
 
 from . import checkpoint
@@ -228,6 +229,18 @@ def hold_in_memory(ds, echo) -> None:
         echo(f"training split held in memory: {need / 1e9:.3f} GB; batches served from this process")
 
 
+def check_loss(loss: torch.Tensor, step: int, epoch: int, batch: dict, data: StoreData, out: Path) -> None:
+    """A non-finite loss stops the run before the step that would spread it into the weights. The
+    inputs were checked finite when read, so the model diverged: say which batch, and what to change."""
+    if bool(torch.isfinite(loss.detach())):
+        return
+    idx = batch["index"].tolist()
+    ids = ", ".join(f"{i} ({data.sample_id[i]})" for i in idx[:5])
+    raise RuntimeFailure(f"non-finite loss at step {step + 1} (epoch {epoch}) on samples {ids}{' ...' if len(idx) > 5 else ''} "
+                         f"with finite inputs: training diverged; lower --lr or set --clip, then rerun (no checkpoint "
+                         f"was written from this state; {out / 'last.json'} is the last good one, if any)")
+
+
 def open_run_folder(out: Path, resume: bool) -> bool:
     """Make the run folder; True when there is a run in it to resume. A folder holding a run is refused
     without --resume; --resume on a folder with no checkpoint starts the run."""
@@ -253,12 +266,20 @@ def restore_run(out: Path, model: WorldModel, opt, cfg: TrainConfig, data: Store
 
 
 def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True, stop_after: int | None = None,
-        rank: int = 0, world: int = 1, echo=print) -> dict:
-    """Train; returns the final summary. `stop_after` ends the run after that many steps (tests of resume)."""
+        rank: int = 0, world: int = 1, echo=print, lease: Lease | None = None) -> dict:
+    """Train; returns the final summary. `stop_after` ends the run after that many steps (tests of resume).
+    Rank 0 holds the run folder's lease for the whole run (or works under `lease`, a grid cell's)."""
     cfg.validate()
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: is a file, not a run folder; choose another --out")
+    if lease is None and rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        with run_lease(out) as held:
+            return fit(cfg, out, resume, progress, stop_after, rank, world, echo, held)
+    commit = lease.check if lease is not None else (lambda: None)
     device = pick_device(cfg.device, int(os.environ.get("LOCAL_RANK", 0)))
     data = StoreData(cfg)
-    out = Path(out)
     resume = open_run_folder(out, resume)
     model = build_model(cfg, data.layout, data.task, device)
     ddp_model = wrap_ddp(model, device, world)
@@ -273,10 +294,14 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     if resume:
         step, epoch0, start_in_epoch, best, metrics = restore_run(out, model, opt, cfg, data)
     elif rank == 0:
-        (out / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "layout": data.layout.to_dict(),
-                                                     "task": data.task, "dims": model.dims}, indent=1) + "\n")
+        atomic_write(out / "config.json", json.dumps({"config": cfg.to_dict(), "layout": data.layout.to_dict(),
+                                                      "task": data.task, "dims": model.dims}, indent=1) + "\n")
     log = Log(out / "metrics.jsonl")
     announce(echo if rank == 0 else None, cfg, data, model, len(train_ds), total, device)
+
+    def save(name: str, opt, meta: dict) -> None:
+        commit()  # still the run folder's one writer
+        checkpoint.save(out, name, model, opt, meta)
 
     def meta(epoch: int, batch_in_epoch: int, metrics: dict | None = None) -> dict:
         return {"config": cfg.to_dict(), "task": data.task, "layout": data.layout.to_dict(), "world_size": world, "step": step,
@@ -285,8 +310,8 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
 
     if opt is None:  # persistence on trajectories: nothing to train, evaluate only
         metrics = evaluate(model, data, cfg.eval_split, device, cfg).row()
-        checkpoint.save(out, "last", model, None, meta(cfg.epochs, 0, metrics))
-        checkpoint.save(out, "best", model, None, meta(cfg.epochs, 0, metrics))
+        save("last", None, meta(cfg.epochs, 0, metrics))
+        save("best", None, meta(cfg.epochs, 0, metrics))
         log.write(step=0, epoch=cfg.epochs, kind="eval", **metrics)
         return metrics
     model.train()
@@ -302,6 +327,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
                 batch = to_device(batch, device)
                 with autocast(device):
                     loss, parts = total_loss(ddp_model(batch), batch, cfg, data.task)
+                check_loss(loss, step, epoch, batch, data, out)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip) if cfg.clip > 0 else None
@@ -313,7 +339,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
                               lr=opt.param_groups[0]["lr"], grad_norm=float(grad_norm) if grad_norm is not None else None,
                               elapsed_s=round(time.perf_counter() - t0, 3))
                 if rank == 0 and cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
-                    checkpoint.save(out, "last", model, opt, meta(epoch, b + 1))
+                    save("last", opt, meta(epoch, b + 1))
                 if stop_after is not None and step >= stop_after:
                     return {"stopped_at": step}
             start_in_epoch = 0
@@ -323,8 +349,8 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
                 value = selection_value(data.task, metrics)
                 if best is None or value > best:
                     best = value
-                    checkpoint.save(out, "best", model, opt, meta(epoch + 1, 0, metrics))
-                checkpoint.save(out, "last", model, opt, meta(epoch + 1, 0, metrics))
+                    save("best", opt, meta(epoch + 1, 0, metrics))
+                save("last", opt, meta(epoch + 1, 0, metrics))
     if world > 1:
         torch.distributed.barrier()  # rank 0 evaluates and saves last; the others wait for it
     if rank == 0:
@@ -395,6 +421,4 @@ def rollout_eval(model: WorldModel, data: StoreData, split: str, horizons: list[
 
 
 def write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(json_safe(obj), indent=1, allow_nan=False) + "\n")
-    os.replace(tmp, path)
+    atomic_write(path, json.dumps(json_safe(obj), indent=1, allow_nan=False) + "\n")

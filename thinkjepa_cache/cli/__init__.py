@@ -6,7 +6,7 @@ import typer
 
 from ..errors import run_cli
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, rich_markup_mode=None,
                   help="Stage one of thinkjepa: sample clips, run frozen V-JEPA 2 and Qwen3-VL once, cache features in Zarr.")
 
 

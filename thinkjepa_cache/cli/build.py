@@ -9,7 +9,7 @@ from ..errors import UserError
 from ..manifest import load_rows
 from ..progress import progress_bar
 from . import app
-from .data_options import Dataset, Manifest, Models, Root
+from .data_options import Dataset, ExtraRoots, Manifest, Models, Root
 
 
 @app.command()
@@ -19,6 +19,7 @@ def build(
     manifest: Manifest = None,
     store: str = typer.Option("cache.zarr", help="Output Zarr store: a path or an fsspec URL (s3://bucket/x.zarr, gs://, memory://)."),
     models: Models = None,
+    extra_root: ExtraRoots = None,
     vjepa: str = typer.Option(None, help="Override the V-JEPA 2 checkpoint (hub id or folder)."),
     vlm: str = typer.Option(None, help="Override the Qwen3-VL checkpoint (hub id or folder)."),
     device: str = typer.Option("auto", help="auto | cpu | cuda[:N]."),
@@ -50,7 +51,7 @@ def build(
         pipe.store.keep_tokens = tokens
     choice = resolve_models(pipe, models, vjepa, vlm)
     check_available(choice)  # a missing model stops here, before any data is simulated or read
-    root, rows = load_rows(pipe, root, manifest)
+    root, rows = load_rows(pipe, root, manifest, extra_roots=tuple(extra_root or ()))
     shard = pipe.store.shard_samples
     n = len(rows) if limit is None else min(-(-limit // shard) * shard, len(rows))
     with progress_bar("build", n, not no_progress) as advance:

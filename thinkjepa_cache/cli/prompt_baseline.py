@@ -10,7 +10,7 @@ import typer
 from ..errors import SampleError, UserError
 from ..progress import progress_bar
 from . import app
-from .data_options import Dataset, Manifest, Models, Root
+from .data_options import Dataset, ExtraRoots, Manifest, Models, Root
 
 
 @app.command("prompt-baseline")
@@ -19,6 +19,7 @@ def prompt_baseline(
     root: Root = None,
     manifest: Manifest = None,
     models: Models = None,
+    extra_root: ExtraRoots = None,
     vlm: str = typer.Option(None, help="Override the Qwen3-VL checkpoint (hub id or folder)."),
     split: str = typer.Option("test", help="Manifest split to score: train | val | test | all."),
     limit: int = typer.Option(None, help="Only the first N samples of the split."),
@@ -53,7 +54,7 @@ def prompt_baseline(
                         f"(egodex, egoexo4d), not {pipe.dataset.task}")
     choice = resolve_models(pipe, models, None, vlm)
     check_available(choice, ("vlm",))
-    root, rows = load_rows(pipe, root, manifest)
+    root, rows = load_rows(pipe, root, manifest, extra_roots=tuple(extra_root or ()))
     picked = [(i, r) for i, r in enumerate(rows) if split == "all" or r["split"] == split][:limit]
     if not picked:
         raise UserError(f"no manifest rows in split {split!r}")

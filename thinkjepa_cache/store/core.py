@@ -18,12 +18,12 @@ from typing import Any
 
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec
+from zarr.codecs import BloscCodec, Crc32cCodec
 from zarr.core.buffer import default_buffer_prototype
 from zarr.core.sync import sync
 
 from .. import __version__
-from ..errors import UserError
+from ..errors import CorruptData, RuntimeFailure, UserError, storage_problem
 from . import tables
 from .codec import decode, to_tensor
 from .schema import (FORMAT, FORMAT_VERSION, SAMPLE_COLUMNS, SMALL_BYTES, STRING_ARRAYS_V1, ArraySpec,
@@ -33,6 +33,13 @@ CREATING = "thinkjepa_creating"
 # Zarr skips chunks equal to the fill value; a committed shard must exist as an object (a missing one is
 # how verify and the trainer find a lost shard), so every chunk is written, zeros included.
 WRITE_EVERY_CHUNK = {"array.write_empty_chunks": True}
+
+
+def chunk_codecs(compress: bool, clevel: int) -> list:
+    """The bytes codecs of every chunk: zstd where it pays, then always a crc32c of the stored bytes (raw
+    arrays too: a flipped bit in an uncompressed latent is otherwise a plausible number; its read cost
+    is in docs/benchmarks.md)."""
+    return ([BloscCodec(cname="zstd", clevel=clevel, shuffle="shuffle")] if compress else []) + [Crc32cCodec()]
 
 
 def fingerprint(obj: Any) -> str:
@@ -72,6 +79,17 @@ def kv_store(loc: str, read_only: bool):
         except (ImportError, ValueError) as e:  # e.g. s3:// without s3fs installed
             raise UserError(f"{loc}: cannot open this URL ({e}); install the fsspec filesystem for it (s3fs, gcsfs)") from None
     return zarr.storage.LocalStore(loc.removeprefix("file://"), read_only=read_only)
+
+
+def bucket_exists(loc: str) -> bool:
+    """Whether the bucket (the first component after the scheme) of a URL exists."""
+    import fsspec
+
+    fs, path = fsspec.core.url_to_fs(loc)
+    try:
+        return bool(fs.exists(path.split("/", 1)[0]))
+    except Exception:  # cannot tell (e.g. no permission to list it): assume it does
+        return True
 
 
 async def _list(kv, prefix: str) -> list[str]:
@@ -144,14 +162,13 @@ class Store:
         loc = location(loc)
         root = zarr.open_group(store=kv_store(loc, read_only=False), mode="w", zarr_format=3,
                                attributes={CREATING: True})
-        codec = BloscCodec(cname="zstd", clevel=clevel, shuffle="shuffle")
         s = min(shard_samples, num_samples)
         for sp in specs:  # allocation only: rows are written through _array, which writes every chunk
             small = int(np.prod(sp.shape)) * np.dtype(sp.dtype).itemsize < SMALL_BYTES  # indices, lengths, labels
             chunks = (s if small else 1, *sp.shape)
             root.create_array(sp.name, shape=(num_samples, *sp.shape), dtype=sp.dtype, chunks=chunks,
                               shards=None if small else (s, *sp.shape), fill_value=sp.pad,
-                              compressors=[codec] if sp.compress or small else None,
+                              compressors=chunk_codecs(sp.compress or small, clevel),
                               dimension_names=sp.dimension_names,
                               attributes={"logical_dtype": sp.logical_dtype} if sp.logical_dtype else None)
         samples = samples or {c: [""] * num_samples for c in SAMPLE_COLUMNS}
@@ -177,8 +194,13 @@ class Store:
         except UserError:
             raise
         except (FileNotFoundError, zarr.errors.GroupNotFoundError, KeyError):
+            if is_url(loc) and not bucket_exists(loc):
+                raise RuntimeFailure(f"{loc}: object storage: the bucket does not exist; create it or fix the URL") from None
             raise UserError(f"{loc}: not a thinkjepa store (no zarr.json); build one with `thinkjepa-cache build`") from None
-        except Exception as e:  # a corrupt zarr.json
+        except Exception as e:  # unreachable storage, or a corrupt zarr.json
+            line = storage_problem(e, loc)
+            if line:
+                raise RuntimeFailure(line) from None
             raise UserError(f"{loc}: cannot open store ({type(e).__name__}: {e})") from None
         if attrs.get(CREATING):
             raise UserError(f"{loc}: a build was killed while creating this store; rerun the build to recreate it")
@@ -344,7 +366,7 @@ class Store:
 
     # ---- reading --------------------------------------------------------------------------
     def done_mask(self) -> np.ndarray:
-        return np.asarray(self._array("done")[:], dtype=bool)
+        return np.asarray(self._rows("done", slice(None)), dtype=bool)
 
     def strings(self, column: str, shards: list[int] | None = None) -> np.ndarray:
         """A per-sample string column (sample_id, split, source: all samples; text, failure: the given
@@ -366,23 +388,43 @@ class Store:
         return bool(sync(self.kv.exists(tables.SAMPLES)))
 
     def failures(self) -> dict[int, str]:
-        failed = np.asarray(self._array("failed")[:], dtype=bool)
+        failed = np.asarray(self._rows("failed", slice(None)), dtype=bool)
         idx = np.flatnonzero(failed)
         if not len(idx):
             return {}
         reasons = self.strings("failure", sorted({int(i) // self.shard_samples for i in idx}))
         return {int(i): str(reasons[i]) for i in idx}
 
+    def _rows(self, name: str, index) -> np.ndarray:
+        """Stored values of rows of one array. A chunk that fails its checksum or does not decode is a
+        RuntimeFailure naming the array, the shard and its samples; unreachable storage says so."""
+        arr = self._array(name)
+        try:
+            return arr[index]
+        except Exception as e:
+            line = storage_problem(e, self.location)
+            if line:
+                raise RuntimeFailure(line) from e
+            raise CorruptData(f"{self.location}: {self.damage(name, index)} cannot be read ({type(e).__name__}: "
+                                 f"{str(e).splitlines()[0] if str(e) else ''}); run `thinkjepa-cache verify "
+                                 f"{self.location}` to list every damaged shard, then rebuild them") from e
+
+    def damage(self, name: str, index) -> str:
+        """'<array> shard k (samples a-b)' for the rows `index` (an int or a slice) of an array."""
+        lo = index if isinstance(index, (int, np.integer)) else (index.start or 0)
+        hi = lo + 1 if isinstance(index, (int, np.integer)) else min(index.stop or self.num_samples, self.num_samples)
+        shards = sorted({i // self.shard_samples for i in range(int(lo), max(int(lo) + 1, int(hi)))})
+        a, b = self.shard_range(shards[0])[0], self.shard_range(shards[-1])[1] - 1
+        return f"{name} shard{'s' if len(shards) > 1 else ''} {','.join(map(str, shards))} (samples {a}-{b})"
+
     def read(self, name: str, index) -> np.ndarray:
         """Rows of an array as numbers (bf16 bits decoded to float32: exact)."""
-        arr = self._array(name)
-        return decode(arr[index], arr.attrs.get("logical_dtype", ""))
+        return decode(self._rows(name, index), self._array(name).attrs.get("logical_dtype", ""))
 
     def read_tensor(self, name: str, lo: int, hi: int):
         """Rows lo:hi as a torch tensor in the logical dtype: bf16 bits become torch.bfloat16 without a
         float32 round trip (half the bytes through the loader and to the GPU)."""
-        arr = self._array(name)
-        return to_tensor(arr[lo:hi], arr.attrs.get("logical_dtype", ""))
+        return to_tensor(self._rows(name, slice(lo, hi)), self._array(name).attrs.get("logical_dtype", ""))
 
     def zarr_array(self, name: str) -> zarr.Array:
         """The raw Zarr array, for the store package's own views (Dask, xarray) and its upgrade."""

@@ -19,7 +19,8 @@ from zarr.core.sync import sync
 from .. import __version__
 from ..errors import UserError
 from . import tables
-from .core import Store, get_bytes, kv_store, location, put_bytes
+from ..lease import store_lease
+from .core import Store, chunk_codecs, get_bytes, kv_store, location, put_bytes
 from .schema import FORMAT_VERSION, STRING_ARRAYS_V1, ArraySpec, StoreDims, TargetSpec, schema_to_json, store_schema
 from .tokens import stream_means
 
@@ -65,8 +66,13 @@ def _means(st: Store, lo: int, hi: int, think: list[int]) -> dict[str, np.ndarra
 
 
 def upgrade_store(loc, progress=lambda n=1: None) -> int:
-    """Upgrade in place; returns the shards whose means this run computed (0: already v2)."""
+    """Upgrade in place, holding the store's lease; returns the shards whose means this run computed (0: already v2)."""
     loc = location(loc)
+    with store_lease(loc):
+        return _upgrade(loc, progress)
+
+
+def _upgrade(loc: str, progress) -> int:
     st = Store.open(loc)
     if st.version >= FORMAT_VERSION and not st.attrs.get("upgrading"):
         _drop_v1_strings(st)
@@ -86,7 +92,7 @@ def upgrade_store(loc, progress=lambda n=1: None) -> int:
         if not st.has(name):
             sp = by_name[name]
             st.root.create_array(name, shape=(st.num_samples, *sp.shape), dtype=sp.dtype, chunks=(s, *sp.shape),
-                                 fill_value=0, dimension_names=sp.dimension_names)
+                                 fill_value=0, dimension_names=sp.dimension_names, compressors=chunk_codecs(True, 3))
     done = st.done_mask()
     computed = 0
     for sh in range(int(state["shards_done"]), st.num_shards):

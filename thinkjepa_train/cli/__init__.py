@@ -6,7 +6,7 @@ import typer
 
 from thinkjepa_cache.errors import run_cli
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, rich_markup_mode=None,
                   help="Stage two of thinkjepa: train the VLM-guided predictor and task heads from a stage-one store.")
 
 

@@ -11,7 +11,7 @@ from thinkjepa_cache.errors import UserError
 
 from . import app
 
-grid_app = typer.Typer(no_args_is_help=True, help="Experiment grids: rows of fit options x seeds over one store.")
+grid_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, help="Experiment grids: rows of fit options x seeds over one store.")
 app.add_typer(grid_app, name="grid")
 
 
