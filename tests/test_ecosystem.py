@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -68,41 +67,6 @@ def test_no_consolidated_metadata_and_only_core_dtypes(sim_store):
 
 
 # ---- object storage -----------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def s3(tmp_path_factory):
-    """A moto S3 server on 127.0.0.1 and the environment a user would set for it (AWS_ENDPOINT_URL and keys);
-    yields a function making a fresh bucket URL."""
-    pytest.importorskip("s3fs")
-    from moto.server import ThreadedMotoServer
-
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    sock.close()
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    env = {"AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEFAULT_REGION": "us-east-1",
-           "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}"}
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    import s3fs
-
-    count = iter(range(1000))
-
-    def bucket() -> str:
-        name = f"bucket-{next(count)}"
-        s3fs.S3FileSystem(skip_instance_cache=True).mkdir(name)
-        return f"s3://{name}/cache.zarr"
-
-    yield bucket
-    server.stop()
-    for k, v in saved.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
-
-
 def _build_cmd(sim_root, url, *extra):
     return [sys.executable, "-m", "thinkjepa_cache", "build", "--dataset", "physion-sim", "--root", str(sim_root),
             "--store", url, "--models", "tiny", "--no-progress", *extra]

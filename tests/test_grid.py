@@ -208,3 +208,58 @@ def test_shipped_grids_validate_and_name_the_paper_table():
         if g.paper_table:
             assert any(r.paper for r in g.rows), f  # the paper's numbers kept beside the rows
     assert not any(d.startswith("grid-") for d in available_datasets())
+
+
+def test_a_worker_killed_each_time_it_runs_a_cell_fails_that_cell_and_every_other_cell_runs_exactly_once(store, tmp_path):
+    """A real local dask cluster; every worker process that starts the doomed cell gets SIGKILL. Dask gives
+    up on it (KilledWorker) and the grid records it as failed, the other cells finish; a rerun finishes it
+    and runs no finished cell again."""
+    import threading
+
+    import dask
+
+    path = tmp_path / "g.toml"
+    path.write_text(GRID.replace("seeds = [0, 1]", "seeds = [0]").split("[rows.adaln]")[0])
+    grid = load_grid(path)
+    out = tmp_path / "out"
+    stop, killed = threading.Event(), []
+
+    def killer():
+        while not stop.is_set():
+            try:
+                for ev in events(out):
+                    if ev["event"] == "start" and ev["row"] == "film" and ev["pid"] not in killed:
+                        killed.append(ev["pid"])
+                        os.kill(ev["pid"], signal.SIGKILL)
+            except (FileNotFoundError, ValueError, ProcessLookupError):  # no log yet, a line being written
+                pass
+            time.sleep(0.05)
+
+    thread = threading.Thread(target=killer)
+    thread.start()
+    try:
+        with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
+            states = run_grid(grid, str(store), out, workers=2, echo=lambda *a: None)
+    finally:
+        stop.set()
+        thread.join()
+    assert len(killed) == 2 and states == {("none", 0): "finished", ("film", 0): "failed"}
+    failure = json.loads((out / "runs" / "film" / "seed0" / "failed.json").read_text())
+    assert "died each time it ran it" in failure["error"] and "KilledWorker" in failure["error"]
+    states = run_grid(grid, str(store), out, workers=2, echo=lambda *a: None)
+    assert set(states.values()) == {"finished"}
+    starts = Counter(e["row"] for e in events(out) if e["event"] == "start")
+    assert starts == {"none": 1, "film": 3}  # two killed tries and the rerun's; none never again
+
+
+def test_a_finished_cell_run_again_returns_its_record_and_does_no_work(reference, grid_file, store):
+    """What dask does when the worker holding a finished cell's result dies: it runs the task again."""
+    from thinkjepa_train.grid import run_cell
+
+    grid = load_grid(grid_file)
+    result = reference / "runs" / "film" / "seed0" / "result.json"
+    before = (result.stat().st_mtime_ns, len(events(reference)))
+    rec = run_cell(grid, grid.rows[1], 0, str(store), str(reference), "cpu")
+    assert rec == json.loads(result.read_text())
+    new = events(reference)[before[1]:]
+    assert result.stat().st_mtime_ns == before[0] and [e["event"] for e in new] == ["skip"]

@@ -139,7 +139,6 @@ def available_memory() -> int:
 
 
 def open_or_create(loc: str, pipe: Pipeline, models: Models, rows: list[dict], overwrite: bool) -> Store:
-    check_shard_memory(pipe, models)
     config = build_config(pipe, models, rows)
     if overwrite or Store.is_creating(loc):  # a store half-made by a killed build is ours to recreate
         delete(loc)
@@ -307,6 +306,7 @@ def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path, models: 
     lease instead and passes `fence`, called before each shard's commit.
     """
     if fence is None:
+        check_shard_memory(pipe, models)  # before anything is made, the lease included
         with store_lease(location(store_path)) as lease:
             return run_build(pipe, rows, root, store_path, models, overwrite=overwrite, retry_failed=retry_failed,
                              limit=limit, decode_workers=decode_workers, progress=progress, shards=shards,

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from distributed import WorkerPlugin, get_worker
 
-from .build import BuildResult, Models, open_or_create, pending_shards, pick_dtype, run_build
+from .build import BuildResult, Models, check_shard_memory, open_or_create, pending_shards, pick_dtype, run_build
 from .cluster import dask_client
 from .encoders.resolve import ModelChoice
 from .lease import fence, store_lease, store_lease_folder
@@ -48,6 +48,7 @@ def _models() -> Models:
 
 
 def _create(pipe: Pipeline, rows: list[dict], store_path: str, overwrite: bool) -> None:
+    check_shard_memory(pipe, _models())
     open_or_create(store_path, pipe, _models(), rows, overwrite)
 
 

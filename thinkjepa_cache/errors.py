@@ -25,7 +25,12 @@ class RuntimeFailure(Exception):
 
 
 class CorruptData(RuntimeFailure):
-    """Stored bytes that fail their checksum or do not decode: the message names array, shard and samples."""
+    """Stored bytes that fail their checksum or do not decode: the message names array, shard and samples;
+    `reason` is the short cause (e.g. 'crc32c checksum does not match')."""
+
+    def __init__(self, message: str, reason: str = ""):
+        super().__init__(message)
+        self.reason = reason or message
 
 
 class SampleError(Exception):

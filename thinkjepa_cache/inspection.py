@@ -71,11 +71,19 @@ def schema_problems(st: Store) -> list[str]:
 
 
 def verify_store(loc) -> tuple[list[str], int]:
-    """(problems, samples checked). Checks the schema, then reads every committed sample of every array."""
+    """(problems, samples checked)."""
+    problems, checked, _ = verify_report(loc)
+    return problems, checked
+
+
+def verify_report(loc) -> tuple[list[str], int, set[int]]:
+    """(problems, samples checked, damaged committed samples). Checks the schema, then reads every
+    committed sample of every array (each chunk's crc32c is checked on read)."""
     st = Store.open(loc)
     problems = schema_problems(st)
+    damaged: set[int] = set()
     if problems:  # reading arrays of the wrong shape would only repeat the same finding per sample
-        return problems, 0
+        return problems, 0, damaged
     done = st.done_mask()
     idx = np.flatnonzero(done)
     names = [n for n in st.array_names() if n not in ("done", "failed")]
@@ -87,16 +95,22 @@ def verify_store(loc) -> tuple[list[str], int]:
             try:
                 x = st.read(name, int(i))
             except CorruptData as e:  # a chunk that fails its checksum or does not decode
-                problems.append(f"sample {i} {name}: unreadable ({str(e.__cause__ or e).splitlines()[0]})")
+                problems.append(f"sample {i} {name}: unreadable ({e.reason})")
+                damaged.add(int(i))
                 continue
             if x.dtype.kind == "f" and not np.isfinite(x).all():
                 problems.append(f"sample {i} {name}: non-finite values")
+                damaged.add(int(i))
         if not 0 < enc_len[i] <= s_enc or not 0 < ar_len[i] <= s_ar:
             problems.append(f"sample {i}: token lengths out of range (enc {enc_len[i]}, ar {ar_len[i]})")
         b = st.read("frames/boundary", int(i))
         if st.read("frames/past", int(i)).max() >= b or st.read("frames/vlm", int(i)).max() >= b:
             problems.append(f"sample {i}: past or VLM frame indices reach the boundary {b} (leakage)")
-    return problems, len(idx)
+    missing = [p for p in problems if "is missing from the store" in p]
+    if missing:  # a lost shard object: every committed sample of it
+        for sh in {int(p.split(": shard ")[1].split(" ")[0]) for p in missing}:
+            damaged.update(int(i) for i in idx if st.shard_range(sh)[0] <= i < st.shard_range(sh)[1])
+    return problems, len(idx), damaged
 
 
 def inspect_text(loc) -> str:
@@ -116,3 +130,18 @@ def inspect_text(loc) -> str:
         dims = st.on_disk(name)[2]
         lines.append(f"{name:22s} {d.shape} {d.dtype} chunks={d.chunksize} dims={tuple(dims) if dims else '-'}")
     return "\n".join(lines)
+
+
+def uncommit(loc, samples: set[int]) -> list[int]:
+    """Clear the commit markers of the whole shards holding `samples` (damaged ones, from verify), under
+    the store's lease, so the next build rebuilds exactly those shards; returns the shards."""
+    from .lease import store_lease
+
+    with store_lease(str(Store.open(loc).location)):
+        st = Store.open(loc, mode="r+")
+        shards = sorted({int(i) // st.shard_samples for i in samples})
+        for sh in shards:
+            lo, hi = st.shard_range(sh)
+            st.write("done", lo, np.zeros(hi - lo, dtype=bool))  # first: the shard is no longer committed
+            st.write("failed", lo, np.zeros(hi - lo, dtype=bool))
+    return shards

@@ -53,6 +53,15 @@ def _alive(pid: int, start: str) -> bool:
     return not (start and now and now != start)
 
 
+def _command() -> str:
+    """This process's command line as the user typed it (`python -m thinkjepa_cache` shows as thinkjepa-cache)."""
+    prog = os.path.basename(sys.argv[0]) if sys.argv else "python"
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    if prog == "__main__.py" and spec is not None:
+        prog = spec.name.removesuffix(".__main__").replace("_", "-")
+    return " ".join([prog, *sys.argv[1:]])[:300]
+
+
 class _Folder:
     """The few operations a lease needs, on a local folder or any fsspec URL."""
 
@@ -144,7 +153,7 @@ class Lease:
         self.heartbeat = heartbeat
         pid = os.getpid()
         self.doc = {"owner": uuid.uuid4().hex, "host": socket.gethostname(), "pid": pid, "pid_start": _start_time(pid),
-                    "command": command or " ".join(os.path.basename(a) if k == 0 else a for k, a in enumerate(sys.argv))[:200],
+                    "command": command or _command(),
                     "since": time.time(), "since_iso": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "target": target}
         self.number: int | None = None
         self.lost: dict | None = None
@@ -194,8 +203,8 @@ class Lease:
                 time.sleep(poll)
                 continue
             n = (cur.number if cur else 0) + 1
-            if self._dir.create(f"{n:010d}.json", {**self.doc, "heartbeat": time.time(),
-                                                     "took_over": cur.doc.get("owner") if cur and not cur.doc.get("released") else None}):
+            self.doc["took_over"] = cur.doc.get("owner") if cur and not cur.doc.get("released") else None
+            if self._dir.create(f"{n:010d}.json", {**self.doc, "heartbeat": time.time()}):
                 self.number = n
                 break  # else another writer took number n first: look again
         for old in [m for m in self._dir.names() if m.endswith(".json") and m[:-5].isdigit() and int(m[:-5]) <= n - KEEP]:

@@ -16,15 +16,21 @@ def info(store: str = typer.Argument(..., help="A thinkjepa Zarr store: a path o
 
 
 @app.command()
-def verify(store: str = typer.Argument(..., help="A thinkjepa Zarr store: a path or an fsspec URL.")) -> None:
-    """Check every committed sample: readable, finite, shards present, first-axis lengths, token lengths
-    and frame indices sane. Exit 0 if all good, 1 otherwise."""
-    from ..inspection import verify_store
+def verify(store: str = typer.Argument(..., help="A thinkjepa Zarr store: a path or an fsspec URL."),
+           uncommit: bool = typer.Option(False, "--uncommit", help="Clear the commit markers of the shards holding damaged "
+                                                                   "samples (unreadable, non-finite, lost), so the next build rebuilds them.")) -> None:
+    """Check every committed sample: readable (every chunk's crc32c), finite, shards present, first-axis
+    lengths, token lengths and frame indices sane. Exit 0 if all good, 1 otherwise."""
+    from ..inspection import uncommit as clear, verify_report
 
-    problems, checked = verify_store(store)
+    problems, checked, damaged = verify_report(store)
     for p in problems:
         typer.echo(f"  {p}")
     typer.echo(f"{store}: {checked} committed samples checked, {len(problems)} problem(s)")
+    if uncommit and damaged:
+        shards = clear(store, damaged)
+        typer.echo(f"uncommitted shard(s) {', '.join(map(str, shards))} ({len(damaged)} damaged samples): rerun the "
+                   "build to rebuild them")
     if problems:
         raise typer.Exit(1)
 

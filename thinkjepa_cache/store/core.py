@@ -405,9 +405,11 @@ class Store:
             line = storage_problem(e, self.location)
             if line:
                 raise RuntimeFailure(line) from e
-            raise CorruptData(f"{self.location}: {self.damage(name, index)} cannot be read ({type(e).__name__}: "
-                                 f"{str(e).splitlines()[0] if str(e) else ''}); run `thinkjepa-cache verify "
-                                 f"{self.location}` to list every damaged shard, then rebuild them") from e
+            why = "crc32c checksum does not match" if "checksum" in str(e).lower() else \
+                f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+            raise CorruptData(f"{self.location}: {self.damage(name, index)} cannot be read ({why}); run `thinkjepa-cache "
+                              f"verify {self.location}` to list every damaged sample, then `verify --uncommit` and rerun "
+                              "the build to rebuild their shards", why) from e
 
     def damage(self, name: str, index) -> str:
         """'<array> shard k (samples a-b)' for the rows `index` (an int or a slice) of an array."""
