@@ -59,11 +59,23 @@ def _commands():
     return out
 
 
+def _is_int(param) -> bool:
+    """An integer option, in click's params (`type`) or in the params of the click that typer >= 0.29 carries."""
+    kind = getattr(param, "type", None)
+    if kind is not None:
+        return getattr(kind, "name", "") == "integer"
+    try:
+        bare = param.bare_type()  # the annotation: a type, or its text under postponed annotations
+    except Exception:
+        return False
+    return bare is int or (isinstance(bare, str) and bare.replace("Optional[", "").split("|")[0].strip(" ]") == "int")
+
+
 def _usage_cases():
     cases = []
     for script, words, params in _commands():
         cases.append((script, [*words, "--no-such-option"], "No such option"))
-        ints = [p for p in params if p.opts and p.opts[0].startswith("--") and getattr(p.type, "name", "") == "integer"]
+        ints = [p for p in params if p.opts and p.opts[0].startswith("--") and _is_int(p)]
         if ints:
             cases.append((script, [*words, ints[0].opts[0], "abc"], "Invalid value"))
         if any(p.required for p in params):
@@ -217,31 +229,36 @@ def test_a_diverging_run_stops_on_its_non_finite_loss_and_saves_nothing_from_it(
 
 
 def test_disk_full_during_a_build_is_one_line_and_the_rerun_resumes(sim_root, sim_store, tmp_path, capsys):
-    """A real ENOSPC from the kernel: shard 1's latent file is a link to /dev/full."""
+    """A real ENOSPC from the kernel: the store's per-shard tables live on a 64 kB tmpfs that is full."""
     from storeutil import assert_same, contents
     from thinkjepa_cache.cli import main
 
-    if not os.path.exists("/dev/full"):
-        pytest.skip("no /dev/full on this system")
     store = tmp_path / "s.zarr"
     base = ["build", "--dataset", "physion-sim", "--root", sim_root, "--store", store, "--models", "tiny", "--no-progress"]
     code, _, err = run_main(main, [*base, "--limit", "8"], capsys)
     assert code == 0, err
-    target = store / "vjepa" / "past" / "c" / "1" / "0" / "0" / "0"
-    target.parent.mkdir(parents=True, exist_ok=True)
-    target.symlink_to("/dev/full")
-    before = {k: v for k, v in snapshot(store).items() if not k.startswith("vjepa/past/c/1/")}
-    code, _, err = run_main(main, base, capsys)
-    line = one_line(err)
-    assert code == 1 and "disk full writing" in line and str(target) in line and "rerun" in line, err
-    after = {k: v for k, v in snapshot(store).items() if not k.startswith("vjepa/past/c/1/")}
-    assert {k: v for k, v in after.items() if k.startswith(("done", "vjepa/past/c/0"))} == \
-        {k: v for k, v in before.items() if k.startswith(("done", "vjepa/past/c/0"))}
-    assert int(zarr.open_array(str(store / "done"), mode="r")[:].sum()) == 8  # shard 0 committed, shard 1 not
-    target.unlink()  # space freed: the rerun finishes
-    code, out, err = run_main(main, base, capsys)
-    assert code == 0 and "8 already done" in out, err
-    assert_same(contents(store), contents(sim_store))
+    small = tmp_path / "small"
+    small.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(small)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here (needs root): no real full disk to test with")
+    try:
+        shards = store / "tables" / "shards"
+        shutil.copytree(shards, small / "shards")
+        shutil.rmtree(shards)
+        shards.symlink_to(small / "shards")
+        filler = small / "filler"
+        subprocess.run(["dd", "if=/dev/zero", f"of={filler}", "bs=4k"], capture_output=True)  # every free block
+        done_before = zarr.open_array(str(store / "done"), mode="r")[:].copy()
+        code, _, err = run_main(main, base, capsys)
+        line = one_line(err)
+        assert code == 1 and "disk full writing shard 1 (samples 8-15)" in line and "rerun" in line, err
+        assert (zarr.open_array(str(store / "done"), mode="r")[:] == done_before).all()  # shard 1 not committed
+        filler.unlink()  # space freed: the rerun finishes
+        code, out, err = run_main(main, base, capsys)
+        assert code == 0 and "8 already done" in out, err
+        assert_same(contents(store), contents(sim_store))
+    finally:
+        subprocess.run(["umount", "-l", str(small)], capture_output=True)
 
 
 def _custom_pipeline(tmp_path, sim_root, **changes) -> Path:

@@ -31,5 +31,8 @@ def atomic_write(path, data: bytes | str) -> None:
         else:
             tmp.write_bytes(data)
         os.replace(tmp, path)
+    except OSError as e:
+        e.filename = e.filename or str(path)  # a failed write() names no file; say which one it was
+        raise
     finally:
         tmp.unlink(missing_ok=True)

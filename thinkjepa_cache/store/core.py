@@ -12,6 +12,7 @@ recreates it. Layout and attributes: docs/store.md.
 from __future__ import annotations
 
 import datetime as _dt
+import errno
 import hashlib
 import json
 from typing import Any
@@ -354,15 +355,21 @@ class Store:
         """Write one whole shard (every array's rows lo:hi and its table of strings), then its failed and
         done markers: the commit."""
         lo, hi = self.shard_range(shard)
-        for name, values in data.items():
-            if values.shape[0] != hi - lo:
-                raise ValueError(f"{name}: shard {shard} needs {hi - lo} rows, got {values.shape[0]}")
-            self.write(name, lo, values)
-        texts = texts if texts is not None else [""] * (hi - lo)
-        put_bytes(self.kv, tables.shard_key(shard),
-                  tables.encode_table({"sample": np.arange(lo, hi), "text": texts, "failure": list(reasons)}))
-        self.write("failed", lo, failed)
-        self.write("done", lo, done)  # last: the commit marker
+        try:
+            for name, values in data.items():
+                if values.shape[0] != hi - lo:
+                    raise ValueError(f"{name}: shard {shard} needs {hi - lo} rows, got {values.shape[0]}")
+                self.write(name, lo, values)
+            texts = texts if texts is not None else [""] * (hi - lo)
+            put_bytes(self.kv, tables.shard_key(shard),
+                      tables.encode_table({"sample": np.arange(lo, hi), "text": texts, "failure": list(reasons)}))
+            self.write("failed", lo, failed)
+            self.write("done", lo, done)  # last: the commit marker
+        except OSError as e:
+            if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+                raise
+            raise RuntimeFailure(f"disk full writing shard {shard} (samples {lo}-{hi - 1}) of {self.location}: free space "
+                                 "and rerun; the shards committed before it are kept and the build resumes at this one") from e
 
     # ---- reading --------------------------------------------------------------------------
     def done_mask(self) -> np.ndarray:
