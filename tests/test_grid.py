@@ -217,6 +217,7 @@ def test_a_worker_killed_each_time_it_runs_a_cell_fails_that_cell_and_every_othe
     import threading
 
     import dask
+    import distributed  # noqa: F401  (its config defaults must be loaded before dask.config.set adds to them)
 
     path = tmp_path / "g.toml"
     path.write_text(GRID.replace("seeds = [0, 1]", "seeds = [0]").split("[rows.adaln]")[0])

@@ -64,9 +64,19 @@ def test_another_hosts_lease_is_stale_only_after_the_heartbeat_bound(tmp_path):
     lease.release()
 
 
-def test_of_many_writers_racing_for_a_stale_lease_exactly_one_wins(tmp_path):
-    folder = tmp_path / "s.zarr.lease"
-    plant(folder, 1, host="elsewhere", pid=1, heartbeat=0)
+@pytest.mark.parametrize("where", ["local", "s3"])
+def test_of_many_writers_racing_for_a_stale_lease_exactly_one_wins(where, tmp_path, request):
+    """The exclusive creation under test: a hard link locally, a conditional put on a real S3 API server."""
+    stale = {"owner": "someone", "host": "elsewhere", "pid": 1, "heartbeat": 0}
+    if where == "local":
+        folder = tmp_path / "s.zarr.lease"
+        plant(folder, 1, **stale)
+    else:
+        import s3fs
+
+        folder = request.getfixturevalue("s3")() + ".lease"
+        s3fs.S3FileSystem(skip_instance_cache=True).pipe(folder.removeprefix("s3://") + "/0000000001.json",
+                                                         json.dumps(stale).encode())
     start, won, busy = threading.Barrier(8), [], []
 
     def race():

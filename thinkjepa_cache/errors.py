@@ -2,8 +2,8 @@
 (`--debug` shows it).
 
 Exit codes: 0 done; 1 a runtime failure (disk full, storage unreachable, corrupt data, non-finite
-values, a busy store or run folder); 2 a usage or input error (click's usage line, or a UserError);
-3 a build with recorded sample failures; 130 interrupted.
+values, a busy store or run folder) or an interrupt (click's "Aborted!"); 2 a usage or input error
+(click's usage line, or a UserError); 3 a build with recorded sample failures.
 """
 
 from __future__ import annotations
@@ -104,12 +104,9 @@ def run_cli(app, debug_flag: str = "--debug") -> None:
     if debug:
         sys.argv.remove(debug_flag)
     try:
-        app(standalone_mode=True)  # exits itself: typer.Exit(code), click usage errors (2), Abort (1)
+        app(standalone_mode=True)  # exits itself: typer.Exit(code), click usage errors (2), Ctrl-C (Abort, 1)
     except SystemExit:
         raise
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        sys.exit(130)
     except Exception as e:
         if debug:
             raise

@@ -45,11 +45,15 @@ def run(
     check_cluster_options(workers, scheduler)
     spec = load_grid(resolve_grid_file(grid))
     states = run_grid(spec, store, out, device, workers, scheduler, echo=typer.echo)
-    failed = [f"{row} seed {seed}" for (row, seed), s in states.items() if s != "finished"]
-    typer.echo(f"{out}: {len(states) - len(failed)}/{len(states)} cells finished; `thinkjepa-train grid table {out}` "
-               "makes the table")
+    failed = [f"{row} seed {seed}" for (row, seed), s in states.items() if s == "failed"]
+    pending = [f"{row} seed {seed}" for (row, seed), s in states.items() if s == "pending"]  # running elsewhere
+    finished = len(states) - len(failed) - len(pending)
+    typer.echo(f"{out}: {finished}/{len(states)} cells finished; `thinkjepa-train grid table {out}` makes the table")
     if failed:
         typer.echo("failed: " + ", ".join(failed))
+    if pending:
+        typer.echo("not finished (another process holds them): " + ", ".join(pending))
+    if failed or pending:
         raise typer.Exit(1)
 
 
