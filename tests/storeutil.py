@@ -59,3 +59,25 @@ def to_v1(path: Path) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         zarr.consolidate_metadata(str(path))
+
+
+def sigkill_mid_build(cmd: list[str], loc, samples: int = 24, timeout: float = 180) -> int:
+    """Start a build, SIGKILL it once some but not all samples are committed; returns the killed pid."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=os.environ.copy())
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            if 0 < Store.open(str(loc)).done_mask().sum() < samples:
+                os.kill(proc.pid, signal.SIGKILL)
+                proc.wait()
+                return proc.pid
+        except Exception:  # not created yet
+            pass
+        time.sleep(0.05)
+    proc.wait()
+    raise AssertionError("the build finished before it could be killed")

@@ -346,7 +346,9 @@ def test_vision_tokens_and_deepstack_features_when_kept(sim_root, sim_store, pip
     bf16 = lambda t: t.to(torch.bfloat16).float().numpy()  # noqa: E731  (the store's dtype)
     (merged,) = out.pooler_output  # one video: transformers returns the per-video split
     np.testing.assert_array_equal(st.read("vlm/vision", 0), bf16(merged))
-    np.testing.assert_array_equal(st.read("vlm/deepstack", 0), bf16(torch.stack([f[0] for f in out.deepstack_features])))
+    # per level: this video's [S_vis, Dc] (newer transformers split the levels per video, 5.4 does not)
+    levels = [f[0] if isinstance(f, (list, tuple)) or f.dim() == 3 else f for f in out.deepstack_features]
+    np.testing.assert_array_equal(st.read("vlm/deepstack", 0), bf16(torch.stack(levels)))
     # direct visual conditioning trains from those tokens (film over their mean, xattn over the tokens)
     from thinkjepa_cache.errors import UserError
     from thinkjepa_train.config import TrainConfig

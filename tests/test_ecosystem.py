@@ -5,16 +5,14 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 import zarr
 
-from storeutil import assert_same, contents
+from storeutil import assert_same, contents, sigkill_mid_build
 from thinkjepa_cache.store import Store, open_xarray
 
 GROUPS = ("", "vjepa", "vlm", "frames", "meta", "targets")
@@ -56,7 +54,7 @@ def test_tensorstore_reads_every_array_bit_for_bit(sim_store):
 
 def test_no_consolidated_metadata_and_only_core_dtypes(sim_store):
     root = json.loads((sim_store / "zarr.json").read_text())
-    assert "consolidated_metadata" not in root
+    assert root.get("consolidated_metadata") is None  # absent, or null as zarr 3.1.0 writes it
     core = {"bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64", "float16", "float32", "float64"}
     for meta_file in sim_store.rglob("zarr.json"):
         meta = json.loads(meta_file.read_text())
@@ -75,20 +73,7 @@ def _build_cmd(sim_root, url, *extra):
 def test_sigkill_mid_build_to_s3_then_resume_equals_a_local_build(s3, sim_root, sim_store):
     url = s3()
     cmd = _build_cmd(sim_root, url, "--decode-workers", "0")
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=os.environ.copy())
-    deadline, killed = time.time() + 180, False
-    while time.time() < deadline and proc.poll() is None:
-        try:
-            done = Store.open(url).done_mask()
-            if 8 <= done.sum() < 24:
-                os.kill(proc.pid, signal.SIGKILL)
-                killed = True
-                break
-        except Exception:  # not created yet
-            pass
-        time.sleep(0.05)
-    proc.wait()
-    assert killed, "the build finished before it could be killed"
+    sigkill_mid_build(cmd, url)
     partial = int(Store.open(url).done_mask().sum())
     res = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
     assert res.returncode == 0, res.stderr

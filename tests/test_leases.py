@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -15,9 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from storeutil import assert_same, contents
+from storeutil import assert_same, contents, sigkill_mid_build
 from thinkjepa_cache.lease import Busy, Lease, run_lease, store_lease
-from thinkjepa_cache.store import Store
 
 SMALL = ["--dim", "32", "--depth", "2", "--heads", "2", "--no-progress"]
 
@@ -150,21 +148,9 @@ def test_two_builds_started_together_on_one_new_store_leave_one_complete_store(w
 
 def test_a_build_killed_with_sigkill_leaves_a_stale_lease_that_the_rerun_takes_over(sim_root, sim_store, tmp_path):
     store = tmp_path / "s.zarr"
-    proc = subprocess.Popen(_build(sim_root, store), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=os.environ.copy())
-    deadline, killed = time.time() + 180, False
-    while time.time() < deadline and proc.poll() is None:
-        try:
-            if 8 <= Store.open(str(store)).done_mask().sum() < 24:
-                os.kill(proc.pid, signal.SIGKILL)
-                killed = True
-                break
-        except Exception:  # not created yet
-            pass
-        time.sleep(0.05)
-    proc.wait()
-    assert killed, "the build finished before it could be killed"
+    pid = sigkill_mid_build(_build(sim_root, store), store)
     held = records(tmp_path / "s.zarr.lease")[-1]
-    assert held["pid"] == proc.pid and not held.get("released")  # SIGKILL gave nothing back
+    assert held["pid"] == pid and not held.get("released")  # SIGKILL gave nothing back
     rerun = subprocess.run(_build(sim_root, store), capture_output=True, text=True, env=os.environ.copy())
     assert rerun.returncode == 0, rerun.stderr
     assert records(tmp_path / "s.zarr.lease")[-1]["took_over"] == held["owner"]
