@@ -177,7 +177,7 @@ FAULTS = [  # id -> (cli, argv template, exit code, fragment of the one line, th
 @pytest.mark.parametrize("name,cli,argv,code,fragment,unchanged", FAULTS, ids=[f[0] for f in FAULTS])
 def test_fault_is_one_line_with_its_exit_code_and_nothing_committed_changes(name, cli, argv, code, fragment, unchanged,
                                                                             syn, trained, sim_store, tmp_path, capsys,
-                                                                            monkeypatch):
+                                                                            monkeypatch, request):
     from thinkjepa_cache.cli import main as cache_main
     from thinkjepa_train.cli import main as train_main
 
@@ -193,10 +193,12 @@ def test_fault_is_one_line_with_its_exit_code_and_nothing_committed_changes(name
         names["damaged_last"] = _truncate(trained, tmp_path, "last")
     (tmp_path / "afile").write_text("not a folder\n")
     if "s3://" in text:  # nothing listens on port 1
+        s3fs = pytest.importorskip("s3fs")
         monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:1")
         monkeypatch.setenv("AWS_ACCESS_KEY_ID", "test")
         monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "test")
-        pytest.importorskip("s3fs")
+        s3fs.S3FileSystem.clear_instance_cache()  # fsspec reuses filesystems made for the test S3 server
+        request.addfinalizer(s3fs.S3FileSystem.clear_instance_cache)
     args = [a.format(**names) for a in argv]
     watched = Path(unchanged.format(**names)) if unchanged else None
     before = snapshot(watched) if watched else None

@@ -51,6 +51,23 @@ def test_a_dead_holder_on_this_host_is_taken_over_at_once(tmp_path):
     lease.release()
 
 
+def test_a_killed_holder_not_yet_reaped_counts_as_dead(tmp_path):
+    """A SIGKILLed process stays a zombie until its parent reaps it (a dask nanny may take a while)."""
+    import signal
+
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        plant(tmp_path / ".lease", 1, host=socket.gethostname(), pid=child.pid)
+        with pytest.raises(Busy):
+            run_lease(tmp_path)
+        os.kill(child.pid, signal.SIGKILL)
+        time.sleep(0.2)  # dead, and not waited for: a zombie
+        run_lease(tmp_path).release()
+    finally:
+        child.kill()
+        child.wait()
+
+
 def test_another_hosts_lease_is_stale_only_after_the_heartbeat_bound(tmp_path):
     folder = tmp_path / "s.zarr.lease"
     plant(folder, 1, host="elsewhere", pid=1, heartbeat=time.time())

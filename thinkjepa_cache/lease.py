@@ -33,23 +33,34 @@ class Busy(RuntimeFailure):
     """The target is held by another live writer."""
 
 
-def _start_time(pid: int) -> str:
-    """The process's start time in clock ticks since boot (Linux), to tell a reused pid from its holder."""
+def _stat(pid: int) -> list[str]:
+    """/proc/<pid>/stat after the command name (Linux): [state, ppid, ...]; [] where there is none."""
     try:
         with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[19]
+            return f.read().rsplit(")", 1)[1].split()
     except OSError:
-        return ""
+        return []
+
+
+def _start_time(pid: int) -> str:
+    """The process's start time in clock ticks since boot, to tell a reused pid from its holder."""
+    fields = _stat(pid)
+    return fields[19] if len(fields) > 19 else ""
 
 
 def _alive(pid: int, start: str) -> bool:
+    """Whether the holder process still runs: not gone, not a zombie (killed, not yet reaped by its
+    parent, e.g. a dask worker's nanny), and not another process that reuses its pid."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         return True
-    now = _start_time(pid)
+    fields = _stat(pid)
+    if fields and fields[0] in ("Z", "X"):
+        return False
+    now = fields[19] if len(fields) > 19 else ""
     return not (start and now and now != start)
 
 
