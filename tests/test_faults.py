@@ -366,3 +366,21 @@ def test_verify_uncommit_then_a_rerun_of_the_build_repairs_a_damaged_shard(sim_r
     code, out, _ = run_main(main, ["verify", store], capsys)
     assert code == 0, out
     assert_same(contents(store), contents(sim_store))
+
+
+def test_the_boundary_maps_each_kind_of_failure_to_its_exit_code_and_one_line():
+    import errno
+
+    from thinkjepa_cache.errors import RuntimeFailure, UserError, describe
+
+    assert describe(UserError("bad manifest")) == (2, "bad manifest")
+    assert describe(RuntimeFailure("corrupt")) == (1, "corrupt")
+    code, line = describe(OSError(errno.ENOSPC, "No space left on device", "runs/x/last.safetensors"))
+    assert code == 1 and line.startswith("disk full writing runs/x/last.safetensors") and "rerun" in line
+    code, line = describe(PermissionError(errno.EACCES, "Permission denied", "/data/x.mp4"))
+    assert (code, line) == (1, "Permission denied: /data/x.mp4")
+    code, line = describe(KeyError("boom"))
+    assert code == 1 and line.startswith("unexpected KeyError") and "--debug" in line
+    wrapped = RuntimeFailure("Caught RuntimeFailure in DataLoader worker process 0.\nOriginal Traceback (most recent "
+                             "call last):\n  File ...\nthinkjepa_cache.errors.RuntimeFailure: cache.zarr: shard 3 is bad\n")
+    assert describe(wrapped) == (1, "cache.zarr: shard 3 is bad")  # what torch re-raises from a loader worker
