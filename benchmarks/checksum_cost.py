@@ -1,6 +1,7 @@
 """What the crc32c on every chunk costs a reader: whole-shard reads of a paper-size raw latent array
 (vjepa/past: 16 steps x 256 patches x 1024 dims, bf16 bits, 8 samples a shard) with and without the
-checksum codec, alternating rounds, from the page cache. Prints the read rates and their ratio.
+checksum codec, alternating rounds, from the page cache, and the checksum's own rate. Prints the read
+rates, their ratio, and the share of a raw read's time the checksum can take at most.
 
     python benchmarks/checksum_cost.py [--shards 6] [--rounds 5]
 """
@@ -12,6 +13,7 @@ import statistics
 import tempfile
 import time
 
+import google_crc32c
 import numpy as np
 import zarr
 
@@ -46,13 +48,22 @@ def main() -> None:
         crc = make(f"{tmp}/crc.zarr", True, a.shards, per, shape)
         read_all(raw, per), read_all(crc, per)  # warm the page cache
         rates = {"raw": [], "crc32c": []}
-        for _ in range(a.rounds):
-            rates["raw"].append(read_all(raw, per))
-            rates["crc32c"].append(read_all(crc, per))
+        for k in range(a.rounds):  # alternating which goes first, so neither always reads a cold allocator
+            order = (("raw", raw), ("crc32c", crc)) if k % 2 == 0 else (("crc32c", crc), ("raw", raw))
+            for name, arr in order:
+                rates[name].append(read_all(arr, per))
     med = {k: statistics.median(v) for k, v in rates.items()}
+    buf = np.random.default_rng(1).integers(0, 256, 64 << 20, dtype=np.uint8).tobytes()
+    t0 = time.perf_counter()
+    for _ in range(5):
+        google_crc32c.value(buf)
+    crc_rate = 5 * len(buf) / (time.perf_counter() - t0) / 1e6  # MB/s of the checksum alone
     print(f"{a.shards} shards x {per} samples x {np.prod(shape) * 2 / 1e6:.1f} MB, median of {a.rounds} alternating rounds")
-    print(f"raw          {med['raw']:8.0f} MB/s")
-    print(f"raw + crc32c {med['crc32c']:8.0f} MB/s")
+    for name in ("raw", "crc32c"):
+        lo, hi = min(rates[name]), max(rates[name])
+        print(f"{'raw' if name == 'raw' else 'raw + crc32c':13s}{med[name]:8.0f} MB/s (rounds {lo:.0f}-{hi:.0f})")
+    print(f"crc32c alone ({google_crc32c.implementation}): {crc_rate:.0f} MB/s, i.e. at most "
+          f"{100 * med['raw'] / crc_rate:.1f}% of a raw read's time")
     print(f"read rate with the checksum / without: {med['crc32c'] / med['raw']:.3f}")
 
 
