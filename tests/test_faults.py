@@ -171,17 +171,22 @@ FAULTS = [  # id -> (cli, argv template, exit code, fragment of the one line, th
      "object storage unreachable", None),
     ("fit on a storage endpoint that is down", "train", ["fit", "--store", "s3://bucket/x.zarr", "--out", "{tmp}/r", *SMALL], 1,
      "object storage unreachable", None),
+    ("build on a storage endpoint that is down", "cache", ["build", "--dataset", "physion-sim", "--root", "{sim_root}",
+                                                           "--store", "s3://bucket/x.zarr", "--models", "tiny",
+                                                           "--no-progress"], 1, "object storage unreachable", None),
+    ("verify on a storage endpoint that is down", "cache", ["verify", "s3://bucket/x.zarr"], 1,
+     "object storage unreachable", None),
 ]
 
 
 @pytest.mark.parametrize("name,cli,argv,code,fragment,unchanged", FAULTS, ids=[f[0] for f in FAULTS])
 def test_fault_is_one_line_with_its_exit_code_and_nothing_committed_changes(name, cli, argv, code, fragment, unchanged,
-                                                                            syn, trained, sim_store, tmp_path, capsys,
-                                                                            monkeypatch, request):
+                                                                            syn, trained, sim_root, sim_store, tmp_path,
+                                                                            capsys, monkeypatch, request):
     from thinkjepa_cache.cli import main as cache_main
     from thinkjepa_train.cli import main as train_main
 
-    names = {"syn": syn, "run": trained, "tmp": tmp_path}
+    names = {"syn": syn, "run": trained, "tmp": tmp_path, "sim_root": sim_root}
     text = " ".join(argv)
     if "{nan}" in text:
         names["nan"] = _nan_store(syn, tmp_path)
