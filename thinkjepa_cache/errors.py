@@ -10,9 +10,6 @@ from __future__ import annotations
 
 import errno
 import sys
-from typing import Callable, TypeVar
-
-F = TypeVar("F", bound=Callable)
 
 
 class UserError(Exception):
@@ -42,11 +39,11 @@ def storage_problem(e: BaseException, where: str = "") -> str | None:
     access denied), whichever library raised it; None for anything else. The same line from every
     command, because every command reaches storage through the store package and this boundary."""
     seen, cur = set(), e
+    at = f"{where}: " if where else ""
     while cur is not None and id(cur) not in seen:  # the root cause may be wrapped (s3fs, aiohttp)
         seen.add(id(cur))
         mod, name = type(cur).__module__ or "", type(cur).__name__
         text = str(cur)
-        at = f"{where}: " if where else ""
         if name in ("NoCredentialsError", "PartialCredentialsError", "CredentialRetrievalError") or \
                 "Unable to locate credentials" in text:
             return (f"{at}object storage refused: no credentials found; set AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY "

@@ -87,7 +87,11 @@ def verify_report(loc) -> tuple[list[str], int, set[int]]:
     done = st.done_mask()
     idx = np.flatnonzero(done)
     names = [n for n in st.array_names() if n not in ("done", "failed")]
-    problems += st.integrity_problems([n for n in names if n.startswith(("vjepa/", "vlm/"))] + ["done"])
+    lost = st.missing_shards([n for n in names if n.startswith(("vjepa/", "vlm/"))] + ["done"])
+    problems += st.attrs_problems() + [st.missing_text(*m) for m in lost]
+    for _, sh, _ in lost:  # a lost shard object: every committed sample of it is damaged
+        lo, hi = st.shard_range(sh)
+        damaged.update(int(i) for i in idx if lo <= i < hi)
     enc_len, ar_len = st.read("vlm/enc_len", slice(None)), st.read("vlm/ar_len", slice(None))
     s_enc, s_ar = st.shape("vlm/enc_ids")[1], st.shape("vlm/ar_ids")[1]
     for i in idx:
@@ -106,10 +110,6 @@ def verify_report(loc) -> tuple[list[str], int, set[int]]:
         b = st.read("frames/boundary", int(i))
         if st.read("frames/past", int(i)).max() >= b or st.read("frames/vlm", int(i)).max() >= b:
             problems.append(f"sample {i}: past or VLM frame indices reach the boundary {b} (leakage)")
-    missing = [p for p in problems if "is missing from the store" in p]
-    if missing:  # a lost shard object: every committed sample of it
-        for sh in {int(p.split(": shard ")[1].split(" ")[0]) for p in missing}:
-            damaged.update(int(i) for i in idx if st.shard_range(sh)[0] <= i < st.shard_range(sh)[1])
     return problems, len(idx), damaged
 
 

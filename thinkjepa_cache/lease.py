@@ -23,6 +23,7 @@ import uuid
 from dataclasses import dataclass
 
 from .errors import RuntimeFailure, UserError, storage_problem
+from .jsonio import atomic_write
 
 HEARTBEAT_S = 10.0
 STALE_S = float(os.environ.get("THINKJEPA_LEASE_STALE_S", "120"))  # a heartbeat older than this: presumed dead
@@ -42,9 +43,9 @@ def _stat(pid: int) -> list[str]:
         return []
 
 
-def _start_time(pid: int) -> str:
-    """The process's start time in clock ticks since boot, to tell a reused pid from its holder."""
-    fields = _stat(pid)
+def _started(fields: list[str]) -> str:
+    """The process's start time in clock ticks since boot (from its stat fields), to tell a reused pid
+    from its holder."""
     return fields[19] if len(fields) > 19 else ""
 
 
@@ -60,7 +61,7 @@ def _alive(pid: int, start: str) -> bool:
     fields = _stat(pid)
     if fields and fields[0] in ("Z", "X"):
         return False
-    now = fields[19] if len(fields) > 19 else ""
+    now = _started(fields)
     return not (start and now and now != start)
 
 
@@ -71,6 +72,12 @@ def _command() -> str:
     if prog == "__main__.py" and spec is not None:
         prog = spec.name.removesuffix(".__main__").replace("_", "-")
     return " ".join([prog, *sys.argv[1:]])[:300]
+
+
+@dataclass
+class LeaseState:
+    number: int
+    doc: dict
 
 
 class _Folder:
@@ -129,11 +136,17 @@ class _Folder:
         data = json.dumps(doc).encode()
         if self.url:
             self.fs.pipe_file(f"{self.path}/{name}", data)
-            return
-        tmp = f"{self.loc}/.{name}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, f"{self.loc}/{name}")
+        else:
+            atomic_write(f"{self.loc}/{name}", data)
+
+    def numbers(self) -> list[int]:
+        """The lease record numbers present, ascending."""
+        return sorted(int(n[:-5]) for n in self.names() if n.endswith(".json") and n[:-5].isdigit())
+
+    def current(self) -> LeaseState | None:
+        """The highest-numbered record: the current lease (an unreadable record reads as empty)."""
+        nums = self.numbers()
+        return LeaseState(nums[-1], self.read(f"{nums[-1]:010d}.json") or {}) if nums else None
 
     def remove(self, name: str) -> None:
         try:
@@ -148,10 +161,9 @@ def holder_text(doc: dict) -> str:
             f"last heartbeat {age:.0f} s ago)")
 
 
-@dataclass
-class LeaseState:
-    number: int
-    doc: dict
+def lost_error(target: str, doc: dict) -> "Busy":
+    return Busy(f"{target}: lost the lease to {holder_text(doc)} (this process was presumed dead); "
+                "stopping before the next commit")
 
 
 class Lease:
@@ -163,7 +175,7 @@ class Lease:
         self.stale_after = STALE_S if stale_after is None else stale_after
         self.heartbeat = heartbeat
         pid = os.getpid()
-        self.doc = {"owner": uuid.uuid4().hex, "host": socket.gethostname(), "pid": pid, "pid_start": _start_time(pid),
+        self.doc = {"owner": uuid.uuid4().hex, "host": socket.gethostname(), "pid": pid, "pid_start": _started(_stat(pid)),
                     "command": command or _command(),
                     "since": time.time(), "since_iso": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "target": target}
         self.number: int | None = None
@@ -173,13 +185,6 @@ class Lease:
         self._dir: _Folder | None = None
 
     # ---- reading the current state ------------------------------------------------------
-    def _current(self) -> LeaseState | None:
-        nums = [int(n.removesuffix(".json")) for n in self._dir.names() if n.endswith(".json") and n[:-5].isdigit()]
-        if not nums:
-            return None
-        n = max(nums)
-        return LeaseState(n, self._dir.read(f"{n:010d}.json") or {})
-
     def _free(self, doc: dict) -> bool:
         """Released, ours, or presumed dead: a dead pid on this host, or a heartbeat older than the bound."""
         if not doc or doc.get("released") or doc.get("owner") == self.doc["owner"]:
@@ -205,7 +210,7 @@ class Lease:
         self._dir = _Folder(self.folder)
         t0 = time.monotonic()
         while True:
-            cur = self._current()
+            cur = self._dir.current()
             if cur is not None and not self._free(cur.doc):
                 if time.monotonic() - t0 >= wait:
                     raise Busy(f"{self.target}: in use by {holder_text(cur.doc)}; wait for it to finish, or stop it "
@@ -218,8 +223,8 @@ class Lease:
             if self._dir.create(f"{n:010d}.json", {**self.doc, "heartbeat": time.time()}):
                 self.number = n
                 break  # else another writer took number n first: look again
-        for old in [m for m in self._dir.names() if m.endswith(".json") and m[:-5].isdigit() and int(m[:-5]) <= n - KEEP]:
-            self._dir.remove(old)
+        for old in [m for m in self._dir.numbers() if m <= n - KEEP]:
+            self._dir.remove(f"{old:010d}.json")
         self._thread = threading.Thread(target=self._beat, daemon=True, name="thinkjepa-lease")
         self._thread.start()
         return self
@@ -227,7 +232,7 @@ class Lease:
     def _beat(self) -> None:
         while not self._stop.wait(self.heartbeat):
             try:
-                cur = self._current()
+                cur = self._dir.current()
                 if cur is not None and cur.number != self.number:
                     self.lost = cur.doc
                     return
@@ -237,12 +242,12 @@ class Lease:
 
     def check(self) -> None:
         """Fence: raise if another writer has taken the lease since (this one was presumed dead)."""
-        cur = self._current() if self.lost is None else None
-        if self.lost is None and cur is not None and cur.number != self.number:
-            self.lost = cur.doc
+        if self.lost is None:
+            cur = self._dir.current()
+            if cur is not None and cur.number != self.number:
+                self.lost = cur.doc
         if self.lost is not None:
-            raise Busy(f"{self.target}: lost the lease to {holder_text(self.lost)} (this process was presumed dead); "
-                       "stopping before the next commit")
+            raise lost_error(self.target, self.lost)
 
     def release(self) -> None:
         self._stop.set()
@@ -251,7 +256,7 @@ class Lease:
         if self.number is None:
             return
         try:
-            cur = self._current()
+            cur = self._dir.current()
             if cur is not None and cur.number == self.number:
                 self._dir.put(f"{self.number:010d}.json", {**self.doc, "heartbeat": time.time(), "released": True})
         finally:
@@ -280,9 +285,9 @@ def run_lease(run, wait: float = 0.0) -> Lease:
 def fence(folder: str, number: int, target: str) -> None:
     """From a process that does not hold the lease itself (a dask shard task working for the holder):
     raise unless lease `number` is still the current one."""
-    lease = Lease(folder, target)
-    lease._dir, lease.number = _Folder(folder), number
-    lease.check()
+    cur = _Folder(folder).current()
+    if cur is not None and cur.number != number:
+        raise lost_error(target, cur.doc)
 
 
 def store_lease_folder(loc: str) -> str:

@@ -136,6 +136,12 @@ def cell_dir(out: Path, row: str, seed: int) -> Path:
     return Path(out) / "runs" / row / f"seed{seed}"
 
 
+def finished_record(d: Path) -> dict | None:
+    """A cell folder's result.json (its commit), or None while the cell is not finished."""
+    f = d / "result.json"
+    return json.loads(f.read_text()) if f.exists() else None
+
+
 def cell_state(out: Path, row: str, seed: int) -> str:
     d = cell_dir(out, row, seed)
     if (d / "result.json").exists():
@@ -165,9 +171,10 @@ def run_cell(grid: Grid, row: Row, seed: int, store: str, out: str, device: str)
     except Busy as e:
         return {"row": row.name, "seed": seed, "busy": str(e)}
     with lease:
-        if (d / "result.json").exists():
+        done = finished_record(d)
+        if done is not None:
             log_event(Path(out), event="skip", row=row.name, seed=seed, pid=os.getpid())
-            return json.loads((d / "result.json").read_text())
+            return done
         return _run_cell(grid, row, seed, store, Path(out), device, lease)
 
 
@@ -224,8 +231,9 @@ def worker_died(out: Path, row: Row, seed: int, e: BaseException) -> dict:
     from thinkjepa_cache.lease import Busy, run_lease
 
     d = cell_dir(out, row.name, seed)
-    if (d / "result.json").exists():  # it finished before the last death
-        return json.loads((d / "result.json").read_text())
+    done = finished_record(d)
+    if done is not None:  # it finished before the last death
+        return done
     error = (f"the dask worker running this cell died each time it ran it ({type(e).__name__}: "
              f"{str(e).splitlines()[0][:200] if str(e) else ''}); out of memory? rerun the grid to retry it")
     try:
@@ -252,14 +260,15 @@ def check_out(grid: Grid, out: Path, store: str) -> None:
     """A finished cell must have been run with today's config: a grid edited after it ran is refused."""
     for row in grid.rows:
         for seed in grid.seeds:
-            f = cell_dir(out, row.name, seed) / "result.json"
-            if f.exists():
-                done = json.loads(f.read_text())["config"]
+            d = cell_dir(out, row.name, seed)
+            record = finished_record(d)
+            if record is not None:
+                done = record["config"]
                 now = grid.config(row, seed, store, done.get("device", "auto")).to_dict()
                 diff = [k for k in now if k != "device" and now[k] != done.get(k)]
                 if diff:
                     raise UserError(f"{out}: row {row.name!r} seed {seed} finished with {diff[0]} = {done.get(diff[0])!r}, "
-                                    f"the grid now says {now[diff[0]]!r}; remove {f.parent} or use another --out")
+                                    f"the grid now says {now[diff[0]]!r}; remove {d} or use another --out")
 
 
 def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | None = None,

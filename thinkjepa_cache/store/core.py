@@ -318,13 +318,20 @@ class Store:
         """Cheap checks before reading: the root attributes are as written (their sha256 is kept beside
         them), and every committed shard of `names` exists in the store (Zarr would read a missing one as
         its fill value). Through the store API, so it works on object storage."""
-        problems = []
+        return self.attrs_problems() + [self.missing_text(*m) for m in self.missing_shards(names)]
+
+    def attrs_problems(self) -> list[str]:
         attrs = self.attrs
         recorded = attrs.pop("attrs_sha256", None)
         if recorded is not None and fingerprint(attrs) != recorded:
-            problems.append("root attributes were edited after the build (attrs_sha256 does not match)")
+            return ["root attributes were edited after the build (attrs_sha256 does not match)"]
+        return []
+
+    def missing_shards(self, names: list[str]) -> list[tuple[str, int, str]]:
+        """(array, shard, key) of every committed shard of `names` whose stored object is missing."""
         done = self.done_mask()
         shards = sorted({int(i) // self.shard_samples for i in np.flatnonzero(done)})
+        out = []
         for name in names:
             arr = self._array(name)
             per_chunk = (arr.shards or arr.chunks)[0]  # samples per stored object along axis 0
@@ -334,8 +341,12 @@ class Store:
                 for obj in sorted({i // per_chunk for i in range(lo, hi)}):
                     key = f"{name}/c/" + "/".join([str(obj)] + ["0"] * (arr.ndim - 1))
                     if key not in stored:
-                        problems.append(f"{name}: shard {sh} (samples {lo}-{hi - 1}) is missing from the store ({key})")
-        return problems
+                        out.append((name, sh, key))
+        return out
+
+    def missing_text(self, name: str, shard: int, key: str) -> str:
+        lo, hi = self.shard_range(shard)
+        return f"{name}: shard {shard} (samples {lo}-{hi - 1}) is missing from the store ({key})"
 
     # ---- writing ------------------------------------------------------------------------
     def shard_range(self, shard: int) -> tuple[int, int]:
