@@ -15,20 +15,15 @@ from pathlib import Path
 import torch
 
 
-def train_steps(model, opt, batches, cfg, task, device=torch.device("cpu")) -> float:
-    """Samples/s of one pass of optimiser steps over `batches` (an iterable of batches)."""
-    from thinkjepa_train.loop import autocast, to_device
-    from thinkjepa_train.losses import total_loss
+def train_steps(model, opt, batches, cfg, device=torch.device("cpu")) -> float:
+    """Samples/s of one pass of the trainer's own optimiser step (thinkjepa_train.loop.train_step:
+    forward, loss, finiteness check, backward, clipping, step) over `batches`."""
+    from thinkjepa_train.loop import train_step
 
     t0 = time.perf_counter()
     n = 0
     for batch in batches:
-        batch = to_device(batch, device)
-        with autocast(device):
-            loss, _ = total_loss(model(batch), batch, cfg, task)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        train_step(model, opt, batch, cfg, device)
         n += len(batch["index"])
     if device.type == "cuda":
         torch.cuda.synchronize()
@@ -55,12 +50,12 @@ def measure(samples: int = 48, workers: int = 1, rounds: int = 3, paper_steps: i
         memory = [to_device(b, dev) for b in loader]  # the same batches, held in (device) memory
         model = build_model(cfg, data.layout, data.task, dev)
         opt = make_optimizer(model, cfg)
-        train_steps(model, opt, memory[:1], cfg, data.task, dev)  # warm-up
+        train_steps(model, opt, memory[:1], cfg, dev)  # warm-up
         fed_runs, mem_runs = [], []
         for r in range(rounds):  # alternate, so drift on a shared machine hits both alike
             sampler.set_epoch(1 + r)
-            fed_runs.append(train_steps(model, opt, loader, cfg, data.task, dev))
-            mem_runs.append(train_steps(model, opt, memory, cfg, data.task, dev))
+            fed_runs.append(train_steps(model, opt, loader, cfg, dev))
+            mem_runs.append(train_steps(model, opt, memory, cfg, dev))
         fed, mem = sorted(fed_runs)[len(fed_runs) // 2], sorted(mem_runs)[len(mem_runs) // 2]
         result = {"store_fed_samples_per_s": fed, "in_memory_samples_per_s": mem, "ratio": fed / mem,
                   "train_samples": len(ds), "workers": workers, "rounds": rounds}
@@ -77,9 +72,9 @@ def measure(samples: int = 48, workers: int = 1, rounds: int = 3, paper_steps: i
              "enc_mean": torch.randn(1, 8, 2048), "ar_mean": torch.randn(1, 8, 2048), "contact": torch.ones(1)}
         if paper_steps < 1:
             return result
-        train_steps(model, opt, [b], paper, "contact", dev)  # warm-up
+        train_steps(model, opt, [b], paper, dev)  # warm-up
         t0 = time.perf_counter()
-        train_steps(model, opt, [b] * paper_steps, paper, "contact", dev)
+        train_steps(model, opt, [b] * paper_steps, paper, dev)
         dt = (time.perf_counter() - t0) / paper_steps
         result.update(paper_steps_per_s=1 / dt, paper_params=sum(p.numel() for p in model.parameters()),
                       threads=torch.get_num_threads())

@@ -363,7 +363,7 @@ def test_vision_tokens_and_deepstack_features_when_kept(sim_root, sim_store, pip
         key = "vision_tok" if cond == "xattn" else "vision_mean"
         assert item[key].shape == ((1, s_vis, vlm.dim) if cond == "xattn" else (1, vlm.dim))
         assert data.layout.vlm_layers == () and data.layout.vlm_dim == vlm.dim
-        m = fit(cfg, tmp_path / f"vision-{cond}", progress=False, echo=lambda *a: None)
+        m = fit(cfg, tmp_path / f"vision-{cond}", progress=False, echo=lambda *a: None).metrics
         assert len(m["guidance"]) == 2
     with pytest.raises(UserError, match="vlm.keep_vision"):
         StoreData(TrainConfig(store=str(sim_store), sources=["vision"]))

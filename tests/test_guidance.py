@@ -130,7 +130,7 @@ def test_film_reads_a_cue_only_the_vlm_sees_at_the_default_settings(cue_store, t
 
 def test_tanh_gate_is_one_flag_away_and_guidance_diagnostics_show_its_gate(cue_store, tmp_path):
     cfg = TrainConfig(store=str(cue_store), guidance_init="tanh-gate", epochs=2)
-    metrics = fit(cfg, tmp_path / "tanh", **QUIET)
+    metrics = fit(cfg, tmp_path / "tanh", **QUIET).metrics
     assert {"block", "gamma", "beta", "gate", "ratio"} == set(metrics["guidance"][0])
     assert 0 < metrics["guidance"][0]["gate"] < 0.01  # after 16 steps at lr 1e-4 the gate is still nearly shut
 

@@ -90,8 +90,8 @@ def test_a_store_without_tokens_trains_film_and_refuses_xattn(sim_root, sim_stor
     for name in st.array_names():  # the same arrays, bit for bit, less the tokens
         assert np.array_equal(st.zarr_array(name)[:], full.zarr_array(name)[:]), name
     assert sum(st.stored_bytes(n) for n in st.array_names()) < sum(full.stored_bytes(n) for n in full.array_names())
-    a = fit(TrainConfig(store=str(lean), **SMALL), tmp_path / "lean", progress=False, echo=lambda *a: None)
-    b = fit(TrainConfig(store=str(sim_store), **SMALL), tmp_path / "full", progress=False, echo=lambda *a: None)
+    a = fit(TrainConfig(store=str(lean), **SMALL), tmp_path / "lean", progress=False, echo=lambda *a: None).metrics
+    b = fit(TrainConfig(store=str(sim_store), **SMALL), tmp_path / "full", progress=False, echo=lambda *a: None).metrics
     assert a["acc"] == b["acc"] and a["loss"] == pytest.approx(b["loss"], rel=1e-6)  # film reads only the means
     with pytest.raises(UserError, match="built without VLM tokens.*--conditioning xattn.*--tokens"):
         StoreData(TrainConfig(store=str(lean), conditioning="xattn"))
@@ -114,7 +114,7 @@ def test_v1_stores_read_and_upgrade_to_what_a_v2_build_trains(v1_store, sim_stor
     st = Store.open(v1_store)
     assert st.version == 1 and not st.has("vlm/enc_mean") and "consolidated_metadata" in json.loads((v1_store / "zarr.json").read_text())
     assert StoreData(TrainConfig(store=str(v1_store))).plan == {"enc": "vlm/enc", "ar": "vlm/ar"}  # v1: tokens
-    v1 = fit(TrainConfig(store=str(v1_store), **SMALL), tmp_path / "v1", progress=False, echo=lambda *a: None)
+    v1 = fit(TrainConfig(store=str(v1_store), **SMALL), tmp_path / "v1", progress=False, echo=lambda *a: None).metrics
     with pytest.raises(UserError, match="can be read but not written.*thinkjepa-cache upgrade"):
         Store.open(str(v1_store), mode="r+")
     code, out, err = cache_cli("info", v1_store)
@@ -132,8 +132,8 @@ def test_v1_stores_read_and_upgrade_to_what_a_v2_build_trains(v1_store, sim_stor
         else:
             assert np.array_equal(after[k], before[k]), k
     assert StoreData(TrainConfig(store=str(v1_store))).plan == {"enc": "vlm/enc_mean", "ar": "vlm/ar_mean"}
-    up = fit(TrainConfig(store=str(v1_store), **SMALL), tmp_path / "up", progress=False, echo=lambda *a: None)
-    v2 = fit(TrainConfig(store=str(sim_store), **SMALL), tmp_path / "v2", progress=False, echo=lambda *a: None)
+    up = fit(TrainConfig(store=str(v1_store), **SMALL), tmp_path / "up", progress=False, echo=lambda *a: None).metrics
+    v2 = fit(TrainConfig(store=str(sim_store), **SMALL), tmp_path / "v2", progress=False, echo=lambda *a: None).metrics
     assert up["acc"] == v1["acc"] and up["loss"] == pytest.approx(v1["loss"], rel=1e-5)  # the same means, cached
     assert up["acc"] == v2["acc"] and up["loss"] == pytest.approx(v2["loss"], rel=1e-2)  # within bf16 rounding
     assert cache_cli("upgrade", v1_store, "--no-progress")[0] == 0  # a second upgrade is a no-op
@@ -204,11 +204,11 @@ def test_in_memory_reads_each_shard_once_and_trains_the_same(tmp_path, monkeypat
     calls = []
     real = Store.read_tensor
     monkeypatch.setattr(Store, "read_tensor", lambda self, name, lo, hi: calls.append((name, lo)) or real(self, name, lo, hi))
-    streamed = fit(TrainConfig(store=syn, **SMALL), tmp_path / "a", progress=False, echo=lambda *a: None)
+    streamed = fit(TrainConfig(store=syn, **SMALL), tmp_path / "a", progress=False, echo=lambda *a: None).metrics
     streamed_calls = list(calls)
     calls.clear()
     said = []
-    held = fit(TrainConfig(store=syn, in_memory=True, **SMALL), tmp_path / "b", progress=False, echo=said.append)
+    held = fit(TrainConfig(store=syn, in_memory=True, **SMALL), tmp_path / "b", progress=False, echo=said.append).metrics
     assert held == streamed  # the same batches, the same model
     assert any("held in memory" in line for line in said)
     for shard_start in (0, 8):  # shards holding training samples only (the val split starts at sample 19)

@@ -160,7 +160,8 @@ def test_resume_ends_with_the_same_weights(syn, tmp_path):
     cfg = TrainConfig(store=str(syn), epochs=2, checkpoint_every=3, **SMALL)
     fit(cfg, tmp_path / "clean", **QUIET)
     # an interrupted run: stops after step 4 without saving; its last checkpoint is from step 3
-    fit(cfg, tmp_path / "cut", stop_after=4, **QUIET)
+    cut = fit(cfg, tmp_path / "cut", stop_after=4, **QUIET)
+    assert not cut.finished and cut.steps == 4
     assert json.loads((tmp_path / "cut" / "last.json").read_text())["step"] == 3
     fit(cfg, tmp_path / "cut", resume=True, **QUIET)
     from safetensors.torch import load_file
@@ -238,9 +239,9 @@ def test_store_checks_name_what_is_missing(syn, tmp_path):
 def test_trajectory_and_rollout_tasks_train_and_roll_out(syn, tmp_path):
     from thinkjepa_train.loop import rollout_eval
 
-    m = fit(TrainConfig(store=str(syn), task="trajectory", epochs=1, **SMALL), tmp_path / "traj", **QUIET)
+    m = fit(TrainConfig(store=str(syn), task="trajectory", epochs=1, **SMALL), tmp_path / "traj", **QUIET).metrics
     assert {"ade", "fde", "acc", "latent_fd"} <= set(m)
-    m = fit(TrainConfig(store=str(syn), task="rollout", past_steps=1, epochs=20, lr=3e-3, **SMALL), tmp_path / "roll", **QUIET)
+    m = fit(TrainConfig(store=str(syn), task="rollout", past_steps=1, epochs=20, lr=3e-3, **SMALL), tmp_path / "roll", **QUIET).metrics
     assert {"fd", "sl1", "cd"} <= set(m)
     model, data, cfg = load_run(tmp_path / "roll", "best", torch.device("cpu"))
     assert data.layout.future_steps == 1 and data.layout.action_dim == 8  # 2 frames x 4 per step
@@ -248,7 +249,7 @@ def test_trajectory_and_rollout_tasks_train_and_roll_out(syn, tmp_path):
     assert set(res["horizons"]["4"]) == {"latent_fd", "latent_sl1", "latent_cd"}
     assert "skipped" in res["horizons"]["8"]  # the store holds 4 future frames
     p = fit(TrainConfig(store=str(syn), task="rollout", model="persistence", past_steps=1, epochs=1, **SMALL),
-            tmp_path / "persist", **QUIET)
+            tmp_path / "persist", **QUIET).metrics
     assert p["fd"] > m["fd"]  # the learned action-conditioned rollout beats copy-last
 
 
@@ -257,4 +258,5 @@ def test_resume_of_a_finished_run_reports_it_and_resume_starts_a_new_one(syn, tm
     first = fit(cfg, tmp_path / "r", resume=True, **QUIET)  # nothing to resume: starts the run
     again = fit(cfg, tmp_path / "r", resume=True, **QUIET)  # finished: no step, same metrics
     assert json.loads((tmp_path / "r" / "last.json").read_text())["step"] == 5
-    assert again["acc"] == first["acc"]
+    assert first.finished and again.finished and (first.steps, again.steps) == (5, 5)
+    assert again.metrics == first.metrics

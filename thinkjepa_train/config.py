@@ -8,7 +8,6 @@ from dataclasses import dataclass, field
 
 from thinkjepa_cache.errors import UserError
 
-TASKS = ("contact", "trajectory", "rollout")
 CONDITIONING = ("film", "xattn", "adaln", "none")
 MODELS = ("jepa", "vlm-only", "vlm-mlp", "persistence")
 PREDICTOR_MODELS = ("jepa", "vlm-only")  # the models with a latent predictor (and guidance)
@@ -31,7 +30,7 @@ class TrainConfig:
     every checkpoint; `fit --config` reads it back (or a TOML file of the same keys)."""
 
     store: str = opt("cache.zarr", "Stage-one store: a path or an fsspec URL (s3://, gs://, memory://).")
-    task: str = opt("", "contact | trajectory | rollout (default: the store's task).")
+    task: str = opt("", "contact | trajectory | rollout, or a registered task (default: the store's task).")
     model: str = opt("jepa", "jepa | vlm-only (the guided predictor, V-JEPA input zeroed) | vlm-mlp | persistence.")
     conditioning: str = opt("film", "film | xattn | adaln | none (the V-JEPA predictor baseline).")
     sources: list[str] = opt(["enc", "ar"], "VLM streams: enc (prefill), ar (thinking tokens), enc,ar, or vision (alone).")
@@ -79,7 +78,9 @@ class TrainConfig:
             if not ok:
                 raise UserError(msg)
 
-        need(self.task in TASKS or self.task == "", f"--task must be one of {', '.join(TASKS)}, got {self.task!r}")
+        from .tasks import task_names  # tasks of your own register there (docs/tasks.md)
+
+        need(self.task in task_names() or self.task == "", f"--task must be one of {', '.join(task_names())}, got {self.task!r}")
         need(self.model in MODELS, f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
         need(not (self.model == "vlm-only" and self.conditioning == "none"),
              "--model vlm-only reads the VLM only through guidance: pick --conditioning film, adaln or xattn")

@@ -19,15 +19,17 @@ from thinkjepa_cache.store import Store, fingerprint, location, thinking_span
 
 from .config import PREDICTOR_MODELS, TrainConfig
 from .layout import Layout
+from .tasks import Task, Window, get_task, task_names
 
 
-def resolve_task(cfg: TrainConfig, store: Store) -> str:
+def resolve_task(cfg: TrainConfig, store: Store) -> Task:
+    """--task, else the task the store records (every store records its pipeline's task)."""
     if cfg.task:
-        return cfg.task
-    stored = store.attrs.get("task", "")  # every store records its pipeline's task
-    if stored not in ("contact", "trajectory", "rollout"):
+        return get_task(cfg.task)
+    stored = store.attrs.get("task", "")
+    if stored not in task_names():
         raise UserError(f"{store.location}: cannot tell the task from the store (dataset {store.attrs.get('dataset')!r}); pass --task")
-    return stored
+    return get_task(stored)
 
 
 def uses_vlm(cfg: TrainConfig) -> bool:
@@ -54,18 +56,12 @@ def guidance_plan(cfg: TrainConfig, store: Store) -> dict[str, str]:
     return plan
 
 
-def required_arrays(cfg: TrainConfig, task: str, plan: dict[str, str]) -> list[str]:
+def required_arrays(cfg: TrainConfig, task: Task, plan: dict[str, str]) -> list[str]:
     """The store arrays this task, model and conditioning read; checked before training starts."""
     need = ["vjepa/past", "vjepa/future", "done", "frames/past"]
     for s, name in plan.items():
         need += [name] if s == "vision" or name.endswith(("_mean", "_nospan")) else [name, f"vlm/{s}_len", f"vlm/{s}_ids"]
-    need += {"contact": ["targets/contact"], "trajectory": [trajectory_array(cfg)], "rollout": ["targets/actions"]}[task]
-    return need
-
-
-def trajectory_array(cfg: TrainConfig) -> str:
-    """The trajectory target: each frame's camera frame (default, the paper's quantity) or the world frame."""
-    return "targets/trajectory_camera" if cfg.traj_frame == "camera" else "targets/trajectory"
+    return need + task.arrays(cfg) + task.small_arrays(cfg)
 
 
 def select_layers(spec: str, stored: list[int]) -> list[int]:
@@ -117,11 +113,11 @@ class StoreData:
         if "vlm/vision" in missing:
             raise UserError(f"{self.path}: --sources vision needs vlm/vision, which this store lacks; "
                             "rebuild it with vlm.keep_vision = true in the pipeline")
-        if missing == ["targets/trajectory_camera"] and store.has("targets/trajectory"):
-            raise UserError(f"{self.path}: the store has world-frame trajectories only (built before camera-frame "
-                            "targets); rebuild it for the paper's camera-frame metrics, or pass --traj-frame world")
+        why = self.task.explain_missing(store, cfg, missing) if missing else None
+        if why:
+            raise UserError(why)
         if missing:
-            raise UserError(f"{self.path}: task {self.task!r} with model {cfg.model!r} needs arrays {missing}, "
+            raise UserError(f"{self.path}: task {self.task.name!r} with model {cfg.model!r} needs arrays {missing}, "
                             f"which this store lacks; rebuild it with a pipeline for this task")
         bad = store.integrity_problems([a for a in self.reads if a.startswith(("vjepa/", "vlm/"))
                                         and not a.endswith(("_len", "_ids"))])
@@ -139,11 +135,10 @@ class StoreData:
         tf_all = store.shape("vjepa/future")[1]
         fps = store.shape("frames/past")[1] // tp_all
         tp = cfg.past_steps or tp_all
-        tf = cfg.future_steps or (tp if self.task == "rollout" else tf_all)  # rollout: blocks as long as the context
+        tf = cfg.future_steps or self.task.future_steps(cfg, tp, tf_all)
         if tp > tp_all or tf > tf_all:
             raise UserError(f"--past-steps {tp} / --future-steps {tf}: the store holds {tp_all} past and {tf_all} future steps")
-        if self.task == "rollout" and tf_all % tf:
-            raise UserError(f"--future-steps {tf}: rollout blocks must divide the store's {tf_all} future steps")
+        self.task.check_future_steps(tf, tf_all)
         g = int(round(p ** 0.5))
         if g * g != p:
             raise UserError(f"{self.path}: {p} patches per step is not a square grid")
@@ -170,21 +165,17 @@ class StoreData:
         for s in streams:
             self.small[f"{s}_len"] = store.read(f"vlm/{s}_len", slice(None))
             self.small[f"{s}_ids"] = store.read(f"vlm/{s}_ids", slice(None))
-        joints = action_dim = 0
-        if self.task == "contact":
-            self.small["contact"] = np.asarray(store.read("targets/contact", slice(None)), dtype=np.float32)
+        self.task_data = self.task.load(store, cfg)  # the task's small arrays and flags
+        joints = 0
         if store.has("targets/trajectory"):
             traj = store.shape("targets/trajectory")
             if traj[1] != (tp_all + tf_all) * fps:
                 raise UserError(f"{self.path}: targets/trajectory has {traj[1]} frames, expected past + future "
                                 f"= {(tp_all + tf_all) * fps}")
             joints = traj[2]
-        if store.has("targets/actions"):
-            action_dim = store.shape("targets/actions")[-1] * fps
         self.layout = Layout(tp, tf, tf_all, p, (g, g), d, fps, tuple(stored_layers[i] for i in self.layer_index), dc,
-                             s_enc, s_ar, joints, action_dim if self.task == "rollout" else 0)
+                             s_enc, s_ar, joints, **self.task.layout_fields(store, fps))
         self.tp_all = tp_all
-        self.has_valid = store.has("targets/trajectory_valid")
 
     def indices(self, split: str) -> np.ndarray:
         """Committed samples of one split, in store order."""
@@ -211,9 +202,6 @@ class StoreData:
         return SampleDataset(self, idx, full_future, vlm_from)
 
 
-FINITE_INPUTS = ("targets/actions",)  # model inputs beyond the latents and VLM features (trajectories may hold NaN pads)
-
-
 class SampleDataset(Dataset):
     """One sample per item as tensors (latents in the store's dtype, bf16 stays bf16; the rest float32);
     the store is opened lazily in each worker process."""
@@ -221,6 +209,7 @@ class SampleDataset(Dataset):
     def __init__(self, data: StoreData, indices: np.ndarray, full_future: bool = False,
                  vlm_from: np.ndarray | None = None):
         self.path, self.cfg, self.task, self.layout = data.path, data.cfg, data.task, data.layout
+        self.task_data = data.task_data
         self.indices = indices
         self.vlm_from = vlm_from  # per position: the sample whose VLM features it reads (None = its own)
         self.small, self.layer_index, self.drop, self.span = data.small, data.layer_index, data.drop, data.span
@@ -231,7 +220,6 @@ class SampleDataset(Dataset):
         self._store: Store | None = None
         self._shard: dict[str, tuple[int, torch.Tensor]] = {}  # per array: (shard, its rows)
         self.memory: dict[str, dict[int, torch.Tensor]] | None = None  # hold_in_memory: every shard, per array
-        self.has_valid = data.has_valid
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -245,7 +233,7 @@ class SampleDataset(Dataset):
     def _read_shard(self, name: str, sh: int) -> torch.Tensor:
         lo = sh * self.shard_samples
         rows = self.store.read_tensor(name, lo, lo + self.shard_samples)
-        if rows.is_floating_point() and (name.startswith(("vjepa/", "vlm/")) or name in FINITE_INPUTS):
+        if rows.is_floating_point() and (name.startswith(("vjepa/", "vlm/")) or name in self.task.finite_arrays):
             self._check_finite(name, lo, rows)
         return rows
 
@@ -278,8 +266,8 @@ class SampleDataset(Dataset):
 
     def lazy_arrays(self) -> list[str]:
         """The arrays read per sample through `row` (the small ones are loaded once by StoreData)."""
-        return [n for n in self.reads if n.startswith(("vjepa/", "vlm/", "targets/"))
-                and not n.endswith(("_len", "_ids")) and n != "targets/contact"]
+        per_sample = self.task.arrays(self.cfg)
+        return [n for n in self.reads if n in per_sample or n.startswith(("vjepa/", "vlm/")) and not n.endswith(("_len", "_ids"))]
 
     def memory_bytes(self) -> int:
         """Bytes the split's lazily read arrays take when held whole (for --in-memory)."""
@@ -346,20 +334,8 @@ class SampleDataset(Dataset):
             for s in self.cfg.sources:
                 item.update(self.vlm(j, s, spans))
         f = lay.frames_per_step
-        lo, hi = (self.tp_all - tp) * f, (self.tp_all + tf) * f  # dense frames of this window
-        if self.task == "contact":
-            item["contact"] = torch.tensor(self.small["contact"][i])
-        if self.task == "trajectory":
-            traj = self.row(trajectory_array(self.cfg), i).numpy().astype(np.float32)  # [Tp+Tf frames, J, 3]
-            item["traj_past"] = torch.from_numpy(traj[lo:self.tp_all * f])
-            item["traj"] = torch.from_numpy(traj[self.tp_all * f:hi])
-            valid = (self.row("targets/trajectory_valid", i).numpy().astype(bool) if self.has_valid
-                     else np.isfinite(traj).all(-1))
-            item["traj_valid"] = torch.from_numpy(valid[self.tp_all * f:hi])
-            item["traj"] = torch.nan_to_num(item["traj"])
-        if self.task == "rollout":
-            act = self.row("targets/actions", i).numpy().astype(np.float32)[lo:hi]  # [frames, A]
-            item["actions"] = torch.from_numpy(act.reshape(tp + tf, -1))  # [tp+tf steps, f*A]
+        window = Window((self.tp_all - tp) * f, self.tp_all * f, (self.tp_all + tf) * f, tp, tf)  # dense frames
+        item.update(self.task.item(self, i, window))
         return item
 
 

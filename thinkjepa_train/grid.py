@@ -30,11 +30,6 @@ GRID_KEYS = {"title", "paper_table", "dataset", "seeds", "metrics", "split", "ro
 ROW_KEYS = {"label", "paper"}
 NOT_PER_ROW = {"store": "the grid's store is `grid run --store`", "seed": "seeds are [grid] seeds"}
 LOWER_IS_BETTER = ("ade", "fde", "latent_", "fd", "sl1", "cd", "A@", "F@", "loss")
-# what evaluation reports: task metrics, latent distances, the loss, and `gain` (the guidance gain: the
-# selection metric with own minus permuted VLM features, guided rows only); rollout grids report <m>@H
-METRICS = {"acc", "balanced_acc", "auc", "ade", "fde", "latent_fd", "latent_sl1", "latent_cd", "fd", "sl1", "cd",
-           "loss", "gain"}
-ROLLOUT_METRICS = {"A", "F", "Acc", "latent_fd", "latent_sl1", "latent_cd"}
 
 
 def lower_is_better(metric: str) -> bool:
@@ -90,12 +85,17 @@ def load_grid(path) -> Grid:
             raise UserError(f"{path}: [grid] {key} must be a list of {kind.__name__}s, got {value!r}")
     if not seeds or not metrics:
         raise UserError(f"{path}: [grid] needs at least one seed and one metric")
+    # what evaluation reports: the tasks' metrics, latent distances, the loss, and `gain` (the guidance
+    # gain: the selection metric with own minus permuted VLM features, guided rows only); rollout grids <m>@H
+    from .tasks import horizon_metrics, reported_metrics
+
+    reported, per_horizon = reported_metrics(), horizon_metrics()
     for m in metrics:
         name, _, h = m.partition("@")
-        ok = (name in ROLLOUT_METRICS and h.isdigit() and int(h) in rollout) if rollout else m in METRICS
+        ok = (name in per_horizon and h.isdigit() and int(h) in rollout) if rollout else m in reported
         if not ok:
-            known = "<m>@H with m in " + ", ".join(sorted(ROLLOUT_METRICS)) + " and H in [grid] rollout" if rollout \
-                else ", ".join(sorted(METRICS))
+            known = "<m>@H with m in " + ", ".join(sorted(per_horizon)) + " and H in [grid] rollout" if rollout \
+                else ", ".join(sorted(reported))
             raise UserError(f"{path}: [grid] metric {m!r} is not one evaluation reports ({known})")
     base = _options(raw.get("base", {}), f"{path}: [base]")
     rows = []
@@ -179,6 +179,7 @@ def run_cell(grid: Grid, row: Row, seed: int, store: str, out: str, device: str)
 
 
 def _run_cell(grid: Grid, row: Row, seed: int, store: str, out_p: Path, device: str, lease) -> dict:
+    from .data import StoreData
     from .loop import evaluate, fit, guidance_gain, load_run, rollout_eval, write_json
 
     d = cell_dir(out_p, row.name, seed)
@@ -187,13 +188,14 @@ def _run_cell(grid: Grid, row: Row, seed: int, store: str, out_p: Path, device: 
     t0 = time.time()
     try:
         cfg = grid.config(row, seed, store, device)
-        fit(cfg, d, resume=True, progress=False, echo=lambda *a: None, lease=lease)
+        data = StoreData(cfg)  # opened and checked once, for fit and evaluation
+        fit(cfg, d, resume=True, progress=False, echo=lambda *a: None, lease=lease, data=data)
         import torch
 
         from thinkjepa_cache.devices import pick_device
 
         dev = pick_device(device)
-        model, data, run_cfg = load_run(d, None, dev)
+        model, data, run_cfg = load_run(d, None, dev, data=data)
         if grid.rollout:
             res = rollout_eval(model, data, grid.split, grid.rollout, dev, run_cfg)
             metrics = {f"{k}@{h}": v for h, m in res["horizons"].items() for k, v in m.items() if isinstance(v, float)}

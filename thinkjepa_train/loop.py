@@ -14,7 +14,7 @@ import os
 import random
 import time
 from contextlib import nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,12 +28,13 @@ from thinkjepa_cache.progress import progress_bar
 
 from . import checkpoint
 from .config import TrainConfig
-from .data import StoreData, make_loader, uses_vlm
+from .data import SampleDataset, StoreData, make_loader, uses_vlm
 from .layout import Layout
 from .losses import total_loss
-from .metrics import SELECTION, LatentSums, TrajectorySums, contact_metrics
+from .metrics import LatentSums
 from .models.predictor import GuidanceProbe
 from .models.world import WorldModel
+from .tasks import Task
 
 
 SMALL_EVAL_SPLIT = 30  # below this many val samples, `best` selection gets a warning
@@ -71,7 +72,7 @@ def autocast(device: torch.device):
     return torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else nullcontext()
 
 
-def build_model(cfg: TrainConfig, layout: Layout, task: str, device: torch.device) -> WorldModel:
+def build_model(cfg: TrainConfig, layout: Layout, task: Task | str, device: torch.device) -> WorldModel:
     seed_everything(cfg.seed)
     return WorldModel(cfg, layout, task).to(device)
 
@@ -113,70 +114,88 @@ class EvalResult:
         return {**out, "guidance": self.guidance} if self.guidance else out
 
 
+@dataclass
+class Progress:
+    """Where a run stands, saved in every checkpoint and restored by --resume: optimiser steps taken, the
+    epoch and batch to continue from, the best selection value so far and the last evaluation's row."""
+
+    step: int = 0
+    epoch: int = 0
+    batch_in_epoch: int = 0
+    best: tuple[float, float] | None = None  # None: no epoch evaluated yet
+    metrics: dict = field(default_factory=dict)
+
+    def to_meta(self) -> dict:
+        return {"step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
+                "best": None if self.best is None else list(self.best), "metrics": self.metrics}
+
+    @classmethod
+    def from_meta(cls, doc: dict) -> "Progress":
+        best = None if doc["best"] is None else tuple(doc["best"])
+        return cls(doc["step"], doc["epoch"], doc["batch_in_epoch"], best, doc["metrics"])
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """What `fit` returns: the run folder, the steps taken, the last evaluation's row ({} before one),
+    and whether the run went to its last epoch (False when `stop_after` ended it)."""
+
+    run: Path
+    steps: int
+    metrics: dict
+    finished: bool
+
+
 @torch.no_grad()
+def eval_batches(model: WorldModel, ds: SampleDataset, cfg: TrainConfig, device: torch.device,
+                 blocks: int | None = None):
+    """(batch on the device, outputs) over a dataset in store order, in eval mode: one window per
+    batch, or with `blocks` that many recursive rollout blocks. The one evaluation loop."""
+    was_training = model.training
+    model.eval()
+    loader, _ = make_loader(ds, cfg, shuffle=False, device=device)
+    try:
+        for batch in loader:
+            batch = to_device(batch, device)
+            with autocast(device):
+                out = model.rollout(batch, blocks) if blocks else model(batch)
+            yield batch, out
+    finally:
+        model.train(was_training)
+
+
 def evaluate(model: WorldModel, data: StoreData, split: str, device: torch.device, cfg: TrainConfig,
              keep: bool = False, permute_vlm: int | None = None) -> EvalResult:
     """Metrics for one split (REFERENCE section 2), the mean loss and, for a guided model, per-block
     guidance statistics; with keep=True also the per-sample outputs. `permute_vlm` (a seed) feeds every
-    sample the VLM features of another sample of the split: the control for the guidance gain."""
-    was_training = model.training
-    model.eval()
-    ds = data.dataset(split, full_future=data.task == "rollout", permute_vlm=permute_vlm)
-    loader, _ = make_loader(ds, cfg, shuffle=False, device=device)
-    guided = model.predictor is not None and (model.conditioner is not None)
+    sample the VLM features of another sample of the split: the control for the guidance gain.
+    Latents and the task's metrics are reduced per batch, so memory does not grow with the split."""
+    task = data.task
+    ds = data.dataset(split, full_future=task.blockwise, permute_vlm=permute_vlm)
+    blocks = data.layout.stored_future_steps // data.layout.future_steps if task.blockwise else None
+    guided = model.predictor is not None and model.conditioner is not None
     if guided:
         model.predictor.probe = GuidanceProbe()
-    # streamed: latents and trajectories are reduced per batch, so memory does not grow with the split
-    latents, trajs = LatentSums(), TrajectorySums()
-    kept: dict[str, list] = {}  # per-sample outputs, one float or one trajectory each
-    loss_sum = 0.0
-    for batch in loader:
-        batch = to_device(batch, device)
-        with autocast(device):
-            out = model.rollout(batch, batch["future"].shape[1] // data.layout.future_steps) if data.task == "rollout" \
-                else model(batch)
-            loss_sum += float(total_loss(out, batch, cfg, data.task, evaluating=True)[0]) * len(batch["index"])
-        rows = {"index": batch["index"]}
+    latents, scores = LatentSums(), task.metrics(keep)
+    index, loss_sum = [], 0.0
+    for batch, out in eval_batches(model, ds, cfg, device, blocks):
+        loss_sum += float(total_loss(out, batch, cfg, task, evaluating=True)[0]) * len(batch["index"])
+        index.append(batch["index"].cpu().numpy())
         if "future_hat" in out:
             latents.add(out["future_hat"].float().cpu().numpy(), batch["future"].float().cpu().numpy())
-        if data.task == "contact":
-            rows["prob"], rows["label"] = torch.sigmoid(out["logit"].float()), batch["contact"]
-        if data.task == "trajectory":
-            traj = (out["traj"].float(), batch["traj"], batch["traj_valid"])
-            trajs.add(*(t.cpu().numpy() for t in traj))
-            if keep:
-                rows["traj_hat"], rows["traj"], rows["traj_valid"] = traj
-        for k, v in rows.items():
-            kept.setdefault(k, []).append(v.cpu().numpy())
-    cat = {k: np.concatenate(v) for k, v in kept.items()}
+        scores.add(batch, out)
+    arrays = {"index": np.concatenate(index), **scores.arrays()}
     metrics: dict[str, float] = {}
     guidance = None
     if guided:
         guidance = model.predictor.probe.summary()
         model.predictor.probe = None
     if latents.tokens:
-        cat["latent_fd"] = np.concatenate(latents.per_sample_fd)
-        if data.task != "rollout":  # rollout reports them as its task metrics, fd/sl1/cd, below
-            metrics.update({f"latent_{k}": v for k, v in latents.result().items()})
-    if data.task == "contact":
-        metrics.update(contact_metrics(cat["label"], cat["prob"]))
-    elif data.task == "trajectory":
-        metrics.update(trajs.result())
-    elif data.task == "rollout":
-        metrics.update(latents.result())
-    model.train(was_training)
-    n = int(len(cat["index"]))
-    return EvalResult(split, n, loss_sum / n, metrics, guidance, cat if keep else None)
-
-
-def selection_value(task: str, metrics: dict) -> tuple[float, float]:
-    """(task metric, -loss), higher is better: a tie on the metric (common on a small val split) goes to
-    the lower val loss."""
-    key, higher = SELECTION[task]
-    v = metrics.get(key, float("nan"))
-    if isinstance(v, float) and math.isnan(v):  # e.g. AUC of a one-class split: fall back to accuracy
-        v = metrics.get("acc", 0.0)
-    return (v if higher else -v), -metrics.get("loss", 0.0)
+        arrays["latent_fd"] = np.concatenate(latents.per_sample_fd)
+        metrics.update({f"{task.latent_prefix}{k}": v for k, v in latents.result().items()})
+    metrics.update(scores.result())
+    n = int(len(arrays["index"]))
+    return EvalResult(split, n, loss_sum / n, metrics, guidance, arrays if keep else None)
 
 
 def guidance_gain(model: WorldModel, data: StoreData, split: str, device: torch.device, cfg: TrainConfig,
@@ -186,7 +205,7 @@ def guidance_gain(model: WorldModel, data: StoreData, split: str, device: torch.
     if not uses_vlm(cfg) or cfg.model == "persistence":
         return None
     permuted = evaluate(model, data, split, device, cfg, permute_vlm=seed).row()
-    key, higher = SELECTION[data.task]
+    key, higher = data.task.selection
     gain = own[key] - permuted[key] if higher else permuted[key] - own[key]
     return {"metric": key, "higher_is_better": higher, "own": own[key], "permuted": permuted[key], "gain": gain,
             "permuted_metrics": {k: v for k, v in permuted.items() if isinstance(v, float)}}
@@ -209,7 +228,7 @@ def announce(echo, cfg: TrainConfig, data: StoreData, model: WorldModel, n_train
     if echo is None:
         return
     n_params = sum(p.numel() for p in model.parameters())
-    echo(f"task {data.task}, model {cfg.model}, conditioning {cfg.conditioning}, {n_params / 1e6:.2f}M parameters, "
+    echo(f"task {data.task.name}, model {cfg.model}, conditioning {cfg.conditioning}, {n_params / 1e6:.2f}M parameters, "
          f"{n_train} train samples, {total} steps on {device}")
     echo(f"reads {', '.join(data.reads)}")
     if n_eval < SMALL_EVAL_SPLIT and cfg.select == "best":
@@ -229,16 +248,31 @@ def hold_in_memory(ds, echo) -> None:
         echo(f"training split held in memory: {need / 1e9:.3f} GB; batches served from this process")
 
 
-def check_loss(loss: torch.Tensor, step: int, epoch: int, batch: dict, data: StoreData, out: Path) -> None:
-    """A non-finite loss stops the run before the step that would spread it into the weights. The
-    inputs were checked finite when read, so the model diverged: say which batch, and what to change."""
-    if bool(torch.isfinite(loss.detach())):
-        return
+def train_step(model: WorldModel, opt: torch.optim.Optimizer, batch: dict, cfg: TrainConfig, device: torch.device,
+               forward: torch.nn.Module | None = None, diverged=None) -> tuple[torch.Tensor, dict, float | None]:
+    """One optimiser step on one batch: forward (through `forward`, the DDP wrapper, when given), loss,
+    backward, clipping, step. Returns (loss, its parts, grad norm or None). A non-finite loss stops
+    before the step that would spread it into the weights; `diverged(batch)` makes that error."""
+    batch = to_device(batch, device)
+    with autocast(device):
+        loss, parts = total_loss((forward or model)(batch), batch, cfg, model.task)
+    if not bool(torch.isfinite(loss.detach())):
+        raise diverged(batch) if diverged is not None else RuntimeFailure("non-finite loss: training diverged")
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip) if cfg.clip > 0 else None
+    opt.step()
+    return loss, parts, None if grad_norm is None else float(grad_norm)
+
+
+def divergence(step: int, epoch: int, batch: dict, data: StoreData, out: Path) -> RuntimeFailure:
+    """The error of a non-finite loss. The inputs were checked finite when read, so the model diverged:
+    say which batch, and what to change."""
     idx = batch["index"].tolist()
     ids = ", ".join(f"{i} ({data.sample_id[i]})" for i in idx[:5])
-    raise RuntimeFailure(f"non-finite loss at step {step + 1} (epoch {epoch}) on samples {ids}{' ...' if len(idx) > 5 else ''} "
-                         f"with finite inputs: training diverged; lower --lr or set --clip, then rerun (no checkpoint "
-                         f"was written from this state; {out / 'last.json'} is the last good one, if any)")
+    return RuntimeFailure(f"non-finite loss at step {step + 1} (epoch {epoch}) on samples {ids}{' ...' if len(idx) > 5 else ''} "
+                          f"with finite inputs: training diverged; lower --lr or set --clip, then rerun (no checkpoint "
+                          f"was written from this state; {out / 'last.json'} is the last good one, if any)")
 
 
 def open_run_folder(out: Path, resume: bool) -> bool:
@@ -250,9 +284,9 @@ def open_run_folder(out: Path, resume: bool) -> bool:
     return resume and (out / "last.json").exists()
 
 
-def restore_run(out: Path, model: WorldModel, opt, cfg: TrainConfig, data: StoreData):
+def restore_run(out: Path, model: WorldModel, opt, cfg: TrainConfig, data: StoreData) -> Progress:
     """Weights, optimizer and RNG from `last`, after checking that the config (but RESUME_MAY_CHANGE)
-    and the store are the run's; returns (step, epoch, batch in epoch, best, metrics)."""
+    and the store are the run's; returns where the run stood."""
     doc = checkpoint.load(out, "last", model, opt, restore_rng=True)
     saved, now = TrainConfig.from_dict(doc["config"]).to_dict(), cfg.to_dict()
     diff = [k for k in now if k not in RESUME_MAY_CHANGE and now[k] != saved[k]]
@@ -261,14 +295,14 @@ def restore_run(out: Path, model: WorldModel, opt, cfg: TrainConfig, data: Store
                         f"now {now[diff[0]]!r}); only {', '.join(sorted(RESUME_MAY_CHANGE))} may change")
     if doc["store"]["build"] != data.fingerprint["build"]:
         raise UserError(f"--resume: {cfg.store} is not the store this run was trained on")
-    best = None if doc["best"] is None else tuple(doc["best"])  # null: no epoch evaluated yet
-    return doc["step"], doc["epoch"], doc["batch_in_epoch"], best, doc["metrics"]
+    return Progress.from_meta(doc)
 
 
 def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True, stop_after: int | None = None,
-        rank: int = 0, world: int = 1, echo=print, lease: Lease | None = None) -> dict:
-    """Train; returns the final summary. `stop_after` ends the run after that many steps (tests of resume).
-    Rank 0 holds the run folder's lease for the whole run (or works under `lease`, a grid cell's)."""
+        rank: int = 0, world: int = 1, echo=print, lease: Lease | None = None, data: StoreData | None = None) -> FitResult:
+    """Train. `stop_after` ends the run after that many steps (tests of resume); `data` is the store
+    already opened for this config (a grid cell opens it once for fit and evaluation). Rank 0 holds the
+    run folder's lease for the whole run (or works under `lease`, a grid cell's)."""
     cfg.validate()
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -276,95 +310,85 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     if lease is None and rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         with run_lease(out) as held:
-            return fit(cfg, out, resume, progress, stop_after, rank, world, echo, held)
+            return fit(cfg, out, resume, progress, stop_after, rank, world, echo, held, data)
     commit = lease.check if lease is not None else (lambda: None)
     device = pick_device(cfg.device, int(os.environ.get("LOCAL_RANK", 0)))
-    data = StoreData(cfg)
+    data = data if data is not None else StoreData(cfg)
+    task = data.task
     resume = open_run_folder(out, resume)
-    model = build_model(cfg, data.layout, data.task, device)
+    model = build_model(cfg, data.layout, task, device)
     ddp_model = wrap_ddp(model, device, world)
     opt = make_optimizer(model, cfg)
-    train_ds = data.dataset("train", full_future=data.task == "rollout")
+    train_ds = data.dataset("train", full_future=task.blockwise)
     if cfg.in_memory:
         hold_in_memory(train_ds, echo if rank == 0 else None)
     loader, sampler = make_loader(train_ds, cfg, shuffle=True, rank=rank, world=world, device=device)
     per_epoch = -(-len(sampler.order()) // cfg.batch_size)
     total = per_epoch * cfg.epochs
-    step, epoch0, start_in_epoch, best, metrics = 0, 0, 0, None, {}
-    if resume:
-        step, epoch0, start_in_epoch, best, metrics = restore_run(out, model, opt, cfg, data)
-    elif rank == 0:
+    state = restore_run(out, model, opt, cfg, data) if resume else Progress()
+    if not resume and rank == 0:
         atomic_write(out / "config.json", json.dumps({"config": cfg.to_dict(), "layout": data.layout.to_dict(),
-                                                      "task": data.task, "dims": model.dims}, indent=1) + "\n")
+                                                      "task": task.name, "dims": model.dims}, indent=1) + "\n")
     log = Log(out / "metrics.jsonl")
     announce(echo if rank == 0 else None, cfg, data, model, len(train_ds), total, device)
 
-    def save(name: str, opt, meta: dict) -> None:
+    def save(name: str, at: Progress) -> None:
         commit()  # still the run folder's one writer
-        checkpoint.save(out, name, model, opt, meta)
-
-    def meta(epoch: int, batch_in_epoch: int, metrics: dict | None = None) -> dict:
-        return {"config": cfg.to_dict(), "task": data.task, "layout": data.layout.to_dict(), "world_size": world, "step": step,
-                "epoch": epoch, "batch_in_epoch": batch_in_epoch, "best": best, "metrics": metrics or {},
-                "store": data.fingerprint}
+        checkpoint.save(out, name, model, opt, {"config": cfg.to_dict(), "task": task.name, "layout": data.layout.to_dict(),
+                                                "world_size": world, **at.to_meta(), "store": data.fingerprint})
 
     if opt is None:  # persistence on trajectories: nothing to train, evaluate only
-        metrics = evaluate(model, data, cfg.eval_split, device, cfg).row()
-        save("last", None, meta(cfg.epochs, 0, metrics))
-        save("best", None, meta(cfg.epochs, 0, metrics))
-        log.write(step=0, epoch=cfg.epochs, kind="eval", **metrics)
-        return metrics
+        state = replace(state, epoch=cfg.epochs, metrics=evaluate(model, data, cfg.eval_split, device, cfg).row())
+        save("last", state)
+        save("best", state)
+        log.write(step=0, epoch=cfg.epochs, kind="eval", **state.metrics)
+        return FitResult(out, 0, state.metrics, True)
     model.train()
     t0 = time.perf_counter()
     with progress_bar("fit", total, enabled=progress and rank == 0) as advance:
-        advance(step)
-        for epoch in range(epoch0, cfg.epochs):
-            sampler.set_epoch(epoch, start_in_epoch * cfg.batch_size)
+        advance(state.step)
+        for epoch in range(state.epoch, cfg.epochs):
+            sampler.set_epoch(epoch, state.batch_in_epoch * cfg.batch_size)
             loader.generator.manual_seed(cfg.seed * 1000 + epoch)
-            for b, batch in enumerate(loader, start=start_in_epoch):
+            for b, batch in enumerate(loader, start=state.batch_in_epoch):
                 for g in opt.param_groups:
-                    g["lr"] = g["base_lr"] * lr_factor(step, total, cfg)
-                batch = to_device(batch, device)
-                with autocast(device):
-                    loss, parts = total_loss(ddp_model(batch), batch, cfg, data.task)
-                check_loss(loss, step, epoch, batch, data, out)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip) if cfg.clip > 0 else None
-                opt.step()
-                step += 1
+                    g["lr"] = g["base_lr"] * lr_factor(state.step, total, cfg)
+                loss, parts, grad_norm = train_step(model, opt, batch, cfg, device, ddp_model,
+                                                    lambda bad: divergence(state.step, epoch, bad, data, out))
+                state.step += 1
                 advance()
-                if rank == 0 and (step % cfg.log_every == 0 or step == 1):
-                    log.write(step=step, epoch=epoch, kind="train", loss=float(loss.detach()), **parts,
-                              lr=opt.param_groups[0]["lr"], grad_norm=float(grad_norm) if grad_norm is not None else None,
-                              elapsed_s=round(time.perf_counter() - t0, 3))
-                if rank == 0 and cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
-                    save("last", opt, meta(epoch, b + 1))
-                if stop_after is not None and step >= stop_after:
-                    return {"stopped_at": step}
-            start_in_epoch = 0
+                if rank == 0 and (state.step % cfg.log_every == 0 or state.step == 1):
+                    log.write(step=state.step, epoch=epoch, kind="train", loss=float(loss.detach()), **parts,
+                              lr=opt.param_groups[0]["lr"], grad_norm=grad_norm, elapsed_s=round(time.perf_counter() - t0, 3))
+                if rank == 0 and cfg.checkpoint_every and state.step % cfg.checkpoint_every == 0:
+                    save("last", replace(state, epoch=epoch, batch_in_epoch=b + 1, metrics={}))  # not evaluated yet
+                if stop_after is not None and state.step >= stop_after:
+                    return FitResult(out, state.step, state.metrics, False)
+            state.epoch, state.batch_in_epoch = epoch + 1, 0
             if rank == 0:
-                metrics = evaluate(model, data, cfg.eval_split, device, cfg).row()
-                log.write(step=step, epoch=epoch, kind="eval", **metrics)
-                value = selection_value(data.task, metrics)
-                if best is None or value > best:
-                    best = value
-                    save("best", opt, meta(epoch + 1, 0, metrics))
-                save("last", opt, meta(epoch + 1, 0, metrics))
+                state.metrics = evaluate(model, data, cfg.eval_split, device, cfg).row()
+                log.write(step=state.step, epoch=epoch, kind="eval", **state.metrics)
+                value = task.selection_value(state.metrics)
+                if state.best is None or value > state.best:
+                    state.best = value
+                    save("best", state)
+                save("last", state)
     if world > 1:
         torch.distributed.barrier()  # rank 0 evaluates and saves last; the others wait for it
     if rank == 0:
         from .plots import learning_curves
 
         learning_curves(out)
-        echo(f"done: {step} steps; {cfg.eval_split} " + ", ".join(f"{k} {v:.4g}" for k, v in metrics.items()
-                                                                    if isinstance(v, float)))
-    return metrics
+        echo(f"done: {state.step} steps; {cfg.eval_split} " + ", ".join(f"{k} {v:.4g}" for k, v in state.metrics.items()
+                                                                          if isinstance(v, float)))
+    return FitResult(out, state.step, state.metrics, True)
 
 
-def load_run(run: Path, which: str | None, device: torch.device, store: str | None = None):
-    """Model, data and config of a trained run (optionally over another store of the same layout);
-    `which` None or "" is the checkpoint the run selected (its config's `select`)."""
+def load_run(run: Path, which: str | None, device: torch.device, store: str | None = None,
+             data: StoreData | None = None):
+    """Model, data and config of a trained run (optionally over another store of the same layout, or
+    over `data`, that store already opened); `which` None or "" is the checkpoint the run selected
+    (its config's `select`)."""
     if not which:
         which = checkpoint.load_meta(run, "last")["config"].get("select", "best")
     doc = checkpoint.load_meta(run, which)
@@ -372,7 +396,7 @@ def load_run(run: Path, which: str | None, device: torch.device, store: str | No
     if store:
         cfg.store = store
     cfg.device = str(device)
-    data = StoreData(cfg)
+    data = data if data is not None else StoreData(cfg)
     if data.layout.to_dict() != doc["layout"]:
         raise UserError(f"{cfg.store}: its layout differs from the one {run} was trained on")
     model = WorldModel(cfg, data.layout, data.task).to(device)
@@ -383,40 +407,32 @@ def load_run(run: Path, which: str | None, device: torch.device, store: str | No
 
 def rollout_eval(model: WorldModel, data: StoreData, split: str, horizons: list[int], device: torch.device,
                  cfg: TrainConfig) -> dict:
-    """Recursive rollout at each horizon H (in dense frames): A@H, F@H, Acc@H and latent FD/SL1/CD@H."""
+    """Recursive rollout at each horizon H (in dense frames): latent FD/SL1/CD@H and the task's own
+    (A@H, F@H, Acc@H for trajectories), streamed per horizon: bounded memory on a full test split."""
     lay = data.layout
     block_frames = lay.future_steps * lay.frames_per_step
     avail = lay.stored_future_steps * lay.frames_per_step
     ds = data.dataset(split, full_future=True)
-    loader, _ = make_loader(ds, cfg, shuffle=False, device=device)
     blocks = -(-max(min(h, avail) for h in horizons) // block_frames)
     inside = [h for h in horizons if h <= avail]
-    lat = {h: LatentSums() for h in inside}  # streamed per horizon: bounded memory on a full test split
-    traj = {h: TrajectorySums() for h in inside}
+    lat = {h: LatentSums() for h in inside}
+    own = data.task.horizon_metrics(inside)
     n = 0
-    for batch in loader:
-        batch = to_device(batch, device)
-        with autocast(device):
-            out = model.rollout(batch, blocks)
-        pred, true = out["future_hat"].float().cpu().numpy(), batch["future"].float().cpu().numpy()
-        paths = (out["traj"].float().cpu().numpy(), batch["traj"].cpu().numpy(), batch["traj_valid"].cpu().numpy()) \
-            if "traj" in out else None  # moved to the host once per batch, then cut per horizon
+    for batch, out in eval_batches(model, ds, cfg, device, blocks):
+        pred, true = out["future_hat"].float().cpu().numpy(), batch["future"].float().cpu().numpy()  # [B, steps, P, D]
         n += len(pred)
         for h in inside:
             steps = -(-h // lay.frames_per_step)
             lat[h].add(pred[:, :steps], true[:, :steps])
-            if paths is not None:
-                traj[h].add(*(a[:, :h] for a in paths))
+        if own is not None:
+            own.add(batch, out)
     result: dict = {"split": split, "samples": n, "block_frames": block_frames, "horizons": {}}
     for h in horizons:
         if h > avail:
             result["horizons"][str(h)] = {"skipped": f"the store holds {avail} future frames"}
             continue
         row = {f"latent_{k}": v for k, v in lat[h].result().items()}
-        if traj[h].count:
-            m = traj[h].result()
-            row.update({"A": m["ade"], "F": m["fde"], "Acc": m["acc"]})
-        result["horizons"][str(h)] = row
+        result["horizons"][str(h)] = {**row, **(own.result(h) if own is not None else {})}
     return result
 
 

@@ -68,10 +68,6 @@ def contact_metrics(labels: np.ndarray, probs: np.ndarray, threshold: float = 0.
     return {"acc": float((hat == y).mean()), "balanced_acc": float(np.nanmean([tpr, tnr])), "auc": roc_auc(y, p)}
 
 
-# Which metric picks the best checkpoint, and whether higher is better.
-SELECTION = {"contact": ("auc", True), "trajectory": ("ade", False), "rollout": ("fd", False)}
-
-
 class LatentSums:
     """latent_metrics over batches in bounded memory: sums of per-token FD and CD and of per-element
     smooth L1, plus per-sample FD (the mean over a sample's tokens). One batch is latent_metrics itself;

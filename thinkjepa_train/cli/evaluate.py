@@ -25,25 +25,19 @@ def gain_line(gain: dict) -> str:
 def evaluate_cmd(
     run: Run, split: Split = "test", checkpoint: Checkpoint = None, store: Store = None, device: Device = "auto",
 ) -> None:
-    """Evaluate with the paper's metrics (docs/metrics.md) and the guidance gain; ROC or trajectory plots."""
+    """Evaluate with the paper's metrics (docs/metrics.md) and the guidance gain; the task's plots (ROC, trajectories)."""
     from ..loop import evaluate, guidance_gain, write_json
-    from ..metrics import roc_curve
-    from ..plots import roc_plot, trajectory_plot
 
     model, data, cfg, dev = open_run(run, checkpoint, store, device)
     result = evaluate(model, data, split, dev, cfg, keep=True)
     metrics, arrays = result.row(), result.arrays
     gain = guidance_gain(model, data, split, dev, cfg, metrics)
-    metrics.update({"run": str(run), "checkpoint": checkpoint or cfg.select, "store": cfg.store, "task": data.task,
+    metrics.update({"run": str(run), "checkpoint": checkpoint or cfg.select, "store": cfg.store, "task": data.task.name,
                     "model": cfg.model, "conditioning": cfg.conditioning})
     if gain is not None:
         metrics["guidance_gain"] = gain
     write_json(run / f"eval-{split}.json", metrics)
-    if data.task == "contact" and len(set(arrays["label"].tolist())) == 2:
-        fpr, tpr = roc_curve(arrays["label"], arrays["prob"])
-        roc_plot(run, split, fpr, tpr, metrics["auc"])
-    if data.task == "trajectory":
-        trajectory_plot(run, split, arrays["traj_hat"], arrays["traj"])
+    data.task.plots(run, split, arrays, metrics)
     typer.echo(metrics_table(metrics))
     if gain is not None:
         typer.echo(gain_line(gain))

@@ -37,7 +37,7 @@ def _fit(config: Optional[Path], out: Optional[Path], resume: bool, progress: bo
     values.update(check_values({k: v for k, v in flags.items() if v is not None}, "fit"))
     cfg = TrainConfig(**values).validate()
     if out is None:
-        resolved = StoreData(cfg).task
+        resolved = StoreData(cfg).task.name
         out = Path("runs") / f"{resolved}-{cfg.conditioning if cfg.model == 'jepa' else cfg.model}"
     rank, world = ddp_setup(cfg.device)
     if rank == 0:

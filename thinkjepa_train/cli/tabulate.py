@@ -11,9 +11,6 @@ from thinkjepa_cache.errors import UserError
 
 from . import app
 
-COLUMNS = {"contact": ["acc", "balanced_acc", "auc"], "trajectory": ["ade", "fde", "acc"],
-           "rollout": ["fd", "sl1", "cd"]}
-
 
 def table(runs: list[Path], split: str) -> str:
     rows, task = [], None
@@ -26,7 +23,9 @@ def table(runs: list[Path], split: str) -> str:
             raise UserError(f"{run} is a {m['task']} run; the table holds {task} runs")
         task = m["task"]
         rows.append(m)
-    cols = COLUMNS[task]
+    from ..tasks import get_task
+
+    cols = list(get_task(task).columns)
     lines = [f"| run | model | conditioning | {' | '.join(cols)} | guidance gain |", "|" + " --- |" * (len(cols) + 4)]
     for run, m in zip(runs, rows):
         g = m.get("guidance_gain")

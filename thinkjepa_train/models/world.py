@@ -15,7 +15,8 @@ from thinkjepa_cache.errors import UserError
 from ..config import PREDICTOR_MODELS, TrainConfig
 from ..layout import Layout
 from .conditioning import Signature, make_conditioner
-from .heads import ContactHead, TrajectoryHead, VLMOnlyHead
+from ..tasks import Task, get_task
+from .heads import VLMOnlyHead
 from .predictor import Predictor
 
 
@@ -29,15 +30,17 @@ def resolve_dims(cfg: TrainConfig, layout: Layout) -> dict:
 
 
 class WorldModel(nn.Module):
-    def __init__(self, cfg: TrainConfig, layout: Layout, task: str):
+    """The predictor, its guidance and the task's head; what the head is and what it outputs is the task's."""
+
+    def __init__(self, cfg: TrainConfig, layout: Layout, task: Task | str):
         super().__init__()
+        task = get_task(task) if isinstance(task, str) else task
         self.cfg, self.layout, self.task = cfg, layout, task
         dims = resolve_dims(cfg, layout)
         self.dims = dims
         d, levels = layout.dim, max(1, len(layout.vlm_layers))
-        jepa = cfg.model in PREDICTOR_MODELS
         self.predictor = None
-        if jepa and not (task == "contact" and cfg.contact_head == "observed"):
+        if cfg.model in PREDICTOR_MODELS and task.needs_predictor(cfg):
             self.predictor = Predictor(d, dims["dim"], dims["depth"], dims["heads"], layout.grid, cfg.mlp_ratio,
                                        cfg.dropout, xattn=cfg.conditioning == "xattn", action_dim=layout.action_dim,
                                        xattn_zero=cfg.guidance_init == "zero", attention=cfg.attention)
@@ -46,17 +49,16 @@ class WorldModel(nn.Module):
             self.conditioner = make_conditioner(cfg.conditioning, layout.vlm_dim, dims["dim"], dims["depth"],
                                                 cfg.sources, dims["cond_hidden"], levels, cfg.guidance_init)
         self.head = self.vlm_head = None
-        frames = layout.future_steps * layout.frames_per_step
         if cfg.model == "vlm-mlp":
-            if task == "rollout":
-                raise UserError("--model vlm-mlp predicts no latents, so it cannot roll out; use --model vlm-only")
-            out = (1,) if task == "contact" else (frames, layout.joints, 3)
-            self.vlm_head = VLMOnlyHead(Signature(layout.vlm_dim, dims["dim"], cfg.sources), levels, out)
-        elif task == "contact":
-            steps = layout.past_steps + (0 if self.predictor is None and cfg.model != "persistence" else layout.future_steps)
-            self.head = ContactHead(d, steps, layout.patches)
-        elif task == "trajectory" and cfg.model in PREDICTOR_MODELS:
-            self.head = TrajectoryHead(d, layout.past_steps + layout.future_steps, layout.patches, frames, layout.joints)
+            self.vlm_head = VLMOnlyHead(Signature(layout.vlm_dim, dims["dim"], cfg.sources), levels,
+                                        task.vlm_head_shape(layout))
+        else:
+            self.head = task.head(cfg, layout, predicts=self.predicts)
+
+    @property
+    def predicts(self) -> bool:
+        """Whether the model predicts future latents (a predictor, or the persistence copy)."""
+        return self.predictor is not None or self.cfg.model == "persistence"
 
     def head_parameters(self) -> list[nn.Parameter]:
         return [p for m in (self.head, self.vlm_head) if m is not None for p in m.parameters()]
@@ -74,7 +76,7 @@ class WorldModel(nn.Module):
     def predict_block(self, past: torch.Tensor, steps: int, guidance, actions=None) -> torch.Tensor:
         """Next `steps` latents [B, steps, P, D] from the context [B, tp, P, D]."""
         if self.cfg.model == "persistence":
-            if self.task == "rollout" and past.shape[1] >= steps:
+            if self.task.blockwise and past.shape[1] >= steps:
                 return past[:, -steps:]  # BAIR's persistence: copy the last observed block
             return past[:, -1:].expand(-1, steps, -1, -1)  # copy the last observed step
         return self.predictor(past, steps, guidance, actions)
@@ -88,27 +90,15 @@ class WorldModel(nn.Module):
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         """One window: observed past -> predicted future latents and the task output."""
-        out: dict[str, torch.Tensor] = {}
         batch = {**batch, "past": self.visual(batch["past"])}
         if self.vlm_head is not None:
-            y = self.vlm_head(batch)
-            out["logit" if self.task == "contact" else "traj"] = y[:, 0] if self.task == "contact" else y
-            return out
-        past, tf = batch["past"], self.layout.future_steps
-        if self.task == "rollout":
+            return self.task.vlm_outputs(self.vlm_head(batch))
+        if self.task.blockwise:
             return self.rollout_teacher_forced(batch)
-        if self.predictor is not None or self.cfg.model == "persistence":
-            out["future_hat"] = self.predict_block(past, tf, self.guidance(batch))
-        if self.task == "contact":
-            seq = past if "future_hat" not in out else torch.cat([past, out["future_hat"]], dim=1)
-            out["logit"] = self.head(seq)
-        elif self.task == "trajectory":
-            if self.cfg.model == "persistence":
-                last = batch["traj_past"][:, -1:]  # [B, 1, J, 3]
-                out["traj"] = last.expand(-1, tf * self.layout.frames_per_step, -1, -1)
-            else:
-                out["traj"] = self.head(torch.cat([past, out["future_hat"]], dim=1))
-        return out
+        past = batch["past"]  # [B, tp, P, D]
+        future_hat = self.predict_block(past, self.layout.future_steps, self.guidance(batch)) if self.predicts else None
+        out = {} if future_hat is None else {"future_hat": future_hat}  # [B, tf, P, D]
+        return {**out, **self.task.outputs(self, batch, past, future_hat)}
 
     def _actions(self, batch: dict, k: int, tp: int, tf: int):
         """Actions of block k's window (its context and its predicted steps), or None."""
@@ -129,19 +119,13 @@ class WorldModel(nn.Module):
     @torch.no_grad()
     def rollout(self, batch: dict, blocks: int) -> dict[str, torch.Tensor]:
         """Recursive rollout (paper Eqs. 3-4): each predicted block becomes the next block's context."""
-        tp, tf, f = self.layout.past_steps, self.layout.future_steps, self.layout.frames_per_step
+        tp, tf = self.layout.past_steps, self.layout.future_steps
         ctx, guidance = self.visual(batch["past"]), self.guidance(batch)
-        preds, trajs = [], []
+        preds, per_block = [], []
         for k in range(blocks):
-            block = self.predict_block(ctx, tf, guidance, self._actions(batch, k, tp, tf))
-            if self.task == "trajectory":
-                if self.cfg.model == "persistence":
-                    trajs.append(batch["traj_past"][:, -1:].expand(-1, tf * f, -1, -1))
-                else:
-                    trajs.append(self.head(torch.cat([ctx, block], dim=1)))
+            block = self.predict_block(ctx, tf, guidance, self._actions(batch, k, tp, tf))  # [B, tf, P, D]
+            per_block.append(self.task.block_outputs(self, batch, ctx, block))
             preds.append(block)
             ctx = torch.cat([ctx, block], dim=1)[:, -tp:]
-        out = {"future_hat": torch.cat(preds, dim=1)}
-        if trajs:
-            out["traj"] = torch.cat(trajs, dim=1)
-        return out
+        out = {"future_hat": torch.cat(preds, dim=1)}  # [B, blocks * tf, P, D]
+        return {**out, **{k: torch.cat([o[k] for o in per_block], dim=1) for k in per_block[0]}} if per_block else out

@@ -1,0 +1,161 @@
+"""A task of one's own, from this file alone: a new target array and head, trained, evaluated, predicted
+and tabulated through the real CLI, in-process and as an installed `thinkjepa.tasks` plug-in."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+from torch import nn
+
+from conftest import run_main
+from thinkjepa_cache.store import ArraySpec, Store
+from thinkjepa_train.synthetic import write_synthetic_store
+from thinkjepa_train.tasks import Accumulator, Task, get_task, register, reported_metrics
+
+FAST = ["--dim", "32", "--depth", "2", "--heads", "2", "--log-every", "1000", "--no-progress"]
+
+
+class MeanAbsError(Accumulator):
+    def add(self, batch: dict, out: dict) -> None:
+        self.hold(score_hat=out["score"], score=batch["score"])
+
+    def result(self) -> dict[str, float]:
+        a = self.arrays()
+        return {"mae": float(np.abs(a["score_hat"] - a["score"]).mean())}
+
+
+class ScoreHead(nn.Module):
+    """A linear readout of the mean latent over steps and patches."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.out = nn.Linear(dim, 1)
+
+    def forward(self, latents: torch.Tensor) -> torch.Tensor:  # [B, T, P, D] -> [B]
+        return self.out(latents.mean((1, 2)))[:, 0]
+
+
+class Score(Task):
+    """A scalar per sample (targets/score), regressed from the latents."""
+
+    name = "score"
+    selection = ("mae", False)
+    columns = ("mae",)
+    metric_names = ("mae",)
+
+    def small_arrays(self, cfg) -> list[str]:
+        return ["targets/score"]
+
+    def item(self, ds, i, w):
+        return {"score": torch.tensor(ds.task_data["targets/score"][i], dtype=torch.float32)}
+
+    def head(self, cfg, layout, predicts):
+        return ScoreHead(layout.dim)
+
+    def outputs(self, model, batch, past, future_hat):
+        return {"score": model.head(past)}  # the observed steps
+
+    def loss(self, out, batch, cfg, evaluating):
+        return torch.nn.functional.mse_loss(out["score"].float(), batch["score"])
+
+    def metrics(self, keep: bool) -> Accumulator:
+        return MeanAbsError(keep)
+
+    def prediction_columns(self, arrays):
+        return {"score_hat": arrays["score_hat"].tolist(), "score": arrays["score"].tolist()}, {}
+
+
+register(Score())
+
+
+def score_store(path: Path, tmp: Path) -> tuple[str, np.ndarray]:
+    """A synthetic store's arrays plus targets/score, a linear function of each sample's observed latents
+    (so the head can learn it from what the model sees), written through the store API."""
+    src = Store.open(write_synthetic_store(tmp / "src.zarr", n=64, seed=3))
+    past = src.read("vjepa/past", slice(None))  # [N, tp, P, D]
+    score = (past[..., :4].mean((1, 2, 3)) * 4.0).astype(np.float32)  # [N]
+    specs = list(src.schema().values()) + [ArraySpec("targets/score", (), "float32")]
+    attrs = {k: v for k, v in src.attrs.items() if k in ("dataset", "layers", "prompt", "dtype", "special_ids", "build")}
+    samples = {c: src.strings(c).tolist() for c in ("sample_id", "split", "source")}
+    dst = Store.create(str(path), specs, src.num_samples, src.shard_samples, 3, {**attrs, "task": "score"}, samples=samples)
+    for sh in range(dst.num_shards):
+        lo, hi = dst.shard_range(sh)
+        rows = {sp.name: np.asarray(src.zarr_array(sp.name)[lo:hi]) for sp in specs
+                if sp.name not in ("done", "failed", "targets/score")}
+        dst.write_shard(sh, {**rows, "targets/score": score[lo:hi]}, np.ones(hi - lo, bool), np.zeros(hi - lo, bool),
+                        [""] * (hi - lo))
+    return str(path), score
+
+
+@pytest.fixture(scope="module")
+def scored(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("score")
+    return score_store(tmp / "score.zarr", tmp)
+
+
+def test_a_task_registered_here_trains_evaluates_predicts_and_tabulates(scored, tmp_path, capsys):
+    from thinkjepa_train.cli import main
+
+    store, score = scored
+    assert get_task("score").name == "score" and "mae" in reported_metrics()
+    run = tmp_path / "run"
+    code, out, err = run_main(main, ["fit", "--store", store, "--out", run, "--epochs", "30", "--head-lr", "3e-2", *FAST], capsys)
+    assert code == 0, err
+    assert "task score" in out  # the store's own task, found in the registry
+    assert json.loads((run / "config.json").read_text())["task"] == "score"
+    code, out, err = run_main(main, ["eval", "--run", run, "--split", "test"], capsys)
+    assert code == 0, err
+    ev = json.loads((run / "eval-test.json").read_text())
+    assert ev["task"] == "score" and {"mae", "latent_fd", "loss"} <= set(ev)
+    test = Store.open(store).strings("split") == "test"
+    trivial = float(np.abs(score[test] - score[~test].mean()).mean())  # predicting the mean of the other splits
+    assert ev["mae"] < 0.5 * trivial, (ev["mae"], trivial)  # the head learned the target through the task's loss
+    code, out, err = run_main(main, ["predict", "--run", run, "--split", "test"], capsys)
+    assert code == 0, err
+    pred = pq.read_table(run / "predictions-test.parquet").to_pydict()
+    assert set(pred) == {"sample_id", "index", "score_hat", "score"} and len(pred["score"]) == int(test.sum())
+    np.testing.assert_allclose(pred["score"], score[pred["index"]], rtol=1e-6)
+    code, out, err = run_main(main, ["tabulate", str(run), "--split", "test"], capsys)
+    assert code == 0 and "| mae |" in out.splitlines()[0] + "|"
+
+
+def test_a_task_plug_in_is_found_through_its_entry_point(scored, tmp_path):
+    """An installed distribution that names a module under `thinkjepa.tasks`: the console script imports
+    it, so `fit --task score` works without any project file knowing the task."""
+    site = tmp_path / "site"
+    dist = site / "score_task-0.1.dist-info"
+    dist.mkdir(parents=True)
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: score-task\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[thinkjepa.tasks]\nscore = score_task\n")
+    (site / "score_task.py").write_text(f"import sys\nsys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+                                        "import test_tasks  # noqa: F401  (registers Score on import)\n")
+    bin_dir = Path(sys.executable).parent
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    cmd = [str(bin_dir / "thinkjepa-train"), "fit", "--store", scored[0], "--task", "score", "--out", str(tmp_path / "run"),
+           "--epochs", "1", *FAST]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["task"] == "score"
+    r = subprocess.run(cmd[:4] + ["--task", "scor", "--out", str(tmp_path / "typo")], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert r.returncode == 2 and "--task must be one of contact, trajectory, rollout, score, got 'scor'" in r.stderr
+
+
+def test_a_task_name_is_taken_once():
+    class Other(Task):
+        name = "score"
+
+    with pytest.raises(ValueError, match="already registered"):
+        register(Other())
+    from thinkjepa_cache.errors import UserError
+
+    with pytest.raises(UserError, match="unknown task 'nope'.*docs/tasks.md"):
+        get_task("nope")

@@ -1,0 +1,46 @@
+"""Rollout: the latents themselves are the target (BAIR's action-conditioned video prediction). Trained
+teacher-forced block by block, evaluated by recursive rollout over every stored future step (paper
+Eqs. 3-4); its metrics are the latent distances FD, SL1 and CD."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from thinkjepa_cache.errors import UserError
+
+from .base import Task, Window
+
+
+class Rollout(Task):
+    name = "rollout"
+    help = "the future latents block by block, action-conditioned (targets/actions): FD, SL1, CD"
+    selection = ("fd", False)
+    columns = ("fd", "sl1", "cd")
+    metric_names = ("fd", "sl1", "cd")
+    latent_prefix = ""
+    blockwise = True
+    finite_arrays = ("targets/actions",)  # the predictor reads them
+
+    def arrays(self, cfg) -> list[str]:
+        return ["targets/actions"]
+
+    def future_steps(self, cfg, past: int, stored: int) -> int:
+        return past  # blocks as long as the context
+
+    def check_future_steps(self, steps: int, stored: int) -> None:
+        if stored % steps:
+            raise UserError(f"--future-steps {steps}: rollout blocks must divide the store's {stored} future steps")
+
+    def layout_fields(self, store, frames_per_step: int) -> dict[str, int]:
+        return {"action_dim": store.shape("targets/actions")[-1] * frames_per_step}
+
+    def item(self, ds, i: int, w: Window) -> dict[str, torch.Tensor]:
+        act = ds.row("targets/actions", i).numpy().astype(np.float32)[w.lo:w.hi]  # [frames, A]
+        return {"actions": torch.from_numpy(act.reshape(w.past_steps + w.future_steps, -1))}  # [steps, f*A]
+
+    def vlm_head_shape(self, layout) -> tuple[int, ...]:
+        raise UserError("--model vlm-mlp predicts no latents, so it cannot roll out; use --model vlm-only")
+
+    def prediction_columns(self, arrays):
+        return {"latent_fd": arrays["latent_fd"].tolist()}, {}  # per sample: FD averaged over its tokens

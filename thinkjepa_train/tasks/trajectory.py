@@ -1,0 +1,135 @@
+"""Trajectory: future 3-D joint positions (EgoDex, EgoExo4D hands) from the observed and predicted
+latents; ADE, FDE and Acc in metres (docs/metrics.md), and A/F/Acc at each rollout horizon."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..metrics import TrajectorySums
+from .base import Accumulator, Task, Window
+
+
+def trajectory_array(cfg) -> str:
+    """The trajectory target: each frame's camera frame (default, the paper's quantity) or the world frame."""
+    return "targets/trajectory_camera" if cfg.traj_frame == "camera" else "targets/trajectory"
+
+
+def trajectory_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """MSE over the valid (frame, joint) entries of [B, T, J, 3] trajectories."""
+    w = valid.to(pred.dtype)[..., None]  # [B, T, J, 1]
+    return ((pred.float() - target.float()) ** 2 * w).sum() / (w.sum() * 3).clamp(min=1.0)
+
+
+class TrajectoryMetrics(Accumulator):
+    """ADE/FDE/Acc streamed per batch; with keep, the predicted and true trajectories too."""
+
+    def __init__(self, keep: bool):
+        super().__init__(keep)
+        self.sums = TrajectorySums()
+
+    def add(self, batch: dict, out: dict) -> None:
+        traj = (out["traj"].float(), batch["traj"], batch["traj_valid"])
+        self.sums.add(*(t.cpu().numpy() for t in traj))
+        if self.keep:
+            self.hold(traj_hat=traj[0], traj=traj[1], traj_valid=traj[2])
+
+    def result(self) -> dict[str, float]:
+        return self.sums.result()
+
+
+class HorizonMetrics:
+    """A@H, F@H, Acc@H: the trajectory metrics of the rollout's outputs cut to each horizon H (frames);
+    each batch goes to the host once, then is cut per horizon."""
+
+    def __init__(self, horizons: list[int]):
+        self.sums = {h: TrajectorySums() for h in horizons}
+
+    def add(self, batch: dict, out: dict) -> None:
+        paths = (out["traj"].float().cpu().numpy(), batch["traj"].cpu().numpy(), batch["traj_valid"].cpu().numpy())
+        for h, sums in self.sums.items():
+            sums.add(*(a[:, :h] for a in paths))
+
+    def result(self, h: int) -> dict[str, float]:
+        if not self.sums[h].count:
+            return {}
+        m = self.sums[h].result()
+        return {"A": m["ade"], "F": m["fde"], "Acc": m["acc"]}
+
+
+class Trajectory(Task):
+    name = "trajectory"
+    help = "future 3-D joints (targets/trajectory_camera or targets/trajectory): ADE, FDE, Acc"
+    selection = ("ade", False)
+    columns = ("ade", "fde", "acc")
+    metric_names = ("ade", "fde", "acc")
+    horizon_metric_names = ("A", "F", "Acc")
+
+    def arrays(self, cfg) -> list[str]:
+        return [trajectory_array(cfg)]
+
+    def explain_missing(self, store, cfg, missing):
+        if missing == ["targets/trajectory_camera"] and store.has("targets/trajectory"):
+            return (f"{store.location}: the store has world-frame trajectories only (built before camera-frame "
+                    "targets); rebuild it for the paper's camera-frame metrics, or pass --traj-frame world")
+        return None
+
+    def load(self, store, cfg) -> dict:
+        return {"has_valid": store.has("targets/trajectory_valid")}
+
+    def item(self, ds, i: int, w: Window) -> dict[str, torch.Tensor]:
+        traj = ds.row(trajectory_array(ds.cfg), i).numpy().astype(np.float32)  # [Tp+Tf frames, J, 3]
+        valid = (ds.row("targets/trajectory_valid", i).numpy().astype(bool) if ds.task_data["has_valid"]
+                 else np.isfinite(traj).all(-1))  # [frames, J]
+        return {"traj_past": torch.from_numpy(traj[w.lo:w.boundary]),
+                "traj": torch.nan_to_num(torch.from_numpy(traj[w.boundary:w.hi])),
+                "traj_valid": torch.from_numpy(valid[w.boundary:w.hi])}
+
+    def head(self, cfg, layout, predicts: bool):
+        from ..config import PREDICTOR_MODELS
+        from ..models.heads import TrajectoryHead
+
+        if cfg.model not in PREDICTOR_MODELS:  # persistence copies the last observed position
+            return None
+        frames = layout.future_steps * layout.frames_per_step
+        return TrajectoryHead(layout.dim, layout.past_steps + layout.future_steps, layout.patches, frames, layout.joints)
+
+    def vlm_head_shape(self, layout) -> tuple[int, ...]:
+        return (layout.future_steps * layout.frames_per_step, layout.joints, 3)
+
+    def vlm_outputs(self, y):
+        return {"traj": y}
+
+    def _persist(self, batch: dict, frames: int) -> torch.Tensor:
+        return batch["traj_past"][:, -1:].expand(-1, frames, -1, -1)  # [B, frames, J, 3]: the last observed
+
+    def outputs(self, model, batch, past, future_hat):
+        if model.head is None:
+            return {"traj": self._persist(batch, model.layout.future_steps * model.layout.frames_per_step)}
+        return {"traj": model.head(torch.cat([past, future_hat], dim=1))}
+
+    def block_outputs(self, model, batch, ctx, block):
+        if model.head is None:
+            return {"traj": self._persist(batch, block.shape[1] * model.layout.frames_per_step)}
+        return {"traj": model.head(torch.cat([ctx, block], dim=1))}
+
+    def loss(self, out, batch, cfg, evaluating):
+        if not (evaluating or out["traj"].requires_grad):  # a persistence copy: nothing to train
+            return None
+        return trajectory_loss(out["traj"], batch["traj"], batch["traj_valid"])
+
+    def metrics(self, keep: bool) -> Accumulator:
+        return TrajectoryMetrics(keep)
+
+    def horizon_metrics(self, horizons: list[int]) -> HorizonMetrics:
+        return HorizonMetrics(horizons)
+
+    def prediction_columns(self, arrays):
+        n, t, j = arrays["traj_hat"].shape[:3]
+        cols = {"trajectory": arrays["traj_hat"].reshape(n, -1).tolist(), "target": arrays["traj"].reshape(n, -1).tolist()}
+        return cols, {b"trajectory_shape": f"{t},{j},3".encode()}
+
+    def plots(self, run, split, arrays, metrics) -> None:
+        from ..plots import trajectory_plot
+
+        trajectory_plot(run, split, arrays["traj_hat"], arrays["traj"])
