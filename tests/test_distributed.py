@@ -38,6 +38,38 @@ def test_two_dask_workers_build_what_one_process_builds(sim_root, sim_store, tmp
     assert code == 0 and "0 samples written, 24 already done" in out  # a repeated run changes nothing
 
 
+def test_a_shard_task_trusts_the_check_made_once_and_reads_only_its_shard(sim_root, sim_store, pipe, tiny_models,
+                                                                           tmp_path, monkeypatch):
+    """The work of one dask shard task, in-process: it gets only its shard's manifest rows (any other
+    row would be a KeyError), neither re-fingerprints the manifest nor reads every marker, builds the
+    arrays a single-process build builds, and skips its shard once committed (a task dask reruns)."""
+    from conftest import sim_rows
+    from thinkjepa_cache import build
+    from thinkjepa_cache.build import run_build
+    from thinkjepa_cache.distributed import build_one_shard
+
+    rows = sim_rows(sim_root, pipe)
+    path = tmp_path / "part.zarr"
+    run_build(pipe, rows, sim_root, path, tiny_models, limit=8, decode_workers=0)  # shard 0 committed; creates the store
+
+    def whole_manifest_work(*a, **k):
+        raise AssertionError("a shard task redid the up-front check")
+
+    monkeypatch.setattr(build, "build_config", whole_manifest_work)
+    monkeypatch.setattr(Store, "done_mask", whole_manifest_work)
+    monkeypatch.setattr(Store, "failures", whole_manifest_work)
+    fences = []
+    mine = {i: rows[i] for i in range(8, 16)}
+    assert build_one_shard(pipe, mine, str(sim_root), str(path), 1, False, tiny_models, lambda: fences.append(1)) == 8
+    assert fences == [1]  # the lease fence, once, before the shard's commit
+    assert build_one_shard(pipe, mine, str(sim_root), str(path), 1, False, tiny_models, lambda: fences.append(1)) == 0
+    monkeypatch.undo()
+    built, whole = contents(path), contents(sim_store)
+    for name in ("vjepa/past", "vlm/enc_mean", "targets/contact"):
+        np.testing.assert_array_equal(built[name][8:16], whole[name][8:16])
+    assert Store.open(path).done_mask().tolist() == [True] * 16 + [False] * 8
+
+
 def test_two_process_gloo_ddp_trains_and_its_checkpoint_loads(tmp_path):
     from thinkjepa_train.synthetic import write_synthetic_store
 

@@ -312,15 +312,26 @@ def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path, models: 
                              limit=limit, decode_workers=decode_workers, progress=progress, shards=shards,
                              fence=lease.check)
     store = open_or_create(location(store_path), pipe, models, rows, overwrite)
-    specs = store.schema()
-    think = models.vlm.special_ids.get("think", [])
     todo, skipped = pending_shards(store, rows, limit, retry_failed, shards)
     progress(skipped)
+    result = BuildResult(location(store_path), 0, skipped=skipped)
+    result.committed = build_shards(store, pipe, rows, root, models, todo, decode_workers, progress, fence)
+    result.failed = store.failures()  # this run's and earlier ones: the exit code reports them all
+    return result
+
+
+def build_shards(store: Store, pipe: Pipeline, rows, root: Path, models: Models, todo: list[int], decode_workers: int,
+                 progress, fence) -> int:
+    """Decode, encode and write the shards `todo` of a store already checked against this build; `rows`
+    maps each sample index of those shards to its manifest row (a list, or a dict of one shard's rows).
+    `fence` is called before each shard's commit. Returns the samples committed."""
+    specs = store.schema()
+    think = models.vlm.special_ids.get("think", [])
     jobs = [(i, rows[i]) for sh in todo for i in range(*store.shard_range(sh))]
     bs = max(1, min(pipe.vjepa.batch_size, pipe.vlm.batch_size))
     feeder = DecodeAhead(jobs, root, pipe, decode_workers, ahead=2 * bs + decode_workers)
     writer = ShardWriter(store)
-    result = BuildResult(location(store_path), 0, skipped=skipped)
+    committed = 0
     try:
         for sh in todo:
             lo, hi = store.shard_range(sh)
@@ -344,10 +355,9 @@ def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path, models: 
             arrays, texts = shard_arrays(specs, pipe, hi - lo, results, think)
             fence()  # still the store's one writer
             writer.put(sh, arrays, done_rows, failed_rows, reasons, texts)
-            result.committed += int(done_rows.sum())
+            committed += int(done_rows.sum())
             progress(hi - lo)
     finally:
         feeder.close()
         writer.close()
-    result.failed = store.failures()  # this run's and earlier ones: the exit code reports them all
-    return result
+    return committed

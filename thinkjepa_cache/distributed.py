@@ -3,9 +3,11 @@
 A worker plugin loads the frozen models once per worker (on GPU machines worker k takes GPU
 k mod count); each task builds whole shards, so every shard has exactly one writer. The store is
 created (or checked against the config) by one task before any shard task starts, under the store's
-lease, which the client holds for the whole build (each shard task checks it before its commit); shard tasks
-skip committed shards exactly as a single-process build does, so a rerun resumes. The store may be a
-URL (s3://...): every worker writes its shards there directly. Progress counts completed shard tasks.
+lease, which the client holds for the whole build (each shard task checks it before its commit). The
+client lists the pending shards once; each shard task gets only its own manifest rows and trusts that
+check, reading only its own shard's markers (a task dask reruns after a committed shard is skipped), so
+a task costs O(shard), not O(manifest). The store may be a URL (s3://...): every worker writes its
+shards there directly. Progress counts completed shard tasks.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from pathlib import Path
 
 from distributed import WorkerPlugin, get_worker
 
-from .build import BuildResult, Models, check_shard_memory, open_or_create, pending_shards, pick_dtype, run_build
+from .build import BuildResult, Models, build_shards, check_shard_memory, open_or_create, pending_shards, pick_dtype
 from .cluster import dask_client
 from .encoders.resolve import ModelChoice
 from .lease import fence, store_lease, store_lease_folder
@@ -52,13 +54,24 @@ def _create(pipe: Pipeline, rows: list[dict], store_path: str, overwrite: bool) 
     open_or_create(store_path, pipe, _models(), rows, overwrite)
 
 
-def _build_shard(pipe: Pipeline, rows: list[dict], root: str, store_path: str, shard: int, retry_failed: bool,
+def build_one_shard(pipe: Pipeline, rows: dict[int, dict], root: str, store_path: str, shard: int, retry_failed: bool,
+                    models: Models, commit_check) -> int:
+    """One shard task's work: the client checked the store against the build once, so this opens it
+    without re-fingerprinting the manifest (`rows` holds this shard's rows only) and reads only this
+    shard's markers; a shard committed meanwhile (dask reran the task) is skipped. Decoded inline: a dask
+    worker is a daemonic process, which may not start decode processes of its own."""
+    store = Store.open(store_path, mode="r+")
+    done, failed = store.shard_markers(shard)
+    if (done | (failed & ~retry_failed)).all():
+        return 0
+    return build_shards(store, pipe, rows, Path(root), models, [shard], 0, lambda n=1: None, commit_check)
+
+
+def _build_shard(pipe: Pipeline, rows: dict[int, dict], root: str, store_path: str, shard: int, retry_failed: bool,
                  lease_number: int) -> int:
-    # decode inline: a dask worker is a daemonic process, which may not start decode processes of its own;
-    # the client holds the store's lease, and the shard commits only while that lease is still current
-    res = run_build(pipe, rows, Path(root), store_path, _models(), retry_failed=retry_failed, decode_workers=0,
-                    shards=[shard], fence=lambda: fence(store_lease_folder(store_path), lease_number, store_path))
-    return res.committed
+    # the client holds the store's lease: the shard commits only while that lease is still current
+    return build_one_shard(pipe, rows, root, store_path, shard, retry_failed, _models(),
+                           lambda: fence(store_lease_folder(store_path), lease_number, store_path))
 
 
 def run_distributed_build(pipe: Pipeline, rows: list[dict], root: Path, store_path, choice: ModelChoice, *,
@@ -71,14 +84,14 @@ def run_distributed_build(pipe: Pipeline, rows: list[dict], root: Path, store_pa
     store_path = location(store_path)
     with store_lease(store_path) as lease, dask_client(workers, scheduler) as client:
         client.register_plugin(ModelsPlugin(choice, pipe, device, dtype))
-        rows_f = client.scatter(rows, broadcast=True)
-        client.submit(_create, pipe, rows_f, store_path, overwrite, pure=False).result()
+        client.submit(_create, pipe, rows, store_path, overwrite, pure=False).result()  # the one full check
         store = Store.open(store_path)
         todo, skipped = pending_shards(store, rows, limit, retry_failed)
         progress(skipped)
         tag = fingerprint(store_path)
-        futures = {client.submit(_build_shard, pipe, rows_f, str(root), store_path, sh, retry_failed, lease.number,
-                                 pure=False, key=f"thinkjepa-shard-{sh}-{tag}"): sh for sh in todo}
+        futures = {client.submit(_build_shard, pipe, {i: rows[i] for i in range(*store.shard_range(sh))}, str(root),
+                                 store_path, sh, retry_failed, lease.number, pure=False,
+                                 key=f"thinkjepa-shard-{sh}-{tag}"): sh for sh in todo}
         committed = 0
         for fut in as_completed(futures):
             lease.check()

@@ -386,6 +386,11 @@ class Store:
     def done_mask(self) -> np.ndarray:
         return np.asarray(self._rows("done", slice(None)), dtype=bool)
 
+    def shard_markers(self, shard: int) -> tuple[np.ndarray, np.ndarray]:
+        """(done, failed) of one shard's samples, read from that shard's rows only."""
+        rows = slice(*self.shard_range(shard))
+        return (np.asarray(self._rows("done", rows), dtype=bool), np.asarray(self._rows("failed", rows), dtype=bool))
+
     def strings(self, column: str, shards: list[int] | None = None) -> np.ndarray:
         """A per-sample string column (sample_id, split, source: all samples; text, failure: the given
         shards' samples, '' elsewhere), from the Parquet tables (v2) or the string arrays (v1)."""
