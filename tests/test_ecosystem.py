@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -29,13 +30,15 @@ def test_xarray_opens_every_group_with_the_schema_dimension_names(sim_store):
         for var in ds.data_vars:
             name = f"{group}/{var}" if group else var
             seen.add(name)
+            if name == "tables":
+                continue
             assert ds[var].dims == schema[name].dimension_names, name
             assert np.array_equal(ds[var].values, st.zarr_array(name)[:]), name  # the stored values, as stored
         decoded = open_xarray(sim_store, group)
         for var in decoded.data_vars:
             name = f"{group}/{var}" if group else var
             assert np.array_equal(decoded[var].values, st.read(name, slice(None))), name  # bf16 decoded like ours
-    assert seen == set(schema)
+    assert seen == set(schema) | {"tables"}  # and the tables node: each sample's shard table
     vlm = open_xarray(sim_store, "vlm")
     assert vlm["layer"].values.tolist() == st.attrs["layers"] and vlm["split"].values.tolist() == st.strings("split").tolist()
     assert float(vlm["enc_mean"].sel(layer=27).isel(sample=0).mean()) == pytest.approx(
@@ -122,3 +125,41 @@ def test_a_memory_url_store_builds_and_reads(sim_root, pipe, tiny_models, sim_st
     a, b = contents(url), contents(sim_store)
     assert np.array_equal(a["vjepa/past"][:8], b["vjepa/past"][:8]) and a.keys() == b.keys()
     zarr.open_group(url, mode="r", zarr_format=3, use_consolidated=False)
+
+
+def _walk_quietly(path) -> dict:
+    """A full zarr-python traversal with every warning an error; returns the members by path."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        g = zarr.open_group(str(path), mode="r")
+        members = dict(g.members(max_depth=None))
+        g.tree()
+    return members
+
+
+def test_zarr_python_walks_a_store_without_warnings_and_pandas_reads_its_tables(sim_store, tmp_path, cache_cli):
+    import shutil
+
+    import pandas as pd
+
+    members = _walk_quietly(sim_store)
+    st = Store.open(sim_store)
+    assert {n for n, m in members.items() if isinstance(m, zarr.Array)} == set(st.schema()) | {"tables"}
+    assert members["tables"][:].tolist() == (np.arange(st.num_samples) // st.shard_samples).tolist()  # each sample's shard table
+    samples = pd.read_parquet(sim_store / "tables" / "samples.parquet")
+    assert samples["sample_id"].tolist() == st.strings("sample_id").tolist()
+    text = pd.read_parquet(sim_store / "tables" / "shards" / "00001.parquet")
+    assert text["sample"].tolist() == list(range(8, 16)) and text["text"].tolist() == st.strings("text")[8:16].tolist()
+    # a store made before the node was an array (a group there): zarr warns per Parquet file; upgrade fixes it
+    old = tmp_path / "old.zarr"
+    shutil.copytree(sim_store, old)
+    shutil.rmtree(old / "tables" / "c")
+    (old / "tables" / "zarr.json").write_text(json.dumps({"zarr_format": 3, "node_type": "group", "attributes": {}}))
+    with pytest.warns(UserWarning, match="not recognized as a component of a Zarr hierarchy"):
+        list(zarr.open_group(str(old), mode="r").members(max_depth=None))
+    code, _, err = cache_cli("upgrade", old, "--no-progress")
+    assert code == 0, err
+    _walk_quietly(old)
+    again = Store.open(old)
+    for column in ("sample_id", "split", "source", "text", "failure"):
+        assert again.strings(column).tolist() == st.strings(column).tolist(), column

@@ -56,7 +56,7 @@ def test_full_attention_is_the_release_bidirectional_form():
 
 
 def test_rollout_persistence_copies_the_last_observed_block():
-    from test_train import SMALL, batch_for, layout
+    from trainutil import SMALL, batch_for, layout
     from thinkjepa_train.models.world import WorldModel
 
     lay = layout(past_steps=2, future_steps=2, stored_future_steps=4, action_dim=3)
@@ -67,7 +67,7 @@ def test_rollout_persistence_copies_the_last_observed_block():
 
 
 def test_vlm_only_is_the_guided_predictor_with_the_vjepa_input_zeroed():
-    from test_train import SMALL, batch_for, layout
+    from trainutil import SMALL, batch_for, layout
     from thinkjepa_train.models.world import WorldModel
 
     for task in ("contact", "trajectory", "rollout"):
@@ -110,25 +110,25 @@ def test_streamed_metrics_equal_the_concatenated_ones():
     np.testing.assert_allclose(np.concatenate(lat.per_sample_fd), np.linalg.norm(p - t, axis=-1).mean((1, 2)), rtol=1e-6)
 
 
-def test_evaluate_streams_and_matches_metrics_of_the_concatenated_outputs(syn, tmp_path):
-    from thinkjepa_train.data import make_loader
-    from thinkjepa_train.loop import evaluate, fit, load_run, to_device
-    from thinkjepa_train.metrics import latent_metrics
+def test_evaluation_does_not_depend_on_how_the_split_is_batched(syn, tmp_path):
+    """Streamed metrics (reduced per batch, bounded memory) equal those of the split as one batch, which
+    are the metrics of the concatenated outputs; only one float per sample is kept."""
+    import dataclasses
+
+    from thinkjepa_train.loop import evaluate, fit, load_run
 
     small = dict(dim=32, depth=2, heads=2, log_every=1000, batch_size=3)  # batches that split the shards unevenly
     fit(TrainConfig(store=str(syn), epochs=1, **small), tmp_path / "r", progress=False, echo=lambda *a: None)
     model, data, cfg = load_run(tmp_path / "r", "last", torch.device("cpu"))
-    got = evaluate(model, data, "all", torch.device("cpu"), cfg, keep=True)
-    assert "future_hat" not in got.arrays and len(got.arrays["latent_fd"]) == got.samples
-    preds, trues = [], []
-    with torch.no_grad():
-        for batch in make_loader(data.dataset("all"), cfg, shuffle=False)[0]:
-            batch = to_device(batch, torch.device("cpu"))  # bf16 latents -> float32, as the loop does
-            preds.append(model(batch)["future_hat"].numpy())
-            trues.append(batch["future"].numpy())
-    ref = latent_metrics(np.concatenate(preds), np.concatenate(trues))
-    for k, v in ref.items():
-        assert got.metrics[f"latent_{k}"] == pytest.approx(v, rel=1e-5), k
+    streamed = evaluate(model, data, "all", torch.device("cpu"), cfg, keep=True)
+    whole = evaluate(model, data, "all", torch.device("cpu"), dataclasses.replace(cfg, batch_size=streamed.samples), keep=True)
+    assert set(streamed.arrays) == {"index", "prob", "label", "latent_fd"}  # no latents held
+    assert streamed.metrics.keys() == whole.metrics.keys() and streamed.samples == whole.samples == len(data.indices("all"))
+    for k, v in whole.metrics.items():
+        assert streamed.metrics[k] == pytest.approx(v, rel=1e-5), k
+    assert streamed.loss == pytest.approx(whole.loss, rel=1e-5)
+    for k in streamed.arrays:
+        np.testing.assert_allclose(streamed.arrays[k], whole.arrays[k], rtol=1e-5)
 
 
 def test_thinking_span_is_found_across_the_prompt_and_the_generated_tokens():

@@ -125,8 +125,9 @@ def test_sigkill_mid_row_then_rerun_finishes_every_cell_once_with_the_uninterrup
 
 def test_a_bad_row_stops_the_grid_before_anything_runs(store, tmp_path):
     for bad, msg in (('conditioning = "films"', "row 'film': --conditioning must be one of"),
-                     ("colour = 3", "row 'film': unknown setting 'colour'"),
-                     ("seed = 4", "row 'film': 'seed' may not be set here"),
+                     ("colour = 3", "bad.toml: unknown key 'rows.film.colour'"),
+                     ("lr = 'fast'", "bad.toml: 'rows.film.lr' must be float, got 'fast'"),
+                     ("seed = 4", "bad.toml: 'rows.film.seed' may not be set here"),
                      ('[rows."a/b"]', "row 'a/b': a row name is a folder name")):
         g = tmp_path / "bad.toml"
         g.write_text(GRID.replace('label = "FiLM"', f'label = "FiLM"\n{bad}'))
@@ -200,14 +201,15 @@ def test_two_dask_workers_give_the_sequential_metrics(grid_file, store, referenc
 def test_shipped_grids_validate_and_name_the_paper_table():
     from thinkjepa_cache.pipeline import available_datasets
 
-    files = sorted((REPO / "pipelines").glob("grid-*.toml"))
+    files = sorted((REPO / "pipelines" / "grids").glob("*.toml"))
     assert len(files) >= 9
     for f in files:
         g = load_grid(f)
         assert g.rows and (g.paper_table or g.dataset == "physion-sim"), f
         if g.paper_table:
             assert any(r.paper for r in g.rows), f  # the paper's numbers kept beside the rows
-    assert not any(d.startswith("grid-") for d in available_datasets())
+    for name in available_datasets():  # the dataset folder holds pipelines only
+        assert "[dataset]" in (REPO / "pipelines" / f"{name}.toml").read_text()
 
 
 def test_a_worker_killed_each_time_it_runs_a_cell_fails_that_cell_and_every_other_cell_runs_exactly_once(store, tmp_path):

@@ -18,9 +18,8 @@ from thinkjepa_train.config import TrainConfig
 from thinkjepa_train.loop import evaluate, fit, load_run
 from thinkjepa_train.models.world import WorldModel
 
-from test_train import SMALL, batch_for, layout
+from trainutil import QUIET, SMALL, batch_for, layout
 
-QUIET = dict(progress=False, echo=lambda *a: None)
 
 
 @pytest.mark.parametrize("init", ["zero", "tanh-gate"])

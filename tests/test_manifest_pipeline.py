@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from thinkjepa_cache.manifest import assign_splits, read_manifest, write_manifest
-from thinkjepa_cache.pipeline import available_datasets, load_pipeline_file, resolve_pipeline
+from thinkjepa_cache.pipeline import available_datasets, pipeline_from_dict, resolve_pipeline
 
 
 def test_manifest_command_splits_deterministically(cache_cli, sim_root, tmp_path):
@@ -116,8 +116,18 @@ def test_pipelines_ship_in_the_wheel(tmp_path):
     names = zipfile.ZipFile(whl).namelist()
     for name in available_datasets():
         assert f"thinkjepa_cache/pipelines/{name}.toml" in names
+    for grid in (Path(__file__).resolve().parents[1] / "pipelines" / "grids").glob("*.toml"):
+        assert f"thinkjepa_cache/pipelines/grids/{grid.name}" in names
 
 
-def test_load_pipeline_file_roundtrip():
-    p = resolve_pipeline("physion-sim")
-    assert load_pipeline_file(p.source_file).to_dict() == p.to_dict()
+def test_a_stores_pipeline_record_rebuilds_the_pipeline():
+    """What a store records (Pipeline.to_dict) reads back to the same pipeline for every shipped one, and
+    the record tells pipelines apart (a changed value changes it)."""
+    import dataclasses
+
+    for name in available_datasets():
+        p = resolve_pipeline(name)
+        again = pipeline_from_dict(p.to_dict())
+        assert again.to_dict() == p.to_dict(), name
+        changed = dataclasses.replace(p, sampling=dataclasses.replace(p.sampling, past_frames=p.sampling.past_frames + 2))
+        assert pipeline_from_dict(changed.to_dict()).to_dict() != p.to_dict(), name

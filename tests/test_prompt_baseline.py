@@ -9,7 +9,7 @@ import pytest
 
 from thinkjepa_cache.prompt_baseline import interpolate, parse_waypoints, score
 
-from test_datasets import build, egodex_episode, small_pipeline
+from datautil import egodex_episode, small_pipeline
 
 
 def test_answers_parse_after_the_thinking_span_and_bad_ones_do_not():

@@ -49,11 +49,23 @@ def test_same_seed_gives_identical_files(sim_root, tmp_path):
     assert _digest(again) == _digest(sim_root)
 
 
-def test_different_seed_differs(tmp_path):
+def test_the_seed_draws_new_trials_in_the_same_layout(tmp_path):
+    """Another seed: the same files, labels and balance, but every trial's parameters are drawn anew
+    (and its video differs), each still labelled by the engine."""
     a, b = tmp_path / "a", tmp_path / "b"
     simulate_dataset(a, SimOptions(scenarios=["collide"], per_scenario=2, seed=0))
     simulate_dataset(b, SimOptions(scenarios=["collide"], per_scenario=2, seed=1))
-    assert _digest(a) != _digest(b)
+    da, db = _digest(a), _digest(b)
+    assert da.keys() == db.keys()
+    assert read_labels_csv(a / "labels.csv") == read_labels_csv(b / "labels.csv")  # trial names and balance kept
+    sides = sorted(p.relative_to(a) for p in a.rglob("contacts/*.json"))
+    assert len(sides) == 2
+    for rel in sides:
+        ma, mb = json.loads((a / rel).read_text()), json.loads((b / rel).read_text())
+        assert ma["params"] != mb["params"], rel
+        assert run_trial(mb["params"], mb["frames"], mb["fps"]).label == mb["label"]
+    videos = [k for k in da if k.endswith(".mp4")]
+    assert videos and all(da[k] != db[k] for k in videos)
 
 
 @pytest.mark.parametrize("scenario", ["Collide", "Roll", "Drop", "Dominoes", "Support", "Contain"])

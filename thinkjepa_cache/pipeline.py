@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tomllib
 import typing
 from dataclasses import dataclass, field
 from importlib import resources
@@ -16,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import UserError
+from .toml_check import check_sections, check_table, field_types, read_toml
 from .simulate.options import SimOptions as SimulateSection  # [simulate]: the simulator's own options
 
 PAPER_VJEPA = "facebook/vjepa2-vitl-fpc64-256"
@@ -137,31 +137,8 @@ class Pipeline:
         return "THINKJEPA_DATA_" + self.dataset.name.upper().replace("-", "_")
 
 
-def _check_type(value: Any, hint: Any) -> bool:
-    origin = typing.get_origin(hint)
-    if origin is list:
-        (item,) = typing.get_args(hint)
-        return isinstance(value, list) and all(_check_type(v, item) for v in value)
-    if hint is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    if hint is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    return isinstance(value, hint)
-
-
-def _build_section(cls, data: Any, where: str, file: str):
-    if not isinstance(data, dict):
-        raise UserError(f"{file}: [{where}] must be a table, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    known = {f.name for f in dataclasses.fields(cls)}
-    for key, value in data.items():
-        if key not in known:
-            raise UserError(f"{file}: unknown key '{where}.{key}' (known: {', '.join(sorted(known))})")
-        if not _check_type(value, hints[key]):
-            raise UserError(
-                f"{file}: '{where}.{key}' must be {getattr(hints[key], '__name__', hints[key])}, got {value!r}"
-            )
-    return cls(**data)
+def _build_section(cls, data: Any, section: str, file: str):
+    return cls(**check_table(data, field_types(cls), file, section))
 
 
 def validate(p: Pipeline, file: str) -> Pipeline:
@@ -211,20 +188,10 @@ def check_split_ratios(ratios: dict[str, float], where: str = "") -> dict[str, f
 def load_pipeline_file(path: Path) -> Pipeline:
     """Parse and validate one pipeline TOML."""
     file = str(path)
-    try:
-        raw = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise UserError(f"{file}: pipeline file not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise UserError(f"{file}: not valid TOML ({e})") from None
-    sections = {f.name: f.type for f in dataclasses.fields(Pipeline) if f.name != "source_file"}
+    raw = read_toml(path, "pipeline file")
     hints = typing.get_type_hints(Pipeline)
-    kwargs = {}
-    for key, value in raw.items():
-        if key not in sections:
-            raise UserError(f"{file}: unknown section [{key}] (known: {', '.join(sections)})")
-        kwargs[key] = _build_section(hints[key], value, key, file)
-    p = Pipeline(**kwargs, source_file=file)
+    check_sections(raw, [f.name for f in dataclasses.fields(Pipeline) if f.name != "source_file"], file)
+    p = Pipeline(**{key: _build_section(hints[key], value, key, file) for key, value in raw.items()}, source_file=file)
     if not p.dataset.name:
         raise UserError(f"{file}: 'dataset.name' is required")
     return validate(p, file)
@@ -250,8 +217,8 @@ def pipeline_dir():
 
 
 def available_datasets() -> list[str]:
-    """The shipped pipelines (grid-*.toml beside them are stage two's experiment grids, not datasets)."""
-    return sorted(p.name[:-5] for p in pipeline_dir().iterdir() if p.name.endswith(".toml") and not p.name.startswith("grid-"))
+    """The shipped pipelines (stage two's experiment grids live in their own folder, pipelines/grids/)."""
+    return sorted(p.name[:-5] for p in pipeline_dir().iterdir() if p.name.endswith(".toml"))
 
 
 def resolve_pipeline(dataset: str) -> Pipeline:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import typing
 from dataclasses import dataclass, field
 
 from thinkjepa_cache.errors import UserError
@@ -123,16 +124,18 @@ class TrainConfig:
     def from_file(cls, path) -> dict:
         """The settings in a TOML file of TrainConfig keys, or in a run folder's config.json (its
         "config" object); an unknown key or a value of the wrong type is a UserError naming both."""
-        import tomllib
         from pathlib import Path
 
+        from thinkjepa_cache.toml_check import read_toml
+
         path = Path(path)
+        if path.suffix != ".json":
+            return check_values(read_toml(path, "--config file"), str(path))
         try:
-            raw = json.loads(path.read_text()) if path.suffix == ".json" else tomllib.loads(path.read_text())
+            raw = json.loads(path.read_text())
         except (OSError, ValueError) as e:
             raise UserError(f"--config {path}: cannot read it ({type(e).__name__}: {e})") from None
-        values = raw.get("config", raw) if path.suffix == ".json" else raw
-        return check_values(values, f"--config {path}")
+        return check_values(raw.get("config", raw), str(path))
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
@@ -149,29 +152,12 @@ class TrainConfig:
         return json.dumps(self.to_dict(), indent=1)
 
 
-def _fits(value, want) -> bool:
-    """Whether `value` may set a field whose default is `want` (bools are never numbers here)."""
-    if isinstance(want, list):
-        return isinstance(value, list) and all(isinstance(v, str) for v in value)
-    if isinstance(value, bool) != isinstance(want, bool):
-        return False
-    if isinstance(want, float):
-        return isinstance(value, (int, float))
-    return isinstance(value, type(want))
+def check_values(values: dict, where: str, section: str = "") -> dict:
+    """values, checked against TrainConfig's fields and types by the one TOML validator (ints pass as
+    floats; a list field also takes a comma string, as a flag gives it)."""
+    from thinkjepa_cache.toml_check import check_table, field_types
 
-
-def check_values(values: dict, where: str) -> dict:
-    """values, checked against TrainConfig's keys and the types of their defaults (ints pass as floats;
-    a list field takes a list or a comma string)."""
-    defaults = TrainConfig.defaults()
-    out = {}
-    for key, value in values.items():
-        if key not in defaults:
-            raise UserError(f"{where}: unknown setting {key!r} (known: {', '.join(defaults)})")
-        want = defaults[key]
-        if isinstance(want, list) and isinstance(value, str):
-            value = [v.strip() for v in value.split(",") if v.strip()]
-        if not _fits(value, want):
-            raise UserError(f"{where}: {key} must be a {type(want).__name__}, got {value!r}")
-        out[key] = float(value) if isinstance(want, float) else value
-    return out
+    types = field_types(TrainConfig)
+    values = {k: [x.strip() for x in v.split(",") if x.strip()] if isinstance(v, str) and typing.get_origin(types.get(k)) is list
+              else v for k, v in values.items()}
+    return check_table(values, types, where, section)

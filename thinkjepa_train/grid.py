@@ -1,6 +1,6 @@
 """Experiment grids: a TOML file of named rows of `fit` options, run per seed over one store, resumably.
 
-A grid file (pipelines/grid-*.toml, docs/grids.md) has `[grid]` (title, the paper table, seeds, the
+A grid file (pipelines/grids/*.toml, docs/grids.md) has `[grid]` (title, the paper table, seeds, the
 metrics and split the table reports, optional rollout horizons), `[base]` (fit options of every row)
 and `[rows.<name>]` (a label, the row's fit options, and the paper's numbers for it under `paper`).
 Every option is checked as `fit` checks it before anything runs. A cell (row x seed) is one run
@@ -17,16 +17,18 @@ import json
 import os
 import re
 import time
-import tomllib
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from thinkjepa_cache.errors import RuntimeFailure, UserError
 
+from thinkjepa_cache.toml_check import check_sections, check_table, read_toml
+
 from .config import TrainConfig, check_values
 
-GRID_KEYS = {"title", "paper_table", "dataset", "seeds", "metrics", "split", "rollout"}
+GRID_KEYS = {"title": str, "paper_table": str, "dataset": str, "seeds": list[int], "metrics": list[str], "split": str,
+             "rollout": list[int]}  # [grid]: its keys and their types
 ROW_KEYS = {"label", "paper"}
 NOT_PER_ROW = {"store": "the grid's store is `grid run --store`", "seed": "seeds are [grid] seeds"}
 LOWER_IS_BETTER = ("ade", "fde", "latent_", "fd", "sl1", "cd", "A@", "F@", "loss")
@@ -67,22 +69,10 @@ class Grid:
 def load_grid(path) -> Grid:
     """Parse and validate a grid file; any bad key or value is a UserError naming the row and key."""
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise UserError(f"{path}: cannot read the grid ({type(e).__name__}: {e})") from None
-    unknown = sorted(set(raw) - {"grid", "base", "rows"})
-    if unknown:
-        raise UserError(f"{path}: unknown section [{unknown[0]}] (a grid has [grid], [base] and [rows.NAME])")
-    g = raw.get("grid", {})
-    bad = sorted(set(g) - GRID_KEYS)
-    if bad:
-        raise UserError(f"{path}: [grid] has unknown key {bad[0]!r} (known: {', '.join(sorted(GRID_KEYS))})")
+    raw = read_toml(path, "grid file")
+    check_sections(raw, ["grid", "base", "rows"], str(path))
+    g = check_table(raw.get("grid", {}), GRID_KEYS, str(path), "grid")
     seeds, metrics, rollout = g.get("seeds", [0]), g.get("metrics", []), g.get("rollout", [])
-    for key, value in (("seeds", seeds), ("metrics", metrics), ("rollout", rollout)):
-        kind = str if key == "metrics" else int
-        if not isinstance(value, list) or not all(isinstance(v, kind) and not isinstance(v, bool) for v in value):
-            raise UserError(f"{path}: [grid] {key} must be a list of {kind.__name__}s, got {value!r}")
     if not seeds or not metrics:
         raise UserError(f"{path}: [grid] needs at least one seed and one metric")
     # what evaluation reports: the tasks' metrics, latent distances, the loss, and `gain` (the guidance
@@ -97,7 +87,7 @@ def load_grid(path) -> Grid:
             known = "<m>@H with m in " + ", ".join(sorted(per_horizon)) + " and H in [grid] rollout" if rollout \
                 else ", ".join(sorted(reported))
             raise UserError(f"{path}: [grid] metric {m!r} is not one evaluation reports ({known})")
-    base = _options(raw.get("base", {}), f"{path}: [base]")
+    base = _options(raw.get("base", {}), str(path), "base")
     rows = []
     for name, spec in (raw.get("rows") or {}).items():
         if not isinstance(spec, dict):
@@ -111,8 +101,8 @@ def load_grid(path) -> Grid:
         extra = sorted(set(paper) - set(metrics))
         if extra:
             raise UserError(f"{where}: paper.{extra[0]} is not one of the grid's metrics ({', '.join(metrics)})")
-        row = Row(name, str(spec.get("label", name)), _options({k: v for k, v in spec.items() if k not in ROW_KEYS}, where),
-                  {k: float(v) for k, v in paper.items()})
+        options = _options({k: v for k, v in spec.items() if k not in ROW_KEYS}, str(path), f"rows.{name}")
+        row = Row(name, str(spec.get("label", name)), options, {k: float(v) for k, v in paper.items()})
         try:
             TrainConfig(**{**base, **row.options}).validate()
         except UserError as e:
@@ -124,11 +114,11 @@ def load_grid(path) -> Grid:
                 seeds, metrics, str(g.get("split", "test")), rollout, base, rows)
 
 
-def _options(values: dict, where: str) -> dict:
+def _options(values: dict, where: str, section: str) -> dict:
     for key, why in NOT_PER_ROW.items():
         if key in values:
-            raise UserError(f"{where}: {key!r} may not be set here ({why})")
-    return check_values(values, where)
+            raise UserError(f"{where}: '{section}.{key}' may not be set here ({why})")
+    return check_values(values, where, section)
 
 
 # ---- running ---------------------------------------------------------------------------------------

@@ -173,7 +173,7 @@ class Store:
                               dimension_names=sp.dimension_names,
                               attributes={"logical_dtype": sp.logical_dtype} if sp.logical_dtype else None)
         samples = samples or {c: [""] * num_samples for c in SAMPLE_COLUMNS}
-        root.create_group("tables", attributes=tables.GROUP_ATTRS)  # a group node, so Zarr readers pass it quietly
+        tables.write_node(root, num_samples, s, chunk_codecs(True, clevel))  # a leaf: Zarr readers pass the files quietly
         put_bytes(root.store, tables.SAMPLES, tables.encode_table({"sample": np.arange(num_samples), **samples}))
         full = json.loads(json.dumps({
             "format": FORMAT, "format_version": FORMAT_VERSION, "thinkjepa_version": __version__,
@@ -257,7 +257,7 @@ class Store:
             return {sp.name: sp for sp in schema_from_json(self.root.attrs["schema"])}
         out = {}
         for name, arr in self._walk().items():
-            if arr.dtype.kind in "OTU" or name in STRING_ARRAYS_V1:
+            if arr.dtype.kind in "OTU" or name in STRING_ARRAYS_V1 or name == tables.NODE:
                 continue
             out[name] = ArraySpec(name, tuple(arr.shape[1:]), str(arr.dtype), tuple(f"axis{k}" for k in range(1, arr.ndim)),
                                   arr.attrs.get("logical_dtype", ""))
@@ -269,7 +269,7 @@ class Store:
         out: dict[str, zarr.Array] = {}
 
         def walk(g: zarr.Group, prefix: str):
-            with warnings.catch_warnings():  # tables/ holds Parquet, not Zarr: zarr says so, rightly
+            with warnings.catch_warnings():  # a store made before `tables` was an array node: zarr warns per Parquet file
                 warnings.simplefilter("ignore")
                 members = sorted(g.members())
             for name, node in members:
@@ -284,7 +284,8 @@ class Store:
 
     def array_names(self) -> list[str]:
         """Every numeric array present, e.g. 'vjepa/past' (strings are table columns: `strings`)."""
-        return [n for n, a in self._walk().items() if a.dtype.kind not in "OTU" and n not in STRING_ARRAYS_V1]
+        return [n for n, a in self._walk().items()
+                if a.dtype.kind not in "OTU" and n not in STRING_ARRAYS_V1 and n != tables.NODE]
 
     def has(self, name: str) -> bool:
         try:

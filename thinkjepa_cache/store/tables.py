@@ -1,7 +1,12 @@
 """Per-sample strings as Parquet tables beside the arrays: Zarr v3 has no core string type, and any
 Parquet reader (pandas, polars, DuckDB, Spark) opens these. `samples.parquet` (sample_id, split,
 source) is written when the store is created; `shards/<shard>.parquet` (generated text, failure reason)
-with each shard, before its done markers, so the same commit rule covers them."""
+with each shard, before its done markers, so the same commit rule covers them.
+
+The `tables` node itself is a Zarr array, not a group: int32 [sample], the shard whose table holds each
+sample's text. Zarr readers never list an array's keys, so a full zarr-python traversal (`tree()`,
+`members(max_depth=None)`) passes the Parquet files quietly instead of warning once per file, and the
+files keep their plain paths for pandas. Its chunk is `tables/c/0`, beside the files."""
 
 from __future__ import annotations
 
@@ -9,9 +14,21 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+NODE = "tables"
 SAMPLES = "tables/samples.parquet"
-GROUP_ATTRS = {"contents": "per-sample strings as Parquet: samples.parquet (sample, sample_id, split, source), "
-                           "shards/<shard>.parquet (sample, text, failure)"}
+NODE_ATTRS = {"contents": "per-sample strings as Parquet under this prefix: samples.parquet (sample, sample_id, "
+                          "split, source), shards/<shard>.parquet (sample, text, failure); this array: the shard of "
+                          "each sample"}
+
+
+def write_node(root, num_samples: int, shard_samples: int, compressors: list) -> None:
+    """The `tables` array node (see the module docstring); the Parquet files under it are left as they are."""
+    import zarr
+
+    arr = root.create_array(NODE, shape=(num_samples,), dtype="int32", chunks=(max(1, num_samples),), fill_value=-1,
+                            compressors=compressors, dimension_names=("sample",), attributes=NODE_ATTRS)
+    with zarr.config.set({"array.write_empty_chunks": True}):
+        arr[:] = np.arange(num_samples, dtype=np.int32) // shard_samples
 
 
 def shard_key(shard: int) -> str:

@@ -1,4 +1,5 @@
-"""`thinkjepa-cache upgrade`: a format v1 store becomes v2 in place, resumably.
+"""`thinkjepa-cache upgrade`: a format v1 store becomes v2 in place, resumably; a v2 store made before the
+`tables` node was an array gets that node (so zarr-python walks it without warnings).
 
 Steps, each safe to redo: (1) the guidance means are computed shard by shard from the stored bf16
 tokens (progress kept in the root attribute `upgrading`, so a killed upgrade continues at the next
@@ -76,6 +77,7 @@ def _upgrade(loc: str, progress) -> int:
     st = Store.open(loc)
     if st.version >= FORMAT_VERSION and not st.attrs.get("upgrading"):
         _drop_v1_strings(st)
+        _tables_node(Store.open(loc, mode="r+"))
         return 0
     st = Store(loc, zarr.open_group(store=kv_store(loc, read_only=False), mode="r+", zarr_format=3, use_consolidated=False))
     if not st.has("vlm/enc"):
@@ -120,14 +122,26 @@ def _upgrade(loc: str, progress) -> int:
 
 def _write_tables(st: Store) -> None:
     col = {v: st.zarr_array(k)[:] for k, v in STRING_ARRAYS_V1.items()}
-    if "tables" not in st.root:
-        st.root.create_group("tables", attributes=tables.GROUP_ATTRS)
+    _tables_node(st)
     put_bytes(st.kv, tables.SAMPLES, tables.encode_table(
         {"sample": np.arange(st.num_samples), **{c: col[c] for c in ("sample_id", "split", "source")}}))
     for sh in range(st.num_shards):
         lo, hi = st.shard_range(sh)
         put_bytes(st.kv, tables.shard_key(sh), tables.encode_table(
             {"sample": np.arange(lo, hi), "text": col["text"][lo:hi], "failure": col["failure"][lo:hi]}))
+
+
+def _tables_node(st: Store) -> None:
+    """Make `tables` the array node new stores have, keeping the Parquet files under it: a store made
+    before had a group there (or, v1, nothing). Only its zarr.json is replaced: deleting the prefix
+    would delete the tables."""
+    meta = get_bytes(st.kv, f"{tables.NODE}/zarr.json")
+    if meta is not None and json.loads(meta).get("node_type") == "array":
+        return
+    if meta is not None:
+        sync(st.kv.delete(f"{tables.NODE}/zarr.json"))
+    root = zarr.open_group(store=kv_store(st.location, read_only=False), mode="r+", zarr_format=3, use_consolidated=False)
+    tables.write_node(root, st.num_samples, st.shard_samples, chunk_codecs(True, 3))
 
 
 def _drop_v1_strings(st: Store) -> None:

@@ -16,22 +16,22 @@ app.add_typer(grid_app, name="grid")
 
 
 def resolve_grid_file(grid: str) -> Path:
-    """A path to a grid TOML, or the name of one in pipelines/ (grid-main-egodex = pipelines/grid-main-egodex.toml)."""
+    """A path to a grid TOML, or the name of a shipped one (main-egodex = pipelines/grids/main-egodex.toml)."""
     from thinkjepa_cache.pipeline import pipeline_dir
 
     p = Path(grid)
     if p.is_file():
         return p
-    shipped = Path(str(pipeline_dir())) / (grid if grid.endswith(".toml") else f"{grid}.toml")
-    if shipped.is_file():
-        return shipped
-    names = sorted(f.stem for f in Path(str(pipeline_dir())).glob("grid-*.toml"))
+    shipped = Path(str(pipeline_dir())) / "grids"
+    if (shipped / f"{grid}.toml").is_file():
+        return shipped / f"{grid}.toml"
+    names = sorted(f.stem for f in shipped.glob("*.toml"))
     raise UserError(f"grid {grid!r}: no such file, and not one of the shipped grids ({', '.join(names)})")
 
 
 @grid_app.command("run")
 def run(
-    grid: str = typer.Argument(..., help="A grid TOML file, or a shipped grid's name (pipelines/grid-*.toml)."),
+    grid: str = typer.Argument(..., help="A grid TOML file, or a shipped grid's name (pipelines/grids/*.toml)."),
     store: str = typer.Option(..., help="The stage-one store every row trains on (a path or an fsspec URL)."),
     out: Path = typer.Option(..., help="Output folder: one run folder per row and seed, grid.json, grid.jsonl."),
     device: str = typer.Option("auto", help="auto | cpu | cuda[:N]; on a cluster each worker takes GPU k mod count."),

@@ -10,7 +10,6 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from thinkjepa_cache.errors import UserError
 
 from ..config import PREDICTOR_MODELS, TrainConfig
 from ..layout import Layout
