@@ -3,6 +3,7 @@ and tabulated through the real CLI, in-process and as an installed `thinkjepa.ta
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -16,7 +17,7 @@ import torch
 from torch import nn
 
 from conftest import run_main
-from thinkjepa_cache.store import ArraySpec, Store
+from thinkjepa_cache.store import Store, TargetSpec
 from thinkjepa_train.synthetic import write_synthetic_store
 from thinkjepa_train.tasks import Accumulator, Task, get_task, register, reported_metrics
 
@@ -55,7 +56,7 @@ class Score(Task):
         return ["targets/score"]
 
     def item(self, ds, i, w):
-        return {"score": torch.tensor(ds.task_data["targets/score"][i], dtype=torch.float32)}
+        return {"score": torch.tensor(ds.data.task_data["targets/score"][i], dtype=torch.float32)}
 
     def head(self, cfg, layout, predicts):
         return ScoreHead(layout.dim)
@@ -82,13 +83,14 @@ def score_store(path: Path, tmp: Path) -> tuple[str, np.ndarray]:
     src = Store.open(write_synthetic_store(tmp / "src.zarr", n=64, seed=3))
     past = src.read("vjepa/past", slice(None))  # [N, tp, P, D]
     score = (past[..., :4].mean((1, 2, 3)) * 4.0).astype(np.float32)  # [N]
-    specs = list(src.schema().values()) + [ArraySpec("targets/score", (), "float32")]
-    attrs = {k: v for k, v in src.attrs.items() if k in ("dataset", "layers", "prompt", "dtype", "special_ids", "build")}
+    dims = src.header.dims
+    dims = dataclasses.replace(dims, targets={**dims.targets, "score": TargetSpec((), "float32", ())})
+    header = dataclasses.replace(src.header, task="score", dims=dims)
     samples = {c: src.strings(c).tolist() for c in ("sample_id", "split", "source")}
-    dst = Store.create(str(path), specs, src.num_samples, src.shard_samples, 3, {**attrs, "task": "score"}, samples=samples)
+    dst = Store.create(str(path), header, 3, samples=samples)
     for sh in range(dst.num_shards):
         lo, hi = dst.shard_range(sh)
-        rows = {sp.name: np.asarray(src.zarr_array(sp.name)[lo:hi]) for sp in specs
+        rows = {sp.name: np.asarray(src.zarr_array(sp.name)[lo:hi]) for sp in header.schema()
                 if sp.name not in ("done", "failed", "targets/score")}
         dst.write_shard(sh, {**rows, "targets/score": score[lo:hi]}, np.ones(hi - lo, bool), np.zeros(hi - lo, bool),
                         [""] * (hi - lo))

@@ -26,7 +26,7 @@ from .encoders.vjepa import VJEPAEncoder
 from .errors import SampleError, UserError
 from .lease import store_lease
 from .pipeline import Pipeline
-from .store import (ArraySpec, Store, StoreDims, config_difference, delete, encode, exists, fingerprint, location,
+from .store import (ArraySpec, Store, StoreDims, StoreHeader, config_difference, delete, encode, exists, fingerprint, location,
                     store_schema, stream_means)
 
 
@@ -149,17 +149,12 @@ def open_or_create(loc: str, pipe: Pipeline, models: Models, rows: list[dict], o
             raise UserError(f"{loc} was built with a different config ({diff[0]}"
                             f"{f'; and {len(diff) - 1} more' if len(diff) > 1 else ''}); pass --overwrite or use another --store")
         return store
-    v = pipe.vlm
-    attrs = {"dataset": pipe.dataset.name, "task": pipe.dataset.task, "build": config, "layers": v.layers,
-             "prompt": v.prompt, "dtype": pipe.store.dtype, "models": models.identity(),
-             "special_ids": models.vlm.special_ids,
-             "layer_semantics": "vlm layer l = the raw output of decoder layer l (a forward hook), before any final norm",
-             "means": "vlm/<stream>_mean: float32 mean over the sample's valid tokens of the unrounded states; "
-                      "_nospan: the same with the thinking span (<think> .. </think>, markers included) left out"}
+    header = StoreHeader(pipe.dataset.name, pipe.dataset.task, store_dims(pipe, models), len(rows),
+                         min(pipe.store.shard_samples, len(rows)), tuple(pipe.vlm.layers), pipe.vlm.prompt,
+                         models.identity(), models.vlm.special_ids, config)
     samples = {"sample_id": [r["sample_id"] for r in rows], "split": [r["split"] for r in rows],
                "source": [r["video"] for r in rows]}
-    return Store.create(loc, array_specs(pipe, models), len(rows), pipe.store.shard_samples, pipe.store.clevel,
-                        attrs, samples=samples)
+    return Store.create(loc, header, pipe.store.clevel, samples=samples)
 
 
 class DecodeAhead:

@@ -15,14 +15,19 @@ from .store.schema import STRING_ARRAYS_V1
 def store_info(loc) -> str:
     st = Store.open(loc)
     done, failures = st.done_mask(), st.failures()
-    a = st.attrs
-    lines = [f"{st.location}: {a['format']} v{a['format_version']}, dataset {a.get('dataset')}, task {a.get('task')}",
-             f"samples: {st.num_samples} total, {int(done.sum())} done, {len(failures)} failed, "
-             f"{st.num_samples - int(done.sum()) - len(failures)} pending; shard {st.shard_samples} samples",
-             f"models: {json.dumps(a.get('models'))}",
-             f"layers: {a.get('layers')}  prompt: {a.get('prompt')!r}  dtype: {a.get('dtype')}"
+    h = st.header
+    d = h.dims
+    lines = [f"{st.location}: thinkjepa-store v{h.format_version}, dataset {h.dataset}, task {h.task}",
+             f"samples: {h.num_samples} total, {int(done.sum())} done, {len(failures)} failed, "
+             f"{h.num_samples - int(done.sum()) - len(failures)} pending; shard {h.shard_samples} samples",
+             f"window: {d.past_steps} past + {d.future_steps} future latent steps ({d.past_frames} + {d.future_frames} "
+             f"frames), {d.patches} patches x {d.dim}; VLM: {d.vlm_frames} frames, {d.enc_tokens} prefill + "
+             f"{d.ar_tokens} thinking tokens x {d.vlm_dim}",
+             f"models: {json.dumps(h.models)}",
+             f"layers: {list(h.layers)}  prompt: {h.prompt!r}  dtype: {d.logical_dtype}"
              f"  tokens: {'kept' if st.has('vlm/enc') else 'not stored (means only)'}",
-             f"created {a.get('created')} by thinkjepa {a.get('thinkjepa_version', a.get('package_version'))}", "arrays:"]
+             f"created {h.created} by thinkjepa {h.thinkjepa_version}"
+             + (f" (upgraded from v{h.upgraded_from})" if h.upgraded_from else ""), "arrays:"]
     if st.version < 2:
         lines.insert(1, f"format v1: readable; `thinkjepa-cache upgrade {st.location}` adds the cached guidance means")
     rows = []

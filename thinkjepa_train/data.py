@@ -26,9 +26,10 @@ def resolve_task(cfg: TrainConfig, store: Store) -> Task:
     """--task, else the task the store records (every store records its pipeline's task)."""
     if cfg.task:
         return get_task(cfg.task)
-    stored = store.attrs.get("task", "")
+    stored = store.header.task
     if stored not in task_names():
-        raise UserError(f"{store.location}: cannot tell the task from the store (dataset {store.attrs.get('dataset')!r}); pass --task")
+        raise UserError(f"{store.location}: cannot tell the task from the store (dataset {store.header.dataset!r}, "
+                        f"task {stored!r}); pass --task, or register that task (docs/tasks.md)")
     return get_task(stored)
 
 
@@ -81,7 +82,7 @@ def select_layers(spec: str, stored: list[int]) -> list[int]:
 
 def think_ids(store: Store, pair: bool = False) -> list[int]:
     """The <think>/</think> ids from the store's special_ids attribute (pair: both, in that order)."""
-    ids = (store.attrs.get("special_ids") or {}).get("think")
+    ids = store.header.special_ids.get("think")
     if not ids or (pair and len(ids) != 2):
         raise UserError(f"{store.location}: the store does not record the <think> and </think> token ids; "
                         "pass --drop-tokens as ids")
@@ -97,15 +98,31 @@ def drop_ids(spec: str, store: Store) -> list[int]:
 
 
 class StoreData:
-    """One store opened for training: checks, layout, split indices and the small arrays in memory."""
+    """One store opened for training: its header, the checks, the layout, split indices and the small
+    arrays in memory. Shapes come from the header, never from the arrays."""
 
     def __init__(self, cfg: TrainConfig):
         self.path = location(cfg.store)
         store = Store.open(self.path)
+        self.header = store.header
         self.cfg, self.task = cfg, resolve_task(cfg, store)
         self.plan = guidance_plan(cfg, store)
         self.reads = required_arrays(cfg, self.task, self.plan)
-        missing = [a for a in self.reads if not store.has(a)]
+        self._check_arrays(store)
+        self.fingerprint = {"path": str(self.path), "created": self.header.created, "build": fingerprint(self.header.build)}
+        self.done = store.done_mask()
+        self.split = store.strings("split")
+        self.sample_id = store.strings("sample_id")
+        self.shard_samples = self.header.shard_samples
+        self.tp_all = self.header.dims.past_steps
+        self._guidance_inputs(store)
+        self.task_data = self.task.load(store, cfg)  # the task's small arrays and flags
+        self.layout = self._layout()
+
+    def _check_arrays(self, store: Store) -> None:
+        """Every array this run reads is in the store, and its committed shards exist; each gap is a
+        UserError that says how to get what is missing."""
+        cfg, missing = self.cfg, [a for a in self.reads if not store.has(a)]
         if any(a in ("vlm/enc", "vlm/ar") for a in missing) and store.has("vlm/enc_mean"):
             why = "--conditioning xattn" if cfg.conditioning == "xattn" else f"--drop-tokens {cfg.drop_tokens!r} / --enc-tokens"
             raise UserError(f"{self.path}: the store was built without VLM tokens (means only), which {why} needs; "
@@ -124,58 +141,55 @@ class StoreData:
         if bad:
             raise UserError(f"{self.path}: {bad[0]}{f' (and {len(bad) - 1} more)' if len(bad) > 1 else ''}; "
                             "run `thinkjepa-cache verify` and rebuild the store")
-        self.attrs = store.attrs
-        self.fingerprint = {"path": str(self.path), "created": self.attrs.get("created"),
-                            "build": fingerprint(self.attrs.get("build", {}))}
-        self.done = store.done_mask()
-        self.split = store.strings("split")
-        self.sample_id = store.strings("sample_id")
-        self.shard_samples = store.shard_samples
-        _, tp_all, p, d = store.shape("vjepa/past")
-        tf_all = store.shape("vjepa/future")[1]
-        fps = store.shape("frames/past")[1] // tp_all
+
+    def _guidance_inputs(self, store: Store) -> None:
+        """The VLM layers, dropped token ids, thinking-span markers and (for streams read as tokens) the
+        token ids and lengths, loaded once."""
+        cfg = self.cfg
+        self.layer_index: list[int] = []
+        self.drop: list[int] = []
+        self.span: list[int] = []  # [<think>, </think>] ids with --drop-tokens think-span
+        self.small: dict[str, np.ndarray] = {}
+        if not uses_vlm(cfg) or cfg.sources == ["vision"]:  # the vision stream is one level of tokens
+            return
+        token_streams = [s for s, name in self.plan.items() if name == f"vlm/{s}"]  # read as tokens
+        self.layer_index = select_layers(cfg.layers, list(self.header.layers))
+        self.drop = drop_ids(cfg.drop_tokens, store)
+        if cfg.drop_tokens == "think-span" and token_streams:  # the cached _nospan means need no span here
+            self.span = think_ids(store, pair=True)
+        # token ids of the streams guidance reads; both streams with think-span, which is found across them
+        for s in ["enc", "ar"] if self.span else token_streams:
+            self.small[f"{s}_len"] = store.read(f"vlm/{s}_len", slice(None))
+            self.small[f"{s}_ids"] = store.read(f"vlm/{s}_ids", slice(None))
+
+    def _layout(self) -> Layout:
+        """The shapes the model is built for: the header's dims cut to the run's window and streams."""
+        cfg, h, d = self.cfg, self.header, self.header.dims
+        tp_all, tf_all, fps = d.past_steps, d.future_steps, h.frames_per_step
         tp = cfg.past_steps or tp_all
         tf = cfg.future_steps or self.task.future_steps(cfg, tp, tf_all)
         if tp > tp_all or tf > tf_all:
             raise UserError(f"--past-steps {tp} / --future-steps {tf}: the store holds {tp_all} past and {tf_all} future steps")
         self.task.check_future_steps(tf, tf_all)
-        g = int(round(p ** 0.5))
-        if g * g != p:
-            raise UserError(f"{self.path}: {p} patches per step is not a square grid")
-        self.layer_index: list[int] = []
-        self.drop: list[int] = []
-        self.span: list[int] = []  # [<think>, </think>] ids with --drop-tokens think-span
+        g = int(round(d.patches ** 0.5))
+        if g * g != d.patches:
+            raise UserError(f"{self.path}: {d.patches} patches per step is not a square grid")
         dc = s_enc = s_ar = 0
-        stored_layers = list(self.attrs.get("layers", []))
-        vision = cfg.sources == ["vision"]
-        token_streams = [s for s, name in self.plan.items() if s != "vision" and name == f"vlm/{s}"]  # read as tokens
-        if uses_vlm(cfg) and not vision:
-            self.layer_index = select_layers(cfg.layers, stored_layers)
-            self.drop = drop_ids(cfg.drop_tokens, store)
-            if cfg.drop_tokens == "think-span" and token_streams:  # the cached _nospan means need no span here
-                self.span = think_ids(store, pair=True)
-            dc = store.shape(self.plan[cfg.sources[0]])[-1]
-            s_enc = store.shape("vlm/enc_ids")[1] if "enc" in cfg.sources else 0
-            s_ar = store.shape("vlm/ar_ids")[1] if "ar" in cfg.sources else 0
-        elif uses_vlm(cfg):  # one level of vision-tower tokens [S_vis, Dc]
-            _, s_enc, dc = store.shape("vlm/vision")
-        self.small: dict[str, np.ndarray] = {}
-        # token ids of the streams guidance reads; both streams with think-span, which is found across them
-        streams = ["enc", "ar"] if self.span else token_streams
-        for s in streams:
-            self.small[f"{s}_len"] = store.read(f"vlm/{s}_len", slice(None))
-            self.small[f"{s}_ids"] = store.read(f"vlm/{s}_ids", slice(None))
-        self.task_data = self.task.load(store, cfg)  # the task's small arrays and flags
+        if uses_vlm(cfg) and cfg.sources == ["vision"]:  # [S_vis, Dc] vision-tower tokens
+            s_enc, dc = d.vision[0], d.vlm_dim
+        elif uses_vlm(cfg):
+            dc = d.vlm_dim
+            s_enc = d.enc_tokens if "enc" in cfg.sources else 0
+            s_ar = d.ar_tokens if "ar" in cfg.sources else 0
         joints = 0
-        if store.has("targets/trajectory"):
-            traj = store.shape("targets/trajectory")
-            if traj[1] != (tp_all + tf_all) * fps:
-                raise UserError(f"{self.path}: targets/trajectory has {traj[1]} frames, expected past + future "
+        traj = d.targets.get("trajectory")
+        if traj is not None:  # [frames, J, 3]
+            if traj.shape[0] != (tp_all + tf_all) * fps:
+                raise UserError(f"{self.path}: targets/trajectory has {traj.shape[0]} frames, expected past + future "
                                 f"= {(tp_all + tf_all) * fps}")
-            joints = traj[2]
-        self.layout = Layout(tp, tf, tf_all, p, (g, g), d, fps, tuple(stored_layers[i] for i in self.layer_index), dc,
-                             s_enc, s_ar, joints, **self.task.layout_fields(store, fps))
-        self.tp_all = tp_all
+            joints = traj.shape[1]
+        return Layout(tp, tf, tf_all, d.patches, (g, g), d.dim, fps, tuple(h.layers[i] for i in self.layer_index), dc,
+                      s_enc, s_ar, joints, **self.task.layout_fields(h))
 
     def indices(self, split: str) -> np.ndarray:
         """Committed samples of one split, in store order."""
@@ -208,18 +222,21 @@ class SampleDataset(Dataset):
 
     def __init__(self, data: StoreData, indices: np.ndarray, full_future: bool = False,
                  vlm_from: np.ndarray | None = None):
-        self.path, self.cfg, self.task, self.layout = data.path, data.cfg, data.task, data.layout
-        self.task_data = data.task_data
+        self.data = data  # the opened store: header, config, task, layout, small arrays (no open handles)
         self.indices = indices
         self.vlm_from = vlm_from  # per position: the sample whose VLM features it reads (None = its own)
-        self.small, self.layer_index, self.drop, self.span = data.small, data.layer_index, data.drop, data.span
-        self.plan, self.reads = data.plan, data.reads
-        self.tp_all, self.shard_samples = data.tp_all, data.shard_samples
         self.full_future = full_future  # rollout evaluation reads every stored future step
-        self.done, self.sample_id = data.done, data.sample_id
         self._store: Store | None = None
         self._shard: dict[str, tuple[int, torch.Tensor]] = {}  # per array: (shard, its rows)
         self.memory: dict[str, dict[int, torch.Tensor]] | None = None  # hold_in_memory: every shard, per array
+
+    @property
+    def layout(self) -> Layout:
+        return self.data.layout
+
+    @property
+    def shard_samples(self) -> int:
+        return self.data.shard_samples
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -227,25 +244,25 @@ class SampleDataset(Dataset):
     @property
     def store(self) -> Store:
         if self._store is None:
-            self._store = Store.open(self.path)
+            self._store = Store.open(self.data.path)
         return self._store
 
     def _read_shard(self, name: str, sh: int) -> torch.Tensor:
         lo = sh * self.shard_samples
         rows = self.store.read_tensor(name, lo, lo + self.shard_samples)
-        if rows.is_floating_point() and (name.startswith(("vjepa/", "vlm/")) or name in self.task.finite_arrays):
+        if rows.is_floating_point() and (name.startswith(("vjepa/", "vlm/")) or name in self.data.task.finite_arrays):
             self._check_finite(name, lo, rows)
         return rows
 
     def _check_finite(self, name: str, lo: int, rows: torch.Tensor) -> None:
         """Model inputs must be finite: a NaN would train every weight to NaN. Checked once per shard read,
         on the committed rows (a failed sample's rows hold pad values and are never read)."""
-        bad = ~torch.isfinite(rows).flatten(1).all(1) & torch.from_numpy(self.done[lo:lo + len(rows)])
+        bad = ~torch.isfinite(rows).flatten(1).all(1) & torch.from_numpy(self.data.done[lo:lo + len(rows)])
         if bad.any():
             idx = (torch.nonzero(bad).flatten() + lo).tolist()
-            ids = ", ".join(f"{i} ({self.sample_id[i]})" for i in idx[:5])
-            raise RuntimeFailure(f"{self.path}: {name} holds non-finite values in {len(idx)} committed sample(s): {ids}"
-                                 f"{' ...' if len(idx) > 5 else ''}; run `thinkjepa-cache verify {self.path}` and "
+            ids = ", ".join(f"{i} ({self.data.sample_id[i]})" for i in idx[:5])
+            raise RuntimeFailure(f"{self.data.path}: {name} holds non-finite values in {len(idx)} committed sample(s): {ids}"
+                                 f"{' ...' if len(idx) > 5 else ''}; run `thinkjepa-cache verify {self.data.path}` and "
                                  "rebuild those samples (nothing was trained on them)")
 
     def row(self, name: str, i: int) -> torch.Tensor:
@@ -266,8 +283,8 @@ class SampleDataset(Dataset):
 
     def lazy_arrays(self) -> list[str]:
         """The arrays read per sample through `row` (the small ones are loaded once by StoreData)."""
-        per_sample = self.task.arrays(self.cfg)
-        return [n for n in self.reads if n in per_sample or n.startswith(("vjepa/", "vlm/")) and not n.endswith(("_len", "_ids"))]
+        per_sample = self.data.task.arrays(self.data.cfg)
+        return [n for n in self.data.reads if n in per_sample or n.startswith(("vjepa/", "vlm/")) and not n.endswith(("_len", "_ids"))]
 
     def memory_bytes(self) -> int:
         """Bytes the split's lazily read arrays take when held whole (for --in-memory)."""
@@ -287,36 +304,36 @@ class SampleDataset(Dataset):
 
     def spans(self, i: int) -> dict[str, np.ndarray]:
         """Per stream, the tokens of sample i inside a thinking span (--drop-tokens think-span)."""
-        sm = self.small
-        enc, ar = thinking_span(sm["enc_ids"][i], int(sm["enc_len"][i]), sm["ar_ids"][i], int(sm["ar_len"][i]), *self.span)
+        sm = self.data.small
+        enc, ar = thinking_span(sm["enc_ids"][i], int(sm["enc_len"][i]), sm["ar_ids"][i], int(sm["ar_len"][i]), *self.data.span)
         return {"enc": enc, "ar": ar}
 
     def vlm(self, i: int, stream: str, spans: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         """Per-layer means [L, Dc] (cached in the store, or reduced here from the tokens), or tokens
         [L, S, Dc] and mask [S] for xattn; the vision stream is one level of every vision-tower token."""
-        name = self.plan[stream]
+        name = self.data.plan[stream]
         if stream == "vision":
             states = self.row(name, i).float()[None]  # [1, S_vis, Dc]
             return self._reduce(stream, states, torch.ones(states.shape[1], dtype=torch.bool))
         if name != f"vlm/{stream}":  # a cached mean
-            return {f"{stream}_mean": self.row(name, i)[self.layer_index].float()}  # [L, Dc]
-        n = int(self.small[f"{stream}_len"][i])
-        ids = self.small[f"{stream}_ids"][i]
+            return {f"{stream}_mean": self.row(name, i)[self.data.layer_index].float()}  # [L, Dc]
+        n = int(self.data.small[f"{stream}_len"][i])
+        ids = self.data.small[f"{stream}_ids"][i]
         keep = np.arange(len(ids)) < n
-        if stream == "enc" and self.cfg.enc_tokens:
-            keep &= np.arange(len(ids)) < self.cfg.enc_tokens  # --enc-tokens N: the first N prefill tokens
-        if self.drop:
-            keep &= ~np.isin(ids, self.drop)
+        if stream == "enc" and self.data.cfg.enc_tokens:
+            keep &= np.arange(len(ids)) < self.data.cfg.enc_tokens  # --enc-tokens N: the first N prefill tokens
+        if self.data.drop:
+            keep &= ~np.isin(ids, self.data.drop)
         if stream in spans:
             keep &= ~spans[stream]
-        states = self.row(name, i)[self.layer_index].float()  # [L, S, Dc]
+        states = self.row(name, i)[self.data.layer_index].float()  # [L, S, Dc]
         return self._reduce(stream, states, torch.from_numpy(keep))
 
     def _reduce(self, stream: str, states: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:
         """Tokens and mask for xattn (tokens left out are hard-zeroed, not only masked), else the masked
         mean per level [L, Dc]."""
         w = mask.to(states.dtype)
-        if self.cfg.conditioning == "xattn" and self.cfg.model in PREDICTOR_MODELS:
+        if self.data.cfg.conditioning == "xattn" and self.data.cfg.model in PREDICTOR_MODELS:
             return {f"{stream}_tok": states * w[None, :, None], f"{stream}_mask": mask}
         mean = (states * w[None, :, None]).sum(1) / w.sum().clamp(min=1.0)  # [L, Dc]
         return {f"{stream}_mean": mean}
@@ -326,16 +343,16 @@ class SampleDataset(Dataset):
         lay = self.layout
         tp, tf = lay.past_steps, (lay.stored_future_steps if self.full_future else lay.future_steps)
         item: dict[str, torch.Tensor] = {"index": torch.tensor(i)}
-        item["past"] = self.row("vjepa/past", i)[self.tp_all - tp:].clone()  # [tp, P, D], a copy: not a view of the shard
+        item["past"] = self.row("vjepa/past", i)[self.data.tp_all - tp:].clone()  # [tp, P, D], a copy: not a view of the shard
         item["future"] = self.row("vjepa/future", i)[:tf].clone()  # [tf, P, D]
-        if uses_vlm(self.cfg):
+        if uses_vlm(self.data.cfg):
             j = i if self.vlm_from is None else int(self.vlm_from[k])
-            spans = self.spans(j) if self.span else {}
-            for s in self.cfg.sources:
+            spans = self.spans(j) if self.data.span else {}
+            for s in self.data.cfg.sources:
                 item.update(self.vlm(j, s, spans))
         f = lay.frames_per_step
-        window = Window((self.tp_all - tp) * f, self.tp_all * f, (self.tp_all + tf) * f, tp, tf)  # dense frames
-        item.update(self.task.item(self, i, window))
+        window = Window((self.data.tp_all - tp) * f, self.data.tp_all * f, (self.data.tp_all + tf) * f, tp, tf)  # dense frames
+        item.update(self.data.task.item(self, i, window))
         return item
 
 

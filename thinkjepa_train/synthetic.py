@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from thinkjepa_cache.store import Store, StoreDims, TargetSpec, encode, store_schema, stream_means
+from thinkjepa_cache.store import Store, StoreDims, StoreHeader, TargetSpec, encode, stream_means
 
 THINK_IDS = [7, 8]  # stand-ins for <think>, </think>
 
@@ -34,14 +34,14 @@ def write_synthetic_store(path, n: int = 64, past_steps: int = 2, future_steps: 
                "actions": TargetSpec((n_frames, action_dim), "float32", ("frame", "action_dim"))}
     dims = StoreDims(past_steps, future_steps, p, dim, L, vlm_dim, enc_tokens, ar_tokens, tp_f, tf_f, tp_f,
                      keep_tokens=keep_tokens, targets=targets, compress_features=compress_features)
-    attrs = {"dataset": "synthetic", "task": task, "layers": list(layers), "prompt": "Describe this video.",
-             "dtype": "bfloat16", "special_ids": {"think": THINK_IDS},
-             "build": {"synthetic": dict(n=n, seed=seed, signal=signal, permute_vlm=permute_vlm)}}
+    header = StoreHeader("synthetic", task, dims, n, min(shard_samples, n), tuple(layers), "Describe this video.",
+                         {"vjepa": "synthetic", "vlm": "synthetic"}, {"think": THINK_IDS},
+                         {"synthetic": dict(n=n, seed=seed, signal=signal, permute_vlm=permute_vlm)})
     split = np.array(["train"] * n, dtype=object)
     split[int(0.6 * n):int(0.8 * n)] = "val"
     split[int(0.8 * n):] = "test"
     samples = {"sample_id": [f"s{i:04d}" for i in range(n)], "split": split.tolist(), "source": [""] * n}
-    store = Store.create(str(path), store_schema(dims), n, shard_samples, 3, attrs, samples=samples)
+    store = Store.create(str(path), header, 3, samples=samples)
     label = np.arange(n) % 2
     rng.shuffle(label)
     direction = rng.standard_normal(vlm_dim).astype(np.float32)

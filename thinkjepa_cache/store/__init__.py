@@ -1,13 +1,14 @@
 """The store package: the schema (one home for every array's shape, dtype and dimension names), the
-Zarr reader/writer, per-sample string tables, lazy views and the v1 -> v2 upgrade. Stage two imports
+Zarr reader/writer, per-sample string tables, lazy views, the typed header and the v1 -> v2 upgrade. Stage two imports
 stage one's data only through here."""
 
 from .codec import decode, encode, to_tensor
 from .core import Store, config_difference, delete, exists, fingerprint, is_url, location
+from .header import StoreHeader
 from .schema import FORMAT, FORMAT_VERSION, ArraySpec, StoreDims, TargetSpec, storage_dtype, store_schema
 from .tokens import stream_means, thinking_span
 from .views import dask_array, open_xarray
 
-__all__ = ["ArraySpec", "FORMAT", "FORMAT_VERSION", "Store", "StoreDims", "TargetSpec", "config_difference", "dask_array",
-           "decode", "delete", "encode", "exists", "fingerprint", "is_url", "location", "open_xarray", "storage_dtype",
+__all__ = ["ArraySpec", "FORMAT", "FORMAT_VERSION", "Store", "StoreDims", "StoreHeader", "TargetSpec", "config_difference",
+           "dask_array", "decode", "delete", "encode", "exists", "fingerprint", "is_url", "location", "open_xarray", "storage_dtype",
            "store_schema", "stream_means", "thinking_span", "to_tensor"]

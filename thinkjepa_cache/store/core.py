@@ -11,7 +11,6 @@ recreates it. Layout and attributes: docs/store.md.
 
 from __future__ import annotations
 
-import datetime as _dt
 import errno
 import hashlib
 import json
@@ -23,12 +22,11 @@ from zarr.codecs import BloscCodec, Crc32cCodec
 from zarr.core.buffer import default_buffer_prototype
 from zarr.core.sync import sync
 
-from .. import __version__
 from ..errors import CorruptData, RuntimeFailure, UserError, storage_problem
 from . import tables
 from .codec import decode, to_tensor
-from .schema import (FORMAT, FORMAT_VERSION, SAMPLE_COLUMNS, SMALL_BYTES, STRING_ARRAYS_V1, ArraySpec,
-                     schema_from_json, schema_to_json)
+from .header import StoreHeader
+from .schema import FORMAT, FORMAT_VERSION, SAMPLE_COLUMNS, SMALL_BYTES, STRING_ARRAYS_V1, ArraySpec
 
 CREATING = "thinkjepa_creating"
 # Zarr skips chunks equal to the fill value; a committed shard must exist as an object (a missing one is
@@ -149,22 +147,24 @@ class Store:
         self.root = group
         self.kv = group.store
         self._arrays: dict[str, zarr.Array] = {}
+        self._header: StoreHeader | None = None
 
     def __repr__(self) -> str:
         return f"Store({self.location!r})"
 
     # ---- creation and opening -------------------------------------------------------------
     @classmethod
-    def create(cls, loc, specs: list[ArraySpec], num_samples: int, shard_samples: int, clevel: int,
-               attrs: dict, samples: dict[str, list[str]] | None = None) -> "Store":
-        """Allocate every array (no sample written yet), write the per-sample table, and commit the
-        root attributes (build config, provenance, schema) last: a build killed while creating leaves
-        a root marked `thinkjepa_creating`, which a rerun recreates."""
+    def create(cls, loc, header: StoreHeader, clevel: int, samples: dict[str, list[str]] | None = None) -> "Store":
+        """Allocate every array of the header's schema (no sample written yet), write the per-sample
+        table, and commit the header (root attributes) last: a build killed while creating leaves a root
+        marked `thinkjepa_creating`, which a rerun recreates."""
         loc = location(loc)
+        num_samples, s = header.num_samples, header.shard_samples
+        if not 1 <= s <= max(1, num_samples):
+            raise ValueError(f"shard_samples {s} for {num_samples} samples")
         root = zarr.open_group(store=kv_store(loc, read_only=False), mode="w", zarr_format=3,
                                attributes={CREATING: True})
-        s = min(shard_samples, num_samples)
-        for sp in specs:  # allocation only: rows are written through _array, which writes every chunk
+        for sp in header.schema():  # allocation only: rows are written through _array, which writes every chunk
             small = int(np.prod(sp.shape)) * np.dtype(sp.dtype).itemsize < SMALL_BYTES  # indices, lengths, labels
             chunks = (s if small else 1, *sp.shape)
             root.create_array(sp.name, shape=(num_samples, *sp.shape), dtype=sp.dtype, chunks=chunks,
@@ -175,11 +175,7 @@ class Store:
         samples = samples or {c: [""] * num_samples for c in SAMPLE_COLUMNS}
         tables.write_node(root, num_samples, s, chunk_codecs(True, clevel))  # a leaf: Zarr readers pass the files quietly
         put_bytes(root.store, tables.SAMPLES, tables.encode_table({"sample": np.arange(num_samples), **samples}))
-        full = json.loads(json.dumps({
-            "format": FORMAT, "format_version": FORMAT_VERSION, "thinkjepa_version": __version__,
-            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-            "num_samples": num_samples, "shard_samples": s, **attrs, "schema": schema_to_json(specs),
-        }, default=str))
+        full = json.loads(json.dumps(header.to_attrs(), default=str))
         root.attrs.put({**full, "attrs_sha256": fingerprint(full)})  # the commit of creation
         return cls(loc, root)
 
@@ -217,6 +213,7 @@ class Store:
         if mode != "r" and version < FORMAT_VERSION and not attrs.get("upgrading"):
             raise UserError(f"{loc}: store format v{version} can be read but not written; run "
                             f"`thinkjepa-cache upgrade {loc}` or rebuild with --overwrite")
+        st.header  # parsed strictly here: a bad header stops every command at open
         return st
 
     @staticmethod
@@ -234,10 +231,23 @@ class Store:
     def attrs(self) -> dict:
         return dict(self.root.attrs)
 
+    @property
+    def header(self) -> StoreHeader:
+        """The typed header (docs/store.md); v1 stores, which recorded no schema, get one from their arrays."""
+        if self._header is None:
+            if "schema" in self.root.attrs:
+                self._header = StoreHeader.from_attrs(self.attrs, self.location)
+            else:
+                from .upgrade import v1_header
+
+                self._header = v1_header(self)
+        return self._header
+
     def put_attrs(self, attrs: dict) -> None:
         """Replace the root attributes (with their hash): one write of the root zarr.json."""
         attrs = {k: v for k, v in attrs.items() if k != "attrs_sha256"}
         self.root.attrs.put({**attrs, "attrs_sha256": fingerprint(attrs)})
+        self._header = None
 
     @property
     def version(self) -> int:
@@ -254,7 +264,7 @@ class Store:
     def schema(self) -> dict[str, ArraySpec]:
         """The schema the store was built with (v2), or for a v1 store the arrays' own shapes and dtypes."""
         if "schema" in self.root.attrs:
-            return {sp.name: sp for sp in schema_from_json(self.root.attrs["schema"])}
+            return {sp.name: sp for sp in self.header.schema()}
         out = {}
         for name, arr in self._walk().items():
             if arr.dtype.kind in "OTU" or name in STRING_ARRAYS_V1 or name == tables.NODE:

@@ -11,6 +11,7 @@ states: they agree within bf16 rounding (tests/test_store.py).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -22,7 +23,8 @@ from ..errors import UserError
 from . import tables
 from ..lease import store_lease
 from .core import Store, chunk_codecs, get_bytes, kv_store, location, put_bytes
-from .schema import FORMAT_VERSION, STRING_ARRAYS_V1, ArraySpec, StoreDims, TargetSpec, schema_to_json, store_schema
+from .header import StoreHeader
+from .schema import FORMAT_VERSION, STRING_ARRAYS_V1, StoreDims, TargetSpec
 from .tokens import stream_means
 
 
@@ -48,16 +50,28 @@ def _targets(st: Store) -> dict[str, TargetSpec]:
     return out
 
 
-def v2_schema(st: Store) -> list[ArraySpec]:
-    """The v2 schema of a v1 store, from its arrays' shapes (it always kept the tokens)."""
+def v1_dims(st: Store) -> StoreDims:
+    """The dims of a v1 store, which recorded no schema: from its arrays' shapes (it always kept the tokens)."""
     past, fut, enc, ar = (st.shape(n) for n in ("vjepa/past", "vjepa/future", "vlm/enc", "vlm/ar"))
     vision = (st.shape("vlm/vision")[1], st.shape("vlm/deepstack")[1]) if st.has("vlm/vision") else None
     think = (st.attrs.get("special_ids") or {}).get("think", [])
-    dims = StoreDims(past[1], fut[1], past[2], past[3], enc[1], enc[3], enc[2], ar[2],
+    return StoreDims(past[1], fut[1], past[2], past[3], enc[1], enc[3], enc[2], ar[2],
                      st.shape("frames/past")[1], st.shape("frames/future")[1], st.shape("frames/vlm")[1],
                      logical_dtype=st.on_disk("vjepa/past")[1] or st.on_disk("vjepa/past")[0],
                      keep_tokens=True, span_means=len(think) == 2, vision=vision, targets=_targets(st))
-    return store_schema(dims)
+
+
+def v1_header(st: Store) -> StoreHeader:
+    """A v1 store's header: its recorded keys, dims from its arrays (v1_dims)."""
+    a = st.attrs
+    try:
+        return StoreHeader(a["dataset"], a["task"], v1_dims(st), int(a["num_samples"]), int(a["shard_samples"]),
+                           tuple(int(x) for x in a["layers"]), a.get("prompt", ""), a.get("models", {}),
+                           a.get("special_ids") or {}, a.get("build", {}), format_version=int(a["format_version"]),
+                           thinkjepa_version=a.get("thinkjepa_version", a.get("package_version", "")),
+                           created=a.get("created", ""))
+    except KeyError as e:
+        raise UserError(f"{st.location}: the v1 store header lacks {e.args[0]!r}; rebuild the store") from None
 
 
 def _means(st: Store, lo: int, hi: int, think: list[int]) -> dict[str, np.ndarray]:
@@ -77,12 +91,16 @@ def _upgrade(loc: str, progress) -> int:
     st = Store.open(loc)
     if st.version >= FORMAT_VERSION and not st.attrs.get("upgrading"):
         _drop_v1_strings(st)
-        _tables_node(Store.open(loc, mode="r+"))
+        st = Store.open(loc, mode="r+")
+        _tables_node(st)
+        if "dims" not in st.attrs:  # a header from before dims: write it, recovered from the schema
+            st.put_attrs(json.loads(json.dumps(st.header.to_attrs(), default=str)))
         return 0
     st = Store(loc, zarr.open_group(store=kv_store(loc, read_only=False), mode="r+", zarr_format=3, use_consolidated=False))
     if not st.has("vlm/enc"):
         raise UserError(f"{loc}: a v1 store without vlm/enc cannot be upgraded; rebuild it")
-    specs = v2_schema(st)
+    header = v1_header(st)
+    specs = header.schema()
     attrs = st.attrs
     state = attrs.get("upgrading") or {"from": int(attrs["format_version"]), "shards_done": 0}
     st.put_attrs({**attrs, "upgrading": state})  # also drops v1's consolidated metadata (now stale)
@@ -112,10 +130,9 @@ def _upgrade(loc: str, progress) -> int:
         meta = json.loads(get_bytes(st.kv, key))
         meta["dimension_names"] = list(sp.dimension_names)
         put_bytes(st.kv, key, json.dumps(meta, indent=2).encode())
-    final = {k: v for k, v in st.attrs.items() if k not in ("upgrading", "package_version", "attrs_sha256")}
-    final.update(format_version=FORMAT_VERSION, thinkjepa_version=__version__, schema=schema_to_json(specs),
-                 upgraded_from=state["from"])
-    st.put_attrs(final)  # the commit: from here on the store is v2
+    final = dataclasses.replace(header, format_version=FORMAT_VERSION, thinkjepa_version=__version__,
+                                upgraded_from=state["from"])
+    st.put_attrs(json.loads(json.dumps(final.to_attrs(), default=str)))  # the commit: from here on the store is v2
     _drop_v1_strings(Store.open(loc))
     return computed
 

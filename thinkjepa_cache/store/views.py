@@ -40,5 +40,5 @@ def open_xarray(store, group: str):
                                       output_dtypes=[np.float32], keep_attrs=True)
     coords = {"sample_id": ("sample", st.strings("sample_id")), "split": ("sample", st.strings("split"))}
     if "layer" in ds.dims:
-        coords["layer"] = ("layer", np.asarray(st.attrs.get("layers", []), dtype=np.int64))
+        coords["layer"] = ("layer", np.asarray(st.header.layers, dtype=np.int64))
     return ds.assign_coords(coords)

@@ -20,7 +20,7 @@ if TYPE_CHECKING:
     from ..data import SampleDataset
     from ..layout import Layout
     from ..models.world import WorldModel
-    from thinkjepa_cache.store import Store
+    from thinkjepa_cache.store import Store, StoreHeader
 
 
 @dataclass(frozen=True)
@@ -94,8 +94,8 @@ class Task:
     def check_future_steps(self, steps: int, stored: int) -> None:
         """Refuse a block length this task cannot use (a UserError)."""
 
-    def layout_fields(self, store: "Store", frames_per_step: int) -> dict[str, int]:
-        """Task-specific Layout fields (e.g. action_dim)."""
+    def layout_fields(self, header: "StoreHeader") -> dict[str, int]:
+        """Task-specific Layout fields (e.g. action_dim), from the store's header."""
         return {}
 
     def item(self, ds: "SampleDataset", i: int, w: Window) -> dict[str, torch.Tensor]:

@@ -36,7 +36,7 @@ class Contact(Task):
         return {"contact": np.asarray(store.read("targets/contact", slice(None)), dtype=np.float32)}
 
     def item(self, ds, i: int, w: Window) -> dict[str, torch.Tensor]:
-        return {"contact": torch.tensor(ds.task_data["contact"][i])}
+        return {"contact": torch.tensor(ds.data.task_data["contact"][i])}
 
     def needs_predictor(self, cfg) -> bool:
         return cfg.contact_head != "observed"  # observed: the head reads the observed latents only

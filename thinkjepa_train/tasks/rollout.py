@@ -32,8 +32,8 @@ class Rollout(Task):
         if stored % steps:
             raise UserError(f"--future-steps {steps}: rollout blocks must divide the store's {stored} future steps")
 
-    def layout_fields(self, store, frames_per_step: int) -> dict[str, int]:
-        return {"action_dim": store.shape("targets/actions")[-1] * frames_per_step}
+    def layout_fields(self, header) -> dict[str, int]:
+        return {"action_dim": header.dims.targets["actions"].shape[-1] * header.frames_per_step}  # per latent step
 
     def item(self, ds, i: int, w: Window) -> dict[str, torch.Tensor]:
         act = ds.row("targets/actions", i).numpy().astype(np.float32)[w.lo:w.hi]  # [frames, A]

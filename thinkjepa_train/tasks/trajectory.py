@@ -78,8 +78,8 @@ class Trajectory(Task):
         return {"has_valid": store.has("targets/trajectory_valid")}
 
     def item(self, ds, i: int, w: Window) -> dict[str, torch.Tensor]:
-        traj = ds.row(trajectory_array(ds.cfg), i).numpy().astype(np.float32)  # [Tp+Tf frames, J, 3]
-        valid = (ds.row("targets/trajectory_valid", i).numpy().astype(bool) if ds.task_data["has_valid"]
+        traj = ds.row(trajectory_array(ds.data.cfg), i).numpy().astype(np.float32)  # [Tp+Tf frames, J, 3]
+        valid = (ds.row("targets/trajectory_valid", i).numpy().astype(bool) if ds.data.task_data["has_valid"]
                  else np.isfinite(traj).all(-1))  # [frames, J]
         return {"traj_past": torch.from_numpy(traj[w.lo:w.boundary]),
                 "traj": torch.nan_to_num(torch.from_numpy(traj[w.boundary:w.hi])),
