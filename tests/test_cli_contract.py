@@ -68,7 +68,7 @@ BAD_INPUTS = [  # argv -> exit code, fragment of the one-line error
     (["fit", "--task", "trajectory", "--store", "{world_only}"], 2, "--traj-frame world"),
     (["fit", "--config", "{bad_key}"], 2, "unknown key 'learning_rate'"),
     (["fit", "--config", "{bad_type}"], 2, "'lr' must be float"),
-    (["fit", "--config", "{missing}"], 2, "cannot read it"),
+    (["fit", "--config", "{missing}"], 2, "--config file not found"),
     (["eval", "--run", "{nothing}"], 2, "no checkpoint"),
     (["fit", "--store", "{nothing}"], 2, "not a thinkjepa store"),
 ]

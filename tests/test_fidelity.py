@@ -28,7 +28,7 @@ def test_enc_tokens_uses_only_the_first_n_prefill_tokens(syn):
     enc = st.read("vlm/enc", i)  # [L, S, Dc]
     n = int(st.read("vlm/enc_len", i))
     assert n > 4  # the cut matters for this sample
-    assert full.plan["enc"] == "vlm/enc_mean" and cut.plan["enc"] == "vlm/enc"  # no cached mean serves a cut
+    assert full.data.plan["enc"] == "vlm/enc_mean" and cut.data.plan["enc"] == "vlm/enc"  # no cached mean serves a cut
     # the cached mean is over the unrounded states; the stored tokens are their bf16 rounding
     np.testing.assert_allclose(full[k]["enc_mean"].numpy(), enc[:, :n].mean(1), rtol=0, atol=2e-2)
     np.testing.assert_allclose(cut[k]["enc_mean"].numpy(), enc[:, :4].mean(1), rtol=1e-5, atol=1e-6)

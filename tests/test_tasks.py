@@ -161,3 +161,14 @@ def test_a_task_name_is_taken_once():
 
     with pytest.raises(UserError, match="unknown task 'nope'.*docs/tasks.md"):
         get_task("nope")
+
+
+def test_no_task_is_known_by_name_outside_the_task_modules():
+    """What makes a task one file: nothing else in stage two branches on a task's name."""
+    import re
+
+    root = Path(__file__).resolve().parents[1] / "thinkjepa_train"
+    branch = re.compile(r"task\s*(==|!=)|[\"'](contact|trajectory|rollout)[\"']\s*(==|!=|in\b)|(==|!=)\s*[\"'](contact|trajectory|rollout)[\"']")
+    hits = [f"{p.relative_to(root)}:{k}: {line.strip()}" for p in root.rglob("*.py") if "tasks" not in p.parts
+            for k, line in enumerate(p.read_text().splitlines(), 1) if branch.search(line)]
+    assert not hits, hits

@@ -81,7 +81,7 @@ class TrainConfig:
 
         from .tasks import task_names  # tasks of your own register there (docs/tasks.md)
 
-        need(self.task in task_names() or self.task == "", f"--task must be one of {', '.join(task_names())}, got {self.task!r}")
+        need(not self.task or self.task in task_names(), f"--task must be one of {', '.join(task_names())}, got {self.task!r}")
         need(self.model in MODELS, f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
         need(not (self.model == "vlm-only" and self.conditioning == "none"),
              "--model vlm-only reads the VLM only through guidance: pick --conditioning film, adaln or xattn")
