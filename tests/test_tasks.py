@@ -26,7 +26,7 @@ FAST = ["--dim", "32", "--depth", "2", "--heads", "2", "--log-every", "1000", "-
 
 class MeanAbsError(Accumulator):
     def add(self, batch: dict, out: dict) -> None:
-        self.hold(score_hat=out["score"], score=batch["score"])
+        self.hold(score_hat=out["score"], score=batch["score"])  # [B, 2] each
 
     def result(self) -> dict[str, float]:
         a = self.arrays()
@@ -36,16 +36,17 @@ class MeanAbsError(Accumulator):
 class ScoreHead(nn.Module):
     """A linear readout of the mean latent over steps and patches."""
 
-    def __init__(self, dim: int):
+    def __init__(self, dim: int, out: int):
         super().__init__()
-        self.out = nn.Linear(dim, 1)
+        self.out = nn.Linear(dim, out)
 
-    def forward(self, latents: torch.Tensor) -> torch.Tensor:  # [B, T, P, D] -> [B]
-        return self.out(latents.mean((1, 2)))[:, 0]
+    def forward(self, latents: torch.Tensor) -> torch.Tensor:  # [B, T, P, D] -> [B, out]
+        return self.out(latents.mean((1, 2)))
 
 
 class Score(Task):
-    """A scalar per sample (targets/score), regressed from the latents."""
+    """Two numbers per sample (targets/score), regressed from the latents; the head's width comes from
+    the target's shape in the store header."""
 
     name = "score"
     selection = ("mae", False)
@@ -55,11 +56,14 @@ class Score(Task):
     def small_arrays(self, cfg) -> list[str]:
         return ["targets/score"]
 
+    def layout_fields(self, header):
+        return {"task_dims": header.dims.targets["score"].shape}  # (2,)
+
     def item(self, ds, i, w):
         return {"score": torch.tensor(ds.data.task_data["targets/score"][i], dtype=torch.float32)}
 
     def head(self, cfg, layout, predicts):
-        return ScoreHead(layout.dim)
+        return ScoreHead(layout.dim, layout.task_dims[0])
 
     def outputs(self, model, batch, past, future_hat):
         return {"score": model.head(past)}  # the observed steps
@@ -82,9 +86,10 @@ def score_store(path: Path, tmp: Path) -> tuple[str, np.ndarray]:
     (so the head can learn it from what the model sees), written through the store API."""
     src = Store.open(write_synthetic_store(tmp / "src.zarr", n=64, seed=3))
     past = src.read("vjepa/past", slice(None))  # [N, tp, P, D]
-    score = (past[..., :4].mean((1, 2, 3)) * 4.0).astype(np.float32)  # [N]
+    score = np.stack([past[..., :4].mean((1, 2, 3)) * 4.0, past[..., 4:8].mean((1, 2, 3)) * -4.0], 1)  # [N, 2]
+    score = score.astype(np.float32)
     dims = src.header.dims
-    dims = dataclasses.replace(dims, targets={**dims.targets, "score": TargetSpec((), "float32", ())})
+    dims = dataclasses.replace(dims, targets={**dims.targets, "score": TargetSpec((2,), "float32", ("score_dim",))})
     header = dataclasses.replace(src.header, task="score", dims=dims)
     samples = {c: src.strings(c).tolist() for c in ("sample_id", "split", "source")}
     dst = Store.create(str(path), header, 3, samples=samples)
@@ -113,18 +118,20 @@ def test_a_task_registered_here_trains_evaluates_predicts_and_tabulates(scored, 
     assert code == 0, err
     assert "task score" in out  # the store's own task, found in the registry
     assert json.loads((run / "config.json").read_text())["task"] == "score"
+    assert json.loads((run / "config.json").read_text())["layout"]["task_dims"] == [2]  # from the header's target shape
     code, out, err = run_main(main, ["eval", "--run", run, "--split", "test"], capsys)
     assert code == 0, err
     ev = json.loads((run / "eval-test.json").read_text())
     assert ev["task"] == "score" and {"mae", "latent_fd", "loss"} <= set(ev)
     test = Store.open(store).strings("split") == "test"
-    trivial = float(np.abs(score[test] - score[~test].mean()).mean())  # predicting the mean of the other splits
+    trivial = float(np.abs(score[test] - score[~test].mean(0)).mean())  # predicting the mean of the other splits
     assert ev["mae"] < 0.5 * trivial, (ev["mae"], trivial)  # the head learned the target through the task's loss
     code, out, err = run_main(main, ["predict", "--run", run, "--split", "test"], capsys)
     assert code == 0, err
     pred = pq.read_table(run / "predictions-test.parquet").to_pydict()
     assert set(pred) == {"sample_id", "index", "score_hat", "score"} and len(pred["score"]) == int(test.sum())
     np.testing.assert_allclose(pred["score"], score[pred["index"]], rtol=1e-6)
+    assert np.asarray(pred["score_hat"]).shape == (int(test.sum()), 2)
     code, out, err = run_main(main, ["tabulate", str(run), "--split", "test"], capsys)
     assert code == 0 and "| mae |" in out.splitlines()[0] + "|"
 

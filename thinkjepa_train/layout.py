@@ -23,6 +23,11 @@ class Layout:
     ar_tokens: int
     joints: int = 0
     action_dim: int = 0  # per latent step (frames_per_step x per-frame action)
+    task_dims: tuple[int, ...] = ()  # sizes a task's head needs beyond these (Task.layout_fields), e.g. its target's shape
 
     def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+        """As saved in checkpoints; task_dims only when a task sets it (so older runs' layouts still match)."""
+        out = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+        if not self.task_dims:
+            del out["task_dims"]
+        return out

@@ -95,7 +95,8 @@ class Task:
         """Refuse a block length this task cannot use (a UserError)."""
 
     def layout_fields(self, header: "StoreHeader") -> dict[str, int]:
-        """Task-specific Layout fields (e.g. action_dim), from the store's header."""
+        """Task-specific Layout fields from the store's header: action_dim (rollout), or task_dims, any
+        sizes a task's own head needs (e.g. `header.dims.targets[name].shape`)."""
         return {}
 
     def item(self, ds: "SampleDataset", i: int, w: Window) -> dict[str, torch.Tensor]:
