@@ -10,11 +10,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-
 from ..config import PREDICTOR_MODELS, TrainConfig
 from ..layout import Layout
-from .conditioning import Signature, make_conditioner
 from ..tasks import Task, get_task
+from .conditioning import Signature, make_conditioner
 from .heads import VLMOnlyHead
 from .predictor import Predictor
 
