@@ -37,6 +37,9 @@ def test_the_built_header_reads_back_equal_and_describes_the_arrays(sim_store):
     for sp in h.schema():  # every array as the header's dims say
         assert st.shape(sp.name) == (h.num_samples, *sp.shape), sp.name
     assert h.layers == tuple(st.attrs["layers"]) and h.frames_per_step * h.dims.past_steps == h.dims.past_frames
+    s = h.sampling  # the recorded protocol, typed
+    assert (s.past_frames, s.future_frames, s.vlm_frames) == (h.dims.past_frames, h.dims.future_frames, h.dims.vlm_frames)
+    assert h.pipeline.dataset.name == "physion-sim"
 
 
 @pytest.mark.parametrize("edit, says", [
@@ -79,6 +82,7 @@ def test_the_trainer_takes_shapes_from_the_header_never_from_the_arrays(syn, mon
 
 
 def test_the_synthetic_store_writes_the_same_kind_of_header(syn):
+    assert Store.open(syn).header.sampling is None  # no pipeline built it
     attrs = Store.open(syn).attrs
     assert {f.name for f in dataclasses.fields(StoreHeader)} - {"upgraded_from"} <= set(attrs)
     assert json.loads(json.dumps(attrs)) == attrs  # JSON types only

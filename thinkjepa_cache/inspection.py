@@ -3,6 +3,7 @@ committed samples are sane), inspect (the lines that open it with Dask and xarra
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -23,6 +24,7 @@ def store_info(loc) -> str:
              f"window: {d.past_steps} past + {d.future_steps} future latent steps ({d.past_frames} + {d.future_frames} "
              f"frames), {d.patches} patches x {d.dim}; VLM: {d.vlm_frames} frames, {d.enc_tokens} prefill + "
              f"{d.ar_tokens} thinking tokens x {d.vlm_dim}",
+             *([f"sampling: {json.dumps(dataclasses.asdict(h.sampling))}"] if h.sampling is not None else []),
              f"models: {json.dumps(h.models)}",
              f"layers: {list(h.layers)}  prompt: {h.prompt!r}  dtype: {d.logical_dtype}"
              f"  tokens: {'kept' if st.has('vlm/enc') else 'not stored (means only)'}",

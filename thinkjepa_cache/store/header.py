@@ -50,6 +50,23 @@ class StoreHeader:
             raise ValueError(f"{len(self.layers)} layer numbers for {self.dims.layers} stored layers")
 
     @property
+    def pipeline(self):
+        """The pipeline the build recorded, typed and checked like a pipeline file (None for a store no
+        pipeline built, e.g. the synthetic one)."""
+        raw = self.build.get("pipeline")
+        if raw is None:
+            return None
+        from ..pipeline import pipeline_from_dict
+
+        return pipeline_from_dict(raw, "the store's recorded pipeline")
+
+    @property
+    def sampling(self):
+        """The recorded sampling protocol (observation ratio, dense and VLM frames, stride), or None."""
+        p = self.pipeline
+        return None if p is None else p.sampling
+
+    @property
     def frames_per_step(self) -> int:
         """Dense frames per V-JEPA latent step (the tubelet, over any frame repetition)."""
         return self.dims.past_frames // self.dims.past_steps

@@ -66,10 +66,9 @@ def v1_header(st: Store) -> StoreHeader:
     a = st.attrs
     try:
         return StoreHeader(a["dataset"], a["task"], v1_dims(st), int(a["num_samples"]), int(a["shard_samples"]),
-                           tuple(int(x) for x in a["layers"]), a.get("prompt", ""), a.get("models", {}),
-                           a.get("special_ids") or {}, a.get("build", {}), format_version=int(a["format_version"]),
-                           thinkjepa_version=a.get("thinkjepa_version", a.get("package_version", "")),
-                           created=a.get("created", ""))
+                           tuple(int(x) for x in a["layers"]), a["prompt"], a["models"], a["special_ids"], a["build"],
+                           format_version=int(a["format_version"]),
+                           thinkjepa_version=a.get("thinkjepa_version") or a["package_version"], created=a["created"])
     except KeyError as e:
         raise UserError(f"{st.location}: the v1 store header lacks {e.args[0]!r}; rebuild the store") from None
 
