@@ -1,5 +1,8 @@
 """Stage-two throughput: store-fed training divided by the same loop fed from in-memory tensors (goal
->= 0.9), and train steps/s of the paper predictor config (384/12/6 on 16+16 steps x 256 patches x 1024).
+>= 0.9), train steps/s of the paper predictor config (384/12/6 on 16+16 steps x 256 patches x 1024),
+and the step time of each attention form (causal by key prefixes, the dense-mask reference, full) at
+the paper predictor on 8+8 steps x 256 patches, alternating rounds, median: the ratio is measured in
+one run.
 
 The store is synthetic but in the real format (thinkjepa_train.synthetic), with V-JEPA L-size latents
 and Qwen3-VL 2B-width states, so reading and decoding it costs what a real store costs per sample.
@@ -81,12 +84,45 @@ def measure(samples: int = 48, workers: int = 1, rounds: int = 3, paper_steps: i
     return result
 
 
+def attention_step_times(batch: int, rounds: int = 5, device: str = "cpu") -> dict[str, float]:
+    """Median seconds per training step (forward, backward, clipping, AdamW) of the paper predictor
+    (384/12/6, film over 2 streams x 8 layers, 8+8 steps x 256 patches = 4096 tokens) per attention form;
+    one model, the form switched between alternating rounds so drift hits every form alike."""
+    from thinkjepa_train.config import TrainConfig
+    from thinkjepa_train.layout import Layout
+    from thinkjepa_train.loop import make_optimizer, train_step
+    from thinkjepa_train.models.world import WorldModel
+
+    dev = torch.device(device)
+    cfg = TrainConfig(dim=384, depth=12, heads=6)
+    lay = Layout(8, 8, 8, 256, (16, 16), 1024, 2, (0, 4, 8, 12, 16, 20, 24, 27), 2048, 1536, 16)
+    torch.manual_seed(0)
+    model = WorldModel(cfg, lay, "contact").to(dev)
+    opt = make_optimizer(model, cfg)
+    b = {"index": torch.arange(batch), "past": torch.randn(batch, 8, 256, 1024), "future": torch.randn(batch, 8, 256, 1024),
+         "enc_mean": torch.randn(batch, 8, 2048), "ar_mean": torch.randn(batch, 8, 2048), "contact": torch.ones(batch)}
+    forms = ("causal-mask", "causal", "full")
+    times: dict[str, list[float]] = {f: [] for f in forms}
+    for r in range(rounds + 1):  # round 0 warms up
+        for form in forms:
+            model.predictor.attention = form
+            t0 = time.perf_counter()
+            train_step(model, opt, b, cfg, dev)
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            if r:
+                times[form].append(time.perf_counter() - t0)
+    return {f: sorted(v)[len(v) // 2] for f, v in times.items()}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--samples", type=int, default=48)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--rounds", type=int, default=3, help="alternating store-fed / in-memory passes (median)")
     ap.add_argument("--paper-steps", type=int, default=1)
+    ap.add_argument("--attention-batches", default="1", help="batch sizes of the attention comparison ('' skips it)")
+    ap.add_argument("--attention-rounds", type=int, default=5)
     a = ap.parse_args()
     m = measure(a.samples, a.workers, a.rounds, a.paper_steps)
     print(f"store-fed {m['store_fed_samples_per_s']:.2f} samples/s, in-memory {m['in_memory_samples_per_s']:.2f} "
@@ -95,6 +131,12 @@ def main() -> None:
     print(f"store-fed / in-memory = {m['ratio']:.3f}  (goal >= 0.9)")
     print(f"paper predictor config (384/12/6, film, 8192 tokens, batch 1): {m['paper_steps_per_s']:.3f} train steps/s "
           f"on {m['threads']} CPU threads ({m['paper_params'] / 1e6:.1f}M parameters)")
+    for batch in [int(x) for x in a.attention_batches.split(",") if x]:
+        t = attention_step_times(batch, a.attention_rounds)
+        print(f"attention, paper predictor, 4096 tokens, batch {batch}, median of {a.attention_rounds}: "
+              f"causal by key prefixes {t['causal']:.2f} s, dense-mask causal (before) {t['causal-mask']:.2f} s, "
+              f"full {t['full']:.2f} s per step; dense-mask / prefixes = {t['causal-mask'] / t['causal']:.2f}x, "
+              f"full / prefixes = {t['full'] / t['causal']:.2f}x")
 
 
 if __name__ == "__main__":

@@ -96,6 +96,43 @@ def test_causality_prediction_at_step_t_ignores_later_steps():
     assert mask.tolist()[2] == [True, True, True, True, False, False]  # token 2 is at step 1: sees steps 0-1
 
 
+@pytest.mark.parametrize("grid, tp, tf, b, cond", [((2, 2), 2, 2, 3, "film"), ((3, 3), 3, 1, 2, "xattn"),
+                                                     ((1, 5), 1, 4, 1, "adaln"), ((2, 3), 4, 2, 2, "none")])
+def test_causal_attention_by_key_prefixes_equals_the_masked_reference(grid, tp, tf, b, cond):
+    """The default causal attention skips the blocks the frame-causal mask hides: the same outputs and
+    gradients (of every parameter and the input) as SDPA with the dense mask, at odd patch counts,
+    batch > 1, every guidance form, and over the rollout's contexts (1, 2, ... tp steps)."""
+    from thinkjepa_train.models.predictor import frame_causal_attention
+
+    torch.manual_seed(0)
+    q, k, v = (torch.randn(2, 3, 4 * 5, 8, dtype=torch.float64) for _ in range(3))
+    ref = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=frame_causal_mask(4, 5))
+    assert torch.allclose(frame_causal_attention(q, k, v, 5), ref, atol=1e-12)
+    lay = layout(past_steps=tp, future_steps=tf, stored_future_steps=tf, patches=grid[0] * grid[1], grid=grid)
+    fast = WorldModel(TrainConfig(conditioning=cond, **SMALL), lay, "contact")
+    slow = WorldModel(TrainConfig(conditioning=cond, attention="causal-mask", **SMALL), lay, "contact")
+    open_guidance(fast)
+    slow.load_state_dict(fast.state_dict())
+    batch = batch_for(lay, b=b)
+    for ctx in range(1, tp + 1):  # a rollout feeds contexts of every length up to tp
+        past = batch["past"][:, :ctx].clone().requires_grad_(True)
+        past2 = past.detach().clone().requires_grad_(True)
+        g = torch.Generator().manual_seed(ctx)
+        out, out2 = fast.predictor(past, tf, fast.guidance(batch)), slow.predictor(past2, tf, slow.guidance(batch))
+        def close(a, b):  # float32 summation order: equal to 1e-5 of the tensor's scale
+            return bool((a - b).abs().max() <= 1e-5 * b.abs().max() + 1e-6)
+
+        assert close(out, out2), (ctx, (out - out2).abs().max())
+        w = torch.randn(out.shape, generator=g)
+        (out * w).sum().backward()
+        (out2 * w).sum().backward()
+        assert close(past.grad, past2.grad), ctx
+        for (name, p1), p2 in zip(fast.named_parameters(), slow.parameters()):
+            if p1.grad is not None:
+                assert close(p1.grad, p2.grad), (ctx, name)
+        fast.zero_grad(), slow.zero_grad()
+
+
 def test_guidance_is_per_sample_not_batch_averaged():
     """Each sample's prediction depends on its own VLM features only."""
     lay = layout()

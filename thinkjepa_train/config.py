@@ -46,7 +46,8 @@ class TrainConfig:
     depth: int = opt(0, "Predictor depth (0 = auto: 12, or 4 for tiny stores).")
     heads: int = opt(0, "Predictor heads (0 = auto: 6, or 4 for tiny stores).")
     mlp_ratio: float = opt(4.0, "Predictor MLP width / dim.")
-    attention: str = opt("causal", "causal (frame-block-causal) | full (bidirectional over context + queries, the release).")
+    attention: str = opt("causal", "causal (frame-block-causal, masked blocks skipped) | full (bidirectional over context "
+                                   "+ queries, the release) | causal-mask (causal through a dense mask: the reference).")
     cond_hidden: int = opt(0, "Hidden width of the per-block FiLM/adaLN MLP (0 = auto: 512 at dim 384, else 2 dim).")
     guidance_init: str = opt("zero", "zero (zero-initialised output layers) | tanh-gate (the release's tanh(g), g = 0).")
     dropout: float = opt(0.0, "Dropout in the predictor's attention and MLP.")
@@ -92,7 +93,8 @@ class TrainConfig:
         need(self.contact_head in ("full", "observed"), f"--contact-head must be full or observed, got {self.contact_head!r}")
         need(self.guidance_init in GUIDANCE_INITS, f"--guidance-init must be zero or tanh-gate, got {self.guidance_init!r}")
         need(self.traj_frame in ("camera", "world"), f"--traj-frame must be camera or world, got {self.traj_frame!r}")
-        need(self.attention in ("causal", "full"), f"--attention must be causal or full, got {self.attention!r}")
+        need(self.attention in ("causal", "full", "causal-mask"),
+             f"--attention must be causal, full or causal-mask, got {self.attention!r}")
         need(self.enc_tokens >= 0, f"--enc-tokens must be >= 0 (0 = all), got {self.enc_tokens}")
         need(self.select in SELECT, f"--select must be best or last, got {self.select!r}")
         need(self.lr > 0 and self.head_lr > 0 and self.guidance_lr >= 0,

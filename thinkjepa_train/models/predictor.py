@@ -1,7 +1,11 @@
 """The latent predictor: context projection, a learned mask token per future position, 3D RoPE over
 (time, height, width), frame-block-causal attention (a token at step t attends to steps <= t; or
 `attention="full"`, bidirectional over context + queries as in the public release) through
-scaled_dot_product_attention, and per-block hooks for FiLM, adaLN and cross-attention guidance."""
+scaled_dot_product_attention, and per-block hooks for FiLM, adaLN and cross-attention guidance.
+
+Causal attention is computed by key prefixes (`frame_causal_attention`): the blocks a frame-causal
+mask hides, about half, are never computed, forward or backward. `attention="causal-mask"` is the same
+pattern through a dense boolean mask, the reference it is tested against and benchmarked beside."""
 
 from __future__ import annotations
 
@@ -44,6 +48,17 @@ def frame_causal_mask(steps: int, tokens_per_step: int, device=None) -> torch.Te
     return step[None, :] <= step[:, None]
 
 
+def frame_causal_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, tokens_per_step: int,
+                           dropout: float = 0.0) -> torch.Tensor:
+    """Attention of q, k, v [B, H, N, hd] in which the queries of step t see the keys of steps <= t: one
+    unmasked SDPA call per step on its key prefix, so no mask is built and no hidden block is computed
+    (the dense-mask form computes all steps^2 blocks; this computes steps (steps + 1) / 2)."""
+    p = tokens_per_step
+    outs = [F.scaled_dot_product_attention(q[:, :, lo:lo + p], k[:, :, :lo + p], v[:, :, :lo + p], dropout_p=dropout)
+            for lo in range(0, q.shape[2], p)]  # each [B, H, p, hd]
+    return torch.cat(outs, dim=2)  # [B, H, N, hd]
+
+
 class Attention(nn.Module):
     def __init__(self, dim: int, heads: int, dropout: float = 0.0):
         super().__init__()
@@ -51,11 +66,17 @@ class Attention(nn.Module):
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, pattern) -> torch.Tensor:
+        """`pattern`: None (full), an int (frame-causal with that many tokens per step, by key prefixes)
+        or a bool mask [N, N] (the dense reference)."""
         b, n, d = x.shape
         qkv = self.qkv(x).reshape(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)  # [3, B, H, N, hd]
         q, k, v = apply_rope(qkv[0], cos, sin), apply_rope(qkv[1], cos, sin), qkv[2]
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
+        dropout = self.dropout if self.training else 0.0
+        if isinstance(pattern, int):
+            out = frame_causal_attention(q, k, v, pattern, dropout)
+        else:
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=pattern, dropout_p=dropout)
         return self.proj(out.transpose(1, 2).reshape(b, n, d))  # [B, N, D]
 
 
@@ -107,7 +128,7 @@ class Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, dim))
         self.xattn = CrossAttention(dim, heads, zero_out=xattn_zero) if xattn else None
 
-    def forward(self, x, cos, sin, mask, film=None, ada=None, ctx=None, stats: dict | None = None):
+    def forward(self, x, cos, sin, pattern, film=None, ada=None, ctx=None, stats: dict | None = None):
         if film is not None:
             gamma, beta, gate = film  # [B, D], [B, D] (gated already), and tanh(g) [2] or None
             delta = x * gamma[:, None] + beta[:, None]  # [B, N, D]: x (1 + gamma) + beta - x
@@ -123,9 +144,9 @@ class Block(nn.Module):
             if stats is not None:
                 stats.update(scale=(sc1.abs().mean() + sc2.abs().mean()) / 2, shift=(sh1.abs().mean() + sh2.abs().mean()) / 2,
                              gate=(g1.abs().mean() + g2.abs().mean()) / 2, ratio=relative_change(mod1 - h, h))
-            x = x + (1 + g1) * self.attn(mod1, cos, sin, mask)
+            x = x + (1 + g1) * self.attn(mod1, cos, sin, pattern)
         else:
-            x = x + self.attn(h, cos, sin, mask)
+            x = x + self.attn(h, cos, sin, pattern)
         if self.xattn is not None and ctx is not None:
             tokens, tmask, gate = ctx  # gate: tanh(g_i), or None when ungated
             branch = self.xattn(x, tokens, tmask)  # [B, N, D]
@@ -168,7 +189,7 @@ class Predictor(nn.Module):
         if dim % heads or (dim // heads) % 2:
             raise UserError(f"--dim {dim} must split into --heads {heads} heads of even width (e.g. --dim {heads * 16})")
         self.dim, self.depth, self.heads, self.grid = dim, depth, heads, grid
-        self.causal = attention == "causal"
+        self.attention = attention  # causal (by key prefixes) | causal-mask (the dense reference) | full
         self.in_proj = nn.Linear(in_dim, dim)
         self.mask_token = nn.Parameter(torch.zeros(1, 1, dim))
         nn.init.trunc_normal_(self.mask_token, std=0.02)
@@ -192,11 +213,11 @@ class Predictor(nn.Module):
             x = x + a.repeat_interleave(p, dim=1)  # [B, steps*P, dim]
         cos, sin = rope_tables(steps, self.grid, self.dim // self.heads)
         cos, sin = cos.to(x.device, x.dtype), sin.to(x.device, x.dtype)
-        mask = frame_causal_mask(steps, p, x.device) if self.causal else None
+        pattern = {"causal": p, "causal-mask": frame_causal_mask(steps, p, x.device), "full": None}[self.attention]
         for i, blk in enumerate(self.blocks):
             g = guidance.for_block(i) if guidance is not None else {}
             stats = {} if self.probe is not None and g else None
-            x = blk(x, cos, sin, mask, stats=stats, **g)
+            x = blk(x, cos, sin, pattern, stats=stats, **g)
             if stats:
                 self.probe.add(i, stats)
         out = self.out_proj(self.norm(x)).reshape(b, steps, p, -1)  # [B, steps, P, D]
