@@ -9,6 +9,8 @@ pattern through a dense boolean mask, the reference it is tested against and ben
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -18,8 +20,10 @@ from thinkjepa_cache.errors import UserError
 from .conditioning import zero_linear
 
 
+@functools.lru_cache(maxsize=32)
 def rope_tables(steps: int, grid: tuple[int, int], head_dim: int, base: float = 10000.0) -> tuple[torch.Tensor, torch.Tensor]:
     """cos/sin [N, head_dim/2] for N = steps*h*w tokens in (t, y, x) order; 1/3 of the pairs per axis.
+    Built once per shape (cached; callers must not modify them in place).
 
     Each axis rotates 2*((head_dim//3)//2) channels; leftover channels (head_dim not divisible by 6)
     get angle 0, i.e. are not rotated.
