@@ -113,11 +113,18 @@ class StoreData:
         self.done = store.done_mask()
         self.split = store.strings("split")
         self.sample_id = store.strings("sample_id")
-        self.shard_samples = self.header.shard_samples
-        self.tp_all = self.header.dims.past_steps
         self._guidance_inputs(store)
         self.task_data = self.task.load(store, cfg)  # the task's small arrays and flags
         self.layout = self._layout()
+
+    @property
+    def shard_samples(self) -> int:
+        return self.header.shard_samples
+
+    @property
+    def tp_all(self) -> int:
+        """Latent steps of the stored past window (a run may use fewer: --past-steps)."""
+        return self.header.dims.past_steps
 
     def _check_arrays(self, store: Store) -> None:
         """Every array this run reads is in the store, and its committed shards exist; each gap is a

@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from thinkjepa_cache.errors import RuntimeFailure, UserError
-
 from thinkjepa_cache.toml_check import check_sections, check_table, read_toml
 
 from .config import TrainConfig, check_values

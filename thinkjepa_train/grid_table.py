@@ -13,7 +13,7 @@ import numpy as np
 
 from thinkjepa_cache.errors import UserError
 
-from .grid import cell_dir, lower_is_better
+from .grid import cell_dir, finished_record, lower_is_better
 
 
 def collect(out: Path) -> tuple[dict, list[dict]]:
@@ -29,8 +29,8 @@ def collect(out: Path) -> tuple[dict, list[dict]]:
         errors, pending = [], 0
         for seed in grid["seeds"]:
             d = cell_dir(out, row["name"], seed)
-            if (d / "result.json").exists():
-                rec = json.loads((d / "result.json").read_text())
+            rec = finished_record(d)
+            if rec is not None:
                 for m in grid["metrics"]:
                     if m in rec["metrics"]:  # e.g. no guidance gain for an unguided row
                         values[m].append(float(rec["metrics"][m]))

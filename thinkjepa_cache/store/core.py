@@ -175,7 +175,7 @@ class Store:
         samples = samples or {c: [""] * num_samples for c in SAMPLE_COLUMNS}
         tables.write_node(root, num_samples, s, chunk_codecs(True, clevel))  # a leaf: Zarr readers pass the files quietly
         put_bytes(root.store, tables.SAMPLES, tables.encode_table({"sample": np.arange(num_samples), **samples}))
-        full = json.loads(json.dumps(header.to_attrs(), default=str))
+        full = header.to_attrs()
         root.attrs.put({**full, "attrs_sha256": fingerprint(full)})  # the commit of creation
         return cls(loc, root)
 
@@ -265,13 +265,8 @@ class Store:
         """The schema the store was built with (v2), or for a v1 store the arrays' own shapes and dtypes."""
         if "schema" in self.root.attrs:
             return {sp.name: sp for sp in self.header.schema()}
-        out = {}
-        for name, arr in self._walk().items():
-            if arr.dtype.kind in "OTU" or name in STRING_ARRAYS_V1 or name == tables.NODE:
-                continue
-            out[name] = ArraySpec(name, tuple(arr.shape[1:]), str(arr.dtype), tuple(f"axis{k}" for k in range(1, arr.ndim)),
-                                  arr.attrs.get("logical_dtype", ""))
-        return out
+        return {name: ArraySpec(name, tuple(arr.shape[1:]), str(arr.dtype), tuple(f"axis{k}" for k in range(1, arr.ndim)),
+                                arr.attrs.get("logical_dtype", "")) for name, arr in self._data_arrays().items()}
 
     def _walk(self) -> dict[str, zarr.Array]:
         import warnings
@@ -292,10 +287,14 @@ class Store:
         walk(self.root, "")
         return out
 
+    def _data_arrays(self) -> dict[str, zarr.Array]:
+        """The numeric per-sample arrays present: not v1's string arrays, not the tables node."""
+        return {n: a for n, a in self._walk().items()
+                if a.dtype.kind not in "OTU" and n not in STRING_ARRAYS_V1 and n != tables.NODE}
+
     def array_names(self) -> list[str]:
         """Every numeric array present, e.g. 'vjepa/past' (strings are table columns: `strings`)."""
-        return [n for n, a in self._walk().items()
-                if a.dtype.kind not in "OTU" and n not in STRING_ARRAYS_V1 and n != tables.NODE]
+        return list(self._data_arrays())
 
     def has(self, name: str) -> bool:
         try:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import json
 from dataclasses import dataclass, field
 
 from .. import __version__
@@ -75,13 +76,14 @@ class StoreHeader:
         return store_schema(self.dims)
 
     def to_attrs(self) -> dict:
-        """The root attributes (JSON types only)."""
+        """The root attributes, JSON types only (models and build may carry other values: as strings)."""
         d = dataclasses.asdict(self)
         d["layers"] = list(self.layers)
         d["dims"] = dims_to_json(self.dims)
         if d["upgraded_from"] is None:
             del d["upgraded_from"]
-        return {"format": FORMAT, **d, "dtype": self.dims.logical_dtype, "schema": schema_to_json(self.schema()), **NOTES}
+        attrs = {"format": FORMAT, **d, "dtype": self.dims.logical_dtype, "schema": schema_to_json(self.schema()), **NOTES}
+        return json.loads(json.dumps(attrs, default=str))
 
     @classmethod
     def from_attrs(cls, attrs: dict, where: str) -> "StoreHeader":
@@ -96,9 +98,7 @@ class StoreHeader:
                             "upgrade thinkjepa")
         if "dims" not in attrs and "schema" in attrs:  # a v2 header from before dims: recovered exactly
             attrs = {**attrs, "dims": dims_to_json(dims_from_schema(attrs["schema"]))}
-        optional = {f.name for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING
-                    or f.default_factory is not dataclasses.MISSING} - {"created", "thinkjepa_version", "format_version"}
-        missing = sorted(names - optional - set(attrs))
+        missing = sorted(names - {"upgraded_from"} - set(attrs))  # only an upgrade's record is optional
         if missing:
             raise UserError(f"{where}: the store header lacks {missing[0]!r} (a damaged or foreign store); "
                             "rebuild it, or run `thinkjepa-cache verify` on it")

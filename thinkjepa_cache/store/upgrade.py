@@ -93,7 +93,7 @@ def _upgrade(loc: str, progress) -> int:
         st = Store.open(loc, mode="r+")
         _tables_node(st)
         if "dims" not in st.attrs:  # a header from before dims: write it, recovered from the schema
-            st.put_attrs(json.loads(json.dumps(st.header.to_attrs(), default=str)))
+            st.put_attrs(st.header.to_attrs())
         return 0
     st = Store(loc, zarr.open_group(store=kv_store(loc, read_only=False), mode="r+", zarr_format=3, use_consolidated=False))
     if not st.has("vlm/enc"):
@@ -131,7 +131,7 @@ def _upgrade(loc: str, progress) -> int:
         put_bytes(st.kv, key, json.dumps(meta, indent=2).encode())
     final = dataclasses.replace(header, format_version=FORMAT_VERSION, thinkjepa_version=__version__,
                                 upgraded_from=state["from"])
-    st.put_attrs(json.loads(json.dumps(final.to_attrs(), default=str)))  # the commit: from here on the store is v2
+    st.put_attrs(final.to_attrs())  # the commit: from here on the store is v2
     _drop_v1_strings(Store.open(loc))
     return computed
 
@@ -156,8 +156,7 @@ def _tables_node(st: Store) -> None:
         return
     if meta is not None:
         sync(st.kv.delete(f"{tables.NODE}/zarr.json"))
-    root = zarr.open_group(store=kv_store(st.location, read_only=False), mode="r+", zarr_format=3, use_consolidated=False)
-    tables.write_node(root, st.num_samples, st.shard_samples, chunk_codecs(True, 3))
+    tables.write_node(st.root, st.num_samples, st.shard_samples, chunk_codecs(True, 3))
 
 
 def _drop_v1_strings(st: Store) -> None:

@@ -217,7 +217,8 @@ class Predictor(nn.Module):
             x = x + a.repeat_interleave(p, dim=1)  # [B, steps*P, dim]
         cos, sin = rope_tables(steps, self.grid, self.dim // self.heads)
         cos, sin = cos.to(x.device, x.dtype), sin.to(x.device, x.dtype)
-        pattern = {"causal": p, "causal-mask": frame_causal_mask(steps, p, x.device), "full": None}[self.attention]
+        pattern = p if self.attention == "causal" else frame_causal_mask(steps, p, x.device) \
+            if self.attention == "causal-mask" else None  # the dense mask only for the reference form
         for i, blk in enumerate(self.blocks):
             g = guidance.for_block(i) if guidance is not None else {}
             stats = {} if self.probe is not None and g else None
