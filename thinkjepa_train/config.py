@@ -6,6 +6,7 @@ import dataclasses
 import json
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from thinkjepa_cache.errors import UserError
 
@@ -40,6 +41,10 @@ class TrainConfig:
     drop_tokens: str = opt("", "think (the markers) | think-span (<think> through </think>) | token ids, left out of guidance.")
     traj_frame: str = opt("camera", "Trajectory target: camera (each frame's camera frame, the paper's) | world.")
     contact_head: str = opt("full", "full (observed + predicted latents) | observed (observed latents only).")
+    head: str = opt("ours", "Trajectory head: ours | release (the release's cls_model: attention pooling per frame, a "
+                            "residual per-frame MLP, one output per frame).")
+    head_input: str = opt("all", "Trajectory head input: all (observed + predicted latents) | future (predicted only: v1).")
+    head_detach: bool = opt(False, "Detach the predicted latents before the head (v1): the task loss trains the head only.")
     past_steps: int = opt(0, "Context latent steps (0 = all stored); a step is one tubelet.")
     future_steps: int = opt(0, "Predicted latent steps per block (0 = all stored; rollout: = past).")
     dim: int = opt(0, "Predictor width (0 = auto: 384 for V-JEPA L-size latents, 64 for tiny stores).")
@@ -48,9 +53,27 @@ class TrainConfig:
     mlp_ratio: float = opt(4.0, "Predictor MLP width / dim.")
     attention: str = opt("causal", "causal (frame-block-causal, masked blocks skipped) | full (bidirectional over context "
                                    "+ queries, the release) | causal-mask (causal through a dense mask: the reference).")
+    rope: str = opt("axial", "Rotary layout: axial (a channel pair per frequency) | vjepa2 (V-JEPA 2's tiled frequencies, "
+                             "the release's).")
+    rope_positions: str = opt("grid", "Rotary coordinates of token p of step t: grid (t, row, col) | flat-v1 (0, t, p) | "
+                                      "flat-v2 (t, p, 0), the release's v1 and v2.")
+    latent_view: str = opt("tubelet", "tubelet (a step is one tubelet's P tokens) | frames (each tubelet's P tokens as "
+                                      "frames_per_step frames of P/frames_per_step tokens: the release's [frames, 128] view).")
+    norm_eps: float = opt(1e-5, "LayerNorm eps of the predictor's blocks and output norm (the release: 1e-6).")
+    drop_path: float = opt(0.0, "Stochastic depth of the last predictor block, linspace from 0 (the release: 0.1).")
+    init: str = opt("torch", "Predictor init: torch (PyTorch's defaults) | release (trunc-normal 0.02, residual "
+                             "projections scaled by 1/sqrt(2(i+1)), zero mask token).")
     cond_hidden: int = opt(0, "Hidden width of the per-block FiLM/adaLN MLP (0 = auto: 512 at dim 384, else 2 dim).")
     guidance_init: str = opt("zero", "zero (zero-initialised output layers) | tanh-gate (the release's tanh(g), g = 0).")
-    dropout: float = opt(0.0, "Dropout in the predictor's attention and MLP.")
+    adapters: str = opt("shared", "VLM projections: shared (one for both streams) | separate (one per stream, the release's).")
+    signature: str = opt("streams", "FiLM/adaLN signature: streams ([o] with one stream) | four ([o, n, |o-n|, o*n] always, "
+                                    "a missing stream as zeros: the release's).")
+    layer_map: str = opt("pyramid", "VLM level per predictor block: pyramid (round(i (L-1) / (depth-1))) | index (block i "
+                                    "reads level i, later blocks a constant: release v1).")
+    shared_gate: bool = opt(False, "tanh-gate: one gate per block for gamma and beta (the release's) instead of one each.")
+    guidance_batch_mean: bool = opt(False, "Average the VLM features over the batch, one FiLM for all samples: release v1's "
+                                           "behaviour, a bug kept only to reproduce v1's numbers (docs/release.md).")
+    dropout: float = opt(0.0, "Dropout in the predictor's attention, after its projections and in its MLP.")
     latent_loss: str = opt("mse", "mse | l1")
     latent_weight: float = opt(1.0, "Weight of the latent loss.")
     task_weight: float = opt(1.0, "Weight of the task loss.")
@@ -60,7 +83,8 @@ class TrainConfig:
     guidance_lr: float = opt(0.0, "Guidance (conditioning) learning rate; 0 = --lr.")
     head_lr: float = opt(1e-3, "Task head learning rate.")
     weight_decay: float = opt(1e-4, "AdamW weight decay.")
-    schedule: str = opt("cosine", "cosine | step | constant, after linear warmup.")
+    schedule: str = opt("cosine", "cosine | step | constant, after linear warmup; release: no warmup, predictor lr "
+                                  "constant, head lr x0.1 at epochs E/3 and 2E/3.")
     warmup_steps: int = opt(0, "Linear warmup steps (0 = 5% of all steps).")
     step_every: int = opt(0, "Step schedule: decay 10x every N steps (0 = a third of all steps).")
     clip: float = opt(1.0, "Gradient-norm clipping (0 = off).")
@@ -95,12 +119,26 @@ class TrainConfig:
         need(self.traj_frame in ("camera", "world"), f"--traj-frame must be camera or world, got {self.traj_frame!r}")
         need(self.attention in ("causal", "full", "causal-mask"),
              f"--attention must be causal, full or causal-mask, got {self.attention!r}")
+        for name, allowed in (("rope", ("axial", "vjepa2")), ("rope_positions", ("grid", "flat-v1", "flat-v2")),
+                              ("latent_view", ("tubelet", "frames")), ("init", ("torch", "release")),
+                              ("adapters", ("shared", "separate")), ("signature", ("streams", "four")),
+                              ("layer_map", ("pyramid", "index")), ("head", ("ours", "release")),
+                              ("head_input", ("all", "future"))):
+            value = getattr(self, name)
+            need(value in allowed, f"--{name.replace('_', '-')} must be {' or '.join(allowed)}, got {value!r}")
+        need(not (self.adapters == "separate" and "vision" in self.sources),
+             "--adapters separate projects the enc and ar streams; --sources vision needs --adapters shared")
+        need(not (self.guidance_batch_mean and self.conditioning == "xattn"),
+             "--guidance-batch-mean averages per-layer means (film, adaln); it does not apply to --conditioning xattn")
+        need(0.0 <= self.drop_path < 1.0 and 0.0 <= self.dropout < 1.0, "--dropout and --drop-path must be in [0, 1)")
+        need(self.norm_eps > 0, f"--norm-eps must be > 0, got {self.norm_eps}")
         need(self.enc_tokens >= 0, f"--enc-tokens must be >= 0 (0 = all), got {self.enc_tokens}")
         need(self.select in SELECT, f"--select must be best or last, got {self.select!r}")
         need(self.lr > 0 and self.head_lr > 0 and self.guidance_lr >= 0,
              "--lr and --head-lr must be > 0 and --guidance-lr >= 0 (0 = --lr)")
         need(self.latent_loss in ("mse", "l1"), f"--latent-loss must be mse or l1, got {self.latent_loss!r}")
-        need(self.schedule in ("cosine", "step", "constant"), f"--schedule must be cosine, step or constant, got {self.schedule!r}")
+        need(self.schedule in ("cosine", "step", "constant", "release"),
+             f"--schedule must be cosine, step, constant or release, got {self.schedule!r}")
         need(self.epochs >= 1 and self.batch_size >= 1, "--epochs and --batch-size must be at least 1")
         need(self.past_steps >= 0 and self.future_steps >= 0, "--past-steps and --future-steps must be >= 0")
         if self.layers not in ("all", "last", "mid"):
@@ -124,13 +162,12 @@ class TrainConfig:
 
     @classmethod
     def from_file(cls, path) -> dict:
-        """The settings in a TOML file of TrainConfig keys, or in a run folder's config.json (its
-        "config" object); an unknown key or a value of the wrong type is a UserError naming both."""
-        from pathlib import Path
-
+        """The settings in a TOML file of TrainConfig keys, a run folder's config.json (its "config"
+        object), or a shipped profile by name (release-v1 = pipelines/profiles/release-v1.toml); an
+        unknown key or a value of the wrong type is a UserError naming both."""
         from thinkjepa_cache.toml_check import read_toml
 
-        path = Path(path)
+        path = resolve_profile(path)
         if path.suffix != ".json":
             return check_values(read_toml(path, "--config file"), str(path))
         try:
@@ -152,6 +189,25 @@ class TrainConfig:
 
     def __str__(self) -> str:
         return json.dumps(self.to_dict(), indent=1)
+
+
+def profile_dir() -> Path:
+    """The shipped run profiles (pipelines/profiles/, packaged with the pipelines)."""
+    from thinkjepa_cache.pipeline import pipeline_dir
+
+    return Path(str(pipeline_dir())) / "profiles"
+
+
+def resolve_profile(config) -> Path:
+    """A settings file's path, or a shipped profile's name -> its file."""
+    path = Path(config)
+    if path.exists() or path.suffix in (".toml", ".json"):
+        return path
+    shipped = profile_dir() / f"{path.name}.toml"
+    if shipped.is_file():
+        return shipped
+    names = ", ".join(sorted(p.stem for p in profile_dir().glob("*.toml")))
+    raise UserError(f"--config {config}: no such file, and not a shipped profile ({names})")
 
 
 def check_values(values: dict, where: str, section: str = "") -> dict:

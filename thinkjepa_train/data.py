@@ -53,7 +53,8 @@ def guidance_plan(cfg: TrainConfig, store: Store) -> dict[str, str]:
         suffix = {"": "_mean", "think-span": "_mean_nospan"}.get(cfg.drop_tokens)
         mean = f"vlm/{s}{suffix}" if suffix else None
         cut = s == "enc" and cfg.enc_tokens > 0
-        plan[s] = mean if mean and cached and not xattn and not cut and store.has(mean) else f"vlm/{s}"
+        counted = cfg.guidance_batch_mean  # the v1 batch mean weighs each sample by its token count
+        plan[s] = mean if mean and cached and not xattn and not cut and not counted and store.has(mean) else f"vlm/{s}"
     return plan
 
 
@@ -209,9 +210,12 @@ class StoreData:
             raise UserError(f"{self.path}: no committed samples in split {split!r} (the store has {have})")
         return idx
 
-    def dataset(self, split: str, full_future: bool = False, permute_vlm: int | None = None) -> "SampleDataset":
+    def dataset(self, split: str, full_future: bool = False, permute_vlm: int | None = None,
+                start: str = "boundary") -> "SampleDataset":
         """The split as a Dataset; `permute_vlm` (a seed) gives every sample the VLM features of another
-        sample of the split (a random cyclic derangement), the control for the guidance gain."""
+        sample of the split (a random cyclic derangement), the control for the guidance gain. start
+        "clip" (with full_future): the context is the clip's first past steps and every later step is
+        future (release v1's rollout); "boundary": the last past steps, the stored future after them."""
         idx = self.indices(split)
         vlm_from = None
         if permute_vlm is not None:
@@ -220,7 +224,7 @@ class StoreData:
             cycle = np.random.default_rng([permute_vlm, len(idx)]).permutation(len(idx))
             vlm_from = np.empty_like(idx)
             vlm_from[cycle] = idx[np.roll(cycle, -1)]  # position cycle[k] reads sample cycle[k+1]: no fixed point
-        return SampleDataset(self, idx, full_future, vlm_from)
+        return SampleDataset(self, idx, full_future, vlm_from, from_clip_start=full_future and start == "clip")
 
 
 class SampleDataset(Dataset):
@@ -228,11 +232,12 @@ class SampleDataset(Dataset):
     the store is opened lazily in each worker process."""
 
     def __init__(self, data: StoreData, indices: np.ndarray, full_future: bool = False,
-                 vlm_from: np.ndarray | None = None):
+                 vlm_from: np.ndarray | None = None, from_clip_start: bool = False):
         self.data = data  # the opened store: header, config, task, layout, small arrays (no open handles)
         self.indices = indices
         self.vlm_from = vlm_from  # per position: the sample whose VLM features it reads (None = its own)
         self.full_future = full_future  # rollout evaluation reads every stored future step
+        self.from_clip_start = from_clip_start  # the window starts at the clip's first step
         self._store: Store | None = None
         self._shard: dict[str, tuple[int, torch.Tensor]] = {}  # per array: (shard, its rows)
         self.memory: dict[str, dict[int, torch.Tensor]] | None = None  # hold_in_memory: every shard, per array
@@ -247,6 +252,14 @@ class SampleDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self.indices)
+
+    @property
+    def future_steps(self) -> int:
+        """Latent steps after the context in each item."""
+        lay = self.layout
+        if self.from_clip_start:
+            return self.data.tp_all - lay.past_steps + lay.stored_future_steps
+        return lay.stored_future_steps if self.full_future else lay.future_steps
 
     @property
     def store(self) -> Store:
@@ -343,22 +356,29 @@ class SampleDataset(Dataset):
         if self.data.cfg.conditioning == "xattn" and self.data.cfg.model in PREDICTOR_MODELS:
             return {f"{stream}_tok": states * w[None, :, None], f"{stream}_mask": mask}
         mean = (states * w[None, :, None]).sum(1) / w.sum().clamp(min=1.0)  # [L, Dc]
+        if self.data.cfg.guidance_batch_mean:
+            return {f"{stream}_mean": mean, f"{stream}_count": w.sum()}
         return {f"{stream}_mean": mean}
 
     def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
         i = int(self.indices[k])
         lay = self.layout
-        tp, tf = lay.past_steps, (lay.stored_future_steps if self.full_future else lay.future_steps)
+        tp, tf, lo = lay.past_steps, self.future_steps, self.data.tp_all - lay.past_steps
         item: dict[str, torch.Tensor] = {"index": torch.tensor(i)}
-        item["past"] = self.row("vjepa/past", i)[self.data.tp_all - tp:].clone()  # [tp, P, D], a copy: not a view of the shard
-        item["future"] = self.row("vjepa/future", i)[:tf].clone()  # [tf, P, D]
+        if self.from_clip_start:  # context: the clip's first tp steps; future: every step after them
+            lo = 0
+            seq = torch.cat([self.row("vjepa/past", i), self.row("vjepa/future", i)[:lay.stored_future_steps]])
+            item["past"], item["future"] = seq[:tp].clone(), seq[tp:].clone()  # [tp, P, D], [tf, P, D]
+        else:
+            item["past"] = self.row("vjepa/past", i)[lo:].clone()  # [tp, P, D], a copy: not a view of the shard
+            item["future"] = self.row("vjepa/future", i)[:tf].clone()  # [tf, P, D]
         if uses_vlm(self.data.cfg):
             j = i if self.vlm_from is None else int(self.vlm_from[k])
             spans = self.spans(j) if self.data.span else {}
             for s in self.data.cfg.sources:
                 item.update(self.vlm(j, s, spans))
         f = lay.frames_per_step
-        window = Window((self.data.tp_all - tp) * f, self.data.tp_all * f, (self.data.tp_all + tf) * f, tp, tf)  # dense frames
+        window = Window(lo * f, (lo + tp) * f, (lo + tp + tf) * f, tp, tf)  # dense frames
         item.update(self.data.task.item(self, i, window))
         return item
 

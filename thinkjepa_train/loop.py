@@ -49,8 +49,11 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def lr_factor(step: int, total: int, cfg: TrainConfig) -> float:
-    """Linear warmup, then cosine to zero, 10x steps, or constant."""
+def lr_factor(step: int, total: int, cfg: TrainConfig, epoch: int = 0, head: bool = False) -> float:
+    """Linear warmup, then cosine to zero, 10x steps, or constant. The release's schedule: no warmup, a
+    constant predictor lr, and the head's lr x0.1 at epochs int(E/3) and int(2E/3) (MultiStepLR per epoch)."""
+    if cfg.schedule == "release":
+        return 0.1 ** sum(epoch >= m for m in (int(cfg.epochs / 3), int(cfg.epochs * 2 / 3))) if head else 1.0
     warm = cfg.warmup_steps or max(1, int(0.05 * total))
     if step < warm:
         return (step + 1) / warm
@@ -81,7 +84,7 @@ def make_optimizer(model: WorldModel, cfg: TrainConfig) -> torch.optim.Optimizer
     """AdamW over three groups: predictor (--lr), guidance (--guidance-lr, 0 = --lr), heads (--head-lr)."""
     plan = ((model.body_parameters(), cfg.lr), (model.guidance_parameters(), cfg.guidance_lr or cfg.lr),
             (model.head_parameters(), cfg.head_lr))
-    groups = [{"params": ps, "lr": lr, "base_lr": lr} for ps, lr in plan if ps]
+    groups = [{"params": ps, "lr": lr, "base_lr": lr, "head": k == 2} for k, (ps, lr) in enumerate(plan) if ps]
     return torch.optim.AdamW(groups, weight_decay=cfg.weight_decay) if groups else None
 
 
@@ -352,7 +355,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
             loader.generator.manual_seed(cfg.seed * 1000 + epoch)
             for b, batch in enumerate(loader, start=state.batch_in_epoch):
                 for g in opt.param_groups:
-                    g["lr"] = g["base_lr"] * lr_factor(state.step, total, cfg)
+                    g["lr"] = g["base_lr"] * lr_factor(state.step, total, cfg, epoch, g.get("head", False))
                 loss, parts, grad_norm = train_step(model, opt, batch, cfg, device, ddp_model,
                                                     lambda bad: divergence(state.step, epoch, bad, data, out))
                 state.step += 1
@@ -406,13 +409,14 @@ def load_run(run: Path, which: str | None, device: torch.device, store: str | No
 
 
 def rollout_eval(model: WorldModel, data: StoreData, split: str, horizons: list[int], device: torch.device,
-                 cfg: TrainConfig) -> dict:
+                 cfg: TrainConfig, start: str = "boundary") -> dict:
     """Recursive rollout at each horizon H (in dense frames): latent FD/SL1/CD@H and the task's own
-    (A@H, F@H, Acc@H for trajectories), streamed per horizon: bounded memory on a full test split."""
+    (A@H, F@H, Acc@H for trajectories), streamed per horizon: bounded memory on a full test split.
+    start "boundary": from the last observed steps; "clip": from the clip's first steps (release v1)."""
     lay = data.layout
     block_frames = lay.future_steps * lay.frames_per_step
-    avail = lay.stored_future_steps * lay.frames_per_step
-    ds = data.dataset(split, full_future=True)
+    ds = data.dataset(split, full_future=True, start=start)
+    avail = ds.future_steps * lay.frames_per_step
     blocks = -(-max(min(h, avail) for h in horizons) // block_frames)
     inside = [h for h in horizons if h <= avail]
     lat = {h: LatentSums() for h in inside}
@@ -426,7 +430,7 @@ def rollout_eval(model: WorldModel, data: StoreData, split: str, horizons: list[
             lat[h].add(pred[:, :steps], true[:, :steps])
         if own is not None:
             own.add(batch, out)
-    result: dict = {"split": split, "samples": n, "block_frames": block_frames, "horizons": {}}
+    result: dict = {"split": split, "samples": n, "block_frames": block_frames, "start": start, "horizons": {}}
     for h in horizons:
         if h > avail:
             result["horizons"][str(h)] = {"skipped": f"the store holds {avail} future frames"}

@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from thinkjepa_cache.errors import UserError
+
 
 class AttentionPool(nn.Module):
     """A learned query attends over tokens [B, N, D] -> [B, D]."""
@@ -62,6 +64,43 @@ class TrajectoryHead(nn.Module):
         h = self.mlp(per_step).transpose(1, 2)  # [B, H, T]
         h = self.tpool(h).flatten(1)  # [B, H * ceil(T/2)]
         return self.out(h).reshape(b, self.frames, self.joints, 3)
+
+
+class ReleaseTrajectoryHead(nn.Module):
+    """The release's trajectory head (`cls_model`), same module names: per step, a learned query attends
+    over the step's tokens (8 heads), LN, Linear + GELU + dropout, a residual per-step MLP (no mixing
+    over time), optionally AvgPool1d(2, 2) over steps, LN, Linear to the joints of `frames / steps'`
+    frames per output step (one frame per step in the release: Linear 1024 -> 52 x 3)."""
+
+    def __init__(self, dim: int, steps: int, frames: int, joints: int, pool: bool, dropout: float = 0.1, heads: int = 8):
+        super().__init__()
+        out_steps = steps // 2 if pool else steps
+        if out_steps == 0 or frames % out_steps:
+            raise UserError(f"--head release: {steps} input steps{' pooled by 2' if pool else ''} do not divide the "
+                            f"{frames} future frames")
+        self.frames, self.joints = frames, joints
+        self.token_query = nn.Parameter(torch.randn(1, 1, dim))
+        self.token_attn = nn.MultiheadAttention(dim, heads if dim % heads == 0 else 1, dropout=dropout, batch_first=True)
+        self.ln_in = nn.LayerNorm(dim)
+        self.mlp_in = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Dropout(dropout))
+        self.temporal_mlp = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Dropout(dropout),
+                                          nn.Linear(dim, dim), nn.GELU(), nn.Dropout(dropout))
+        self.time_pool = nn.AvgPool1d(2, stride=2) if pool else None
+        self.ln_out = nn.LayerNorm(dim)
+        self.fc_out = nn.Linear(dim, frames // out_steps * joints * 3)
+        nn.init.xavier_uniform_(self.fc_out.weight)
+        nn.init.zeros_(self.fc_out.bias)
+
+    def forward(self, latents: torch.Tensor) -> torch.Tensor:
+        b, t, p, d = latents.shape
+        q = self.token_query.expand(b * t, -1, -1)  # [B T, 1, D]
+        kv = latents.reshape(b * t, p, d)
+        x, _ = self.token_attn(q, kv, kv, need_weights=False)  # [B T, 1, D]
+        x = self.mlp_in(self.ln_in(x.reshape(b, t, d)))  # [B, T, D]
+        x = x + self.temporal_mlp(x)
+        if self.time_pool is not None:
+            x = self.time_pool(x.transpose(1, 2)).transpose(1, 2)  # [B, T/2, D]
+        return self.fc_out(self.ln_out(x)).reshape(b, self.frames, self.joints, 3)  # [B, frames, J, 3]
 
 
 class VLMOnlyHead(nn.Module):

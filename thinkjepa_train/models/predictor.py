@@ -20,30 +20,50 @@ from thinkjepa_cache.errors import UserError
 from .conditioning import zero_linear
 
 
-@functools.lru_cache(maxsize=32)
-def rope_tables(steps: int, grid: tuple[int, int], head_dim: int, base: float = 10000.0) -> tuple[torch.Tensor, torch.Tensor]:
-    """cos/sin [N, head_dim/2] for N = steps*h*w tokens in (t, y, x) order; 1/3 of the pairs per axis.
-    Built once per shape (cached; callers must not modify them in place).
+ROPE_LAYOUTS = ("axial", "vjepa2")
+ROPE_POSITIONS = ("grid", "flat-v1", "flat-v2")
 
-    Each axis rotates 2*((head_dim//3)//2) channels; leftover channels (head_dim not divisible by 6)
-    get angle 0, i.e. are not rotated.
-    """
+
+def token_positions(steps: int, grid: tuple[int, int], positions: str) -> tuple[torch.Tensor, ...]:
+    """The three rotary coordinates of the N = steps*h*w tokens (flat index n = t*P + p, P = h*w):
+    grid (t, row, col), ours; flat-v1 (0, t, p) and flat-v2 (t, p, 0), what the release's V-JEPA 2
+    rotary code computes from the flat index under v1's and v2's grid arguments (REFERENCE 4b)."""
     h, w = grid
+    t, y, x = (a.reshape(-1).double() for a in torch.meshgrid(torch.arange(steps), torch.arange(h), torch.arange(w), indexing="ij"))
+    if positions == "grid":
+        return t, y, x
+    p = y * w + x  # [N] the patch's flat index within its step
+    zero = torch.zeros_like(t)
+    return (zero, t, p) if positions == "flat-v1" else (t, p, zero)
+
+
+@functools.lru_cache(maxsize=32)
+def rope_tables(steps: int, grid: tuple[int, int], head_dim: int, layout: str = "axial", positions: str = "grid",
+                base: float = 10000.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """cos/sin [N, head_dim], one angle per channel, for the tokens in (t, y, x) order. Built once per
+    shape (cached; callers must not modify them in place).
+
+    Each of the three axes rotates d = 2*((head_dim//3)//2) channels; leftover channels get angle 0
+    (not rotated). Channels (2k, 2k+1) rotate as a pair (`apply_rope`). layout "axial": a pair shares
+    one frequency, base^(-2k/d). layout "vjepa2" (V-JEPA 2's and the release's): the d/2 frequencies
+    base^(-j/(d/2)) are tiled twice over the axis' d channels, so a pair's two channels turn by
+    different angles (REFERENCE 4b).
+    """
     d_axis = 2 * ((head_dim // 3) // 2)
-    freqs = 1.0 / base ** (torch.arange(0, d_axis, 2, dtype=torch.float64) / d_axis)  # [d_axis/2]
-    t, y, x = torch.meshgrid(torch.arange(steps), torch.arange(h), torch.arange(w), indexing="ij")
-    angles = [pos.reshape(-1, 1).double() * freqs for pos in (t, y, x)]  # 3 x [N, d_axis/2]
-    ang = torch.cat(angles, dim=1)  # [N, 3*d_axis/2]
-    pad = head_dim // 2 - ang.shape[1]
-    ang = F.pad(ang, (0, pad))  # [N, head_dim/2]
+    if layout == "axial":
+        freqs = (1.0 / base ** (torch.arange(0, d_axis, 2, dtype=torch.float64) / d_axis)).repeat_interleave(2)  # [d_axis]
+    else:
+        freqs = (1.0 / base ** (torch.arange(d_axis // 2, dtype=torch.float64) / (d_axis // 2))).repeat(2)  # [d_axis]
+    ang = torch.cat([pos[:, None] * freqs for pos in token_positions(steps, grid, positions)], dim=1)  # [N, 3 d_axis]
+    ang = F.pad(ang, (0, head_dim - ang.shape[1]))  # [N, head_dim]
     return ang.cos().float(), ang.sin().float()
 
 
 def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """Rotate channel pairs (2k, 2k+1) of x [B, H, N, hd] by the angles in cos/sin [N, hd/2]."""
-    x1, x2 = x[..., 0::2], x[..., 1::2]
-    out = torch.stack((x1 * cos - x2 * sin, x1 * sin + x2 * cos), dim=-1)  # [B, H, N, hd/2, 2]
-    return out.flatten(-2)
+    """Rotate channel pairs (2k, 2k+1) of x [B, H, N, hd] by their channels' angles in cos/sin [N, hd]:
+    out_2k = x_2k cos_2k - x_2k+1 sin_2k, out_2k+1 = x_2k+1 cos_2k+1 + x_2k sin_2k+1."""
+    rot = torch.stack((-x[..., 1::2], x[..., 0::2]), dim=-1).flatten(-2)  # [B, H, N, hd]
+    return x * cos + rot * sin
 
 
 def frame_causal_mask(steps: int, tokens_per_step: int, device=None) -> torch.Tensor:
@@ -64,11 +84,15 @@ def frame_causal_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, to
 
 
 class Attention(nn.Module):
+    """Self-attention with RoPE; dropout (training only) on the attention weights and after the output
+    projection, where V-JEPA 2's blocks put it."""
+
     def __init__(self, dim: int, heads: int, dropout: float = 0.0):
         super().__init__()
         self.heads, self.dropout = heads, dropout
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
+        self.drop = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, pattern) -> torch.Tensor:
         """`pattern`: None (full), an int (frame-causal with that many tokens per step, by key prefixes)
@@ -81,7 +105,22 @@ class Attention(nn.Module):
             out = frame_causal_attention(q, k, v, pattern, dropout)
         else:
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=pattern, dropout_p=dropout)
-        return self.proj(out.transpose(1, 2).reshape(b, n, d))  # [B, N, D]
+        return self.drop(self.proj(out.transpose(1, 2).reshape(b, n, d)))  # [B, N, D]
+
+
+class DropPath(nn.Module):
+    """Stochastic depth: in training, a residual branch is dropped for a whole sample with probability p
+    (the kept ones scaled by 1/(1-p)); the identity in evaluation."""
+
+    def __init__(self, p: float):
+        super().__init__()
+        self.p = p
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.p == 0.0:
+            return x
+        keep = x.new_empty(x.shape[0], *(1,) * (x.dim() - 1)).bernoulli_(1.0 - self.p)  # [B, 1, 1]
+        return x * keep / (1.0 - self.p)
 
 
 class CrossAttention(nn.Module):
@@ -124,12 +163,15 @@ class Block(nn.Module):
     relative to the activation it modulates (docs/train.md, "Reading the guidance diagnostics").
     """
 
-    def __init__(self, dim: int, heads: int, mlp_ratio: float, dropout: float, xattn: bool, xattn_zero: bool = False):
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, dropout: float, xattn: bool, xattn_zero: bool = False,
+                 norm_eps: float = 1e-5, drop_path: float = 0.0):
         super().__init__()
-        self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.norm1, self.norm2 = nn.LayerNorm(dim, eps=norm_eps), nn.LayerNorm(dim, eps=norm_eps)
         self.attn = Attention(dim, heads, dropout)
         hidden = int(dim * mlp_ratio)
-        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, dim))
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, dim),
+                                 nn.Dropout(dropout))
+        self.drop_path = DropPath(drop_path)
         self.xattn = CrossAttention(dim, heads, zero_out=xattn_zero) if xattn else None
 
     def forward(self, x, cos, sin, pattern, film=None, ada=None, ctx=None, stats: dict | None = None):
@@ -148,9 +190,9 @@ class Block(nn.Module):
             if stats is not None:
                 stats.update(scale=(sc1.abs().mean() + sc2.abs().mean()) / 2, shift=(sh1.abs().mean() + sh2.abs().mean()) / 2,
                              gate=(g1.abs().mean() + g2.abs().mean()) / 2, ratio=relative_change(mod1 - h, h))
-            x = x + (1 + g1) * self.attn(mod1, cos, sin, pattern)
+            x = x + self.drop_path((1 + g1) * self.attn(mod1, cos, sin, pattern))
         else:
-            x = x + self.attn(h, cos, sin, pattern)
+            x = x + self.drop_path(self.attn(h, cos, sin, pattern))
         if self.xattn is not None and ctx is not None:
             tokens, tmask, gate = ctx  # gate: tanh(g_i), or None when ungated
             branch = self.xattn(x, tokens, tmask)  # [B, N, D]
@@ -161,8 +203,8 @@ class Block(nn.Module):
             x = x + branch
         h = self.norm2(x)
         if ada is not None:
-            return x + (1 + g2) * self.mlp(h * (1 + sc2) + sh2)
-        return x + self.mlp(h)
+            return x + self.drop_path((1 + g2) * self.mlp(h * (1 + sc2) + sh2))
+        return x + self.drop_path(self.mlp(h))
 
 
 class GuidanceProbe:
@@ -184,24 +226,53 @@ class GuidanceProbe:
 
 
 class Predictor(nn.Module):
-    """Past latents [B, tp, P, D] (+ guidance) -> predicted latents [B, tf, P, D] for the next tf steps."""
+    """Past latents [B, tp, P, D] (+ guidance) -> predicted latents [B, tf, P, D] for the next tf steps.
+
+    rope / rope_positions: the rotary layout and coordinates (`rope_tables`); norm_eps, drop_path (the
+    last block's rate, linspace from 0) and dropout: the blocks' details; init "torch" (PyTorch's
+    defaults, a trunc-normal mask token) or "release" (trunc-normal 0.02 Linear weights, zero biases, a
+    zero mask token, each block's attn.proj and fc2 weights divided by sqrt(2 (i + 1)))."""
 
     def __init__(self, in_dim: int, dim: int, depth: int, heads: int, grid: tuple[int, int], mlp_ratio: float = 4.0,
                  dropout: float = 0.0, xattn: bool = False, action_dim: int = 0, xattn_zero: bool = False,
-                 attention: str = "causal"):
+                 attention: str = "causal", rope: str = "axial", rope_positions: str = "grid", norm_eps: float = 1e-5,
+                 drop_path: float = 0.0, init: str = "torch"):
         super().__init__()
         if dim % heads or (dim // heads) % 2:
             raise UserError(f"--dim {dim} must split into --heads {heads} heads of even width (e.g. --dim {heads * 16})")
         self.dim, self.depth, self.heads, self.grid = dim, depth, heads, grid
         self.attention = attention  # causal (by key prefixes) | causal-mask (the dense reference) | full
+        self.rope, self.rope_positions = rope, rope_positions
         self.in_proj = nn.Linear(in_dim, dim)
         self.mask_token = nn.Parameter(torch.zeros(1, 1, dim))
-        nn.init.trunc_normal_(self.mask_token, std=0.02)
+        if init != "release":
+            nn.init.trunc_normal_(self.mask_token, std=0.02)
         self.action_proj = nn.Linear(action_dim, dim) if action_dim else None
-        self.blocks = nn.ModuleList(Block(dim, heads, mlp_ratio, dropout, xattn, xattn_zero) for _ in range(depth))
-        self.norm = nn.LayerNorm(dim)
+        rates = torch.linspace(0, drop_path, depth).tolist() if depth > 1 else [drop_path] * depth
+        self.blocks = nn.ModuleList(Block(dim, heads, mlp_ratio, dropout, xattn, xattn_zero, norm_eps, rates[i])
+                                    for i in range(depth))
+        self.norm = nn.LayerNorm(dim, eps=norm_eps)
         self.out_proj = nn.Linear(dim, in_dim)
         self.probe: GuidanceProbe | None = None  # set during evaluation to record guidance statistics
+        if init == "release":
+            self._release_init()
+
+    def _release_init(self) -> None:
+        """The release's initialisation of the predictor body (the guidance modules keep their own)."""
+        guidance = {id(m) for b in self.blocks if b.xattn is not None for m in b.xattn.modules()}
+        for m in self.modules():
+            if id(m) in guidance:
+                continue
+            if isinstance(m, nn.Linear):
+                nn.init.trunc_normal_(m.weight, std=0.02)
+                nn.init.zeros_(m.bias)
+            elif isinstance(m, nn.LayerNorm):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+        with torch.no_grad():
+            for i, blk in enumerate(self.blocks):
+                blk.attn.proj.weight.div_((2.0 * (i + 1)) ** 0.5)
+                blk.mlp[3].weight.div_((2.0 * (i + 1)) ** 0.5)
 
     def forward(self, past: torch.Tensor, future_steps: int, guidance=None, actions: torch.Tensor | None = None
                 ) -> torch.Tensor:
@@ -215,7 +286,7 @@ class Predictor(nn.Module):
                 raise ValueError(f"action-conditioned predictor needs actions for {steps} steps")
             a = self.action_proj(actions)  # [B, steps, dim]
             x = x + a.repeat_interleave(p, dim=1)  # [B, steps*P, dim]
-        cos, sin = rope_tables(steps, self.grid, self.dim // self.heads)
+        cos, sin = rope_tables(steps, self.grid, self.dim // self.heads, self.rope, self.rope_positions)
         cos, sin = cos.to(x.device, x.dtype), sin.to(x.device, x.dtype)
         pattern = p if self.attention == "causal" else frame_causal_mask(steps, p, x.device) \
             if self.attention == "causal-mask" else None  # the dense mask only for the reference form

@@ -104,6 +104,15 @@ class Task:
         return {}
 
     # ---- the model -------------------------------------------------------------------------
+    def check_config(self, cfg: "TrainConfig") -> None:
+        """Refuse options this task's head does not have (a UserError): by default the trajectory head's
+        --head, --head-input and --head-detach."""
+        from thinkjepa_cache.errors import UserError
+
+        if (cfg.head, cfg.head_input, cfg.head_detach) != ("ours", "all", False):
+            raise UserError(f"--head, --head-input and --head-detach choose the trajectory head; the {self.name} task "
+                            "has its own (leave them at ours / all / false)")
+
     def needs_predictor(self, cfg: "TrainConfig") -> bool:
         return True
 

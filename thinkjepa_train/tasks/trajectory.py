@@ -85,14 +85,27 @@ class Trajectory(Task):
                 "traj": torch.nan_to_num(torch.from_numpy(traj[w.boundary:w.hi])),
                 "traj_valid": torch.from_numpy(valid[w.boundary:w.hi])}
 
+    def check_config(self, cfg) -> None:
+        """Every head option applies here."""
+
     def head(self, cfg, layout, predicts: bool):
         from ..config import PREDICTOR_MODELS
-        from ..models.heads import TrajectoryHead
+        from ..models.heads import ReleaseTrajectoryHead, TrajectoryHead
 
         if cfg.model not in PREDICTOR_MODELS:  # persistence copies the last observed position
             return None
         frames = layout.future_steps * layout.frames_per_step
-        return TrajectoryHead(layout.dim, layout.past_steps + layout.future_steps, layout.patches, frames, layout.joints)
+        steps = layout.future_steps + (0 if cfg.head_input == "future" else layout.past_steps)
+        if cfg.head == "release":  # v1 reads the predicted steps; v2 both, pooled in time by 2
+            return ReleaseTrajectoryHead(layout.dim, steps, frames, layout.joints, pool=cfg.head_input == "all",
+                                         dropout=cfg.dropout)
+        return TrajectoryHead(layout.dim, steps, layout.patches, frames, layout.joints)
+
+    def _head(self, model, ctx: torch.Tensor, predicted: torch.Tensor) -> torch.Tensor:
+        """The head on the context [B, tp, P, D] and predicted [B, tf, P, D] latents, as the options say."""
+        cfg = model.cfg
+        predicted = predicted.detach() if cfg.head_detach else predicted
+        return model.head(predicted if cfg.head_input == "future" else torch.cat([ctx, predicted], dim=1))
 
     def vlm_head_shape(self, layout) -> tuple[int, ...]:
         return (layout.future_steps * layout.frames_per_step, layout.joints, 3)
@@ -106,12 +119,12 @@ class Trajectory(Task):
     def outputs(self, model, batch, past, future_hat):
         if model.head is None:
             return {"traj": self._persist(batch, model.layout.future_steps * model.layout.frames_per_step)}
-        return {"traj": model.head(torch.cat([past, future_hat], dim=1))}
+        return {"traj": self._head(model, past, future_hat)}
 
     def block_outputs(self, model, batch, ctx, block):
         if model.head is None:
             return {"traj": self._persist(batch, block.shape[1] * model.layout.frames_per_step)}
-        return {"traj": model.head(torch.cat([ctx, block], dim=1))}
+        return {"traj": self._head(model, ctx, block)}
 
     def loss(self, out, batch, cfg, evaluating):
         if not (evaluating or out["traj"].requires_grad):  # a persistence copy: nothing to train

@@ -1,0 +1,348 @@
+"""Release compatibility: each profile option against a hand-computed case, the release profiles on
+real stores, and release checkpoints imported from fixtures written from the documented keys and
+shapes (REFERENCE 4b; no release code is used here)."""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from thinkjepa_train.cli import main as train_main
+from thinkjepa_train.config import TrainConfig
+from thinkjepa_train.loop import lr_factor
+from thinkjepa_train.models.conditioning import Signature, block_level
+from thinkjepa_train.models.heads import ReleaseTrajectoryHead
+from thinkjepa_train.models.predictor import Predictor, apply_rope, rope_tables
+from thinkjepa_train.models.world import WorldModel, batch_mean_guidance
+from thinkjepa_train.synthetic import write_synthetic_store
+
+from conftest import run_main
+from datautil import build, egodex_episode, small_pipeline
+from trainutil import batch_for, layout
+
+
+def train_cli(capsys, *args):
+    return run_main(train_main, [str(a) for a in args], capsys)
+
+
+def profile(name: str, **kw) -> TrainConfig:
+    return TrainConfig(**{**TrainConfig.from_file(name), **kw}).validate()
+
+
+# ---- each option, by hand -------------------------------------------------------------------
+def test_vjepa2_rotary_layout_on_a_two_token_example():
+    """head_dim 12: each axis rotates 4 channels; V-JEPA 2 tiles the frequencies [1, 0.01] over them, so
+    channels (0, 1) turn by 1 and 0.01 rad per position; the axial layout turns both by 1."""
+    x = torch.arange(1.0, 13.0).reshape(1, 1, 1, 12).expand(1, 1, 2, 12)  # two tokens, the same vector
+    cos, sin = rope_tables(2, (1, 1), 12, "vjepa2", "flat-v2")  # token 1 at (t, p, 0) = (1, 0, 0)
+    out = apply_rope(x, cos, sin)[0, 0]
+    torch.testing.assert_close(out[0], x[0, 0, 0])  # position 0: unrotated
+    a, b = 1.0, 0.01  # the depth axis' tiled angles for channels 0..3: [1, 0.01, 1, 0.01]
+    want = [1 * math.cos(a) - 2 * math.sin(a), 2 * math.cos(b) + 1 * math.sin(b),
+            3 * math.cos(a) - 4 * math.sin(a), 4 * math.cos(b) + 3 * math.sin(b)]
+    torch.testing.assert_close(out[1, :4], torch.tensor(want))
+    torch.testing.assert_close(out[1, 4:], x[0, 0, 1, 4:])  # the h and w axes are at position 0
+    # flat-v1 puts the step on the second axis: (0, t, p) = (0, 1, 0), so channels 4..7 turn instead
+    out_v1 = apply_rope(x, *rope_tables(2, (1, 1), 12, "vjepa2", "flat-v1"))[0, 0]
+    torch.testing.assert_close(out_v1[1, :4], x[0, 0, 1, :4])
+    torch.testing.assert_close(out_v1[1, 4:8], torch.tensor([5 * math.cos(a) - 6 * math.sin(a), 6 * math.cos(b) + 5 * math.sin(b),
+                                                             7 * math.cos(a) - 8 * math.sin(a), 8 * math.cos(b) + 7 * math.sin(b)]))
+    # ours: a pair shares one frequency: channels (0, 1) both turn by 1, (2, 3) both by 0.01
+    axial = apply_rope(x, *rope_tables(2, (1, 1), 12, "axial", "grid"))[0, 0]
+    want_axial = [1 * math.cos(a) - 2 * math.sin(a), 2 * math.cos(a) + 1 * math.sin(a),
+                  3 * math.cos(b) - 4 * math.sin(b), 4 * math.cos(b) + 3 * math.sin(b)]
+    torch.testing.assert_close(axial[1, :4], torch.tensor(want_axial))
+
+
+def test_flat_positions_are_the_release_ones():
+    from thinkjepa_train.models.predictor import token_positions
+
+    t, y, x = token_positions(2, (2, 3), "grid")
+    d1, h1, w1 = token_positions(2, (2, 3), "flat-v1")
+    d2, h2, w2 = token_positions(2, (2, 3), "flat-v2")
+    flat = torch.arange(12.0)  # n = t P + p, P = 6
+    assert (d1 == 0).all() and torch.equal(h1, flat // 6) and torch.equal(w1, flat % 6)
+    assert torch.equal(d2, flat // 6) and torch.equal(h2, flat % 6) and (w2 == 0).all()
+    assert torch.equal(t, flat // 6) and torch.equal(y, flat % 6 // 3) and torch.equal(x, flat % 3)
+
+
+def test_layer_map_for_fewer_layers_than_blocks():
+    assert [block_level(i, 4, 2, "index") for i in range(4)] == [0, 1, None, None]
+    assert [block_level(i, 4, 2, "pyramid") for i in range(4)] == [0, 0, 1, 1]
+    assert [block_level(i, 12, 8, "pyramid") for i in range(12)] == [0, 1, 1, 2, 3, 3, 4, 4, 5, 6, 6, 7]
+    # index: blocks past the last level get one constant, the same for every sample
+    lay = layout(vlm_layers=(0, 4))
+    cfg = profile("release-v1", dim=32, depth=4, heads=2, dropout=0.0, drop_path=0.0)
+    m = WorldModel(cfg, lay, "trajectory").eval()
+    batch = batch_for(lay, b=3)
+    batch.update(enc_count=torch.tensor([12.0, 12.0, 12.0]), ar_count=torch.tensor([6.0, 6.0, 6.0]))
+    m.cfg.guidance_batch_mean = False  # per sample here, so samples differ where a level is read
+    with torch.no_grad():
+        m.conditioner.gates.fill_(0.5)  # open the gates (0 at init)
+    g = m.guidance(batch)
+    gamma = [g.for_block(i)["film"][0] for i in range(4)]
+    assert not torch.allclose(gamma[1][0], gamma[1][1])
+    for i in (2, 3):
+        torch.testing.assert_close(gamma[i][0], gamma[i][1])
+        torch.testing.assert_close(gamma[i][0], gamma[i][2])
+
+
+def test_four_part_signature_with_one_stream():
+    torch.manual_seed(0)
+    for stream in ("enc", "ar"):
+        sig = Signature(5, 3, [stream], adapters="separate", signature="four")
+        x = torch.randn(2, 1, 5)
+        o = getattr(sig, f"{stream}_proj")(x)
+        zero = torch.zeros_like(o)
+        want = torch.cat([o, zero, o.abs(), zero] if stream == "enc" else [zero, o, o.abs(), zero], dim=-1)
+        torch.testing.assert_close(sig({f"{stream}_mean": x}), want)
+        assert sig.out_dim == 12
+    assert Signature(5, 3, ["enc"]).out_dim == 3  # ours: the stream alone
+
+
+def test_batch_mean_is_v1s_padded_batch_average():
+    """v1 averages the zero-padded tokens over the batch, then takes the mean over positions any sample fills."""
+    g = torch.Generator().manual_seed(1)
+    n = torch.tensor([5, 2, 3])
+    tok = torch.randn(3, 2, 5, 4, generator=g) * (torch.arange(5)[None, :] < n[:, None])[:, None, :, None]  # [B, L, S, Dc]
+    want = tok.mean(0)[:, :5].sum(1) / 5  # union of positions: the first 5
+    batch = {"enc_mean": tok.sum(2) / n[:, None, None], "enc_count": n.float()}
+    got = batch_mean_guidance(batch, ["enc"])["enc_mean"]
+    for b in range(3):
+        torch.testing.assert_close(got[b], want)
+
+
+def test_release_block_details_and_init():
+    p = Predictor(8, 24, 3, 2, (2, 2), dropout=0.1, norm_eps=1e-6, drop_path=0.1, init="release")
+    assert p.norm.eps == 1e-6 and all(b.norm1.eps == 1e-6 for b in p.blocks)
+    assert [round(b.drop_path.p, 6) for b in p.blocks] == [0.0, 0.05, 0.1]
+    assert torch.count_nonzero(p.mask_token) == 0 and all(torch.count_nonzero(b.attn.qkv.bias) == 0 for b in p.blocks)
+    big = Predictor(8, 384, 4, 6, (2, 2), init="release")
+    for i, b in enumerate(big.blocks):  # trunc-normal 0.02, residual projections / sqrt(2 (i + 1))
+        assert abs(float(b.attn.qkv.weight.detach().std()) - 0.02) < 0.002
+        assert abs(float(b.attn.proj.weight.detach().std()) - 0.02 / math.sqrt(2 * (i + 1))) < 0.002
+    # evaluation is deterministic in every profile (the release keeps attention dropout on at eval: not here)
+    p.eval()
+    x = torch.randn(2, 2, 4, 8)
+    torch.testing.assert_close(p(x, 2), p(x, 2), rtol=0, atol=0)
+
+
+def test_release_schedule():
+    cfg = TrainConfig(schedule="release", epochs=9)
+    assert [lr_factor(0, 100, cfg, e, head=True) for e in (0, 2, 3, 5, 6, 8)] == [1.0, 1.0, 0.1, 0.1, 0.1 ** 2, 0.1 ** 2]
+    assert all(lr_factor(s, 100, cfg, e, head=False) == 1.0 for s, e in ((0, 0), (99, 8)))  # no warmup, constant
+
+
+def test_release_head_names_and_outputs():
+    head = ReleaseTrajectoryHead(1024, 64, 32, 52, pool=True)
+    shapes = {k: tuple(v.shape) for k, v in head.state_dict().items()}
+    assert len(shapes) == 17 and shapes["token_query"] == (1, 1, 1024) and shapes["fc_out.weight"] == (156, 1024)
+    assert shapes["token_attn.in_proj_weight"] == (3072, 1024) and "temporal_mlp.3.weight" in shapes
+    small = ReleaseTrajectoryHead(16, 8, 4, 3, pool=True).eval()
+    assert small(torch.randn(2, 8, 5, 16)).shape == (2, 4, 3, 3)
+    with pytest.raises(Exception, match="do not divide"):
+        ReleaseTrajectoryHead(16, 6, 4, 3, pool=False)
+
+
+def test_frames_view_splits_each_tubelet_into_frames():
+    lay = layout(grid=(2, 2), patches=4, frames_per_step=2)
+    m = WorldModel(profile("release-v2", dim=32, depth=2, heads=2), lay, "trajectory")
+    assert (m.layout.past_steps, m.layout.patches, m.layout.grid) == (4, 2, (1, 2))
+    x = torch.randn(3, 2, 4, 32)
+    v = m.to_view(x)
+    assert v.shape == (3, 4, 2, 32) and torch.equal(v[:, 0], x[:, 0, :2]) and torch.equal(v[:, 1], x[:, 0, 2:])
+    assert torch.equal(m.from_view(v), x)
+    out = m.eval()(batch_for(lay))
+    assert out["future_hat"].shape == (3, 2, 4, 32) and out["traj"].shape == (3, 4, 4, 3)
+
+
+def test_profiles_set_every_field_they_name_and_flags_override(tmp_path, capsys):
+    for name in ("release-v1", "release-v2"):
+        values = TrainConfig.from_file(name)
+        assert values["rope"] == "vjepa2" and values["adapters"] == "separate" and values["head"] == "release"
+    assert TrainConfig.from_file("release-v1")["guidance_batch_mean"] is True
+    assert TrainConfig.from_file("release-v2")["attention"] == "causal"
+    code, _, err = train_cli(capsys, "fit", "--config", "release-v9", "--store", tmp_path / "x.zarr")
+    assert code == 2 and "not a shipped profile (release-v1, release-v2)" in err
+
+
+# ---- the profiles on real stores ------------------------------------------------------------
+class _Quiet:
+    """capsys for a module-scoped fixture's CLI calls: output stays on the console."""
+
+    def readouterr(self):
+        return type("Captured", (), {"out": "", "err": ""})()
+
+
+@pytest.fixture(scope="module")
+def egodex_store(tmp_path_factory, tiny_models):
+    from thinkjepa_cache.cli import main as cache_main
+
+    tmp = tmp_path_factory.mktemp("egodex")
+    root = tmp / "egodex"
+    for k, task in enumerate(["fold", "pour", "stack", "wipe", "cut", "open"]):
+        for n in range(2):
+            egodex_episode(root, "part1", task, n, 40, 10 * k + n)
+    pipe = small_pipeline(tmp, "egodex", {"past_frames = 32": "past_frames = 8", "future_frames = 32": "future_frames = 8",
+                                          "vlm_frames = 32": "vlm_frames = 4"})
+
+    def cache_cli(*args):
+        return run_main(cache_main, [str(a) for a in args], _Quiet())
+
+    store = tmp / "egodex.zarr"
+    code, log = build(cache_cli, pipe, root, store)
+    assert code == 0, log
+    return store
+
+
+@pytest.mark.parametrize("name", ["release-v1", "release-v2"])
+def test_release_profiles_train_and_evaluate_on_egodex(egodex_store, tmp_path, capsys, name):
+    run = tmp_path / name
+    code, out, err = train_cli(capsys, "fit", "--config", name, "--store", egodex_store, "--out", run, "--epochs", 2,
+                               "--batch-size", 4, "--dim", 32, "--depth", 2, "--heads", 2,
+                               "--no-progress")
+    assert code == 0, err
+    cfg = json.loads((run / "config.json").read_text())["config"]
+    assert cfg["rope"] == "vjepa2" and cfg["epochs"] == 2 and cfg["dim"] == 32  # the profile, flags over it
+    code, out, err = train_cli(capsys, "eval", "--run", run, "--split", "test")
+    assert code == 0, err
+    res = json.loads((run / "eval-test.json").read_text())
+    assert np.isfinite(res["ade"]) and np.isfinite(res["latent_fd"])
+
+
+def test_rollout_from_the_clip_start(tmp_path, capsys):
+    store = write_synthetic_store(tmp_path / "t.zarr", task="trajectory", past_steps=2, future_steps=2, n=16)
+    run = tmp_path / "run"
+    code, _, err = train_cli(capsys, "fit", "--store", store, "--out", run, "--epochs", 1, "--dim", 32, "--depth", 2,
+                             "--heads", 2, "--past-steps", 1, "--future-steps", 1, "--no-progress")
+    assert code == 0, err
+    code, out, err = train_cli(capsys, "rollout", "--run", run, "--start", "clip", "--horizons", "2,4,6,8")
+    assert code == 0, err
+    res = json.loads((run / "rollout-test-clip.json").read_text())
+    # from the clip's first step, 3 steps (6 frames) follow it; 8 frames do not fit
+    assert res["start"] == "clip" and "A" in res["horizons"]["6"] and "skipped" in res["horizons"]["8"]
+    code, out, err = train_cli(capsys, "rollout", "--run", run, "--horizons", "2,4,6")
+    res = json.loads((run / "rollout-test.json").read_text())
+    assert "A" in res["horizons"]["4"] and "skipped" in res["horizons"]["6"]  # from the boundary: 2 steps follow
+
+
+# ---- release checkpoints --------------------------------------------------------------------
+def release_checkpoint(W: int, D: int, Dc: int, depth: int, joints: int, hidden: int, legacy: bool = False,
+                       seed: int = 0) -> dict:
+    """Every key of a release ckpt_*.pt at these sizes (REFERENCE 4b), random tensors."""
+    g = torch.Generator().manual_seed(seed)
+
+    def r(*shape):
+        return torch.randn(*shape, generator=g) * 0.1
+
+    pred = {"guidance_layer_scale": r(depth, 1, 1), "context_adapter.weight": r(W, D), "context_adapter.bias": r(W),
+            "query_templates.0": r(1, 1, W), "query_templates.1": r(1, 1, W), "rollout_norm.weight": 1 + r(W),
+            "rollout_norm.bias": r(W), "output_adapter.weight": r(D, W), "output_adapter.bias": r(D),
+            "guidance_old_adapter.weight": r(W, Dc), "guidance_new_adapter.weight": r(W, Dc)}
+    for i in range(depth):
+        b = f"{'predictor_blocks' if legacy else 'rollout_layers'}.{i}."
+        pred.update({b + "norm1.weight": 1 + r(W), b + "norm1.bias": r(W), b + "norm2.weight": 1 + r(W), b + "norm2.bias": r(W),
+                     b + "attn.qkv.weight": r(3 * W, W), b + "attn.qkv.bias": r(3 * W), b + "attn.proj.weight": r(W, W),
+                     b + "attn.proj.bias": r(W), b + "mlp.fc1.weight": r(4 * W, W), b + "mlp.fc1.bias": r(4 * W),
+                     b + "mlp.fc2.weight": r(W, 4 * W), b + "mlp.fc2.bias": r(W)})
+        f = f"guidance_fusion_mlps.{i}."
+        pred.update({f + "0.weight": 1 + r(4 * W), f + "0.bias": r(4 * W), f + "1.weight": r(hidden, 4 * W), f + "1.bias": r(hidden),
+                     f + "3.weight": r(2 * W, hidden), f + "3.bias": r(2 * W)})
+    cls = {"token_query": r(1, 1, D), "token_attn.in_proj_weight": r(3 * D, D), "token_attn.in_proj_bias": r(3 * D),
+           "token_attn.out_proj.weight": r(D, D), "token_attn.out_proj.bias": r(D), "ln_in.weight": 1 + r(D),
+           "ln_in.bias": r(D), "mlp_in.0.weight": r(D, D), "mlp_in.0.bias": r(D), "temporal_mlp.0.weight": r(D, D),
+           "temporal_mlp.0.bias": r(D), "temporal_mlp.3.weight": r(D, D), "temporal_mlp.3.bias": r(D),
+           "ln_out.weight": 1 + r(D), "ln_out.bias": r(D), "fc_out.weight": r(joints * 3, D), "fc_out.bias": r(joints * 3)}
+    scheduler = {"milestones": collections.Counter({66: 1, 133: 1}), "gamma": 0.1, "last_epoch": 12}
+    return {"epoch": 11, "cls_model": cls, "optimizer": {"state": {}, "param_groups": [{"lr": 1e-3, "params": [0]}]},
+            "best": {"epoch": 9, "ade": 0.07}, "predictor": pred, "optimizer_pred": {"state": {}, "param_groups": []},
+            "scheduler": scheduler, "scaler": {}, "args": {"epochs": 200, "thinkjepa_vlm_old_dim": 0, "lr": 1e-3},
+            "target_epochs": 200}
+
+
+class PickledCode:
+    """An object only pickled code can rebuild: a checkpoint holding one is refused."""
+
+
+@pytest.fixture(scope="module")
+def traj_store(tmp_path_factory):
+    return write_synthetic_store(tmp_path_factory.mktemp("rel") / "traj.zarr", task="trajectory", n=24)
+
+
+def test_import_release_checkpoint_loads_every_parameter_and_evaluates(traj_store, tmp_path, capsys):
+    assert len(release_checkpoint(384, 1024, 2048, 12, 52, 512)["predictor"]) == 227  # the documented key count
+    doc = release_checkpoint(32, 32, 16, 2, 4, 16)
+    src = tmp_path / "ckpt_best.pt"
+    torch.save(doc, src)
+    run = tmp_path / "imported"
+    code, out, err = train_cli(capsys, "import-release", src, "--out", run, "--store", traj_store,
+                               "--profile", "release-v2", "--heads", 2)
+    assert code == 0, err
+    from thinkjepa_train.loop import load_run
+
+    model, data, cfg = load_run(run, None, torch.device("cpu"))
+    assert (cfg.dim, cfg.depth, cfg.cond_hidden) == (32, 2, 16)
+    fresh = WorldModel(cfg, data.layout, data.task)
+    for name, p in model.named_parameters():  # every parameter loaded: none keeps its initial value
+        assert not torch.equal(p, dict(fresh.named_parameters())[name]), name
+    torch.testing.assert_close(model.predictor.blocks[1].mlp[3].weight, doc["predictor"]["rollout_layers.1.mlp.fc2.weight"])
+    torch.testing.assert_close(model.conditioner.gates, doc["predictor"]["guidance_layer_scale"].reshape(2, 1))
+    torch.testing.assert_close(model.head.fc_out.weight, doc["cls_model"]["fc_out.weight"])
+    # its forward on a fixed input: the release weights loaded in memory, and after the run folder's round trip
+    direct = WorldModel(cfg, data.layout, data.task).eval()
+    from thinkjepa_train.release_checkpoint import mapped_state
+
+    state, _ = mapped_state(doc)
+    direct.load_state_dict(state)
+    batch = batch_for(data.layout, b=2)
+    with torch.no_grad():
+        a, b = direct(batch), model(batch)
+    torch.testing.assert_close(a["traj"], b["traj"], rtol=0, atol=0)
+    rec = json.loads((run / "release-import.json").read_text())
+    assert rec["args"]["epochs"] == 200 and len(rec["sha256"]) == 64
+    for cmd in (["eval", "--run", run, "--split", "test"], ["rollout", "--run", run, "--horizons", "2,4"],
+                ["predict", "--run", run, "--split", "test", "--out", tmp_path / "p.parquet"],
+                ["tabulate", run]):
+        code, out, err = train_cli(capsys, *cmd)
+        assert code == 0, (cmd, err)
+
+
+def test_import_release_maps_the_old_names_too(traj_store, tmp_path, capsys):
+    src = tmp_path / "old.pt"
+    torch.save(release_checkpoint(32, 32, 16, 2, 4, 16, legacy=True), src)
+    code, _, err = train_cli(capsys, "import-release", src, "--out", tmp_path / "r", "--store", traj_store,
+                             "--profile", "release-v1", "--heads", 2)
+    assert code == 0, err
+
+
+def test_bad_release_checkpoints_are_one_line_and_write_nothing(traj_store, tmp_path, capsys):
+    doc = release_checkpoint(32, 32, 16, 2, 4, 16)
+    del doc["predictor"]["rollout_layers.1.attn.qkv.bias"]
+    doc["cls_model"]["extra.weight"] = torch.zeros(2)
+    cases = {"missing.pt": (doc, "missing ['predictor.blocks.1.attn.qkv.bias']")}
+    shaped = release_checkpoint(32, 32, 16, 2, 4, 16)
+    shaped["cls_model"]["fc_out.weight"] = torch.zeros(9, 32)
+    cases["shaped.pt"] = (shaped, "mis-shaped ['head.fc_out.weight (9, 32) != (12, 32)']")
+    for name, (d, msg) in cases.items():
+        torch.save(d, tmp_path / name)
+        run = tmp_path / f"run-{name}"
+        code, _, err = train_cli(capsys, "import-release", tmp_path / name, "--out", run, "--store", traj_store,
+                                 "--profile", "release-v2", "--heads", 2)
+        assert code == 2 and msg in err and len(err.strip().splitlines()) == 1, err
+        assert "unexpected ['head.extra.weight']" in err or name != "missing.pt"
+        assert not run.exists()
+
+    torch.save({"predictor": {}, "cls_model": {}, "obj": PickledCode()}, tmp_path / "code.pt")
+    code, _, err = train_cli(capsys, "import-release", tmp_path / "code.pt", "--out", tmp_path / "c", "--store",
+                             traj_store, "--profile", "release-v2")
+    assert code == 2 and "needs pickled code" in err and len(err.strip().splitlines()) == 1
+    code, _, err = train_cli(capsys, "import-release", tmp_path / "code.pt", "--out", tmp_path / "c", "--store",
+                             traj_store, "--profile", "v3")
+    assert code == 2 and "--profile must be release-v1 or release-v2" in err
+    assert not (tmp_path / "c").exists()
