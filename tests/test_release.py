@@ -7,7 +7,6 @@ from __future__ import annotations
 import collections
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
