@@ -7,6 +7,7 @@ from __future__ import annotations
 import collections
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -345,3 +346,169 @@ def test_bad_release_checkpoints_are_one_line_and_write_nothing(traj_store, tmp_
                              traj_store, "--profile", "v3")
     assert code == 2 and "--profile must be release-v1 or release-v2" in err
     assert not (tmp_path / "c").exists()
+
+
+# ---- the released cache ---------------------------------------------------------------------
+def release_bundle(root: Path, episodes: dict[str, list[int]], test: set[str], frames: int = 80, layers: int = 8,
+                   vlm_dim: int = 8, dim: int = 8, patches: int = 4, seed: int = 0) -> dict[str, dict]:
+    """A release v2 cache bundle in its documented layout and keys (REFERENCE 4b), small sizes."""
+    import hashlib
+
+    rng = np.random.default_rng(seed)
+    config = json.dumps({"schema": "thinkjepa.causal_split.v2", "layers": [0, 4, 8, 12, 16, 20, 24, 27]})
+    fp = hashlib.sha256(config.encode()).hexdigest()
+    written, train_lines, test_lines = {}, [], []
+    for task, eps in episodes.items():
+        for k, ep in enumerate(eps):
+            rel = f"{task}/{ep}.npz"
+            egodex_episode(root / "supervision_hdf5", "", task, ep, frames, seed + 10 * k + len(task))
+            (root / "supervision_hdf5" / task / f"{ep}.mp4").unlink()  # the bundle ships annotations only
+            mid = frames // 2
+            past = np.linspace(0, mid - 1, 32, dtype=np.int64)
+            target = np.linspace(mid, frames - 1, 32, dtype=np.int64)
+            s_in, n_gen = int(rng.integers(6, 12)), int(rng.integers(2, 6))
+            payload = {"imgs": np.zeros((64, 4, 4, 3), np.uint8),
+                       "vjepa_input_feats": rng.normal(size=(16, patches, dim)).astype(np.float16),
+                       "vjepa_target_feats": rng.normal(size=(16, patches, dim)).astype(np.float16),
+                       "vlm_old": rng.normal(size=(layers, s_in, vlm_dim)).astype(np.float16),
+                       "vlm_new": rng.normal(size=(layers, n_gen - 1, vlm_dim)).astype(np.float16),
+                       "token_ids": rng.integers(100, 200, n_gen).astype(np.int32), "input_valid_len": np.int64(s_in),
+                       "past_raw_indices": past, "target_raw_indices": target, "qwen_raw_indices": past,
+                       "vjepa_input_frame_indices": past, "vjepa_target_frame_indices": target,
+                       "vlm_observation_frame_indices": past, "source_total_frames": np.int64(frames),
+                       "split_raw_index": np.int64(mid), "vjepa_tubelet_size": np.int64(2),
+                       "configuration_json": np.array(config), "cache_config_fingerprint": np.array(fp)}
+            (root / "cache" / task).mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(root / "cache" / rel, **payload)
+            written[rel] = payload
+            (test_lines if rel in test else train_lines).append(rel)
+    (root / MANIFEST_DIR).mkdir(parents=True, exist_ok=True)
+    (root / MANIFEST_DIR / "train_cache.txt").write_text("\n".join(train_lines) + "\n")
+    (root / MANIFEST_DIR / "test_cache.txt").write_text("\n".join(test_lines) + "\n")
+    (root / MANIFEST_DIR / "meta.json").write_text(json.dumps({"dataset": "egodex", "train_count": len(train_lines)}))
+    return written
+
+
+MANIFEST_DIR = Path("manifests/portable_v1")
+EPISODES = {"fold": [0, 1, 2], "pour": [0, 1], "stack": [0, 1, 2], "wipe": [0, 1]}
+
+
+@pytest.fixture(scope="module")
+def imported(tmp_path_factory):
+    from thinkjepa_cache.release_cache import import_release_cache
+
+    tmp = tmp_path_factory.mktemp("bundle")
+    files = release_bundle(tmp / "bundle", EPISODES, test={"pour/0.npz", "wipe/1.npz"})
+    store = tmp / "imported.zarr"
+    committed, skipped, failed = import_release_cache(tmp / "bundle", str(store), enc_tokens=16, ar_tokens=8, shard_samples=4)
+    assert (committed, skipped, failed) == (10, 0, {})
+    return tmp / "bundle", store, files
+
+
+def test_imported_cache_holds_the_bundle_and_verifies(imported, capsys):
+    from thinkjepa_cache.cli import main as cache_main
+    from thinkjepa_cache.store import Store
+
+    bundle, store, files = imported
+    st = Store.open(store)
+    ids = st.strings("sample_id").tolist()
+    assert ids == sorted(r[:-4] for r in files)
+    assert {i: s for i, s in zip(ids, st.strings("split").tolist()) if s == "test"} == {"pour/0": "test", "wipe/1": "test"}
+    for i, sid in enumerate(ids):
+        p = files[f"{sid}.npz"]
+        np.testing.assert_array_equal(st.read("vjepa/past", i), p["vjepa_input_feats"])
+        np.testing.assert_array_equal(st.read("vjepa/future", i), p["vjepa_target_feats"])
+        s_in, a = p["vlm_old"].shape[1], p["vlm_new"].shape[1]
+        assert int(st.read("vlm/enc_len", i)) == s_in and int(st.read("vlm/ar_len", i)) == a
+        np.testing.assert_array_equal(st.read("vlm/ar_ids", i)[:a], p["token_ids"][:a])
+        np.testing.assert_array_equal(st.read("frames/future", i), p["target_raw_indices"])
+        np.testing.assert_allclose(st.read("vlm/enc_mean", i), p["vlm_old"].astype(np.float32).mean(1), rtol=1e-5, atol=1e-6)
+        import h5py
+
+        with h5py.File(bundle / "supervision_hdf5" / f"{sid}.hdf5") as f:  # the supervision at the stored indices
+            idx = np.concatenate([p["past_raw_indices"], p["target_raw_indices"]])
+            np.testing.assert_allclose(st.read("targets/trajectory", i)[:, 0], f["transforms/rightLittleFingerMetacarpal"][:][idx, :3, 3])
+    code, out, err = run_main(cache_main, ["verify", str(store)], capsys)
+    assert code == 0, out + err
+
+
+def test_imported_cache_resumes_and_records_failures(tmp_path, capsys):
+    from thinkjepa_cache.cli import main as cache_main
+    from thinkjepa_cache.store import Store
+
+    files = release_bundle(tmp_path / "b", {"fold": [0, 1, 2, 3]}, test={"fold/3.npz"})
+    (tmp_path / "b" / "supervision_hdf5" / "fold" / "2.hdf5").unlink()  # a missing annotation: that sample fails
+    store = tmp_path / "s.zarr"
+    args = ["import-release", str(tmp_path / "b"), "--store", str(store), "--enc-tokens", 16, "--ar-tokens", 8,
+            "--shard-samples", 2, "--no-progress"]
+    code, out, err = run_main(cache_main, [str(a) for a in args], capsys)
+    assert code == 3 and "supervision_hdf5/fold/2.hdf5: missing" in out + err
+    assert Store.open(store).failures() == {2: "supervision_hdf5/fold/2.hdf5: missing"}
+    code, out, err = run_main(cache_main, [str(a) for a in args], capsys)  # a rerun: everything already resolved
+    assert "0 samples imported, 3 already done" in out and len(files) == 4
+
+
+def test_bad_bundles_are_one_line_naming_the_file_and_check(tmp_path, capsys):
+    from thinkjepa_cache.cli import main as cache_main
+
+    def run(bundle):
+        return run_main(cache_main, ["import-release", str(bundle), "--store", str(tmp_path / f"{bundle.name}.zarr"),
+                                     "--enc-tokens", "16", "--ar-tokens", "8", "--no-progress"], capsys)
+
+    cases = {}
+    b = tmp_path / "indices"
+    release_bundle(b, {"fold": [0, 1]}, test=set())
+    p = dict(np.load(b / "cache/fold/1.npz"))
+    p["target_raw_indices"] = p["target_raw_indices"][::-1].copy()
+    np.savez(b / "cache/fold/1.npz", **p)
+    cases[b] = "cache/fold/1.npz: check failed: target_raw_indices is not the release's sampling"
+    b = tmp_path / "fingerprint"
+    release_bundle(b, {"fold": [0, 1]}, test=set())
+    p = dict(np.load(b / "cache/fold/1.npz"))
+    p["configuration_json"] = np.array('{"other": 1}')
+    import hashlib
+
+    p["cache_config_fingerprint"] = np.array(hashlib.sha256(b'{"other": 1}').hexdigest())
+    np.savez(b / "cache/fold/1.npz", **p)
+    cases[b] = "cache/fold/1.npz: check failed: its cache_config_fingerprint differs from the bundle's"
+    b = tmp_path / "nonfinite"
+    release_bundle(b, {"fold": [0, 1]}, test=set())
+    p = dict(np.load(b / "cache/fold/0.npz"))
+    p["vjepa_target_feats"][3, 1, 2] = np.nan
+    np.savez(b / "cache/fold/0.npz", **p)
+    cases[b] = "cache/fold/0.npz: check failed: non-finite values in vjepa_target_feats"
+    b = tmp_path / "leak"
+    release_bundle(b, {"fold": [0]}, test=set())
+    p = dict(np.load(b / "cache/fold/0.npz"))
+    p["qwen_raw_indices"] = p["target_raw_indices"]
+    np.savez(b / "cache/fold/0.npz", **p)
+    cases[b] = "check failed: the VLM's frames reach past the observation boundary"
+    (tmp_path / "empty").mkdir()
+    cases[tmp_path / "empty"] = "not a release cache bundle: no manifests/portable_v1/train_cache.txt"
+    for bundle, msg in cases.items():
+        code, out, err = run(bundle)
+        assert code == 2 and msg in err and len(err.strip().splitlines()) == 1, (bundle.name, err)
+
+
+@pytest.mark.parametrize("name", ["release-v1", "release-v2"])
+def test_release_profiles_train_on_an_imported_cache(imported, tmp_path, capsys, name):
+    from thinkjepa_train.data import StoreData
+
+    bundle, store, files = imported
+    run = tmp_path / name
+    flags = ["--enc-tokens", 5] if name == "release-v1" else []  # v1 keeps the first 480 prefill tokens: here 5
+    code, out, err = train_cli(capsys, "fit", "--config", name, "--store", store, "--out", run, "--epochs", 2,
+                               "--batch-size", 4, "--dim", 32, "--depth", 2, "--heads", 2, "--no-progress", *flags)
+    assert code == 0, err
+    code, out, err = train_cli(capsys, "eval", "--run", run, "--split", "test")
+    assert code == 0, err
+    # per sample, what the release's loader hands its trainer: v1 the first 480 (here 5) prefill states,
+    # v2 every one (padding masked), and the generated-token states
+    cfg = TrainConfig(**{**TrainConfig.from_file(name), "store": str(store), **({"enc_tokens": 5} if flags else {})})
+    data = StoreData(cfg)
+    ds = data.dataset("train")
+    item = ds[0]
+    p = files[f"{data.sample_id[int(ds.indices[0])]}.npz"]
+    keep = 5 if flags else p["vlm_old"].shape[1]
+    np.testing.assert_allclose(item["enc_mean"], p["vlm_old"][:, :keep].astype(np.float32).mean(1), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(item["ar_mean"], p["vlm_new"].astype(np.float32).mean(1), rtol=1e-5, atol=1e-5)

@@ -66,9 +66,10 @@ def lr_factor(step: int, total: int, cfg: TrainConfig, epoch: int = 0, head: boo
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
-    """Copy a (pinned, on CUDA) batch to the device; bf16 latents become float32 there, not on the host."""
+    """Copy a (pinned, on CUDA) batch to the device; bf16 (and fp16: an imported release cache) latents
+    become float32 there, not on the host."""
     moved = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-    return {k: v.float() if v.dtype == torch.bfloat16 else v for k, v in moved.items()}
+    return {k: v.float() if v.dtype in (torch.bfloat16, torch.float16) else v for k, v in moved.items()}
 
 
 def autocast(device: torch.device):
