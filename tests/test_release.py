@@ -512,3 +512,62 @@ def test_release_profiles_train_on_an_imported_cache(imported, tmp_path, capsys,
     keep = 5 if flags else p["vlm_old"].shape[1]
     np.testing.assert_allclose(item["enc_mean"], p["vlm_old"][:, :keep].astype(np.float32).mean(1), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(item["ar_mean"], p["vlm_new"].astype(np.float32).mean(1), rtol=1e-5, atol=1e-5)
+
+
+# ---- the release's splits -------------------------------------------------------------------
+def split_rows(groups: dict[str, int]) -> list[dict]:
+    return [{"sample_id": f"part1/{g}/{i}", "video": f"part1/{g}/{i}.mp4", "group": g, "label": -1, "split": "train"}
+            for g, n in groups.items() for i in range(n)]
+
+
+def test_release_v1_split_is_a_seeded_shuffle_of_sorted_paths():
+    import random
+
+    from thinkjepa_cache.manifest import release_split
+
+    rows = split_rows({"fold": 7, "pour": 5, "stack": 8})
+    out = release_split(rows, "release-v1", 0.9, 42)
+    names = sorted(r["video"] for r in rows)
+    random.Random(42).shuffle(names)
+    assert [r["video"] for r in out] == names
+    assert [r["split"] for r in out] == ["train"] * 18 + ["test"] * 2  # int(20 * 0.9) = 18
+    assert release_split(rows[:1], "release-v1", 0.9, 42)[0]["split"] == "train"
+
+
+def test_release_v2_split_deals_a_subset_and_keeps_task_groups_whole():
+    from thinkjepa_cache.manifest import release_split
+
+    rows = split_rows({f"task{k}": 3 + k for k in range(8)})  # 52 samples in 8 groups
+    out = release_split(rows, "release-v2", 0.9, 42, subset=40)
+    assert len(out) == 40 and len({r["video"] for r in out}) == 40
+    by_group: dict[str, set] = {}
+    for r in out:
+        by_group.setdefault(r["group"], set()).add(r["split"])
+    assert all(len(s) == 1 for s in by_group.values())  # whole groups
+    n_train = sum(r["split"] == "train" for r in out)
+    assert 0 < n_train < 40
+    # round-robin: 5 full rounds take 37 (groups of 3 and 4 run out), the sixth round's first 3 groups the rest
+    counts = {g: sum(r["group"] == g for r in out) for g in by_group}
+    sizes = {f"task{k}": 3 + k for k in range(8)}
+    assert all(counts[g] == sizes[g] for g in ("task0", "task1", "task2"))
+    assert sorted(counts[g] for g in sizes if sizes[g] > 5) == [5, 5, 6, 6, 6]
+    assert out == release_split(rows, "release-v2", 0.9, 42, subset=40)  # deterministic
+
+
+def test_manifest_with_a_release_split_method(tmp_path, capsys):
+    from thinkjepa_cache.cli import main as cache_main
+    from thinkjepa_cache.manifest import read_manifest
+
+    root = tmp_path / "egodex"
+    for k, task in enumerate(["fold", "pour", "stack"]):
+        for n in range(3):
+            egodex_episode(root, "part1", task, n, 12, 3 * k + n)
+    pipe = small_pipeline(tmp_path, "egodex", {"[split]": '[split]\nmethod = "release-v1"', "seed = 0": "seed = 42",
+                                               "train = 0.81": "train = 0.9", "val = 0.09": "val = 0.0"})
+    code, out, err = run_main(cache_main, ["manifest", "--dataset", str(pipe), "--root", str(root)], capsys)
+    assert code == 0, err
+    rows = read_manifest(root / "manifest.parquet", root)
+    assert sorted(r["split"] for r in rows) == ["test"] + ["train"] * 8  # int(9 * 0.9) = 8, no val
+    bad = small_pipeline(tmp_path, "egodex", {"[split]": '[split]\nmethod = "release-v3"'})
+    code, out, err = run_main(cache_main, ["manifest", "--dataset", str(bad), "--root", str(root)], capsys)
+    assert code == 2 and "'split.method' must be release-v1 or release-v2" in err

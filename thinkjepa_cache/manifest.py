@@ -117,6 +117,44 @@ def write_manifest(rows: list[dict], path: Path) -> None:
     os.replace(tmp, path)
 
 
+def release_split(rows: list[dict], method: str, train: float, seed: int, subset: int = 0) -> list[dict]:
+    """The public release's EgoDex splits (train and test only; REFERENCE 4b).
+
+    release-v1, per sample: the sorted video paths shuffled with random.Random(seed), the first
+    max(1, min(int(N train), N - 1)) to train, the rest to test. release-v2, by task group: the sorted
+    groups shuffled with random.Random(seed); `subset` samples (0: all) dealt round-robin over them, each
+    group's in path order; the groups shuffled again with a fresh random.Random(seed); train is the
+    prefix of that order whose sample count is nearest train x subset (ties: the shorter prefix), the
+    other groups test; samples not dealt are left out of the manifest."""
+    import random
+
+    out = sorted((dict(r) for r in rows), key=lambda r: r["video"])
+    if method == "release-v1":
+        random.Random(seed).shuffle(out)
+        cut = max(1, min(int(len(out) * train), len(out) - 1)) if len(out) > 1 else len(out)
+        for i, r in enumerate(out):
+            r["split"] = "train" if i < cut else "test"
+        return out
+    groups = sorted({r["group"] for r in out})
+    random.Random(seed).shuffle(groups)
+    members = {g: [r for r in out if r["group"] == g] for g in groups}
+    want = min(subset or len(out), len(out))
+    dealt: list[dict] = []
+    while len(dealt) < want:
+        for g in groups:
+            if members[g] and len(dealt) < want:
+                dealt.append(members[g].pop(0))
+    order = list(groups)
+    random.Random(seed).shuffle(order)
+    counts = [sum(r["group"] == g for r in dealt) for g in order]
+    cum = np.cumsum(counts)
+    k = 1 + int(np.argmin(np.abs(cum[:-1] - train * want))) if len(order) > 1 else 1
+    train_groups = set(order[:k])
+    for r in dealt:
+        r["split"] = "train" if r["group"] in train_groups else "test"
+    return dealt
+
+
 def assign_splits(rows: list[dict], ratios: dict[str, float], seed: int, by: str = "stratify") -> list[dict]:
     """Deterministic seeded splits.
 
@@ -192,7 +230,16 @@ def load_rows(pipe, root: Path | None, manifest: Path | None, simulate_ok: bool 
     if default.is_file():
         return root, read_manifest(default, root, extra_roots)
     adapter = get_adapter(pipe.dataset.adapter)
-    sp = pipe.split
-    rows = assign_splits(adapter.walk(root), {"train": sp.train, "val": sp.val, "test": sp.test}, sp.seed,
-                         adapter.split_by)
+    rows = pipeline_splits(pipe, adapter, adapter.walk(root))
     return root, validate_rows(rows, str(root), root, extra_roots)
+
+
+def pipeline_splits(pipe, adapter, rows: list[dict], ratios: dict[str, float] | None = None, seed: int | None = None
+                    ) -> list[dict]:
+    """The pipeline's split of walked rows: its [split] method, else the adapter's own."""
+    sp = pipe.split
+    ratios = ratios or {"train": sp.train, "val": sp.val, "test": sp.test}
+    seed = sp.seed if seed is None else seed
+    if sp.method:
+        return release_split(rows, sp.method, ratios["train"], seed, sp.subset)
+    return assign_splits(rows, ratios, seed, adapter.split_by)

@@ -102,12 +102,19 @@ class StoreSection:
 
 @dataclass
 class SplitSection:
-    """Deterministic, stratified train/val/test split ratios used by `thinkjepa-cache manifest`."""
+    """Deterministic, stratified train/val/test split ratios used by `thinkjepa-cache manifest`.
+
+    method "" is the dataset's own (stratified, by group, or preset); "release-v1" and "release-v2" are
+    the public release's EgoDex splits (docs/release.md): `train` of the samples go to train, the rest
+    to test, shuffled with Python's random.Random(seed) (the release: seed 42, train 0.9); release-v2
+    keeps `subset` samples (0: all; the release: 2000) dealt round-robin over the task groups."""
 
     train: float = 0.625
     val: float = 0.125
     test: float = 0.25
     seed: int = 0
+    method: str = ""
+    subset: int = 0
 
 
 @dataclass
@@ -174,6 +181,13 @@ def validate(p: Pipeline, file: str) -> Pipeline:
     if p.store.shard_samples < 1:
         raise UserError(f"{file}: 'store.shard_samples' must be >= 1")
     check_split_ratios({"train": p.split.train, "val": p.split.val, "test": p.split.test}, f"{file}: ")
+    if p.split.method not in ("", "release-v1", "release-v2"):
+        raise UserError(f"{file}: 'split.method' must be release-v1 or release-v2 (or left out: the dataset's own split), "
+                        f"got {p.split.method!r}")
+    if p.split.method and not 0 < p.split.train < 1:
+        raise UserError(f"{file}: 'split.method' {p.split.method} needs 0 < split.train < 1 (the train share), got {p.split.train}")
+    if p.split.subset < 0:
+        raise UserError(f"{file}: 'split.subset' must be >= 0 (0 = all samples), got {p.split.subset}")
     return p
 
 

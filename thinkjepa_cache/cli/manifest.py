@@ -9,7 +9,7 @@ import typer
 
 from ..datasets import get_adapter
 from ..errors import UserError
-from ..manifest import assign_splits, write_manifest
+from ..manifest import pipeline_splits, write_manifest
 from ..pipeline import check_split_ratios, resolve_pipeline
 from . import app
 from .data_options import Dataset, Root
@@ -34,7 +34,7 @@ def manifest(
     sp = pipe.split
     ratios = check_split_ratios({"train": sp.train if train is None else train, "val": sp.val if val is None else val,
                                  "test": sp.test if test is None else test})
-    rows = assign_splits(adapter.walk(root), ratios, sp.seed if seed is None else seed, adapter.split_by)
+    rows = pipeline_splits(pipe, adapter, adapter.walk(root), ratios, seed)
     out = Path(out) if out else root / "manifest.parquet"
     write_manifest(rows, out)
     c = Counter(r["split"] for r in rows)
