@@ -138,3 +138,17 @@ def test_runs_saved_before_guidance_init_existed_load_with_the_gates_they_were_t
     old = {k: v for k, v in TrainConfig().to_dict().items() if k not in ("guidance_init", "guidance_lr", "select")}
     assert TrainConfig.from_dict(old).guidance_init == "tanh-gate"
     assert TrainConfig.from_dict(TrainConfig().to_dict()).guidance_init == "zero"
+
+
+def test_v1s_batch_averaged_guidance_cannot_carry_a_per_sample_cue(cue_store, tmp_path):
+    """The release v1 bug the v1 profile reproduces (docs/release.md): with the VLM features averaged
+    over the batch, every sample of a batch gets the same FiLM, so the cue only the VLM sees is lost."""
+    accs = {}
+    for name, mean in (("per-sample", False), ("batch-mean", True)):
+        cfg = TrainConfig(store=str(cue_store), guidance_batch_mean=mean)
+        fit(cfg, tmp_path / name, **QUIET)
+        model, data, c = load_run(tmp_path / name, None, torch.device("cpu"))
+        accs[name] = evaluate(model, data, "test", torch.device("cpu"), c).metrics
+    print({k: round(v["acc"], 3) for k, v in accs.items()})
+    assert accs["per-sample"]["acc"] >= accs["batch-mean"]["acc"] + 0.2, accs
+    assert accs["batch-mean"]["acc"] <= 0.75, accs
