@@ -485,6 +485,11 @@ def test_bad_bundles_are_one_line_naming_the_file_and_check(tmp_path, capsys):
     cases[b] = "check failed: the VLM's frames reach past the observation boundary"
     (tmp_path / "empty").mkdir()
     cases[tmp_path / "empty"] = "not a release cache bundle: no manifests/portable_v1/train_cache.txt"
+    v1 = tmp_path / "v1" / "fold"
+    v1.mkdir(parents=True)
+    np.savez(v1 / "0_L8_nf32_res256_new16_s00of01.npz", vlm_old=np.zeros((8, 1, 4, 8), np.float16),
+             vjepa_feats=np.zeros((64, 128, 8), np.float16))
+    cases[tmp_path / "v1"] = "a release v1 cache file: not imported, because v1's VLM saw future frames"
     for bundle, msg in cases.items():
         code, out, err = run(bundle)
         assert code == 2 and msg in err and len(err.strip().splitlines()) == 1, (bundle.name, err)

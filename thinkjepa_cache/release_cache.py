@@ -41,8 +41,23 @@ class Bundle:
     fingerprint: str  # the bundle's one cache_config_fingerprint
 
 
+V1_NAME = "_L8_nf32_res256_new16_s"  # v1's file names: <task>/<stem>_L8_nf32_res256_new16_sRRofWW.npz
+
+
+def refuse_v1(root: Path) -> None:
+    """v1 caches are not imported: their VLM saw future frames and their V-JEPA features (where a fork's
+    script added them) come from one forward over past and future (REFERENCE 4), so the past would
+    carry the future; the store's first rule is that it never does."""
+    v1 = next((p for p in root.rglob("*.npz") if V1_NAME in p.name), None)
+    if v1 is not None:
+        raise UserError(f"{v1}: a release v1 cache file: not imported, because v1's VLM saw future frames and its V-JEPA "
+                        "features come from one pass over past and future; import the v2 bundle, or rebuild from raw "
+                        "EgoDex with `thinkjepa-cache build --dataset egodex`")
+
+
 def read_lines(path: Path) -> list[str]:
     if not path.is_file():
+        refuse_v1(path.parent.parent.parent)
         raise UserError(f"{path.parent.parent.parent}: not a release cache bundle: no {path.relative_to(path.parent.parent.parent)}")
     return [ln.strip() for ln in path.read_text().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
 
