@@ -1,6 +1,8 @@
 """GPU check for a lent CUDA machine (under 10 minutes): a short build and training on the GPU, and
 the same ratios as on CPU: build / models alone (bf16), store-fed / in-memory training, paper-config
-train steps/s; then the `-m gpu` tests. Run: .venv/bin/python benchmarks/gpu_check.py
+train steps/s; the training step per attention path (FlexAttention's block mask, key prefixes, the
+dense mask, full) and precision, and --compile against eager; then the `-m gpu` tests.
+Run: .venv/bin/python benchmarks/gpu_check.py
 """
 
 from __future__ import annotations
@@ -30,6 +32,15 @@ def main() -> None:
     print(f"training store-fed / in-memory (384/12/6, bf16 autocast): {t['store_fed_samples_per_s']:.1f} / "
           f"{t['in_memory_samples_per_s']:.1f} samples/s = {t['ratio']:.3f}")
     print(f"paper predictor config: {t['paper_steps_per_s']:.2f} train steps/s (batch 1, 8192 tokens)")
+    forms = ("causal-mask/fp32", "causal-mask/bf16", "causal/bf16/prefix", "causal/bf16", "full/bf16", "causal/fp16")
+    a = train_throughput.attention_step_times(4, rounds=5, device="cuda", forms=forms)
+    base = a["causal-mask/bf16"]
+    print("training step, paper predictor, 4096 tokens, batch 4: " + ", ".join(f"{f} {v * 1e3:.1f} ms ({base / v:.2f}x)"
+                                                                               for f, v in a.items())
+          + "; ratios against causal-mask/bf16 (causal/bf16 = FlexAttention's block mask)")
+    c = train_throughput.compile_step_times(batch=4, rounds=5, device="cuda")
+    print(f"--compile (causal, --precision auto = bf16 on CUDA, batch 4): eager {c['eager'] * 1e3:.1f} ms, compiled "
+          f"{c['compiled'] * 1e3:.1f} ms = {c['eager'] / c['compiled']:.2f}x; first compiled step {c['first_compiled_step']:.0f} s")
     rc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-m", "gpu", "tests/test_gpu.py"]).returncode
     print(f"gpu tests: exit {rc}; total {time.perf_counter() - t0:.0f} s")
     sys.exit(rc)

@@ -84,10 +84,12 @@ def measure(samples: int = 48, workers: int = 1, rounds: int = 3, paper_steps: i
     return result
 
 
-def attention_step_times(batch: int, rounds: int = 5, device: str = "cpu") -> dict[str, float]:
+def attention_step_times(batch: int, rounds: int = 5, device: str = "cpu", forms=None) -> dict[str, float]:
     """Median seconds per training step (forward, backward, clipping, AdamW) of the paper predictor
-    (384/12/6, film over 2 streams x 8 layers, 8+8 steps x 256 patches = 4096 tokens) per attention form;
-    one model, the form switched between alternating rounds so drift hits every form alike."""
+    (384/12/6, film over 2 streams x 8 layers, 8+8 steps x 256 patches = 4096 tokens) per form, a form
+    being (attention, precision, FlexAttention on CUDA or key prefixes); one model, the form switched
+    between alternating rounds so drift hits every form alike. "causal-mask/fp32" is the step before
+    issue 24 (the dense mask, float32): the baseline of every ratio."""
     from thinkjepa_train.config import TrainConfig
     from thinkjepa_train.layout import Layout
     from thinkjepa_train.loop import make_optimizer, train_step
@@ -101,18 +103,53 @@ def attention_step_times(batch: int, rounds: int = 5, device: str = "cpu") -> di
     opt = make_optimizer(model, cfg)
     b = {"index": torch.arange(batch), "past": torch.randn(batch, 8, 256, 1024), "future": torch.randn(batch, 8, 256, 1024),
          "enc_mean": torch.randn(batch, 8, 2048), "ar_mean": torch.randn(batch, 8, 2048), "contact": torch.ones(batch)}
-    forms = ("causal-mask", "causal", "full")
+    forms = forms or ("causal-mask/fp32", "causal/fp32", "full/fp32", "causal/bf16")
     times: dict[str, list[float]] = {f: [] for f in forms}
     for r in range(rounds + 1):  # round 0 warms up
         for form in forms:
-            model.predictor.attention = form
+            attention, prec, *how = form.split("/")
+            model.predictor.attention = attention
+            for blk in model.predictor.blocks:
+                blk.attn.flex = False if how == ["prefix"] else None
             t0 = time.perf_counter()
-            train_step(model, opt, b, cfg, dev)
+            train_step(model, opt, b, TrainConfig(dim=384, depth=12, heads=6, precision=prec), dev)
             if dev.type == "cuda":
                 torch.cuda.synchronize()
             if r:
                 times[form].append(time.perf_counter() - t0)
     return {f: sorted(v)[len(v) // 2] for f, v in times.items()}
+
+
+def compile_step_times(batch: int = 1, rounds: int = 3, device: str = "cpu") -> dict[str, float]:
+    """Median seconds per step of the paper predictor eager and under --compile (torch.compile of the
+    predictor), causal attention, float32, and the first compiled step (compilation included)."""
+    from thinkjepa_train.config import TrainConfig
+    from thinkjepa_train.layout import Layout
+    from thinkjepa_train.loop import build_model, make_optimizer, train_step
+
+    dev = torch.device(device)
+    lay = Layout(8, 8, 8, 256, (16, 16), 1024, 2, (0, 4, 8, 12, 16, 20, 24, 27), 2048, 1536, 16)
+    b = {"index": torch.arange(batch), "past": torch.randn(batch, 8, 256, 1024), "future": torch.randn(batch, 8, 256, 1024),
+         "enc_mean": torch.randn(batch, 8, 2048), "ar_mean": torch.randn(batch, 8, 2048), "contact": torch.ones(batch)}
+    out = {}
+    for comp in (False, True):
+        cfg = TrainConfig(dim=384, depth=12, heads=6, compile=comp)
+        model = build_model(cfg, lay, "contact", dev)
+        opt = make_optimizer(model, cfg)
+        t0 = time.perf_counter()
+        train_step(model, opt, b, cfg, dev)
+        first = time.perf_counter() - t0
+        ts = []
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            train_step(model, opt, b, cfg, dev)
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            ts.append(time.perf_counter() - t0)
+        out["compiled" if comp else "eager"] = sorted(ts)[len(ts) // 2]
+        if comp:
+            out["first_compiled_step"] = first
+    return out
 
 
 def main() -> None:
@@ -123,6 +160,7 @@ def main() -> None:
     ap.add_argument("--paper-steps", type=int, default=1)
     ap.add_argument("--attention-batches", default="1", help="batch sizes of the attention comparison ('' skips it)")
     ap.add_argument("--attention-rounds", type=int, default=5)
+    ap.add_argument("--compile", action="store_true", help="also time --compile against eager (minutes on CPU)")
     a = ap.parse_args()
     m = measure(a.samples, a.workers, a.rounds, a.paper_steps)
     print(f"store-fed {m['store_fed_samples_per_s']:.2f} samples/s, in-memory {m['in_memory_samples_per_s']:.2f} "
@@ -133,10 +171,14 @@ def main() -> None:
           f"on {m['threads']} CPU threads ({m['paper_params'] / 1e6:.1f}M parameters)")
     for batch in [int(x) for x in a.attention_batches.split(",") if x]:
         t = attention_step_times(batch, a.attention_rounds)
-        print(f"attention, paper predictor, 4096 tokens, batch {batch}, median of {a.attention_rounds}: "
-              f"causal by key prefixes {t['causal']:.2f} s, dense-mask causal (before) {t['causal-mask']:.2f} s, "
-              f"full {t['full']:.2f} s per step; dense-mask / prefixes = {t['causal-mask'] / t['causal']:.2f}x, "
-              f"full / prefixes = {t['full'] / t['causal']:.2f}x")
+        base = t["causal-mask/fp32"]
+        print(f"training step, paper predictor, 4096 tokens, batch {batch}, median of {a.attention_rounds} alternating "
+              f"rounds, {torch.get_num_threads()} threads: " + ", ".join(f"{f} {v:.2f} s ({base / v:.2f}x)" for f, v in t.items())
+              + "; ratios against causal-mask/fp32, the step before (the default then)")
+    if a.compile:
+        c = compile_step_times()
+        print(f"--compile, paper predictor, batch 1, causal fp32: eager {c['eager']:.2f} s, compiled {c['compiled']:.2f} s "
+              f"per step = {c['eager'] / c['compiled']:.2f}x; first compiled step {c['first_compiled_step']:.0f} s")
 
 
 if __name__ == "__main__":

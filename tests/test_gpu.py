@@ -54,3 +54,33 @@ def test_loader_pins_batches_for_cuda_and_latents_arrive_as_float32(tmp_path):
     assert batch["past"].is_pinned() and batch["past"].dtype == torch.bfloat16
     moved = to_device(batch, torch.device("cuda"))
     assert moved["past"].is_cuda and moved["past"].dtype == torch.float32
+
+
+def test_flex_attention_equals_the_masked_reference_on_cuda_outputs_and_gradients():
+    from thinkjepa_train.models.predictor import flex_causal_attention, frame_causal_mask
+
+    torch.manual_seed(0)
+    for steps, per_step, b in ((4, 256, 2), (3, 100, 1)):  # whole 128-blocks, and partial ones
+        q, k, v = (torch.randn(b, 6, steps * per_step, 64, device="cuda", requires_grad=True) for _ in range(3))
+        q2, k2, v2 = (t.detach().clone().requires_grad_(True) for t in (q, k, v))
+        out = flex_causal_attention(q, k, v, per_step)
+        ref = torch.nn.functional.scaled_dot_product_attention(q2, k2, v2, attn_mask=frame_causal_mask(steps, per_step, "cuda"))
+        w = torch.randn_like(out)
+        (out * w).sum().backward()
+        (ref * w).sum().backward()
+        assert float((out - ref).abs().max()) < 2e-3
+        for a, r in ((q, q2), (k, k2), (v, v2)):
+            assert float((a.grad - r.grad).abs().max()) < 2e-3 * max(1.0, float(r.grad.abs().max()))
+
+
+@pytest.mark.parametrize("precision", ["bf16", "fp16", "fp32"])
+def test_precisions_and_compile_train_on_cuda(tmp_path, precision):
+    from thinkjepa_train.config import TrainConfig
+    from thinkjepa_train.loop import fit
+    from thinkjepa_train.synthetic import write_synthetic_store
+
+    store = write_synthetic_store(tmp_path / "s.zarr", task="trajectory")
+    cfg = TrainConfig(store=str(store), epochs=1, dim=64, depth=2, heads=2, device="cuda", precision=precision,
+                      compile=precision == "bf16", grad_accum=2)
+    res = fit(cfg, tmp_path / "run", progress=False, echo=lambda *a: None)
+    assert res.finished and all(np.isfinite(v) for v in res.metrics.values() if isinstance(v, float))

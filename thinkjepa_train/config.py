@@ -90,6 +90,11 @@ class TrainConfig:
     clip: float = opt(1.0, "Gradient-norm clipping (0 = off).")
     seed: int = opt(0, "Seed of initialisation and epoch order.")
     device: str = opt("auto", "auto | cpu | cuda[:N]")
+    precision: str = opt("auto", "auto (bf16 autocast on CUDA; on CPU bf16 for predictors >= 256 wide where the CPU has "
+                                 "native bf16, else fp32: docs/benchmarks.md) | fp32 | bf16 | fp16 (CUDA only, with a "
+                                 "gradient scaler). A run records what auto resolved to.")
+    grad_accum: int = opt(1, "Micro-batches of --batch-size per optimiser step (gradients accumulated, weighted by samples).")
+    compile: bool = opt(False, "torch.compile the predictor (off by default: it gave nothing on CPU, docs/benchmarks.md).")
     workers: int = opt(0, "DataLoader worker processes.")
     prefetch: int = opt(2, "Batches prefetched per DataLoader worker.")
     in_memory: bool = opt(False, "Hold the training split in host memory (read once; pinned batches on CUDA); "
@@ -140,6 +145,8 @@ class TrainConfig:
         need(self.schedule in ("cosine", "step", "constant", "release"),
              f"--schedule must be cosine, step, constant or release, got {self.schedule!r}")
         need(self.epochs >= 1 and self.batch_size >= 1, "--epochs and --batch-size must be at least 1")
+        need(self.precision in ("auto", "fp32", "bf16", "fp16"), f"--precision must be auto, fp32, bf16 or fp16, got {self.precision!r}")
+        need(self.grad_accum >= 1, f"--grad-accum must be at least 1, got {self.grad_accum}")
         need(self.past_steps >= 0 and self.future_steps >= 0, "--past-steps and --future-steps must be >= 0")
         if self.layers not in ("all", "last", "mid"):
             try:

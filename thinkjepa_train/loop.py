@@ -8,6 +8,7 @@ of (seed, epoch), a resumed run ends with the same weights as an uninterrupted o
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -40,7 +41,8 @@ from .tasks import Task
 SMALL_EVAL_SPLIT = 30  # below this many val samples, `best` selection gets a warning
 
 # Settings a resumed run may change: they do not change what is computed (epochs extends the schedule).
-RESUME_MAY_CHANGE = {"epochs", "device", "workers", "prefetch", "in_memory", "log_every", "checkpoint_every", "select"}
+RESUME_MAY_CHANGE = {"epochs", "device", "workers", "prefetch", "in_memory", "log_every", "checkpoint_every", "select",
+                     "compile"}
 
 
 def seed_everything(seed: int) -> None:
@@ -72,21 +74,56 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.float() if v.dtype in (torch.bfloat16, torch.float16) else v for k, v in moved.items()}
 
 
-def autocast(device: torch.device):
-    return torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else nullcontext()
+BF16_MIN_WIDTH = 256  # on CPU, bf16 autocast pays from this predictor width (docs/benchmarks.md)
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_has_bf16() -> bool:
+    """Whether this CPU computes bf16 natively (AMX or AVX512-BF16; Linux's /proc/cpuinfo flags)."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return " amx_bf16" in flags or " avx512_bf16" in flags
+
+
+def precision(cfg: TrainConfig, device: torch.device, width: int | None = None) -> str:
+    """The run's precision. auto: bf16 autocast on CUDA; on CPU bf16 for predictors at least
+    BF16_MIN_WIDTH wide on a CPU with native bf16 (measured 1.45x at width 256 and 1.52x at the paper's
+    384, but 0.96-1.15x at 128 and 0.47x at the tiny stores' 64), float32 otherwise. fp16 needs CUDA."""
+    p = cfg.precision
+    if p == "auto":
+        wide = width is not None and width >= BF16_MIN_WIDTH
+        p = "bf16" if device.type == "cuda" or (wide and cpu_has_bf16()) else "fp32"
+    if p == "fp16" and device.type != "cuda":
+        raise UserError("--precision fp16 needs a CUDA device (use bf16 or fp32 on CPU)")
+    return p
+
+
+def autocast(device: torch.device, cfg: TrainConfig | None = None):
+    """The forward's autocast context for the run's precision (a fit resolves auto before training; no
+    config: the device's default)."""
+    p = precision(cfg, device) if cfg is not None else ("bf16" if device.type == "cuda" else "fp32")
+    if p == "fp32":
+        return nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16 if p == "bf16" else torch.float16)
 
 
 def build_model(cfg: TrainConfig, layout: Layout, task: Task | str, device: torch.device) -> WorldModel:
     seed_everything(cfg.seed)
-    return WorldModel(cfg, layout, task).to(device)
+    model = WorldModel(cfg, layout, task).to(device)
+    if cfg.compile and model.predictor is not None:
+        model.predictor.compile()  # in place: parameter names (and checkpoints) unchanged
+    return model
 
 
 def make_optimizer(model: WorldModel, cfg: TrainConfig) -> torch.optim.Optimizer | None:
-    """AdamW over three groups: predictor (--lr), guidance (--guidance-lr, 0 = --lr), heads (--head-lr)."""
+    """AdamW over three groups: predictor (--lr), guidance (--guidance-lr, 0 = --lr), heads (--head-lr);
+    the fused kernel (one per step instead of one per tensor: 1.05x on the tiny predictor's CPU step)."""
     plan = ((model.body_parameters(), cfg.lr), (model.guidance_parameters(), cfg.guidance_lr or cfg.lr),
             (model.head_parameters(), cfg.head_lr))
     groups = [{"params": ps, "lr": lr, "base_lr": lr, "head": k == 2} for k, (ps, lr) in enumerate(plan) if ps]
-    return torch.optim.AdamW(groups, weight_decay=cfg.weight_decay) if groups else None
+    return torch.optim.AdamW(groups, weight_decay=cfg.weight_decay, fused=True) if groups else None
 
 
 class Log:
@@ -161,7 +198,7 @@ def eval_batches(model: WorldModel, ds: SampleDataset, cfg: TrainConfig, device:
     try:
         for batch in loader:
             batch = to_device(batch, device)
-            with autocast(device):
+            with autocast(device, cfg):
                 out = model.rollout(batch, blocks) if blocks else model(batch)
             yield batch, out
     finally:
@@ -253,20 +290,44 @@ def hold_in_memory(ds, echo) -> None:
 
 
 def train_step(model: WorldModel, opt: torch.optim.Optimizer, batch: dict, cfg: TrainConfig, device: torch.device,
-               forward: torch.nn.Module | None = None, diverged=None) -> tuple[torch.Tensor, dict, float | None]:
-    """One optimiser step on one batch: forward (through `forward`, the DDP wrapper, when given), loss,
-    backward, clipping, step. Returns (loss, its parts, grad norm or None). A non-finite loss stops
-    before the step that would spread it into the weights; `diverged(batch)` makes that error."""
+               forward: torch.nn.Module | None = None, diverged=None, weight: float = 1.0, step: bool = True,
+               scaler=None) -> tuple[torch.Tensor, dict, float | None]:
+    """Forward (through `forward`, the DDP wrapper, when given), loss, backward of weight x loss into the
+    accumulated gradients; with `step`, clipping, the optimiser step and zeroed gradients (a micro-batch
+    of --grad-accum passes step=False). Returns (loss, its parts, grad norm or None). A non-finite loss
+    stops before the step that would spread it into the weights; `diverged(batch)` makes that error.
+    `scaler`: the fp16 gradient scaler."""
     batch = to_device(batch, device)
-    with autocast(device):
+    with autocast(device, cfg):
         loss, parts = total_loss((forward or model)(batch), batch, cfg, model.task)
     if not bool(torch.isfinite(loss.detach())):
+        opt.zero_grad(set_to_none=True)
         raise diverged(batch) if diverged is not None else RuntimeFailure("non-finite loss: training diverged")
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
+    scaled = loss * weight
+    (scaler.scale(scaled) if scaler is not None else scaled).backward()
+    if not step:
+        return loss, parts, None
+    if scaler is not None:
+        scaler.unscale_(opt)
     grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip) if cfg.clip > 0 else None
-    opt.step()
+    if scaler is not None:
+        scaler.step(opt)
+        scaler.update()
+    else:
+        opt.step()
+    opt.zero_grad(set_to_none=True)
     return loss, parts, None if grad_norm is None else float(grad_norm)
+
+
+def accumulation_plan(batch_sizes: list[int], accum: int) -> list[tuple[float, bool]]:
+    """Per batch of an epoch: (its weight, whether the optimiser steps after it). Groups of `accum`
+    batches (the last one may be shorter) form one step, each batch weighted by its share of the group's
+    samples, so a group's gradient is the gradient of the mean loss over its samples."""
+    plan = []
+    for lo in range(0, len(batch_sizes), accum):
+        group = batch_sizes[lo:lo + accum]
+        plan += [(n / sum(group), j == len(group) - 1) for j, n in enumerate(group)]
+    return plan
 
 
 def divergence(step: int, epoch: int, batch: dict, data: StoreData, out: Path) -> RuntimeFailure:
@@ -293,6 +354,8 @@ def restore_run(out: Path, model: WorldModel, opt, cfg: TrainConfig, data: Store
     and the store are the run's; returns where the run stood."""
     doc = checkpoint.load(out, "last", model, opt, restore_rng=True)
     saved, now = TrainConfig.from_dict(doc["config"]).to_dict(), cfg.to_dict()
+    if saved["precision"] == "auto":  # a run saved before precision was recorded resolved
+        saved["precision"] = now["precision"]
     diff = [k for k in now if k not in RESUME_MAY_CHANGE and now[k] != saved[k]]
     if diff:
         raise UserError(f"--resume: the config differs from the run's ({diff[0]}: run has {saved[diff[0]]!r}, "
@@ -321,14 +384,21 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     task = data.task
     resume = open_run_folder(out, resume)
     model = build_model(cfg, data.layout, task, device)
+    # auto resolved once, recorded in config.json and the checkpoints; a resume that would resolve it
+    # otherwise (another kind of machine) is refused by restore_run's config check
+    cfg = replace(cfg, precision=precision(cfg, device, model.dims["dim"]))
     ddp_model = wrap_ddp(model, device, world)
     opt = make_optimizer(model, cfg)
     train_ds = data.dataset("train", full_future=task.blockwise)
     if cfg.in_memory:
         hold_in_memory(train_ds, echo if rank == 0 else None)
     loader, sampler = make_loader(train_ds, cfg, shuffle=True, rank=rank, world=world, device=device)
-    per_epoch = -(-len(sampler.order()) // cfg.batch_size)
+    n_epoch = len(sampler.order())
+    sizes = [min(cfg.batch_size, n_epoch - lo) for lo in range(0, n_epoch, cfg.batch_size)]  # one epoch's batches
+    plan = accumulation_plan(sizes, cfg.grad_accum)
+    per_epoch = sum(stepped for _, stepped in plan)  # optimiser steps
     total = per_epoch * cfg.epochs
+    scaler = torch.amp.GradScaler("cuda") if cfg.precision == "fp16" else None
     state = restore_run(out, model, opt, cfg, data) if resume else Progress()
     if not resume and rank == 0:
         atomic_write(out / "config.json", json.dumps({"config": cfg.to_dict(), "layout": data.layout.to_dict(),
@@ -355,10 +425,14 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
             sampler.set_epoch(epoch, state.batch_in_epoch * cfg.batch_size)
             loader.generator.manual_seed(cfg.seed * 1000 + epoch)
             for b, batch in enumerate(loader, start=state.batch_in_epoch):
+                weight, stepped = plan[b]
                 for g in opt.param_groups:
                     g["lr"] = g["base_lr"] * lr_factor(state.step, total, cfg, epoch, g.get("head", False))
                 loss, parts, grad_norm = train_step(model, opt, batch, cfg, device, ddp_model,
-                                                    lambda bad: divergence(state.step, epoch, bad, data, out))
+                                                    lambda bad: divergence(state.step, epoch, bad, data, out),
+                                                    weight=weight, step=stepped, scaler=scaler)
+                if not stepped:
+                    continue  # a micro-batch: its gradient waits for the rest of its group
                 state.step += 1
                 advance()
                 if rank == 0 and (state.step % cfg.log_every == 0 or state.step == 1):

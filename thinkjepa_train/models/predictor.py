@@ -3,9 +3,11 @@
 `attention="full"`, bidirectional over context + queries as in the public release) through
 scaled_dot_product_attention, and per-block hooks for FiLM, adaLN and cross-attention guidance.
 
-Causal attention is computed by key prefixes (`frame_causal_attention`): the blocks a frame-causal
-mask hides, about half, are never computed, forward or backward. `attention="causal-mask"` is the same
-pattern through a dense boolean mask, the reference it is tested against and benchmarked beside."""
+Causal attention never computes the blocks a frame-causal mask hides (about half), forward or backward:
+on CUDA through FlexAttention with a block mask (compiled once per shape), elsewhere, and with attention
+dropout, by key prefixes (`frame_causal_attention`; FlexAttention has no CPU backward in torch 2.13).
+`attention="causal-mask"` is the same pattern through a dense boolean mask, the reference both are
+tested against and benchmarked beside."""
 
 from __future__ import annotations
 
@@ -72,11 +74,56 @@ def frame_causal_mask(steps: int, tokens_per_step: int, device=None) -> torch.Te
     return step[None, :] <= step[:, None]
 
 
+@functools.lru_cache(maxsize=16)
+def flex_block_mask(tokens: int, tokens_per_step: int, device: str):
+    """FlexAttention's block mask of the frame-causal pattern over `tokens` tokens (built once per shape):
+    128-token blocks, so a 256-token frame is two whole blocks and fully hidden blocks are skipped."""
+    from torch.nn.attention.flex_attention import create_block_mask
+
+    p = tokens_per_step
+
+    def causal(b, h, q_idx, kv_idx):
+        return kv_idx // p <= q_idx // p
+
+    return create_block_mask(causal, None, None, tokens, tokens, device=device)
+
+
+@functools.lru_cache(maxsize=1)
+def compiled_flex():
+    """flex_attention compiled (its fused kernel; uncompiled it materialises the scores)."""
+    from torch.nn.attention.flex_attention import flex_attention
+
+    return torch.compile(flex_attention, dynamic=False)
+
+
+def flex_causal_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, tokens_per_step: int,
+                          compiled: bool = True) -> torch.Tensor:
+    """Frame-causal attention of q, k, v [B, H, N, hd] through FlexAttention's block mask."""
+    from torch.nn.attention.flex_attention import flex_attention
+
+    mask = flex_block_mask(q.shape[2], tokens_per_step, str(q.device))
+    return (compiled_flex() if compiled else flex_attention)(q, k, v, block_mask=mask)  # [B, H, N, hd]
+
+
+def use_flex(q: torch.Tensor, dropout: float) -> bool:
+    """FlexAttention where it trains: CUDA, no attention dropout (it has none), torch with the module."""
+    if not q.is_cuda or dropout > 0:
+        return False
+    try:
+        import torch.nn.attention.flex_attention  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def frame_causal_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, tokens_per_step: int,
-                           dropout: float = 0.0) -> torch.Tensor:
-    """Attention of q, k, v [B, H, N, hd] in which the queries of step t see the keys of steps <= t: one
-    unmasked SDPA call per step on its key prefix, so no mask is built and no hidden block is computed
-    (the dense-mask form computes all steps^2 blocks; this computes steps (steps + 1) / 2)."""
+                           dropout: float = 0.0, flex: bool | None = None) -> torch.Tensor:
+    """Attention of q, k, v [B, H, N, hd] in which the queries of step t see the keys of steps <= t.
+    FlexAttention (flex None: where `use_flex` says) or one unmasked SDPA call per step on its key
+    prefix: no mask is built and no hidden block is computed (the dense-mask form computes all steps^2
+    blocks; these compute steps (steps + 1) / 2)."""
+    if flex or (flex is None and use_flex(q, dropout)):
+        return flex_causal_attention(q, k, v, tokens_per_step)
     p = tokens_per_step
     outs = [F.scaled_dot_product_attention(q[:, :, lo:lo + p], k[:, :, :lo + p], v[:, :, :lo + p], dropout_p=dropout)
             for lo in range(0, q.shape[2], p)]  # each [B, H, p, hd]
@@ -93,6 +140,7 @@ class Attention(nn.Module):
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
         self.drop = nn.Dropout(dropout)
+        self.flex: bool | None = None  # None: FlexAttention where it trains (CUDA); False: key prefixes (benchmarks)
 
     def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, pattern) -> torch.Tensor:
         """`pattern`: None (full), an int (frame-causal with that many tokens per step, by key prefixes)
@@ -102,7 +150,7 @@ class Attention(nn.Module):
         q, k, v = apply_rope(qkv[0], cos, sin), apply_rope(qkv[1], cos, sin), qkv[2]
         dropout = self.dropout if self.training else 0.0
         if isinstance(pattern, int):
-            out = frame_causal_attention(q, k, v, pattern, dropout)
+            out = frame_causal_attention(q, k, v, pattern, dropout, self.flex)
         else:
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=pattern, dropout_p=dropout)
         return self.drop(self.proj(out.transpose(1, 2).reshape(b, n, d)))  # [B, N, D]
