@@ -231,16 +231,26 @@ def pipeline_dir():
 
 
 def available_datasets() -> list[str]:
-    """The shipped pipelines (stage two's experiment grids live in their own folder, pipelines/grids/)."""
-    return sorted(p.name[:-5] for p in pipeline_dir().iterdir() if p.name.endswith(".toml"))
+    """The shipped pipelines (stage two's experiment grids live in their own folder, pipelines/grids/),
+    then the dataset plug-ins' (docs/datasets.md)."""
+    from .datasets import plugins
+
+    shipped = sorted(p.name[:-5] for p in pipeline_dir().iterdir() if p.name.endswith(".toml"))
+    return shipped + sorted(n for n in plugins() if n not in shipped)
 
 
 def resolve_pipeline(dataset: str) -> Pipeline:
-    """`--dataset NAME` -> the shipped pipelines/NAME.toml; a path to a .toml file also works."""
+    """`--dataset NAME` -> the shipped pipelines/NAME.toml, or a dataset plug-in's pipeline; a path to a
+    .toml file also works."""
     if dataset.endswith(".toml"):
         return load_pipeline_file(Path(dataset))
     entry = pipeline_dir() / f"{dataset}.toml"
     if not entry.is_file():
+        from .datasets import plugins
+
+        plug = plugins().get(dataset)
+        if plug is not None:
+            return load_pipeline_file(plug.pipeline)
         raise UserError(f"unknown dataset '{dataset}' (known: {', '.join(available_datasets())}; or pass a pipeline .toml)")
     with resources.as_file(entry) as path:
         return load_pipeline_file(path)

@@ -114,10 +114,8 @@ def read_bundle(root: Path) -> Bundle:
         try:
             with np.load(path, allow_pickle=False) as payload:
                 fingerprints[rel] = check_small(payload, rel)
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-            if isinstance(e, UserError):
-                raise
-            continue  # unreadable: recorded as that sample's failure
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError):
+            continue  # unreadable: recorded as that sample's failure when the import reaches it
     distinct = sorted(set(fingerprints.values()))
     if len(distinct) > 1:
         odd = next(r for r, f in fingerprints.items() if f != fingerprints[next(iter(fingerprints))])
@@ -255,12 +253,12 @@ def import_release_cache(root: Path, store_loc: str, enc_tokens: int = 1280, ar_
                                                                "source": [f"cache/{r}" for r in bundle.files]})
         pipe = resolve_pipeline("egodex")
         pipe = replace(pipe, sampling=replace(pipe.sampling, past_frames=32, future_frames=32, vlm_frames=32))
-        done = store.done_mask()
-        committed = skipped = 0
+        committed = skipped = 0  # samples
         for sh in range(store.num_shards):
             lo, hi = store.shard_range(sh)
-            if done[lo:hi].all() or (store.shard_markers(sh)[0] | store.shard_markers(sh)[1]).all():
-                skipped += int(done[lo:hi].sum())
+            shard_done, shard_failed = store.shard_markers(sh)
+            if (shard_done | shard_failed).all():  # committed: every sample done or recorded failed
+                skipped += int(shard_done.sum())
                 progress(hi - lo)
                 continue
             rows, reasons = [], []

@@ -19,7 +19,8 @@ FORMAT = "thinkjepa-checkpoint"
 VERSION = 1
 
 
-def _sha256(path: Path) -> str:
+def sha256_file(path: Path) -> str:
+    """The file's sha256, read in 1 MiB blocks."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -44,7 +45,7 @@ def save(run: Path, name: str, model: torch.nn.Module, optimizer: torch.optim.Op
     tensors["rng.torch"] = torch.get_rng_state()
     weights = run / f"{name}.safetensors"
     atomic_write(weights, serialize(tensors))
-    doc = {"format": FORMAT, "version": VERSION, **meta, "optimizer_groups": optim_meta, "weights_sha256": _sha256(weights)}
+    doc = {"format": FORMAT, "version": VERSION, **meta, "optimizer_groups": optim_meta, "weights_sha256": sha256_file(weights)}
     atomic_write(run / f"{name}.json", json.dumps(json_safe(doc), indent=1, default=str, allow_nan=False) + "\n")
 
 
@@ -70,7 +71,7 @@ def load(run: Path, name: str, model: torch.nn.Module, optimizer: torch.optim.Op
     """Load weights (and optimizer state and RNG) into the given objects; returns the JSON metadata."""
     doc = load_meta(run, name)
     weights = run / f"{name}.safetensors"
-    if not weights.is_file() or _sha256(weights) != doc["weights_sha256"]:
+    if not weights.is_file() or sha256_file(weights) != doc["weights_sha256"]:
         raise UserError(f"{weights}: missing or does not match {name}.json (an interrupted save?); "
                         "use the other checkpoint or retrain")
     tensors = load_file(str(weights))

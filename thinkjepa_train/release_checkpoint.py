@@ -7,7 +7,6 @@ Nothing is written unless every parameter of the model finds exactly one release
 
 from __future__ import annotations
 
-import hashlib
 import json
 import pickle
 from pathlib import Path
@@ -18,6 +17,7 @@ from thinkjepa_cache.errors import UserError
 from thinkjepa_cache.jsonio import atomic_write, json_safe
 
 from . import checkpoint
+from .checkpoint import sha256_file
 from .config import TrainConfig, check_values
 
 PROFILES = ("release-v1", "release-v2")
@@ -38,14 +38,6 @@ PREDICTOR_NAMES = {
 BLOCK_NAMES = {"norm1.": "norm1.", "norm2.": "norm2.", "attn.qkv.": "attn.qkv.", "attn.proj.": "attn.proj.",
                "mlp.fc1.": "mlp.0.", "mlp.fc2.": "mlp.3."}
 UNUSED = {"query_templates.0"}  # the release builds two mask tokens and uses the second
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def read_release_checkpoint(path: Path) -> dict:

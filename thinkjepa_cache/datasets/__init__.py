@@ -1,6 +1,14 @@
-"""Dataset adapters by name (the pipeline's dataset.adapter)."""
+"""Dataset adapters by name (the pipeline's dataset.adapter): the built-in ones, and plug-ins.
+
+A plug-in is a package that names its adapter class under the `thinkjepa.datasets` entry-point group
+(`mine = my_package.adapter:MineAdapter`); the class's `pipeline_file` is its pipeline TOML, so
+`--dataset mine` finds both (docs/datasets.md, "Your own adapter").
+"""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
 
 from ..errors import UserError
 from .bair import BAIRAdapter
@@ -11,9 +19,58 @@ from .physion import PhysionAdapter
 
 ADAPTERS: dict[str, type[DatasetAdapter]] = {"physion": PhysionAdapter, "egodex": EgoDexAdapter,
                                              "egoexo4d": EgoExo4DAdapter, "bair": BAIRAdapter}
+GROUP = "thinkjepa.datasets"
+
+
+@dataclass(frozen=True)
+class PluginAdapter:
+    """An adapter a plug-in registered: its class, where it comes from, and its pipeline file."""
+
+    cls: type[DatasetAdapter]
+    origin: str  # "<module:attr> (<distribution> <version>)"
+    pipeline: Path
+
+
+_plugins: dict[str, PluginAdapter] | None = None
+
+
+def plugins() -> dict[str, PluginAdapter]:
+    """The adapters under the `thinkjepa.datasets` entry-point group, loaded once; a plug-in that fails
+    to load, or breaks the contract, is one line naming it."""
+    global _plugins
+    if _plugins is not None:
+        return _plugins
+    from importlib.metadata import entry_points
+
+    found: dict[str, PluginAdapter] = {}
+    for ep in entry_points(group=GROUP):
+        where = f"dataset plug-in {ep.name} ({ep.value})"
+        try:
+            cls = ep.load()
+        except Exception as e:
+            raise UserError(f"{where} failed to import: {type(e).__name__}: {e}") from None
+        if not (isinstance(cls, type) and issubclass(cls, DatasetAdapter)):
+            raise UserError(f"{where}: names {cls!r}, not a DatasetAdapter subclass")
+        if ep.name in ADAPTERS:
+            raise UserError(f"{where}: the name {ep.name!r} is a built-in adapter's; register it under another name")
+        pipeline = Path(getattr(cls, "pipeline_file", "") or "")
+        if not pipeline.is_file():
+            raise UserError(f"{where}: its pipeline_file {str(pipeline) or '(unset)'!r} is not a file; set the class "
+                            "attribute pipeline_file to the adapter's pipeline TOML")
+        dist = f"{ep.dist.name} {ep.dist.version}" if ep.dist is not None else "no distribution"
+        found[ep.name] = PluginAdapter(cls, f"{ep.value} ({dist})", pipeline)
+    _plugins = found
+    return found
+
+
+def adapter_names() -> list[str]:
+    return sorted(ADAPTERS) + sorted(plugins())
 
 
 def get_adapter(name: str) -> DatasetAdapter:
-    if name not in ADAPTERS:
-        raise UserError(f"unknown dataset adapter '{name}' (known: {', '.join(sorted(ADAPTERS))})")
-    return ADAPTERS[name]()
+    if name in ADAPTERS:
+        return ADAPTERS[name]()
+    plug = plugins().get(name)
+    if plug is None:
+        raise UserError(f"unknown dataset adapter '{name}' (known: {', '.join(adapter_names())})")
+    return plug.cls()
