@@ -163,8 +163,13 @@ def assign_splits(rows: list[dict], ratios: dict[str, float], seed: int, by: str
     overall, within its label and within its stratum: totals and every label and stratum come close to
     the ratios, even when strata are tiny. by="group": whole groups go to one split (EgoDex: by task).
     by="preset": rows the walker marked split "test" keep it (BAIR's test folder); the rest are
-    stratified into train and val.
+    stratified into train and val. by="table": rows the walker gave a split keep it (a labels table's),
+    the rest are stratified.
     """
+    if by == "table":  # a labels table's split where a row has one; the ratios for the rest
+        rest = [r for r in rows if r.get("split") not in SPLITS]
+        dealt = iter(assign_splits(rest, ratios, seed) if rest else [])
+        return [dict(r) if r.get("split") in SPLITS else next(dealt) for r in rows]
     if by == "preset":  # the dataset fixes its test set (BAIR's test/ folder); train/val split the rest
         rest = [r for r in rows if r.get("split") != "test"]
         tv = {"train": ratios["train"], "val": ratios["val"], "test": 0.0}

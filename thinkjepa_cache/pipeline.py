@@ -34,6 +34,8 @@ class DatasetSection:
     default_models: str = "paper"  # paper | tiny | DIR
     simulate_if_missing: bool = False  # physion-sim: make the default dataset on first use
     source: str = ""  # where to get the data, shown when the folder is missing
+    targets: list[str] = field(default_factory=list)  # videos: numeric labels-table columns stored as targets/<name>
+    unlabelled: bool = False  # videos: a clip with no label stores -1 (predict --videos; never trained on)
 
 
 @dataclass

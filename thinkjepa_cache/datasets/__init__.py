@@ -16,9 +16,10 @@ from .base import DatasetAdapter
 from .egodex import EgoDexAdapter
 from .egoexo4d import EgoExo4DAdapter
 from .physion import PhysionAdapter
+from .videos import VideosAdapter
 
 ADAPTERS: dict[str, type[DatasetAdapter]] = {"physion": PhysionAdapter, "egodex": EgoDexAdapter,
-                                             "egoexo4d": EgoExo4DAdapter, "bair": BAIRAdapter}
+                                             "egoexo4d": EgoExo4DAdapter, "bair": BAIRAdapter, "videos": VideosAdapter}
 GROUP = "thinkjepa.datasets"
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -15,21 +16,72 @@ def predict(
     run: Run, split: Split = "test",
     out: Path = typer.Option(None, help="Parquet file (default RUN/predictions-<split>.parquet)."),
     checkpoint: Checkpoint = None, store: Store = None, device: Device = "auto",
+    videos: Optional[list[Path]] = typer.Option(None, help="New clips (one folder, or files; repeatable): stage one "
+                                                           "runs on them first, with the run's store's protocol and models."),
+    models: Optional[str] = typer.Option(None, help="With --videos: paper | tiny | DIR, the models that built the "
+                                                    "run's store (checked against its record; default: its pipeline's)."),
 ) -> None:
     """One row per sample with its sample_id and the task's columns: prob and label (contact), pred/true
     trajectories (flattened; the shape in the schema metadata), per-sample latent FD (rollout)."""
+    if videos:
+        return predict_videos(run, videos, models, out, checkpoint, device)
+    model, data, cfg, dev = open_run(run, checkpoint, store, device)
+    write_predictions(model, data, cfg, dev, split, out or run / f"predictions-{split}.parquet")
+
+
+def predict_videos(run: Path, videos: list[Path], models: str | None, out: Path | None, checkpoint, device: str) -> None:
+    """Stage one on the clips into a temporary store (thinkjepa_cache.new_videos), then the run on it."""
+    import tempfile
+
+    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.new_videos import build_videos_store
+
+    from ..loop import load_run
+
+    if checkpoint not in (None, "best", "last"):
+        raise UserError(f"--checkpoint must be best or last, got {checkpoint!r}")
+    from thinkjepa_cache.devices import pick_device
+
+    dev = pick_device(device)
+    _, data, cfg = load_run(run, checkpoint, dev)
+    need = [a for a in data.task.arrays(cfg) + data.task.small_arrays(cfg) if a.startswith("targets/")]
+    have = {f"targets/{name}" for name in videos_target_names(data.header)}
+    if set(need) - have:
+        raise UserError(f"predict --videos: the {data.task.name} task reads {sorted(set(need) - have)}, which new clips "
+                        "do not have (annotations); build a store of them with their annotations and predict from it")
+    with tempfile.TemporaryDirectory(prefix="thinkjepa-videos-") as tmp:
+        loc, n, failed = build_videos_store(data.header, videos, models, device, Path(tmp) / "videos.zarr")
+        for i, why in sorted(failed.items()):
+            typer.echo(f"  failed clip {i}: {why}", err=True)
+        if n == 0:
+            raise UserError("predict --videos: no clip could be read (reasons above)")
+        model, data, cfg = load_run(run, checkpoint, dev, loc)
+        write_predictions(model, data, cfg, dev, "all", out or run / "predictions-videos.parquet")
+
+
+def videos_target_names(header) -> list[str]:
+    """The targets a store of new clips holds under the run's store's protocol (the videos adapter's)."""
+    from dataclasses import replace
+
+    from thinkjepa_cache.datasets import get_adapter
+
+    pipe = header.pipeline
+    if pipe is None:
+        return []
+    return list(get_adapter("videos").target_specs(replace(pipe, dataset=replace(pipe.dataset, targets=[]))))
+
+
+def write_predictions(model, data, cfg, dev, split: str, path: Path) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     from ..loop import evaluate
 
-    model, data, cfg, dev = open_run(run, checkpoint, store, device)
     arrays = evaluate(model, data, split, dev, cfg, keep=True).arrays
     idx = arrays["index"]
     own, metadata = data.task.prediction_columns(arrays)
     table = pa.table({"sample_id": data.sample_id[idx].tolist(), "index": idx.tolist(), **own})
     if metadata:
         table = table.replace_schema_metadata(metadata)
-    path = out or run / f"predictions-{split}.parquet"
     pq.write_table(table, path)
     typer.echo(f"wrote {len(idx)} predictions to {path}")
