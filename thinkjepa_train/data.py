@@ -210,13 +210,26 @@ class StoreData:
             raise UserError(f"{self.path}: no committed samples in split {split!r} (the store has {have})")
         return idx
 
+    def chosen(self, indices) -> np.ndarray:
+        """Store indices chosen by a caller, checked: in range and committed."""
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        bad = idx[(idx < 0) | (idx >= len(self.done))]
+        if len(bad):
+            raise UserError(f"{self.path}: sample index {int(bad[0])} is outside the store (0..{len(self.done) - 1})")
+        pending = idx[~self.done[idx]]
+        if len(pending):
+            raise UserError(f"{self.path}: sample {int(pending[0])} ({self.sample_id[pending[0]]}) is not committed "
+                            "(failed or not built yet)")
+        return idx
+
     def dataset(self, split: str, full_future: bool = False, permute_vlm: int | None = None,
-                start: str = "boundary") -> "SampleDataset":
+                start: str = "boundary", indices: np.ndarray | None = None) -> "SampleDataset":
         """The split as a Dataset; `permute_vlm` (a seed) gives every sample the VLM features of another
         sample of the split (a random cyclic derangement), the control for the guidance gain. start
         "clip" (with full_future): the context is the clip's first past steps and every later step is
-        future (release v1's rollout); "boundary": the last past steps, the stored future after them."""
-        idx = self.indices(split)
+        future (release v1's rollout); "boundary": the last past steps, the stored future after them.
+        `indices`: these committed store indices instead of the split's."""
+        idx = self.indices(split) if indices is None else self.chosen(indices)
         vlm_from = None
         if permute_vlm is not None:
             if len(idx) < 2:

@@ -206,13 +206,14 @@ def eval_batches(model: WorldModel, ds: SampleDataset, cfg: TrainConfig, device:
 
 
 def evaluate(model: WorldModel, data: StoreData, split: str, device: torch.device, cfg: TrainConfig,
-             keep: bool = False, permute_vlm: int | None = None) -> EvalResult:
-    """Metrics for one split (REFERENCE section 2), the mean loss and, for a guided model, per-block
-    guidance statistics; with keep=True also the per-sample outputs. `permute_vlm` (a seed) feeds every
-    sample the VLM features of another sample of the split: the control for the guidance gain.
-    Latents and the task's metrics are reduced per batch, so memory does not grow with the split."""
+             keep: bool = False, permute_vlm: int | None = None, indices: np.ndarray | None = None) -> EvalResult:
+    """Metrics for one split (or the committed store indices `indices`; REFERENCE section 2), the mean
+    loss and, for a guided model, per-block guidance statistics; with keep=True also the per-sample
+    outputs. `permute_vlm` (a seed) feeds every sample the VLM features of another sample of the split:
+    the control for the guidance gain. Latents and the task's metrics are reduced per batch, so memory
+    does not grow with the split."""
     task = data.task
-    ds = data.dataset(split, full_future=task.blockwise, permute_vlm=permute_vlm)
+    ds = data.dataset(split, full_future=task.blockwise, permute_vlm=permute_vlm, indices=indices)
     blocks = data.layout.stored_future_steps // data.layout.future_steps if task.blockwise else None
     guided = model.predictor is not None and model.conditioner is not None
     if guided:

@@ -71,17 +71,23 @@ def videos_target_names(header) -> list[str]:
     return list(get_adapter("videos").target_specs(replace(pipe, dataset=replace(pipe.dataset, targets=[]))))
 
 
-def write_predictions(model, data, cfg, dev, split: str, path: Path) -> None:
+def predictions(model, data, cfg, dev, split: str, indices=None):
+    """The predictions table (pyarrow): sample_id, index and the task's columns, one row per sample of
+    the split (or of the store indices `indices`). The Python API's Run.predict returns it too."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     from ..loop import evaluate
 
-    arrays = evaluate(model, data, split, dev, cfg, keep=True).arrays
+    arrays = evaluate(model, data, split, dev, cfg, keep=True, indices=indices).arrays
     idx = arrays["index"]
     own, metadata = data.task.prediction_columns(arrays)
     table = pa.table({"sample_id": data.sample_id[idx].tolist(), "index": idx.tolist(), **own})
-    if metadata:
-        table = table.replace_schema_metadata(metadata)
+    return table.replace_schema_metadata(metadata) if metadata else table
+
+
+def write_predictions(model, data, cfg, dev, split: str, path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    table = predictions(model, data, cfg, dev, split)
     pq.write_table(table, path)
-    typer.echo(f"wrote {len(idx)} predictions to {path}")
+    typer.echo(f"wrote {table.num_rows} predictions to {path}")

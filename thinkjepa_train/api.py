@@ -1,0 +1,67 @@
+"""Stage two from Python (docs/python.md): train, open a run, evaluate or predict on a split or on
+chosen samples, iterate a store as torch batches. A thin layer over what the CLIs call."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .config import TrainConfig
+from .data import StoreData, make_loader
+from .loop import FitResult, evaluate, fit as _fit, load_run as _load_run, to_device
+from .models.world import WorldModel
+
+
+def train(out: str | Path, config: TrainConfig | None = None, resume: bool = False, progress: bool = False,
+          **options) -> FitResult:
+    """`fit` with a TrainConfig, or its options as keywords (`train("runs/x", store="s.zarr", epochs=5)`)."""
+    cfg = config if config is not None else TrainConfig(**{**TrainConfig.defaults(), **options})
+    return _fit(cfg.validate(), Path(out), resume=resume, progress=progress, echo=lambda *a: None)
+
+
+@dataclass
+class Run:
+    """A trained run opened for use: its config, model (eval mode) and store."""
+
+    path: Path
+    config: TrainConfig
+    model: WorldModel
+    data: StoreData
+    device: torch.device
+
+    def _indices(self, split: str, samples) -> np.ndarray | None:
+        return None if samples is None else np.asarray(samples, dtype=np.int64)
+
+    def evaluate(self, split: str = "test", samples=None) -> dict[str, float]:
+        """The paper's metrics (and the loss) on a split, or on the store indices `samples`."""
+        res = evaluate(self.model, self.data, split, self.device, self.config, indices=self._indices(split, samples))
+        return {"samples": res.samples, "loss": res.loss, **res.metrics}
+
+    def predict(self, split: str = "test", samples=None):
+        """One row per sample (sample_id, index and the task's columns) as a pandas DataFrame: what
+        `thinkjepa-train predict` writes."""
+        from .cli.predict import predictions
+
+        return predictions(self.model, self.data, self.config, self.device, split, self._indices(split, samples)).to_pandas()
+
+    def batches(self, split: str = "train", batch_size: int | None = None, shuffle: bool = False):
+        """The split as the trainer reads it: dicts of torch tensors on the run's device."""
+        ds = self.data.dataset(split)
+        loader, _ = make_loader(ds, self.config, shuffle=shuffle, batch_size=batch_size, device=self.device)
+        for batch in loader:
+            yield to_device(batch, self.device)
+
+
+def load_run(path: str | Path, checkpoint: str | None = None, store: str | None = None, device: str = "cpu") -> Run:
+    """A run folder written by `fit` (or `import-release`): checkpoint best | last (default: its --select)."""
+    from thinkjepa_cache.devices import pick_device
+
+    dev = pick_device(device)
+    model, data, cfg = _load_run(Path(path), checkpoint, dev, store)
+    return Run(Path(path), cfg, model, data, dev)
+
+
+__all__ = ["FitResult", "Run", "TrainConfig", "load_run", "train"]
