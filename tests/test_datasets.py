@@ -316,6 +316,49 @@ def test_bair_rollout_blocks_never_see_later_blocks(tmp_path):
 
 
 # ---- Physion readout sets -------------------------------------------------------------------
+V15 = {"train": ["pilot_it2_collision_simple_box_0001", "pilot_it2_rollingSliding_simple_collision_box_0002",
+                 "pilot_towers_nb4_fr015_SJ000_gr01_mono1_dis0_occ0_tdwroom_0003", "pilot_dominoes_1mid_J025R45_0004",
+                 "pilot_linking_nl1-8_mg-1_aNone_bCone_tdwroom_0005", "pilot_containment_bowl_0006",
+                 "pilot_it2_drop_simple_box_0007", "pilot_it2_collision_assorted_targets_box_0008"],
+       "test": ["pilot_it2_collision_tiny_box_0101", "pilot_it2_rollingSliding_simple_ramp_box_0102",
+                "pilot_dominoes_2mid_J020R15_0103"]}
+
+
+def test_physion_v15_layout_scenarios_labels_and_its_split(tmp_path, cache_cli):
+    """Physion v1.5 as physion_evaluator downloads it, written from its description: physion_mp4s/{train,test}/
+    <stimulus>.mp4 and all_video_labels.json ({stimulus: {label, contact_frame_label}})."""
+    root = tmp_path / "physion15"
+    truth = {}
+    for split, names in V15.items():
+        labels = {}
+        for k, name in enumerate(names):
+            video(root / "physion_mp4s" / split / f"{name}.mp4", 40, len(truth), size=64)
+            labels[name] = {"label": bool(k % 2), "contact_frame_label": 20 + k}
+            truth[f"{split}/{name}"] = k % 2
+        (root / "physion_mp4s" / split / "all_video_labels.json").write_text(json.dumps(labels))
+    pipe = small_pipeline(tmp_path, "physion", {"past_frames = 32": "past_frames = 8", "future_frames = 32": "future_frames = 8",
+                                                "vlm_frames = 32": "vlm_frames = 4"})
+    store = tmp_path / "physion15.zarr"
+    code, log = build(cache_cli, pipe, root, store)
+    assert code == 0, log
+    from thinkjepa_cache.manifest import read_manifest
+
+    rows = {r["sample_id"]: r for r in read_manifest(root / "manifest.parquet", root)}
+    assert {sid for sid, r in rows.items() if r["split"] == "test"} == {f"test/{n}" for n in V15["test"]}  # kept
+    assert {r["split"] for sid, r in rows.items() if sid.startswith("train/")} <= {"train", "val"}
+    scen = {sid.split("/")[1]: r["group"] for sid, r in rows.items()}
+    assert scen["pilot_it2_collision_simple_box_0001"] == "collision"
+    assert scen["pilot_it2_rollingSliding_simple_collision_box_0002"] == "roll"  # "collision" does not count roll names
+    assert [scen[n] for n in V15["train"][2:7]] == ["towers", "dominoes", "link", "contain", "drop"]
+    assert json.loads(rows["train/pilot_it2_drop_simple_box_0007"]["extra"])["contact_frame_label"] == 26
+    st = Store.open(store)
+    for sid, i in committed(store).items():
+        assert int(st.read("targets/contact", i)) == truth[sid]
+    (root / "physion_mp4s" / "test" / "all_video_labels.json").write_text(json.dumps({"other": {"label": True}}))
+    code, out, err = cache_cli("manifest", "--dataset", pipe, "--root", root)
+    assert code == 2 and "no label for stimulus 'pilot_dominoes_2mid_J020R15_0103'" in err
+
+
 def test_physion_readout_hdf5_labels_and_a_broken_hdf5(tmp_path, cache_cli):
     root = tmp_path / "physion"
     labels = {}

@@ -166,6 +166,8 @@ def assign_splits(rows: list[dict], ratios: dict[str, float], seed: int, by: str
     stratified into train and val. by="table": rows the walker gave a split keep it (a labels table's),
     the rest are stratified.
     """
+    if by == "preset-or-stratify":  # Physion: v1.5's test split kept where the walker marked one
+        by = "preset" if any(r.get("split") == "test" for r in rows) else "stratify"
     if by == "table":  # a labels table's split where a row has one; the ratios for the rest
         rest = [r for r in rows if r.get("split") not in SPLITS]
         dealt = iter(assign_splits(rest, ratios, seed) if rest else [])

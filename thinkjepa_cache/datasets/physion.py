@@ -1,8 +1,12 @@
-"""Physion (v1) and the simulated Physion-style dataset: object-contact prediction (OCP).
+"""Physion (v1), Physion v1.5 and the simulated Physion-style dataset: object-contact prediction (OCP).
 
-Layout: <root>/<Scenario>/mp4s-redyellow/<trial>.mp4 with <root>/labels.csv (columns "", "ground truth
+v1 layout: <root>/<Scenario>/mp4s-redyellow/<trial>.mp4 with <root>/labels.csv (columns "", "ground truth
 outcome", values True/False). Real stimulus videos may carry an "_img" suffix that labels.csv omits.
 Readout sets with per-trial HDF5 (label = OR of frames/*/labels/target_contacting_zone) are read too.
+
+v1.5 layout (the release physion_evaluator downloads): <root>/physion_mp4s/{train,test}/<stimulus>.mp4
+with <root>/physion_mp4s/{train,test}/all_video_labels.json ({stimulus: {"label", "contact_frame_label"}});
+the scenario comes from the stimulus name, and the release's test split is kept (val is carved from train).
 """
 
 from __future__ import annotations
@@ -19,6 +23,47 @@ from ..store.schema import TargetSpec
 from .base import DatasetAdapter
 
 VIDEO_DIR = "mp4s-redyellow"
+V15_DIR = "physion_mp4s"
+V15_LABELS = "all_video_labels.json"
+# stimulus-name keyword -> scenario, in the order tested: a "roll" name is roll even if it says collision
+V15_SCENARIOS = (("roll", "roll"), ("collision", "collision"), ("collide", "collision"), ("drop", "drop"),
+                 ("tower", "towers"), ("link", "link"), ("contain", "contain"), ("domino", "dominoes"))
+
+
+def v15_scenario(stimulus: str) -> str | None:
+    name = stimulus.lower()
+    return next((scen for key, scen in V15_SCENARIOS if key in name), None)
+
+
+def walk_v15(root: Path) -> list[dict]:
+    """Physion v1.5's rows: scenario from the stimulus name, label and contact frame from the JSON."""
+    import json
+
+    rows = []
+    for split in ("train", "test"):
+        folder = root / V15_DIR / split
+        if not folder.is_dir():
+            raise UserError(f"{root / V15_DIR}: no {split}/ folder (Physion v1.5 has train/ and test/)")
+        labels_file = folder / V15_LABELS
+        try:
+            labels = json.loads(labels_file.read_text())
+        except (OSError, ValueError) as e:
+            raise UserError(f"{labels_file}: cannot read the labels ({type(e).__name__}: {e})") from None
+        for mp4 in sorted(folder.glob("*.mp4")):
+            stem = mp4.stem[:-4] if mp4.stem.endswith("_img") else mp4.stem
+            rec = labels.get(stem) if isinstance(labels, dict) else None
+            if not isinstance(rec, dict) or "label" not in rec:
+                raise UserError(f"{labels_file}: no label for stimulus '{stem}'")
+            scenario = v15_scenario(stem)
+            if scenario is None:
+                raise UserError(f"{mp4}: no scenario in the stimulus name (expected one of "
+                                f"{', '.join(sorted({s for _, s in V15_SCENARIOS}))})")
+            rows.append({"sample_id": f"{split}/{stem}", "video": str(mp4.relative_to(root)), "group": scenario,
+                         "label": int(bool(rec["label"])), "split": "test" if split == "test" else "",
+                         "annotation": "", "extra": json.dumps({"contact_frame_label": rec.get("contact_frame_label")})})
+    if not rows:
+        raise UserError(f"{root / V15_DIR}: no train/*.mp4 or test/*.mp4 found")
+    return rows
 
 
 def read_labels_csv(path: Path) -> dict[str, bool]:
@@ -49,10 +94,12 @@ def hdf5_label(path: Path) -> bool:
 
 class PhysionAdapter(DatasetAdapter):
     name = "physion"
-    split_by = "stratify"
+    split_by = "preset-or-stratify"  # v1.5 keeps its test split (val from train); v1 is stratified
 
     def walk(self, root: Path) -> list[dict]:
         root = Path(root)
+        if (root / V15_DIR).is_dir():
+            return walk_v15(root)
         labels_file = root / "labels.csv"
         labels = read_labels_csv(labels_file) if labels_file.is_file() else {}
         rows = []
