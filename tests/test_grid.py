@@ -266,3 +266,29 @@ def test_a_finished_cell_run_again_returns_its_record_and_does_no_work(reference
     assert rec == json.loads(result.read_text())
     new = events(reference)[before[1]:]
     assert result.stat().st_mtime_ns == before[0] and [e["event"] for e in new] == ["skip"]
+
+
+def test_a_grid_by_a_column_tables_every_metric_per_group(store, tmp_path):
+    from thinkjepa_train.grid_table import write_table
+
+    text = GRID.split("[rows.none]")[0].replace('metrics = ["acc", "auc", "gain"]', 'metrics = ["acc", "auc", "gain"]\nby = "group"')
+    text = text.replace("epochs = 3", "epochs = 1") + '[rows.film]\nlabel = "FiLM"\n'
+    (tmp_path / "g.toml").write_text(text)
+    out = tmp_path / "out"
+    states = run_grid(load_grid(tmp_path / "g.toml"), store, out, echo=lambda *a: None)
+    assert set(states.values()) == {"finished"}
+    recs = [json.loads((out / "runs" / "film" / f"seed{s}" / "result.json").read_text()) for s in (0, 1)]
+    assert set(recs[0]["by"]["groups"]) == {"g0", "g1", "g2"}
+    md = write_table(out)
+    assert "**acc per group**" in md and "**auc per group**" in md and "gain per group" not in md
+    row = next(line for line in md.split("**acc per group**")[1].splitlines() if line.startswith("| FiLM"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    import numpy as np
+
+    for g, c in zip(["g0", "g1", "g2"], cells[1:4]):
+        vals = [r["by"]["groups"][g]["acc"] for r in recs]
+        assert c.startswith(f"{np.mean(vals):.4f} ± "), (g, c, vals)
+    (tmp_path / "bad.toml").write_text(text.replace('by = "group"', 'by = "colour"'))
+    with pytest.raises(Exception, match="no per-sample column 'colour'"):
+        run_grid(load_grid(tmp_path / "bad.toml"), store, tmp_path / "bad", echo=lambda *a: None)
+    assert not (tmp_path / "bad").exists()

@@ -116,3 +116,39 @@ def test_trajectory_run_writes_plots_predictions_and_a_table(tmp_path, train_cli
     assert train_cli("eval", "--run", base)[0] == 0
     code, out, _ = train_cli("tabulate", str(run), str(base))
     assert "| ade | fde | acc |" in out and "| persist | persistence |" in out
+
+
+def test_eval_by_a_column_reports_every_group_and_their_mean(tmp_path, capsys, sim_store):
+    import numpy as np
+
+    from thinkjepa_train.cli import main
+    from thinkjepa_train.synthetic import write_synthetic_store
+    from thinkjepa_train.config import TrainConfig
+    from thinkjepa_train.data import StoreData
+
+    store = write_synthetic_store(tmp_path / "s.zarr", n=48)
+    run = tmp_path / "run"
+    code, _, err = run_main(main, ["fit", "--store", store, "--out", run, "--epochs", "1", "--dim", "32", "--depth", "2",
+                                   "--heads", "2", "--no-progress"], capsys)
+    assert code == 0, err
+    code, out, err = run_main(main, ["eval", "--run", run, "--split", "test", "--by", "group"], capsys)
+    assert code == 0, err
+    res = json.loads((run / "eval-test.json").read_text())
+    by = res["by"]
+    assert set(by["groups"]) == {"g0", "g1", "g2"} and sum(g["samples"] for g in by["groups"].values()) == res["samples"]
+    assert by["mean"]["acc"] == pytest.approx(np.mean([g["acc"] for g in by["groups"].values()]))
+    assert "mean over groups" in out
+    # each group's accuracy, recomputed by hand from the predictions
+    code, _, err = run_main(main, ["predict", "--run", run, "--split", "test", "--out", tmp_path / "p.parquet"], capsys)
+    p = pq.read_table(tmp_path / "p.parquet").to_pydict()
+    group = StoreData(TrainConfig(store=str(store))).column("group")
+    for g, m in by["groups"].items():
+        hits = [(prob > 0.5) == bool(lab) for prob, lab, i in zip(p["prob"], p["label"], p["index"]) if group[i] == g]
+        assert m["acc"] == pytest.approx(np.mean(hits))
+    code, out, _ = run_main(main, ["tabulate", run], capsys)
+    assert code == 0 and f"| {run.name}: group g1 |" in out and f"| {run.name}: mean over groups |" in out
+    code, _, err = run_main(main, ["eval", "--run", run, "--by", "colour"], capsys)
+    assert code == 2 and "no per-sample column 'colour' (it has split, group, label)" in err
+    # Physion's group is its scenario: --by scenario on a built store
+    sim = StoreData(TrainConfig(store=str(sim_store)))
+    assert set(sim.column("scenario")) <= {"collide", "roll", "drop", "dominoes", "support", "contain"}

@@ -153,7 +153,8 @@ def open_or_create(loc: str, pipe: Pipeline, models: Models, rows: list[dict], o
                          min(pipe.store.shard_samples, len(rows)), tuple(pipe.vlm.layers), pipe.vlm.prompt,
                          models.identity(), models.vlm.special_ids, config)
     samples = {"sample_id": [r["sample_id"] for r in rows], "split": [r["split"] for r in rows],
-               "source": [r["video"] for r in rows]}
+               "source": [r["video"] for r in rows], "group": [r.get("group", "") for r in rows],
+               "label": [r.get("label", -1) for r in rows]}
     return Store.create(loc, header, pipe.store.clevel, samples=samples)
 
 

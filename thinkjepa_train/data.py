@@ -114,6 +114,7 @@ class StoreData:
         self.done = store.done_mask()
         self.split = store.strings("split")
         self.sample_id = store.strings("sample_id")
+        self.sample_columns = store.sample_columns()
         self._guidance_inputs(store)
         self.task_data = self.task.load(store, cfg)  # the task's small arrays and flags
         self.layout = self._layout()
@@ -209,6 +210,25 @@ class StoreData:
             have = sorted(set(self.split[self.done].tolist()))
             raise UserError(f"{self.path}: no committed samples in split {split!r} (the store has {have})")
         return idx
+
+    def column(self, name: str) -> np.ndarray:
+        """A per-sample column of the store's samples table (e.g. `eval --by`), by its name or by what the
+        dataset calls its group (Physion's scenario, EgoDex's task)."""
+        alias = None
+        pipe = self.header.pipeline
+        if pipe is not None and name not in self.sample_columns:
+            from thinkjepa_cache.datasets import get_adapter
+
+            alias = get_adapter(pipe.dataset.adapter).group_name
+        if name in self.sample_columns:
+            key = name
+        elif name == alias and "group" in self.sample_columns:
+            key = "group"
+        else:
+            known = [c for c in self.sample_columns if c not in ("sample_id", "source")] + ([alias] if alias else [])
+            raise UserError(f"{self.path}: no per-sample column {name!r} (it has {', '.join(known)}); stores built "
+                            "before group and label were recorded have split only: rebuild to group by them")
+        return Store.open(self.path).strings(key)
 
     def chosen(self, indices) -> np.ndarray:
         """Store indices chosen by a caller, checked: in range and committed."""

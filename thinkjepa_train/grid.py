@@ -27,7 +27,7 @@ from thinkjepa_cache.toml_check import check_sections, check_table, read_toml
 from .config import TrainConfig, check_values
 
 GRID_KEYS = {"title": str, "paper_table": str, "dataset": str, "seeds": list[int], "metrics": list[str], "split": str,
-             "rollout": list[int]}  # [grid]: its keys and their types
+             "rollout": list[int], "by": str}  # [grid]: its keys and their types
 ROW_KEYS = {"label", "paper"}
 NOT_PER_ROW = {"store": "the grid's store is `grid run --store`", "seed": "seeds are [grid] seeds"}
 LOWER_IS_BETTER = ("ade", "fde", "latent_", "fd", "sl1", "cd", "A@", "F@", "loss")
@@ -57,6 +57,7 @@ class Grid:
     rollout: list[int]
     base: dict
     rows: list[Row]
+    by: str = ""  # also every metric per value of this per-sample column (eval --by), in the table
 
     def config(self, row: Row, seed: int, store: str, device: str) -> TrainConfig:
         return TrainConfig(**{**self.base, **row.options, "seed": seed, "store": store, "device": device})
@@ -109,8 +110,10 @@ def load_grid(path) -> Grid:
         rows.append(row)
     if not rows:
         raise UserError(f"{path}: the grid has no rows ([rows.NAME] tables)")
+    if g.get("by") and rollout:
+        raise UserError(f"{path}: [grid] by groups an evaluation's metrics; a rollout grid ([grid] rollout) has none")
     return Grid(str(path), str(g.get("title", path.stem)), str(g.get("paper_table", "")), str(g.get("dataset", "")),
-                seeds, metrics, str(g.get("split", "test")), rollout, base, rows)
+                seeds, metrics, str(g.get("split", "test")), rollout, base, rows, str(g.get("by", "")))
 
 
 def _options(values: dict, where: str, section: str) -> dict:
@@ -169,7 +172,7 @@ def run_cell(grid: Grid, row: Row, seed: int, store: str, out: str, device: str)
 
 def _run_cell(grid: Grid, row: Row, seed: int, store: str, out_p: Path, device: str, lease) -> dict:
     from .data import StoreData
-    from .loop import evaluate, fit, guidance_gain, load_run, rollout_eval, write_json
+    from .loop import evaluate, evaluate_by, fit, guidance_gain, load_run, rollout_eval, write_json
 
     d = cell_dir(out_p, row.name, seed)
     (d / "failed.json").unlink(missing_ok=True)
@@ -196,6 +199,10 @@ def _run_cell(grid: Grid, row: Row, seed: int, store: str, out_p: Path, device: 
                 metrics["gain"] = gain["gain"]
         record = {"row": row.name, "seed": seed, "config": cfg.to_dict(), "split": grid.split, "metrics": metrics,
                   "wall_s": round(time.time() - t0, 2), "torch_threads": torch.get_num_threads()}
+        if grid.by:
+            by = evaluate_by(model, data, grid.split, dev, run_cfg, grid.by)
+            record["by"] = {"column": by["column"], "groups": {g: {k: v for k, v in m.items() if isinstance(v, float)}
+                                                                for g, m in by["groups"].items()}, "mean": by["mean"]}
         lease.check()
         write_json(d / "result.json", record)  # the commit of the cell
         log_event(out_p, event="finish", row=row.name, seed=seed)
@@ -270,6 +277,10 @@ def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | N
     from .loop import write_json
 
     Store.open(store)  # a missing or foreign store stops the grid here, not once per cell
+    if grid.by:  # and so does a column the store does not have
+        from .data import StoreData
+
+        StoreData(grid.config(grid.rows[0], grid.seeds[0], store, device)).column(grid.by)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     check_out(grid, out, store)

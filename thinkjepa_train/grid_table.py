@@ -26,6 +26,7 @@ def collect(out: Path) -> tuple[dict, list[dict]]:
     rows = []
     for row in grid["rows"]:
         values: dict[str, list[float]] = {m: [] for m in grid["metrics"]}
+        by: dict[str, dict[str, list[float]]] = {}  # group -> metric -> values over seeds ([grid] by)
         errors, pending = [], 0
         for seed in grid["seeds"]:
             d = cell_dir(out, row["name"], seed)
@@ -34,12 +35,16 @@ def collect(out: Path) -> tuple[dict, list[dict]]:
                 for m in grid["metrics"]:
                     if m in rec["metrics"]:  # e.g. no guidance gain for an unguided row
                         values[m].append(float(rec["metrics"][m]))
+                for g, gm in {**rec.get("by", {}).get("groups", {}), **({"mean": rec["by"]["mean"]} if "by" in rec else {})}.items():
+                    for m in grid["metrics"]:
+                        if gm.get(m) is not None and gm[m] == gm[m]:
+                            by.setdefault(g, {}).setdefault(m, []).append(float(gm[m]))
             elif (d / "failed.json").exists():
                 errors.append(f"seed {seed}: {json.loads((d / 'failed.json').read_text())['error']}")
             else:
                 pending += 1
         n = len(grid["seeds"])
-        rows.append({"name": row["name"], "label": row["label"], "paper": row["paper"], "values": values,
+        rows.append({"name": row["name"], "label": row["label"], "paper": row["paper"], "values": values, "by": by,
                      "errors": errors, "pending": pending, "seeds": n, "finished": n - len(errors) - pending})
     return grid, rows
 
@@ -83,7 +88,23 @@ def markdown(grid: dict, rows: list[dict]) -> str:
             ([f"{r['pending']} pending"] if r["pending"] else [])
         cells.append(", ".join(status))
         lines.append("| " + " | ".join(cells) + " |")
+    if grid.get("by"):
+        lines += by_tables(grid, rows)
     return "\n".join(lines)
+
+
+def by_tables(grid: dict, rows: list[dict]) -> list[str]:
+    """[grid] by: per metric, a table of rows x groups (mean ± std over seeds) and the mean over groups."""
+    groups = sorted({g for r in rows for g in r["by"] if g != "mean"})
+    lines = []
+    for m in grid["metrics"]:
+        if not any(m in r["by"].get(g, {}) for r in rows for g in groups):
+            continue  # not a per-group metric (the guidance gain)
+        head = ["row", *groups, f"mean over {grid['by']}s"]
+        lines += ["", f"**{m} per {grid['by']}**", "", "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+        for r in rows:
+            lines.append("| " + " | ".join([r["label"], *(_cell(r["by"].get(g, {}).get(m, [])) for g in [*groups, "mean"])]) + " |")
+    return lines
 
 
 def write_csv(path: Path, grid: dict, rows: list[dict]) -> None:

@@ -240,6 +240,20 @@ def evaluate(model: WorldModel, data: StoreData, split: str, device: torch.devic
     return EvalResult(split, n, loss_sum / n, metrics, guidance, arrays if keep else None)
 
 
+def evaluate_by(model: WorldModel, data: StoreData, split: str, device: torch.device, cfg: TrainConfig,
+                column: str) -> dict:
+    """Every metric per value of a per-sample column (`eval --by scenario`), and their mean over the
+    groups (each group weighs the same: the per-scenario mean the Physion literature reports)."""
+    values, idx = data.column(column), data.indices(split)
+    groups = {}
+    for g in sorted(set(values[idx].tolist())):
+        groups[g] = evaluate(model, data, split, device, cfg, indices=idx[values[idx] == g]).row()
+    keys = [k for k, v in next(iter(groups.values())).items() if isinstance(v, float)]
+    mean = {k: float(np.nanmean([groups[g][k] for g in groups])) if any(groups[g][k] == groups[g][k] for g in groups)
+            else float("nan") for k in keys}
+    return {"column": column, "groups": groups, "mean": mean}
+
+
 def guidance_gain(model: WorldModel, data: StoreData, split: str, device: torch.device, cfg: TrainConfig,
                   own: dict, seed: int = 0) -> dict | None:
     """The task metric with each sample's own VLM features and with another sample's (permuted across

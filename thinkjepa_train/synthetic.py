@@ -40,7 +40,8 @@ def write_synthetic_store(path, n: int = 64, past_steps: int = 2, future_steps: 
     split = np.array(["train"] * n, dtype=object)
     split[int(0.6 * n):int(0.8 * n)] = "val"
     split[int(0.8 * n):] = "test"
-    samples = {"sample_id": [f"s{i:04d}" for i in range(n)], "split": split.tolist(), "source": [""] * n}
+    samples = {"sample_id": [f"s{i:04d}" for i in range(n)], "split": split.tolist(), "source": [""] * n,
+               "group": [f"g{i % 3}" for i in range(n)], "label": [""] * n}
     store = Store.create(str(path), header, 3, samples=samples)
     label = np.arange(n) % 2
     rng.shuffle(label)

@@ -21,6 +21,7 @@ class DatasetAdapter:
 
     name = "base"
     split_by = "stratify"  # "group": whole groups go to one split; "preset": walk() sets test rows
+    group_name = "group"  # what the manifest's group is, for `eval --by` (Physion: scenario, EgoDex: task)
 
     def walk(self, root: Path) -> list[dict]:
         """Manifest rows (without split) for everything found under root."""

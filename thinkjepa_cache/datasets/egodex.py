@@ -46,6 +46,7 @@ def _read(f, key: str, row: dict) -> np.ndarray:
 class EgoDexAdapter(DatasetAdapter):
     name = "egodex"
     split_by = "group"
+    group_name = "task"
 
     def walk(self, root: Path) -> list[dict]:
         import h5py

@@ -95,6 +95,7 @@ def hdf5_label(path: Path) -> bool:
 class PhysionAdapter(DatasetAdapter):
     name = "physion"
     split_by = "preset-or-stratify"  # v1.5 keeps its test split (val from train); v1 is stratified
+    group_name = "scenario"
 
     def walk(self, root: Path) -> list[dict]:
         root = Path(root)

@@ -407,7 +407,7 @@ class Store:
         if self.version < 2 and not self._has_tables():
             name = {v: k for k, v in STRING_ARRAYS_V1.items()}[column]
             return np.array(self._array(name)[:].tolist(), dtype=str)
-        if column in SAMPLE_COLUMNS:
+        if column in SAMPLE_COLUMNS or column in self.sample_columns():
             return tables.decode_table(get_bytes(self.kv, tables.SAMPLES))[column].astype(str)
         out = np.full(self.num_samples, "", dtype=object)
         for sh in range(self.num_shards) if shards is None else shards:
@@ -416,6 +416,13 @@ class Store:
                 t = tables.decode_table(raw)
                 out[t["sample"]] = t[column]
         return out.astype(str)
+
+    def sample_columns(self) -> list[str]:
+        """The per-sample columns of the samples table: sample_id, split, source and, for stores built
+        since they were recorded, the manifest's group and label (what `eval --by` groups on)."""
+        if self.version < 2 and not self._has_tables():
+            return list(SAMPLE_COLUMNS)
+        return [c for c in tables.decode_table(get_bytes(self.kv, tables.SAMPLES)) if c != "sample"]
 
     def _has_tables(self) -> bool:
         return bool(sync(self.kv.exists(tables.SAMPLES)))

@@ -21,12 +21,25 @@ def gain_line(gain: dict) -> str:
             f"permuted across samples {gain['permuted']:.4f}, gain {gain['gain']:+.4f}")
 
 
+def by_table(by: dict, columns: tuple[str, ...]) -> str:
+    """The per-group metrics as a plain table: one row per group, then their mean."""
+    cols = [c for c in columns if c in by["mean"]] or list(by["mean"])
+    width = max(len(str(g)) for g in [*by["groups"], "mean over groups"])
+    lines = [f"{by['column']:<{width}}  samples  " + "  ".join(f"{c:>8}" for c in cols)]
+    for g, m in by["groups"].items():
+        lines.append(f"{g:<{width}}  {m['samples']:>7}  " + "  ".join(f"{m[c]:8.4f}" for c in cols))
+    lines.append(f"{'mean over groups':<{width}}  {'':>7}  " + "  ".join(f"{by['mean'][c]:8.4f}" for c in cols))
+    return "\n".join(lines)
+
+
 @app.command("eval")
 def evaluate_cmd(
     run: Run, split: Split = "test", checkpoint: Checkpoint = None, store: Store = None, device: Device = "auto",
+    by: str = typer.Option(None, help="Also every metric per value of this per-sample column (scenario, task, group, "
+                                      "label), and their mean over the groups."),
 ) -> None:
     """Evaluate with the paper's metrics (docs/metrics.md) and the guidance gain; the task's plots (ROC, trajectories)."""
-    from ..loop import evaluate, guidance_gain, write_json
+    from ..loop import evaluate, evaluate_by, guidance_gain, write_json
 
     model, data, cfg, dev = open_run(run, checkpoint, store, device)
     result = evaluate(model, data, split, dev, cfg, keep=True)
@@ -36,9 +49,13 @@ def evaluate_cmd(
                     "model": cfg.model, "conditioning": cfg.conditioning})
     if gain is not None:
         metrics["guidance_gain"] = gain
+    if by:
+        metrics["by"] = evaluate_by(model, data, split, dev, cfg, by)
     write_json(run / f"eval-{split}.json", metrics)
     data.task.plots(run, split, arrays, metrics)
     typer.echo(metrics_table(metrics))
     if gain is not None:
         typer.echo(gain_line(gain))
+    if by:
+        typer.echo(by_table(metrics["by"], data.task.columns))
     typer.echo(f"wrote {run / f'eval-{split}.json'}")

@@ -12,6 +12,11 @@ from thinkjepa_cache.errors import UserError
 from . import app
 
 
+def cell(v) -> str:
+    """A metric for the table; an undefined one (NaN, written as null) is '-'."""
+    return "-" if v is None or v != v else f"{v:.3f}"
+
+
 def table(runs: list[Path], split: str) -> str:
     rows, task = [], None
     for run in runs:
@@ -30,8 +35,13 @@ def table(runs: list[Path], split: str) -> str:
     for run, m in zip(runs, rows):
         g = m.get("guidance_gain")
         gain = f"{g['gain']:+.3f} {g['metric']}" if g else "-"  # own minus permuted VLM features
-        lines.append(f"| {run.name} | {m['model']} | {m['conditioning']} | " + " | ".join(f"{m[c]:.3f}" for c in cols)
+        lines.append(f"| {run.name} | {m['model']} | {m['conditioning']} | " + " | ".join(cell(m[c]) for c in cols)
                      + f" | {gain} |")
+        by = m.get("by")
+        if by:  # eval --by: a row per group, then their mean
+            rows_by = [*((f"{by['column']} {g}", gm) for g, gm in by["groups"].items()), (f"mean over {by['column']}s", by["mean"])]
+            for label, gm in rows_by:
+                lines.append(f"| {run.name}: {label} | | | " + " | ".join(cell(gm.get(c)) for c in cols) + " | |")
     return "\n".join(lines)
 
 
