@@ -117,3 +117,42 @@ def test_own_videos_build_fit_eval_and_predict_from_new_clips(clips, tmp_path, c
     code, out, err = run_main(train, ["predict", "--run", str(run), "--videos", str(new / "n0.mp4"), "--models", str(tmp_path)],
                               capsys)
     assert code == 2 and "expected model folders" in err
+    # other models than the ones that built the run's store: one line, before any clip is read
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    from thinkjepa_cache.encoders.tiny import make_tiny_models
+
+    vj, qw = make_tiny_models()
+    other = tmp_path / "other"
+    shutil.copytree(vj, other / "vjepa")
+    shutil.copytree(qw, other / "vlm")
+    weights = next((other / "vjepa").glob("*.safetensors"))
+    tensors = load_file(str(weights))
+    first = next(iter(tensors))
+    tensors[first] = tensors[first] + 1.0  # a different V-JEPA
+    save_file(tensors, str(weights), metadata={"format": "pt"})
+    code, out, err = run_main(train, ["predict", "--run", str(run), "--videos", str(new), "--models", str(other)], capsys)
+    assert code == 2 and "the run's store was built with vjepa" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_numeric_targets_from_the_table(tmp_path):
+    from dataclasses import replace
+
+    from thinkjepa_cache.errors import SampleError
+    from thinkjepa_cache.pipeline import resolve_pipeline
+
+    root = tmp_path / "v"
+    clip(root / "a.mp4", 40, (32, 32), 30, 0)
+    clip(root / "b.mp4", 40, (32, 32), 30, 1)
+    (root / "labels.csv").write_text("path,label,speed\na.mp4,1,2.5\nb.mp4,0,\n")
+    pipe = resolve_pipeline("videos")
+    pipe = replace(pipe, dataset=replace(pipe.dataset, targets=["speed"]))
+    ad = VideosAdapter()
+    assert set(ad.target_specs(pipe)) == {"speed", "contact"}
+    rows = {r["video"]: r for r in ad.walk(root)}
+    out = ad.targets(rows["a.mp4"], root, None, pipe)
+    assert float(out["speed"]) == 2.5 and int(out["contact"]) == 1
+    with pytest.raises(SampleError, match="no numeric 'speed'"):
+        ad.targets(rows["b.mp4"], root, None, pipe)
