@@ -23,15 +23,14 @@ def clip(path, n: int, size: tuple[int, int], fps: int, seed: int) -> None:
     if path.suffix == ".mp4":
         write_mp4(path, frames, fps, lossless=True)
         return
-    mp4 = path.with_suffix(".tmp.mp4")
-    write_mp4(mp4, frames, fps, lossless=True)
-    with av.open(str(mp4)) as src, av.open(str(path), "w", format="matroska") as dst:  # the same stream, remuxed
-        s = dst.add_stream_from_template(src.streams.video[0])
-        for pkt in src.demux(src.streams.video[0]):
-            if pkt.dts is not None:
-                pkt.stream = s
-                dst.mux(pkt)
-    mp4.unlink()
+    with av.open(str(path), "w", format="matroska") as c:  # another container: h264 in Matroska
+        s = c.add_stream("libx264", rate=fps, options={"qp": "0", "bf": "0"})
+        s.width, s.height, s.pix_fmt = size[1], size[0], "yuv420p"
+        for img in frames:
+            for pkt in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                c.mux(pkt)
+        for pkt in s.encode():
+            c.mux(pkt)
 
 
 @pytest.fixture(scope="module")
