@@ -136,18 +136,24 @@ def first_payload_dims(bundle: Bundle) -> dict:
     raise UserError(f"{bundle.root}: no cache file has readable vjepa_input_feats and vlm_old")
 
 
+def release_pipeline():
+    """The EgoDex pipeline at the release's protocol (32 + 32 dense frames, 32 VLM frames): what the
+    EgoDex adapter's target specs and supervision join are computed for."""
+    from .pipeline import resolve_pipeline
+
+    pipe = resolve_pipeline("egodex")
+    return replace(pipe, sampling=replace(pipe.sampling, past_frames=32, future_frames=32, vlm_frames=32))
+
+
 def header_for(bundle: Bundle, enc_tokens: int, ar_tokens: int, layers: tuple[int, ...], shard_samples: int) -> StoreHeader:
     from .datasets import get_adapter
-    from .pipeline import resolve_pipeline
 
     dims = first_payload_dims(bundle)
     steps, patches, dim = dims["vjepa"]
     n_layers, _, vlm_dim = dims["vlm"]
     if len(layers) != n_layers:
         raise UserError(f"--layers {list(layers)}: the bundle's files hold {n_layers} layers")
-    pipe = resolve_pipeline("egodex")
-    pipe = replace(pipe, sampling=replace(pipe.sampling, past_frames=32, future_frames=32, vlm_frames=32))
-    targets = get_adapter("egodex").target_specs(pipe)
+    targets = get_adapter("egodex").target_specs(release_pipeline())
     sdims = StoreDims(steps, steps, patches, dim, n_layers, vlm_dim, enc_tokens, ar_tokens, 32, 32, 32,
                       logical_dtype="float16", span_means=False, targets=targets)
     build = {"release_bundle": {"fingerprint": bundle.fingerprint, "files": fingerprint(sorted(bundle.split.items())),
@@ -236,7 +242,6 @@ def import_release_cache(root: Path, store_loc: str, enc_tokens: int = 1280, ar_
                          layers: tuple[int, ...] = (0, 4, 8, 12, 16, 20, 24, 27), shard_samples: int = 8,
                          clevel: int = 3, progress=lambda n=1: None) -> tuple[int, int, dict[int, str]]:
     """Import (or resume importing) a bundle; returns (committed now, already done, failures)."""
-    from .pipeline import resolve_pipeline
     from .store import exists, location
 
     bundle = read_bundle(Path(root))
@@ -251,8 +256,7 @@ def import_release_cache(root: Path, store_loc: str, enc_tokens: int = 1280, ar_
             ids = [r[:-4] for r in bundle.files]
             store = Store.create(loc, header, clevel, samples={"sample_id": ids, "split": [bundle.split[r] for r in bundle.files],
                                                                "source": [f"cache/{r}" for r in bundle.files]})
-        pipe = resolve_pipeline("egodex")
-        pipe = replace(pipe, sampling=replace(pipe.sampling, past_frames=32, future_frames=32, vlm_frames=32))
+        pipe = release_pipeline()
         committed = skipped = 0  # samples
         for sh in range(store.num_shards):
             lo, hi = store.shard_range(sh)

@@ -6,12 +6,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from .config import TrainConfig
 from .data import StoreData, make_loader
-from .loop import FitResult, evaluate, fit as _fit, load_run as _load_run, to_device
+from .loop import FitResult, evaluate, fit as _fit, load_run as _load_run, predictions, to_device
 from .models.world import WorldModel
 
 
@@ -32,20 +31,15 @@ class Run:
     data: StoreData
     device: torch.device
 
-    def _indices(self, split: str, samples) -> np.ndarray | None:
-        return None if samples is None else np.asarray(samples, dtype=np.int64)
-
     def evaluate(self, split: str = "test", samples=None) -> dict[str, float]:
         """The paper's metrics (and the loss) on a split, or on the store indices `samples`."""
-        res = evaluate(self.model, self.data, split, self.device, self.config, indices=self._indices(split, samples))
+        res = evaluate(self.model, self.data, split, self.device, self.config, indices=samples)
         return {"samples": res.samples, "loss": res.loss, **res.metrics}
 
     def predict(self, split: str = "test", samples=None):
         """One row per sample (sample_id, index and the task's columns) as a pandas DataFrame: what
         `thinkjepa-train predict` writes."""
-        from .cli.predict import predictions
-
-        return predictions(self.model, self.data, self.config, self.device, split, self._indices(split, samples)).to_pandas()
+        return predictions(self.model, self.data, self.config, self.device, split, samples).to_pandas()
 
     def batches(self, split: str = "train", batch_size: int | None = None, shuffle: bool = False):
         """The split as the trainer reads it: dicts of torch tensors on the run's device."""

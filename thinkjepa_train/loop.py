@@ -498,6 +498,18 @@ def load_run(run: Path, which: str | None, device: torch.device, store: str | No
     return model, data, cfg
 
 
+def predictions(model, data, cfg, dev, split: str, indices=None):
+    """The predictions table (pyarrow): sample_id, index and the task's columns, one row per sample of
+    the split (or of the store indices `indices`). The Python API's Run.predict returns it too."""
+    import pyarrow as pa
+
+    arrays = evaluate(model, data, split, dev, cfg, keep=True, indices=indices).arrays
+    idx = arrays["index"]
+    own, metadata = data.task.prediction_columns(arrays)
+    table = pa.table({"sample_id": data.sample_id[idx].tolist(), "index": idx.tolist(), **own})
+    return table.replace_schema_metadata(metadata) if metadata else table
+
+
 def rollout_eval(model: WorldModel, data: StoreData, split: str, horizons: list[int], device: torch.device,
                  cfg: TrainConfig, start: str = "boundary") -> dict:
     """Recursive rollout at each horizon H (in dense frames): latent FD/SL1/CD@H and the task's own

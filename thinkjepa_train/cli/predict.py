@@ -71,22 +71,10 @@ def videos_target_names(header) -> list[str]:
     return list(get_adapter("videos").target_specs(replace(pipe, dataset=replace(pipe.dataset, targets=[]))))
 
 
-def predictions(model, data, cfg, dev, split: str, indices=None):
-    """The predictions table (pyarrow): sample_id, index and the task's columns, one row per sample of
-    the split (or of the store indices `indices`). The Python API's Run.predict returns it too."""
-    import pyarrow as pa
-
-    from ..loop import evaluate
-
-    arrays = evaluate(model, data, split, dev, cfg, keep=True, indices=indices).arrays
-    idx = arrays["index"]
-    own, metadata = data.task.prediction_columns(arrays)
-    table = pa.table({"sample_id": data.sample_id[idx].tolist(), "index": idx.tolist(), **own})
-    return table.replace_schema_metadata(metadata) if metadata else table
-
-
 def write_predictions(model, data, cfg, dev, split: str, path: Path) -> None:
     import pyarrow.parquet as pq
+
+    from ..loop import predictions
 
     table = predictions(model, data, cfg, dev, split)
     pq.write_table(table, path)
