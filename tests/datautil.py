@@ -26,8 +26,9 @@ def small_pipeline(tmp: Path, name: str, edits: dict[str, str]) -> Path:
     return path
 
 
-def video(path: Path, n: int, seed: int, size: int = 32) -> np.ndarray:
-    frames = np.random.default_rng(seed).integers(0, 255, (n, size, size, 3), dtype=np.uint8)
+def video(path: Path, n: int, seed: int, size: int | tuple[int, int] = 32) -> np.ndarray:
+    h, w = (size, size) if isinstance(size, int) else size
+    frames = np.random.default_rng(seed).integers(0, 255, (n, h, w, 3), dtype=np.uint8)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_mp4(path, frames, 30, lossless=True)
     return frames
@@ -42,8 +43,10 @@ def build(cache_cli, pipeline: Path, root: Path, store: Path) -> tuple[int, str]
 
 
 def egodex_episode(root: Path, split: str, task: str, n: int, frames: int, seed: int, *, video_frames=None,
-                   drop_key=None, nan=False) -> np.ndarray:
-    video(root / split / task / f"{n}.mp4", video_frames or frames, seed)
+                   drop_key=None, nan=False, size=32, in_view=False) -> np.ndarray:
+    """One episode; `in_view`: every joint 1 m in front of the camera, inside its image (intrinsics for `size`)."""
+    h, w = (size, size) if isinstance(size, int) else size
+    video(root / split / task / f"{n}.mp4", video_frames or frames, seed, (h, w))
     rng = np.random.default_rng(seed)
     pos = rng.normal(size=(frames, 52, 3)).astype(np.float32)  # world-frame joint positions
     with h5py.File(root / split / task / f"{n}.hdf5", "w") as f:
@@ -61,7 +64,18 @@ def egodex_episode(root: Path, split: str, task: str, n: int, frames: int, seed:
         cam[:, 0, 0], cam[:, 0, 2], cam[:, 2, 0], cam[:, 2, 2] = np.cos(a), np.sin(a), -np.sin(a), np.cos(a)
         cam[:, :3, 3] = np.arange(frames)[:, None]
         f["transforms/camera"] = cam
-        f["camera/intrinsic"] = np.array([[700, 0, 960], [0, 700, 540], [0, 0, 1]], np.float32)
+        k = np.array([[700, 0, 960], [0, 700, 540], [0, 0, 1]], np.float32)
+        if in_view:  # camera frame (ARKit: y up, looking down -z): x, y within the image at z = -1
+            k = np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]], np.float32)
+            local = np.stack([rng.uniform(-0.4, 0.4, (frames, 52)), rng.uniform(-0.4 * h / w, 0.4 * h / w, (frames, 52)),
+                              -np.ones((frames, 52))], -1)  # [T, J, 3]
+            pos[:] = np.einsum("tij,tkj->tki", cam[:, :3, :3], local) + cam[:, None, :3, 3]
+            for j, name in enumerate(JOINTS):
+                if name != drop_key:
+                    m = np.asarray(f[f"transforms/{name}"])
+                    m[:, :3, 3] = pos[:, j]
+                    f[f"transforms/{name}"][...] = m
+        f["camera/intrinsic"] = k
         f.attrs["task"] = task
         f.attrs["llm_description"] = f"the person does {task}"
     return pos

@@ -25,9 +25,10 @@ from thinkjepa_cache.errors import RuntimeFailure, UserError
 from thinkjepa_cache.toml_check import check_sections, check_table, read_toml
 
 from .config import TrainConfig, check_values
+from .tracking import check_names as check_tracker_names
 
 GRID_KEYS = {"title": str, "paper_table": str, "dataset": str, "seeds": list[int], "metrics": list[str], "split": str,
-             "rollout": list[int], "by": str}  # [grid]: its keys and their types
+             "rollout": list[int], "by": str, "trackers": list[str]}  # [grid]: its keys and their types
 ROW_KEYS = {"label", "paper"}
 NOT_PER_ROW = {"store": "the grid's store is `grid run --store`", "seed": "seeds are [grid] seeds"}
 LOWER_IS_BETTER = ("ade", "fde", "latent_", "fd", "sl1", "cd", "A@", "F@", "loss")
@@ -58,6 +59,7 @@ class Grid:
     base: dict
     rows: list[Row]
     by: str = ""  # also every metric per value of this per-sample column (eval --by), in the table
+    trackers: list[str] = field(default_factory=list)  # each cell mirrored into these, named grid/row/seed<k>
 
     def config(self, row: Row, seed: int, store: str, device: str) -> TrainConfig:
         return TrainConfig(**{**self.base, **row.options, "seed": seed, "store": store, "device": device})
@@ -112,8 +114,12 @@ def load_grid(path) -> Grid:
         raise UserError(f"{path}: the grid has no rows ([rows.NAME] tables)")
     if g.get("by") and rollout:
         raise UserError(f"{path}: [grid] by groups an evaluation's metrics; a rollout grid ([grid] rollout) has none")
+    try:
+        trackers = check_tracker_names(g.get("trackers", []))
+    except UserError as e:
+        raise UserError(f"{path}: [grid] trackers: {e}") from None
     return Grid(str(path), str(g.get("title", path.stem)), str(g.get("paper_table", "")), str(g.get("dataset", "")),
-                seeds, metrics, str(g.get("split", "test")), rollout, base, rows, str(g.get("by", "")))
+                seeds, metrics, str(g.get("split", "test")), rollout, base, rows, str(g.get("by", "")), trackers)
 
 
 def _options(values: dict, where: str, section: str) -> dict:
@@ -181,7 +187,8 @@ def _run_cell(grid: Grid, row: Row, seed: int, store: str, out_p: Path, device: 
     try:
         cfg = grid.config(row, seed, store, device)
         data = StoreData(cfg)  # opened and checked once, for fit and evaluation
-        fit(cfg, d, resume=True, progress=False, echo=lambda *a: None, lease=lease, data=data)
+        fit(cfg, d, resume=True, progress=False, echo=lambda *a: None, lease=lease, data=data, trackers=grid.trackers,
+            tracker_label=f"{Path(grid.file).stem}/{row.name}/seed{seed}")
         import torch
 
         from thinkjepa_cache.devices import pick_device
@@ -203,6 +210,10 @@ def _run_cell(grid: Grid, row: Row, seed: int, store: str, out_p: Path, device: 
             by = evaluate_by(model, data, grid.split, dev, run_cfg, grid.by)
             record["by"] = {"column": by["column"], "groups": {g: {k: v for k, v in m.items() if isinstance(v, float)}
                                                                 for g, m in by["groups"].items()}, "mean": by["mean"]}
+        from .tracking import follow, last_step
+
+        with follow(d, bool(grid.trackers)) as mirror:
+            mirror.log({f"grid-{grid.split}/{k}": v for k, v in metrics.items()}, last_step(d))
         lease.check()
         write_json(d / "result.json", record)  # the commit of the cell
         log_event(out_p, event="finish", row=row.name, seed=seed)

@@ -36,6 +36,7 @@ from .metrics import LatentSums
 from .models.predictor import GuidanceProbe
 from .models.world import WorldModel
 from .tasks import Task
+from .tracking import Trackers, recorded as recorded_trackers, start as start_trackers
 
 
 SMALL_EVAL_SPLIT = 30  # below this many val samples, `best` selection gets a warning
@@ -127,14 +128,16 @@ def make_optimizer(model: WorldModel, cfg: TrainConfig) -> torch.optim.Optimizer
 
 
 class Log:
-    """Append-only JSONL metrics log."""
+    """Append-only JSONL metrics log; `mirror` gets each row too (the run's trackers)."""
 
-    def __init__(self, path: Path):
-        self.path = path
+    def __init__(self, path: Path, mirror=None):
+        self.path, self.mirror = path, mirror
 
     def write(self, **row) -> None:
         with open(self.path, "a") as f:
             f.write(json.dumps(json_safe(row), allow_nan=False) + "\n")
+        if self.mirror is not None:
+            self.mirror(row)
 
 
 @dataclass(frozen=True)
@@ -148,6 +151,7 @@ class EvalResult:
     metrics: dict[str, float]
     guidance: list[dict] | None = None
     arrays: dict[str, np.ndarray] | None = None
+    curves: dict[str, list] = field(default_factory=dict)  # per future step / frame (eval's JSON, not metrics.jsonl)
 
     def row(self) -> dict:
         """What metrics.jsonl, the checkpoints and eval-<split>.json hold."""
@@ -236,8 +240,9 @@ def evaluate(model: WorldModel, data: StoreData, split: str, device: torch.devic
         arrays["latent_fd"] = np.concatenate(latents.per_sample_fd)
         metrics.update({f"{task.latent_prefix}{k}": v for k, v in latents.result().items()})
     metrics.update(scores.result())
+    curves = {**({f"{task.latent_prefix}fd_per_step": latents.fd_per_step()} if latents.tokens else {}), **scores.curves()}
     n = int(len(arrays["index"]))
-    return EvalResult(split, n, loss_sum / n, metrics, guidance, arrays if keep else None)
+    return EvalResult(split, n, loss_sum / n, metrics, guidance, arrays if keep else None, curves)
 
 
 def evaluate_by(model: WorldModel, data: StoreData, split: str, device: torch.device, cfg: TrainConfig,
@@ -381,10 +386,12 @@ def restore_run(out: Path, model: WorldModel, opt, cfg: TrainConfig, data: Store
 
 
 def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True, stop_after: int | None = None,
-        rank: int = 0, world: int = 1, echo=print, lease: Lease | None = None, data: StoreData | None = None) -> FitResult:
+        rank: int = 0, world: int = 1, echo=print, lease: Lease | None = None, data: StoreData | None = None,
+        trackers: list[str] | None = None, tracker_label: str | None = None) -> FitResult:
     """Train. `stop_after` ends the run after that many steps (tests of resume); `data` is the store
     already opened for this config (a grid cell opens it once for fit and evaluation). Rank 0 holds the
-    run folder's lease for the whole run (or works under `lease`, a grid cell's)."""
+    run folder's lease for the whole run (or works under `lease`, a grid cell's). `trackers` (tracking.py)
+    mirror the log under the name `tracker_label`; None: a resumed run's own, a new run none."""
     cfg.validate()
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -392,89 +399,95 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     if lease is None and rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         with run_lease(out) as held:
-            return fit(cfg, out, resume, progress, stop_after, rank, world, echo, held, data)
+            return fit(cfg, out, resume, progress, stop_after, rank, world, echo, held, data, trackers, tracker_label)
     commit = lease.check if lease is not None else (lambda: None)
     device = pick_device(cfg.device, int(os.environ.get("LOCAL_RANK", 0)))
     data = data if data is not None else StoreData(cfg)
     task = data.task
     resume = open_run_folder(out, resume)
-    model = build_model(cfg, data.layout, task, device)
-    # auto resolved once, recorded in config.json and the checkpoints; a resume that would resolve it
-    # otherwise (another kind of machine) is refused by restore_run's config check
-    cfg = replace(cfg, precision=precision(cfg, device, model.dims["dim"]))
-    ddp_model = wrap_ddp(model, device, world)
-    opt = make_optimizer(model, cfg)
-    train_ds = data.dataset("train", full_future=task.blockwise)
-    if cfg.in_memory:
-        hold_in_memory(train_ds, echo if rank == 0 else None)
-    loader, sampler = make_loader(train_ds, cfg, shuffle=True, rank=rank, world=world, device=device)
-    n_epoch = len(sampler.order())
-    sizes = [min(cfg.batch_size, n_epoch - lo) for lo in range(0, n_epoch, cfg.batch_size)]  # one epoch's batches
-    plan = accumulation_plan(sizes, cfg.grad_accum)
-    per_epoch = sum(stepped for _, stepped in plan)  # optimiser steps
-    total = per_epoch * cfg.epochs
-    scaler = torch.amp.GradScaler("cuda") if cfg.precision == "fp16" else None
-    state = restore_run(out, model, opt, cfg, data) if resume else Progress()
-    if not resume and rank == 0:
-        atomic_write(out / "config.json", json.dumps({"config": cfg.to_dict(), "layout": data.layout.to_dict(),
-                                                      "task": task.name, "dims": model.dims}, indent=1) + "\n")
-    log = Log(out / "metrics.jsonl")
-    announce(echo if rank == 0 else None, cfg, data, model, len(train_ds), total, device)
+    names = (recorded_trackers(out) if resume else []) if trackers is None else trackers
+    mirror = start_trackers(out, names, tracker_label or out.name, cfg.to_dict()) if rank == 0 else Trackers(out, [])
+    try:
+        model = build_model(cfg, data.layout, task, device)
+        # auto resolved once, recorded in config.json and the checkpoints; a resume that would resolve it
+        # otherwise (another kind of machine) is refused by restore_run's config check
+        cfg = replace(cfg, precision=precision(cfg, device, model.dims["dim"]))
+        ddp_model = wrap_ddp(model, device, world)
+        opt = make_optimizer(model, cfg)
+        train_ds = data.dataset("train", full_future=task.blockwise)
+        if cfg.in_memory:
+            hold_in_memory(train_ds, echo if rank == 0 else None)
+        loader, sampler = make_loader(train_ds, cfg, shuffle=True, rank=rank, world=world, device=device)
+        n_epoch = len(sampler.order())
+        sizes = [min(cfg.batch_size, n_epoch - lo) for lo in range(0, n_epoch, cfg.batch_size)]  # one epoch's batches
+        plan = accumulation_plan(sizes, cfg.grad_accum)
+        per_epoch = sum(stepped for _, stepped in plan)  # optimiser steps
+        total = per_epoch * cfg.epochs
+        scaler = torch.amp.GradScaler("cuda") if cfg.precision == "fp16" else None
+        state = restore_run(out, model, opt, cfg, data) if resume else Progress()
+        if not resume and rank == 0:
+            atomic_write(out / "config.json", json.dumps({"config": cfg.to_dict(), "layout": data.layout.to_dict(),
+                                                          "task": task.name, "dims": model.dims}, indent=1) + "\n")
+        log = Log(out / "metrics.jsonl", mirror.log_row)
+        announce(echo if rank == 0 else None, cfg, data, model, len(train_ds), total, device)
 
-    def save(name: str, at: Progress) -> None:
-        commit()  # still the run folder's one writer
-        checkpoint.save(out, name, model, opt, {"config": cfg.to_dict(), "task": task.name, "layout": data.layout.to_dict(),
-                                                "world_size": world, **at.to_meta(), "store": data.fingerprint})
+        def save(name: str, at: Progress) -> None:
+            commit()  # still the run folder's one writer
+            checkpoint.save(out, name, model, opt, {"config": cfg.to_dict(), "task": task.name, "layout": data.layout.to_dict(),
+                                                    "world_size": world, **at.to_meta(), "store": data.fingerprint})
 
-    if opt is None:  # persistence on trajectories: nothing to train, evaluate only
-        state = replace(state, epoch=cfg.epochs, metrics=evaluate(model, data, cfg.eval_split, device, cfg).row())
-        save("last", state)
-        save("best", state)
-        log.write(step=0, epoch=cfg.epochs, kind="eval", **state.metrics)
-        return FitResult(out, 0, state.metrics, True)
-    model.train()
-    t0 = time.perf_counter()
-    with progress_bar("fit", total, enabled=progress and rank == 0) as advance:
-        advance(state.step)
-        for epoch in range(state.epoch, cfg.epochs):
-            sampler.set_epoch(epoch, state.batch_in_epoch * cfg.batch_size)
-            loader.generator.manual_seed(cfg.seed * 1000 + epoch)
-            for b, batch in enumerate(loader, start=state.batch_in_epoch):
-                weight, stepped = plan[b]
-                for g in opt.param_groups:
-                    g["lr"] = g["base_lr"] * lr_factor(state.step, total, cfg, epoch, g.get("head", False))
-                loss, parts, grad_norm = train_step(model, opt, batch, cfg, device, ddp_model,
-                                                    lambda bad: divergence(state.step, epoch, bad, data, out),
-                                                    weight=weight, step=stepped, scaler=scaler)
-                if not stepped:
-                    continue  # a micro-batch: its gradient waits for the rest of its group
-                state.step += 1
-                advance()
-                if rank == 0 and (state.step % cfg.log_every == 0 or state.step == 1):
-                    log.write(step=state.step, epoch=epoch, kind="train", loss=float(loss.detach()), **parts,
-                              lr=opt.param_groups[0]["lr"], grad_norm=grad_norm, elapsed_s=round(time.perf_counter() - t0, 3))
-                if rank == 0 and cfg.checkpoint_every and state.step % cfg.checkpoint_every == 0:
-                    save("last", replace(state, epoch=epoch, batch_in_epoch=b + 1, metrics={}))  # not evaluated yet
-                if stop_after is not None and state.step >= stop_after:
-                    return FitResult(out, state.step, state.metrics, False)
-            state.epoch, state.batch_in_epoch = epoch + 1, 0
-            if rank == 0:
-                state.metrics = evaluate(model, data, cfg.eval_split, device, cfg).row()
-                log.write(step=state.step, epoch=epoch, kind="eval", **state.metrics)
-                value = task.selection_value(state.metrics)
-                if state.best is None or value > state.best:
-                    state.best = value
-                    save("best", state)
-                save("last", state)
-    if world > 1:
-        torch.distributed.barrier()  # rank 0 evaluates and saves last; the others wait for it
-    if rank == 0:
-        from .plots import learning_curves
+        if opt is None:  # persistence on trajectories: nothing to train, evaluate only
+            state = replace(state, epoch=cfg.epochs, metrics=evaluate(model, data, cfg.eval_split, device, cfg).row())
+            save("last", state)
+            save("best", state)
+            log.write(step=0, epoch=cfg.epochs, kind="eval", **state.metrics)
+            return FitResult(out, 0, state.metrics, True)
+        model.train()
+        t0 = time.perf_counter()
+        with progress_bar("fit", total, enabled=progress and rank == 0) as advance:
+            advance(state.step)
+            for epoch in range(state.epoch, cfg.epochs):
+                sampler.set_epoch(epoch, state.batch_in_epoch * cfg.batch_size)
+                loader.generator.manual_seed(cfg.seed * 1000 + epoch)
+                for b, batch in enumerate(loader, start=state.batch_in_epoch):
+                    weight, stepped = plan[b]
+                    for g in opt.param_groups:
+                        g["lr"] = g["base_lr"] * lr_factor(state.step, total, cfg, epoch, g.get("head", False))
+                    loss, parts, grad_norm = train_step(model, opt, batch, cfg, device, ddp_model,
+                                                        lambda bad: divergence(state.step, epoch, bad, data, out),
+                                                        weight=weight, step=stepped, scaler=scaler)
+                    if not stepped:
+                        continue  # a micro-batch: its gradient waits for the rest of its group
+                    state.step += 1
+                    advance()
+                    if rank == 0 and (state.step % cfg.log_every == 0 or state.step == 1):
+                        log.write(step=state.step, epoch=epoch, kind="train", loss=float(loss.detach()), **parts,
+                                  lr=opt.param_groups[0]["lr"], grad_norm=grad_norm, elapsed_s=round(time.perf_counter() - t0, 3))
+                    if rank == 0 and cfg.checkpoint_every and state.step % cfg.checkpoint_every == 0:
+                        save("last", replace(state, epoch=epoch, batch_in_epoch=b + 1, metrics={}))  # not evaluated yet
+                    if stop_after is not None and state.step >= stop_after:
+                        return FitResult(out, state.step, state.metrics, False)
+                state.epoch, state.batch_in_epoch = epoch + 1, 0
+                if rank == 0:
+                    state.metrics = evaluate(model, data, cfg.eval_split, device, cfg).row()
+                    log.write(step=state.step, epoch=epoch, kind="eval", **state.metrics)
+                    value = task.selection_value(state.metrics)
+                    if state.best is None or value > state.best:
+                        state.best = value
+                        save("best", state)
+                    save("last", state)
+        if world > 1:
+            torch.distributed.barrier()  # rank 0 evaluates and saves last; the others wait for it
+        if rank == 0:
+            from .plots import learning_curves
 
-        learning_curves(out)
-        echo(f"done: {state.step} steps; {cfg.eval_split} " + ", ".join(f"{k} {v:.4g}" for k, v in state.metrics.items()
-                                                                          if isinstance(v, float)))
-    return FitResult(out, state.step, state.metrics, True)
+            learning_curves(out)
+            mirror.media([out / "curves.png", out / "guidance.png"], "plots", state.step)
+            echo(f"done: {state.step} steps; {cfg.eval_split} " + ", ".join(f"{k} {v:.4g}" for k, v in state.metrics.items()
+                                                                              if isinstance(v, float)))
+        return FitResult(out, state.step, state.metrics, True)
+    finally:
+        mirror.close()
 
 
 def load_run(run: Path, which: str | None, device: torch.device, store: str | None = None,
@@ -522,6 +535,7 @@ def rollout_eval(model: WorldModel, data: StoreData, split: str, horizons: list[
     blocks = -(-max(min(h, avail) for h in horizons) // block_frames)
     inside = [h for h in horizons if h <= avail]
     lat = {h: LatentSums() for h in inside}
+    whole = LatentSums()  # every rolled-out step: the stability curve
     own = data.task.horizon_metrics(inside)
     n = 0
     for batch, out in eval_batches(model, ds, cfg, device, blocks):
@@ -530,6 +544,7 @@ def rollout_eval(model: WorldModel, data: StoreData, split: str, horizons: list[
         for h in inside:
             steps = -(-h // lay.frames_per_step)
             lat[h].add(pred[:, :steps], true[:, :steps])
+        whole.add(pred, true)
         if own is not None:
             own.add(batch, out)
     result: dict = {"split": split, "samples": n, "block_frames": block_frames, "start": start, "horizons": {}}
@@ -539,7 +554,19 @@ def rollout_eval(model: WorldModel, data: StoreData, split: str, horizons: list[
             continue
         row = {f"latent_{k}": v for k, v in lat[h].result().items()}
         result["horizons"][str(h)] = {**row, **(own.result(h) if own is not None else {})}
+    result["curves"] = rollout_curves(whole.fd_per_step(), lay.future_steps, own)
     return result
+
+
+def rollout_curves(fd_per_step: list[float], block_steps: int, own) -> dict[str, list]:
+    """The rollout's curves: latent FD per rolled-out step and per block, the stability curve (each
+    block's FD over the first block's: 1 flat, rising where errors compound) and the task's per frame."""
+    per_block = [float(np.mean(fd_per_step[k:k + block_steps])) for k in range(0, len(fd_per_step), block_steps)]
+    curves = {"latent_fd_per_step": fd_per_step, "latent_fd_per_block": per_block,
+              "stability": [b / per_block[0] if per_block[0] > 0 else float("nan") for b in per_block]}
+    if own is not None and hasattr(own, "curves"):
+        curves.update(own.curves())
+    return curves
 
 
 def write_json(path: Path, obj: dict) -> None:

@@ -77,6 +77,7 @@ class LatentSums:
         self.fd = self.cd = self.sl1 = 0.0
         self.tokens = self.elements = 0
         self.per_sample_fd: list[np.ndarray] = []
+        self.step_fd = self.step_tokens = None  # per latent step (axis 1): FD sums and token counts
 
     def add(self, pred: np.ndarray, target: np.ndarray) -> None:
         p, t = np.asarray(pred, np.float32), np.asarray(target, np.float32)
@@ -93,9 +94,20 @@ class LatentSums:
         self.tokens += fd.size
         self.elements += diff.size
         self.per_sample_fd.append(fd.reshape(len(fd), -1).mean(1))
+        if fd.ndim >= 2:
+            per_step = fd.reshape(*fd.shape[:2], -1)  # [B, S, P]
+            sums, counts = per_step.sum((0, 2), dtype=np.float64), np.full(fd.shape[1], per_step[:, 0].size)
+            if self.step_fd is None:
+                self.step_fd, self.step_tokens = sums, counts
+            else:
+                self.step_fd, self.step_tokens = self.step_fd + sums, self.step_tokens + counts
 
     def result(self) -> dict[str, float]:
         return {"fd": self.fd / self.tokens, "sl1": self.sl1 / self.elements, "cd": self.cd / self.tokens}
+
+    def fd_per_step(self) -> list[float]:
+        """Latent FD at each predicted step (the mean over every sample's tokens of that step)."""
+        return [] if self.step_fd is None else (self.step_fd / self.step_tokens).tolist()
 
 
 class TrajectorySums:
@@ -108,6 +120,7 @@ class TrajectorySums:
         self.ade: list[np.ndarray] = []
         self.fde: list[np.ndarray] = []
         self.hits = self.count = 0
+        self.frame_err = self.frame_count = None  # per future frame: error sums and valid (sample, joint) counts
 
     def add(self, pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> None:
         pred, gt = np.asarray(pred, np.float64), np.asarray(gt, np.float64)
@@ -121,8 +134,22 @@ class TrajectorySums:
         self.fde.append(np.where(nl > 0, np.where(v[:, -1], err[:, -1], 0).sum(1) / np.maximum(nl, 1), np.nan))
         self.hits += int((err < ACC_THRESHOLD_M)[v].sum())
         self.count += int(v.sum())
+        sums, counts = np.where(v, err, 0).sum((0, 2)), v.sum((0, 2))  # [T]
+        if self.frame_err is None:
+            self.frame_err, self.frame_count = sums, counts
+        else:
+            self.frame_err, self.frame_count = self.frame_err + sums, self.frame_count + counts
 
     def result(self) -> dict[str, float]:
         ade, fde = np.concatenate(self.ade), np.concatenate(self.fde)
         return {"ade": float(np.nanmean(ade)), "fde": float(np.nanmean(fde)),
                 "acc": float(self.hits / self.count) if self.count else float("nan")}
+
+    def ade_per_frame(self) -> list[float | None]:
+        """The mean joint error at each future frame over every valid (sample, joint); None where none is valid."""
+        if self.frame_err is None:
+            return []
+        return [float(e / c) if c else None for e, c in zip(self.frame_err, self.frame_count)]
+
+    def per_sample_ade(self) -> np.ndarray:
+        return np.concatenate(self.ade)

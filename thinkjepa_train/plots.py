@@ -104,3 +104,47 @@ def trajectory_plot(run: Path, split: str, pred: np.ndarray, gt: np.ndarray, joi
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def _curve(ax, ys: list, label: str, xlabel: str) -> None:
+    xs = [k + 1 for k, y in enumerate(ys) if y is not None]
+    ax.plot(xs, [y for y in ys if y is not None], marker=".", label=label)
+    ax.set_xlabel(xlabel), ax.legend(fontsize="small")
+
+
+def per_frame_plot(run: Path, split: str, curves: dict) -> Path | None:
+    """eval's curves: latent FD per predicted step and, for trajectories, ADE per future frame
+    -> per-frame-<split>.png (None when there is no curve)."""
+    shown = {k: v for k, v in curves.items() if v}
+    if not shown:
+        return None
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(shown), figsize=(4.5 * len(shown), 3.5), squeeze=False)
+    for ax, (key, ys) in zip(axes[0], shown.items()):
+        per_frame = key.endswith("per_frame")
+        _curve(ax, ys, key, "future frame" if per_frame else "predicted latent step")
+        ax.set_ylabel("m" if key.startswith("ade") else "L2 per token"), ax.set_title(f"{split}: {key}")
+    fig.tight_layout()
+    path = run / f"per-frame-{split}.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def rollout_plot(run: Path, split: str, curves: dict, name: str) -> Path:
+    """rollout's curves: latent FD per rolled-out step, the stability curve per block and, for
+    trajectories, ADE per rolled-out frame -> <name>.png."""
+    panels = [("latent_fd_per_step", "rolled-out latent step", "L2 per token"),
+              ("stability", "block", "block FD / first block FD"),
+              ("ade_per_frame", "rolled-out frame", "m")]
+    panels = [p for p in panels if curves.get(p[0])]
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 3.5), squeeze=False)
+    for ax, (key, xlabel, ylabel) in zip(axes[0], panels):
+        _curve(ax, curves[key], key, xlabel)
+        ax.set_ylabel(ylabel), ax.set_title(f"{split} rollout: {key}")
+    fig.tight_layout()
+    path = run / f"{name}.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Optional
+
 import typer
 
 from . import app
@@ -36,11 +39,29 @@ def verify(store: str = typer.Argument(..., help="A thinkjepa Zarr store: a path
 
 
 @app.command()
-def inspect(store: str = typer.Argument(..., help="A thinkjepa Zarr store: a path or an fsspec URL.")) -> None:
-    """The store's arrays as Dask arrays, and the lines of Python that open them."""
-    from ..inspection import inspect_text
+def inspect(store: str = typer.Argument(..., help="A thinkjepa Zarr store: a path or an fsspec URL."),
+            sample: Optional[int] = typer.Option(None, help="Draw this sample's timeline audit (needs --out)."),
+            out: Optional[Path] = typer.Option(None, help="With --sample: the PNG to write."),
+            root: Optional[Path] = typer.Option(None, help="With --sample: the dataset folder the store was built from."),
+            manifest: Optional[Path] = typer.Option(None, help="With --sample: the manifest it was built from.")) -> None:
+    """The store's arrays as Dask arrays, and the lines of Python that open them; with --sample K --out
+    audit.png, that sample's frames on its timeline: the V-JEPA past and future, the VLM's frames, the boundary."""
+    from ..errors import UserError
 
-    typer.echo(inspect_text(store))
+    if sample is None:
+        if out is not None:
+            raise UserError("--out goes with --sample K (the sample to draw)")
+        from ..inspection import inspect_text
+
+        typer.echo(inspect_text(store))
+        return
+    if out is None:
+        raise UserError("--sample needs --out PNG")
+    from ..audit import audit_picture
+
+    for line in audit_picture(store, sample, out, root, manifest):
+        typer.echo(line)
+    typer.echo(f"wrote {out}")
 
 
 @app.command()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from . import app
-from .run_options import Checkpoint, Device, Run, Split, Store, open_run
+from .run_options import Checkpoint, Device, Run, Split, Store, Trackers, open_run
 
 
 def metrics_table(metrics: dict) -> str:
@@ -37,9 +37,13 @@ def evaluate_cmd(
     run: Run, split: Split = "test", checkpoint: Checkpoint = None, store: Store = None, device: Device = "auto",
     by: str = typer.Option(None, help="Also every metric per value of this per-sample column (scenario, task, group, "
                                       "label), and their mean over the groups."),
+    trackers: Trackers = True,
 ) -> None:
-    """Evaluate with the paper's metrics (docs/metrics.md) and the guidance gain; the task's plots (ROC, trajectories)."""
+    """Evaluate with the paper's metrics (docs/metrics.md) and the guidance gain; the per-frame curves; the
+    task's plots (ROC, trajectories, per-frame-<split>.png)."""
     from ..loop import evaluate, evaluate_by, guidance_gain, write_json
+    from .. import tracking
+    from ..plots import per_frame_plot
 
     model, data, cfg, dev = open_run(run, checkpoint, store, device)
     result = evaluate(model, data, split, dev, cfg, keep=True)
@@ -51,8 +55,16 @@ def evaluate_cmd(
         metrics["guidance_gain"] = gain
     if by:
         metrics["by"] = evaluate_by(model, data, split, dev, cfg, by)
+    metrics["curves"] = result.curves
     write_json(run / f"eval-{split}.json", metrics)
     data.task.plots(run, split, arrays, metrics)
+    curves_png = per_frame_plot(run, split, result.curves)
+    with tracking.follow(run, trackers) as mirror:
+        step = tracking.last_step(run)
+        mirror.log(tracking.flatten({**metrics, "kind": "eval", "split": f"eval-{split}"}), step)
+        if gain is not None:
+            mirror.log({f"eval-{split}/guidance_gain": gain["gain"]}, step)
+        mirror.media([p for p in (curves_png, run / f"roc-{split}.png", run / f"trajectories-{split}.png") if p], "eval", step)
     typer.echo(metrics_table(metrics))
     if gain is not None:
         typer.echo(gain_line(gain))

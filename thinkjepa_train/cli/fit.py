@@ -27,15 +27,18 @@ def _config_option(f: dataclasses.Field) -> inspect.Parameter:
                              default=typer.Option(None, help=f.metadata["help"], show_default=str(shown)))
 
 
-def _fit(config: Optional[Path], out: Optional[Path], resume: bool, progress: bool, **flags) -> None:
+def _fit(config: Optional[Path], out: Optional[Path], resume: bool, progress: bool, tracker: Optional[list[str]],
+         **flags) -> None:
     """Train; evaluates on the val split each epoch and keeps the best checkpoint by the task's metric."""
     from ..config import check_values
     from ..data import StoreData
     from ..loop import fit as run_fit
+    from ..tracking import check_names
 
     values = TrainConfig.from_file(config) if config is not None else {}
     values.update(check_values({k: v for k, v in flags.items() if v is not None}, "fit"))
     cfg = TrainConfig(**values).validate()
+    trackers = None if tracker is None else check_names([n for t in tracker for n in t.split(",")])
     if out is None:
         resolved = StoreData(cfg).task.name
         out = Path("runs") / f"{resolved}-{cfg.conditioning if cfg.model == 'jepa' else cfg.model}"
@@ -43,7 +46,7 @@ def _fit(config: Optional[Path], out: Optional[Path], resume: bool, progress: bo
     if rank == 0:
         typer.echo(f"run folder: {out}" + (f" ({world} DDP processes)" if world > 1 else ""))
     try:
-        run_fit(cfg, out, resume=resume, progress=progress, echo=typer.echo, rank=rank, world=world)
+        run_fit(cfg, out, resume=resume, progress=progress, echo=typer.echo, rank=rank, world=world, trackers=trackers)
     finally:
         if world > 1:
             import torch.distributed as dist
@@ -65,7 +68,11 @@ fit.__signature__ = inspect.Signature(
                          default=typer.Option(None, help="Run folder (default runs/<task>-<conditioning or model>).")),
        inspect.Parameter("resume", inspect.Parameter.KEYWORD_ONLY, annotation=bool,
                          default=typer.Option(False, help="Continue the run in --out from its last checkpoint (start it if there is none).")),
-       inspect.Parameter("progress", inspect.Parameter.KEYWORD_ONLY, annotation=bool, default=typer.Option(True))])
+       inspect.Parameter("progress", inspect.Parameter.KEYWORD_ONLY, annotation=bool, default=typer.Option(True)),
+       inspect.Parameter("tracker", inspect.Parameter.KEYWORD_ONLY, annotation=Optional[list[str]],
+                         default=typer.Option(None, help="Mirror the run into tensorboard | wandb | mlflow (repeatable; "
+                                                         "none by default; a resumed run continues its own; none: off). "
+                                                         "docs/train.md#trackers"))])
 app.command()(fit)
 
 

@@ -12,6 +12,7 @@ Split = Annotated[str, typer.Option(help="train | val | test | all")]
 Checkpoint = Annotated[Optional[str], typer.Option(help="best | last (default: the run's --select).")]
 Store = Annotated[Optional[str], typer.Option(help="Another store of the same layout, a path or an fsspec URL (default: the run's).")]
 Device = Annotated[str, typer.Option(help="auto | cpu | cuda[:N]")]
+Trackers = Annotated[bool, typer.Option(help="Also log into the trackers the run's `fit --tracker` started (same tracker runs).")]
 
 
 def open_run(run: Path, checkpoint: str | None, store: str | None, device: str):

@@ -20,6 +20,7 @@ if TYPE_CHECKING:
     from ..data import SampleDataset
     from ..layout import Layout
     from ..models.world import WorldModel
+    from ..render import RenderSample
     from thinkjepa_cache.store import Store, StoreHeader
 
 
@@ -50,6 +51,10 @@ class Accumulator:
         pass
 
     def result(self) -> dict[str, float]:
+        return {}
+
+    def curves(self) -> dict[str, list]:
+        """Per-frame or per-step curves of the task's metric (e.g. ADE per future frame), for eval's JSON."""
         return {}
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -154,6 +159,15 @@ class Task:
         batch and result(h) per horizon, or None."""
         return None
 
+    def sample_errors(self, arrays: dict[str, np.ndarray]) -> tuple[str, np.ndarray]:
+        """(name, one error per sample, higher is worse) from evaluate's kept arrays: what `render --worst`
+        and `--best` rank by. By default the sample's latent FD."""
+        from thinkjepa_cache.errors import UserError
+
+        if "latent_fd" not in arrays:
+            raise UserError(f"the {self.name} task has no per-sample error to rank by; pass --samples")
+        return "latent_fd", arrays["latent_fd"]
+
     def selection_value(self, metrics: dict) -> tuple[float, float]:
         """(task metric, -loss), higher is better: a tie on the metric (common on a small val split)
         goes to the lower val loss. An undefined metric (AUC of a one-class split) falls back to acc."""
@@ -170,6 +184,18 @@ class Task:
 
     def plots(self, run: Path, split: str, arrays: dict[str, np.ndarray], metrics: dict) -> None:
         """`eval`'s figures in the run folder."""
+
+    def render_arrays(self, store: "Store", cfg: "TrainConfig") -> list[str]:
+        """Per-sample store arrays `render` needs beyond the item (e.g. the intrinsics); a UserError
+        when the store or the run cannot be drawn."""
+        return []
+
+    def render(self, sample: "RenderSample", width: int) -> list[np.ndarray]:
+        """`render`'s frames [H, W, 3] uint8 of one sample (thinkjepa_train.render has the helpers): by
+        default each frame with its role and the latent FD of its step."""
+        from ..render import plain_frames
+
+        return plain_frames(sample, width)
 
     def __repr__(self) -> str:
         return f"<task {self.name}>"

@@ -63,6 +63,9 @@ class Contact(Task):
     def metrics(self, keep: bool) -> Accumulator:
         return ContactSums(keep)
 
+    def sample_errors(self, arrays):
+        return "|prob - label|", np.abs(arrays["prob"] - arrays["label"])
+
     def prediction_columns(self, arrays):
         return {"prob": arrays["prob"].tolist(), "label": arrays["label"].astype(int).tolist()}, {}
 
@@ -73,3 +76,16 @@ class Contact(Task):
 
             fpr, tpr = roc_curve(arrays["label"], arrays["prob"])
             roc_plot(run, split, fpr, tpr, metrics["auc"])
+
+    def render(self, sample, width):
+        """Each frame with the label, the predicted probability and the VLM's generated text."""
+        from ..render import Canvas, error_line, frame_label, wrap
+
+        p = 1 / (1 + np.exp(-float(sample.out["logit"])))
+        label = int(sample.batch["contact"])
+        verdict = "right" if (p >= 0.5) == bool(label) else "wrong"
+        head = f"label {'contact' if label else 'no contact'}, p(contact) {p:.3f}: {verdict}"
+        canvas = Canvas(sample.frames.shape[1:3], width, caption_lines=5)
+        text = wrap(f"VLM: {sample.text}", canvas.chars, 2)
+        return [canvas.draw([img], [frame_label(sample, t), head, error_line(sample), *text])
+                for t, img in enumerate(sample.frames)]

@@ -44,3 +44,28 @@ class Rollout(Task):
 
     def prediction_columns(self, arrays):
         return {"latent_fd": arrays["latent_fd"].tolist()}, {}  # per sample: FD averaged over its tokens
+
+    def render(self, sample, width):
+        """The true frame beside the true and the predicted latents of its step, as PCA-to-RGB images
+        (one PCA fitted on this sample's true latents); observed steps have no prediction (grey)."""
+        from ..render import Canvas, error_line, frame_label, pca_rgb
+
+        past, future, hat = sample.batch["past"], sample.batch["future"], sample.out["future_hat"]  # [S, P, D]
+        true_rgb, pred_rgb = pca_rgb(np.concatenate([past, future]), hat, sample.grid)
+        tp, f = len(past), sample.frames_per_step
+        block = sample.block_steps
+        grey = np.full_like(true_rgb[0], 0.5)
+        canvas = Canvas(sample.frames.shape[1:3], width, panels=3, caption_lines=3)
+        frames = []
+        for t, img in enumerate(sample.frames):
+            step = t // f
+            if step < tp:
+                pred, info = grey, "observed step: no prediction"
+            else:
+                k = step - tp
+                fd = float(np.linalg.norm(hat[k] - future[k], axis=-1).mean())
+                pred, info = pred_rgb[k], f"block {k // block + 1}, step {k + 1}: latent FD {fd:.3f}"
+            frames.append(canvas.draw([img, true_rgb[step], pred], [
+                frame_label(sample, t), "panels: frame | true latent (PCA) | predicted latent (same PCA)",
+                f"{info}  {error_line(sample)}"]))
+        return frames

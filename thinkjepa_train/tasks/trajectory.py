@@ -37,6 +37,9 @@ class TrajectoryMetrics(Accumulator):
     def result(self) -> dict[str, float]:
         return self.sums.result()
 
+    def curves(self) -> dict[str, list]:
+        return {"ade_per_frame": self.sums.ade_per_frame()}
+
 
 class HorizonMetrics:
     """A@H, F@H, Acc@H: the trajectory metrics of the rollout's outputs cut to each horizon H (frames);
@@ -44,11 +47,16 @@ class HorizonMetrics:
 
     def __init__(self, horizons: list[int]):
         self.sums = {h: TrajectorySums() for h in horizons}
+        self.whole = TrajectorySums()  # every rolled-out frame: the per-frame curve
 
     def add(self, batch: dict, out: dict) -> None:
         paths = (out["traj"].float().cpu().numpy(), batch["traj"].cpu().numpy(), batch["traj_valid"].cpu().numpy())
         for h, sums in self.sums.items():
             sums.add(*(a[:, :h] for a in paths))
+        self.whole.add(*(a[:, :max(self.sums)] for a in paths))
+
+    def curves(self) -> dict[str, list]:
+        return {"ade_per_frame": self.whole.ade_per_frame()}
 
     def result(self, h: int) -> dict[str, float]:
         if not self.sums[h].count:
@@ -137,6 +145,11 @@ class Trajectory(Task):
     def horizon_metrics(self, horizons: list[int]) -> HorizonMetrics:
         return HorizonMetrics(horizons)
 
+    def sample_errors(self, arrays):
+        sums = TrajectorySums()
+        sums.add(arrays["traj_hat"], arrays["traj"], arrays["traj_valid"])
+        return "ade", sums.per_sample_ade()
+
     def prediction_columns(self, arrays):
         n, t, j = arrays["traj_hat"].shape[:3]
         cols = {"trajectory": arrays["traj_hat"].reshape(n, -1).tolist(), "target": arrays["traj"].reshape(n, -1).tolist()}
@@ -146,3 +159,45 @@ class Trajectory(Task):
         from ..plots import trajectory_plot
 
         trajectory_plot(run, split, arrays["traj_hat"], arrays["traj"])
+
+    def render_arrays(self, store, cfg):
+        from thinkjepa_cache.errors import UserError
+
+        if cfg.traj_frame != "camera":
+            raise UserError("render projects camera-frame trajectories; this run predicts world-frame ones "
+                            "(--traj-frame world): its paths are in trajectories-<split>.png")
+        if not store.has("targets/intrinsics"):
+            raise UserError(f"{store.location}: no targets/intrinsics, so the joints cannot be projected onto the "
+                            "frames (EgoDex stores have them)")
+        return ["targets/intrinsics"]
+
+    def render(self, sample, width):
+        """Every frame with the true joints (green) projected with the stored intrinsics in that frame's
+        camera frame; future frames also with the predicted joints (magenta) and their mean error."""
+        from thinkjepa_cache.datasets.egodex import JOINTS
+
+        from ..render import PRED_COLOUR, TRUE_COLOUR, Canvas, error_line, frame_label, hand_edges, project
+
+        k = sample.targets["targets/intrinsics"]
+        true = np.concatenate([sample.batch["traj_past"], sample.batch["traj"]])  # [T, J, 3], camera frame
+        valid = np.concatenate([np.isfinite(sample.batch["traj_past"]).all(-1), sample.batch["traj_valid"].astype(bool)])
+        pred = sample.out["traj"]  # [Tf, J, 3]
+        uv_true, front_true = project(true, k, sample.camera)
+        uv_pred, front_pred = project(pred, k, sample.camera)
+        edges = hand_edges(list(JOINTS)) if true.shape[1] == len(JOINTS) else []
+        canvas = Canvas(sample.frames.shape[1:3], width, caption_lines=4)
+        frames = []
+        for t, img in enumerate(sample.frames):
+            bones = []
+            line = "true joints (green)"
+            if t >= sample.observed:
+                f = t - sample.observed
+                ok = valid[t]
+                err = np.linalg.norm(pred[f] - true[t], axis=-1)[ok]
+                bones.append((uv_pred[f], front_pred[f], edges, PRED_COLOUR))
+                line = (f"mean joint error {100 * err.mean():.1f} cm ({int(ok.sum())} joints)" if ok.any()
+                        else "no valid joint in this frame")
+            bones.append((uv_true[t], front_true[t] & valid[t], edges, TRUE_COLOUR))
+            frames.append(canvas.draw([img], [frame_label(sample, t), line, "green true, magenta predicted",
+                                              error_line(sample)], skeletons=bones))
+        return frames
