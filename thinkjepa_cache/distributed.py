@@ -77,12 +77,14 @@ def _build_shard(pipe: Pipeline, rows: dict[int, dict], root: str, store_path: s
 def run_distributed_build(pipe: Pipeline, rows: list[dict], root: Path, store_path, choice: ModelChoice, *,
                           device: str = "auto", dtype: str = "auto", workers: int | None = None,
                           scheduler: str | None = None, overwrite: bool = False, retry_failed: bool = False,
-                          limit: int | None = None, progress=lambda n=1: None) -> BuildResult:
-    """Build on a dask cluster: one task per shard, decoded inline by the worker that runs it."""
+                          limit: int | None = None, progress=lambda n=1: None, slurm=None, echo=print) -> BuildResult:
+    """Build on a dask cluster: one task per shard, decoded inline by the worker that runs it. `slurm`
+    (a SlurmSpec): the workers are Slurm jobs, their logs beside the store's lease folder."""
     from distributed import as_completed
 
     store_path = location(store_path)
-    with store_lease(store_path) as lease, dask_client(workers, scheduler) as client:
+    logs = Path(slurm.log_dir) if slurm is not None and slurm.log_dir else Path("slurm-logs")
+    with store_lease(store_path) as lease, dask_client(workers, scheduler, slurm, logs, echo) as client:
         client.register_plugin(ModelsPlugin(choice, pipe, device, dtype))
         client.submit(_create, pipe, rows, store_path, overwrite, pure=False).result()  # the one full check
         store = Store.open(store_path)

@@ -280,9 +280,15 @@ def check_out(grid: Grid, out: Path, store: str) -> None:
                                     f"the grid now says {now[diff[0]]!r}; remove {d} or use another --out")
 
 
+def cells(grid: Grid) -> list[tuple[Row, int]]:
+    """Every (row, seed) of the grid in its order: `grid run --cell K` and `slurm grid`'s array index."""
+    return [(row, seed) for row in grid.rows for seed in grid.seeds]
+
+
 def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | None = None,
-             scheduler: str | None = None, echo=print) -> dict[tuple[str, int], str]:
-    """Run every cell that is not finished; returns each cell's state afterwards."""
+             scheduler: str | None = None, echo=print, slurm=None, cell: int | None = None) -> dict[tuple[str, int], str]:
+    """Run every cell that is not finished (or only cell number `cell`); returns each cell's state
+    afterwards. `slurm` (a SlurmSpec): on dask workers that are Slurm jobs, their logs in OUT/slurm-logs."""
     from thinkjepa_cache.store import Store
 
     from .loop import write_json
@@ -296,7 +302,12 @@ def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | N
     out.mkdir(parents=True, exist_ok=True)
     check_out(grid, out, store)
     write_json(out / "grid.json", {"grid": grid.to_dict(), "store": store})
-    todo = [(row, seed) for row in grid.rows for seed in grid.seeds if cell_state(out, row.name, seed) != "finished"]
+    chosen = cells(grid)
+    if cell is not None:
+        if not 0 <= cell < len(chosen):
+            raise UserError(f"--cell {cell}: the grid has cells 0-{len(chosen) - 1} (rows x seeds)")
+        chosen = [chosen[cell]]
+    todo = [(row, seed) for row, seed in chosen if cell_state(out, row.name, seed) != "finished"]
     echo(f"{grid.title}: {len(grid.rows)} rows x {len(grid.seeds)} seeds, {len(todo)} cells to run "
          f"({len(grid.rows) * len(grid.seeds) - len(todo)} finished)")
 
@@ -305,10 +316,11 @@ def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | N
             else ", ".join(f"{m} {rec['metrics'][m]:.4g}" for m in grid.metrics if m in rec["metrics"])
         echo(f"  {rec['row']} seed {rec['seed']}: {status}")
 
-    if workers or scheduler:
+    if workers or scheduler or slurm is not None:
         from thinkjepa_cache.cluster import dask_client
 
-        with dask_client(workers, scheduler) as client:
+        logs = Path(slurm.log_dir) if slurm is not None and slurm.log_dir else out / "slurm-logs"
+        with dask_client(workers, scheduler, slurm, logs, echo) as client:
             from distributed import as_completed
 
             futures = {client.submit(_dask_cell, grid, row, seed, store, str(out), device, pure=False,

@@ -360,6 +360,17 @@ def divergence(step: int, epoch: int, batch: dict, data: StoreData, out: Path) -
                           f"was written from this state; {out / 'last.json'} is the last good one, if any)")
 
 
+def stop_requested(stop_file: Path, rank: int, world: int, device: torch.device) -> bool:
+    """Whether the stop file exists, as rank 0 sees it, agreed by every rank (one all-reduce), so all
+    ranks stop after the same step."""
+    flag = float(rank == 0 and Path(stop_file).exists())
+    if world == 1:
+        return bool(flag)
+    t = torch.tensor([flag], device=device)
+    torch.distributed.all_reduce(t)
+    return bool(t.item())
+
+
 def open_run_folder(out: Path, resume: bool) -> bool:
     """Make the run folder; True when there is a run in it to resume. A folder holding a run is refused
     without --resume; --resume on a folder with no checkpoint starts the run."""
@@ -387,11 +398,13 @@ def restore_run(out: Path, model: WorldModel, opt, cfg: TrainConfig, data: Store
 
 def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True, stop_after: int | None = None,
         rank: int = 0, world: int = 1, echo=print, lease: Lease | None = None, data: StoreData | None = None,
-        trackers: list[str] | None = None, tracker_label: str | None = None) -> FitResult:
+        trackers: list[str] | None = None, tracker_label: str | None = None, stop_file: Path | None = None) -> FitResult:
     """Train. `stop_after` ends the run after that many steps (tests of resume); `data` is the store
     already opened for this config (a grid cell opens it once for fit and evaluation). Rank 0 holds the
     run folder's lease for the whole run (or works under `lease`, a grid cell's). `trackers` (tracking.py)
-    mirror the log under the name `tracker_label`; None: a resumed run's own, a new run none."""
+    mirror the log under the name `tracker_label`; None: a resumed run's own, a new run none. When
+    `stop_file` appears (a Slurm job near its limit: cluster.md), every rank stops after the current
+    step, `last` is saved there, and fit returns unfinished: `--resume` continues bit for bit."""
     cfg.validate()
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -399,7 +412,8 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     if lease is None and rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         with run_lease(out) as held:
-            return fit(cfg, out, resume, progress, stop_after, rank, world, echo, held, data, trackers, tracker_label)
+            return fit(cfg, out, resume, progress, stop_after, rank, world, echo, held, data, trackers, tracker_label,
+                       stop_file)
     commit = lease.check if lease is not None else (lambda: None)
     device = pick_device(cfg.device, int(os.environ.get("LOCAL_RANK", 0)))
     data = data if data is not None else StoreData(cfg)
@@ -425,6 +439,8 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
         total = per_epoch * cfg.epochs
         scaler = torch.amp.GradScaler("cuda") if cfg.precision == "fp16" else None
         state = restore_run(out, model, opt, cfg, data) if resume else Progress()
+        if resume and rank == 0:
+            echo(f"resumed at step {state.step} (epoch {state.epoch}, batch {state.batch_in_epoch})")
         if not resume and rank == 0:
             atomic_write(out / "config.json", json.dumps({"config": cfg.to_dict(), "layout": data.layout.to_dict(),
                                                           "task": task.name, "dims": model.dims}, indent=1) + "\n")
@@ -466,6 +482,14 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
                     if rank == 0 and cfg.checkpoint_every and state.step % cfg.checkpoint_every == 0:
                         save("last", replace(state, epoch=epoch, batch_in_epoch=b + 1, metrics={}))  # not evaluated yet
                     if stop_after is not None and state.step >= stop_after:
+                        return FitResult(out, state.step, state.metrics, False)
+                    if stop_file is not None and stop_requested(stop_file, rank, world, device):
+                        if rank == 0:
+                            save("last", replace(state, epoch=epoch, batch_in_epoch=b + 1, metrics={}))
+                            echo(f"stopped on request ({stop_file} appeared): checkpointed at step {state.step}; "
+                                 "`fit --resume` continues")
+                        if world > 1:
+                            torch.distributed.barrier()  # the checkpoint is written before any rank leaves
                         return FitResult(out, state.step, state.metrics, False)
                 state.epoch, state.batch_in_epoch = epoch + 1, 0
                 if rank == 0:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import typer
 
 from ..cluster import check_cluster_options
+from .cluster_options import Cluster, SlurmConfig, SlurmPairs
 from ..errors import UserError
 from ..manifest import load_rows
 from ..progress import progress_bar
@@ -28,6 +29,7 @@ def build(
     decode_workers: int = typer.Option(None, help="Decode worker processes (0: decode inline; default: the cores the models leave free; not with --workers/--scheduler, whose workers decode inline)."),
     workers: int = typer.Option(None, help="Build on a local dask cluster of N workers (models loaded once per worker)."),
     scheduler: str = typer.Option(None, help="Build on an existing dask cluster at this scheduler address."),
+    cluster: Cluster = "local", slurm_config: SlurmConfig = None, slurm: SlurmPairs = None,
     overwrite: bool = typer.Option(False, help="Replace an existing store built with another config."),
     retry_failed: bool = typer.Option(False, help="Retry samples recorded as failed."),
     tokens: bool = typer.Option(None, "--tokens/--no-tokens", help="Keep the VLM token states (default: the pipeline's store.keep_tokens); without them only FiLM/adaLN can train (from the stored means)."),
@@ -38,8 +40,8 @@ def build(
 
     if limit is not None and limit < 1:  # options first: nothing is simulated or read for a bad one
         raise UserError("--limit must be >= 1")
-    check_cluster_options(workers, scheduler)
-    if (workers is not None or scheduler) and decode_workers:
+    spec = check_cluster_options(workers, scheduler, cluster, slurm_config, slurm)
+    if (workers is not None or scheduler or spec) and decode_workers:
         raise UserError("--decode-workers is for a single-process build: dask workers decode inline (a worker process "
                         "may not start processes of its own); scale with --workers instead")
     from ..build import Models, pick_dtype, run_build
@@ -55,13 +57,13 @@ def build(
     shard = pipe.store.shard_samples
     n = len(rows) if limit is None else min(-(-limit // shard) * shard, len(rows))
     with progress_bar("build", n, not no_progress) as advance:
-        if workers or scheduler:
+        if workers or scheduler or spec:
             from ..distributed import run_distributed_build
 
             pick_device(device)  # a bad --device fails here, not on every worker
             res = run_distributed_build(pipe, rows, root, store, choice, device=device, dtype=dtype, workers=workers,
                                         scheduler=scheduler, overwrite=overwrite, retry_failed=retry_failed,
-                                        limit=limit, progress=advance)
+                                        limit=limit, progress=advance, slurm=spec, echo=typer.echo)
         else:
             from ..build import auto_decode_workers
 

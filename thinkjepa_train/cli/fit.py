@@ -30,28 +30,42 @@ def _config_option(f: dataclasses.Field) -> inspect.Parameter:
 def _fit(config: Optional[Path], out: Optional[Path], resume: bool, progress: bool, tracker: Optional[list[str]],
          **flags) -> None:
     """Train; evaluates on the val split each epoch and keeps the best checkpoint by the task's metric."""
-    from ..config import check_values
-    from ..data import StoreData
+    import os
+
     from ..loop import fit as run_fit
     from ..tracking import check_names
 
-    values = TrainConfig.from_file(config) if config is not None else {}
-    values.update(check_values({k: v for k, v in flags.items() if v is not None}, "fit"))
-    cfg = TrainConfig(**values).validate()
+    cfg = resolve_config(config, flags)
     trackers = None if tracker is None else check_names([n for t in tracker for n in t.split(",")])
-    if out is None:
-        resolved = StoreData(cfg).task.name
-        out = Path("runs") / f"{resolved}-{cfg.conditioning if cfg.model == 'jepa' else cfg.model}"
+    out = out or default_out(cfg)
+    stop_file = os.environ.get("THINKJEPA_STOP_FILE")  # set by `slurm fit`'s job script
     rank, world = ddp_setup(cfg.device)
     if rank == 0:
         typer.echo(f"run folder: {out}" + (f" ({world} DDP processes)" if world > 1 else ""))
     try:
-        run_fit(cfg, out, resume=resume, progress=progress, echo=typer.echo, rank=rank, world=world, trackers=trackers)
+        run_fit(cfg, out, resume=resume, progress=progress, echo=typer.echo, rank=rank, world=world, trackers=trackers,
+                stop_file=Path(stop_file) if stop_file else None)
     finally:
         if world > 1:
             import torch.distributed as dist
 
             dist.destroy_process_group()
+
+
+def resolve_config(config: Optional[Path], flags: dict) -> TrainConfig:
+    """TrainConfig's defaults, then the --config file, then the flags given; validated."""
+    from ..config import check_values
+
+    values = TrainConfig.from_file(config) if config is not None else {}
+    values.update(check_values({k: v for k, v in flags.items() if v is not None}, "fit"))
+    return TrainConfig(**values).validate()
+
+
+def default_out(cfg: TrainConfig) -> Path:
+    """runs/<task>-<conditioning or model>."""
+    from ..data import StoreData
+
+    return Path("runs") / f"{StoreData(cfg).task.name}-{cfg.conditioning if cfg.model == 'jepa' else cfg.model}"
 
 
 def fit(**kwargs) -> None:

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import typer
 
+from thinkjepa_cache.cli.cluster_options import Cluster, SlurmConfig, SlurmPairs
 from thinkjepa_cache.cluster import check_cluster_options
 from thinkjepa_cache.errors import UserError
 
@@ -37,14 +38,21 @@ def run(
     device: str = typer.Option("auto", help="auto | cpu | cuda[:N]; on a cluster each worker takes GPU k mod count."),
     workers: int = typer.Option(None, help="Run cells on a local dask cluster of N workers (one cell per task)."),
     scheduler: str = typer.Option(None, help="Run cells on an existing dask cluster at this scheduler address."),
+    cluster: Cluster = "local", slurm_config: SlurmConfig = None, slurm: SlurmPairs = None,
+    cell: int = typer.Option(None, help="Run only cell K (rows x seeds in the file's order; `slurm grid`'s array tasks)."),
 ) -> None:
     """Run every row x seed not finished yet (resuming interrupted ones, retrying failed ones). Exit 0: all
     finished; 1: some cells failed (listed; the others ran); 2: a bad grid, stopped before any run."""
     from ..grid import load_grid, run_grid
 
-    check_cluster_options(workers, scheduler)
+    slurm_spec = check_cluster_options(workers, scheduler, cluster, slurm_config, slurm)
+    if cell is not None and (workers or scheduler or slurm_spec):
+        raise UserError("--cell runs one cell here; leave out --workers, --scheduler and --cluster slurm")
     spec = load_grid(resolve_grid_file(grid))
-    states = run_grid(spec, store, out, device, workers, scheduler, echo=typer.echo)
+    states = run_grid(spec, store, out, device, workers, scheduler, echo=typer.echo, slurm=slurm_spec, cell=cell)
+    if cell is not None:
+        row, seed = [(r.name, s) for r in spec.rows for s in spec.seeds][cell]
+        states = {(row, seed): states[(row, seed)]}
     failed = [f"{row} seed {seed}" for (row, seed), s in states.items() if s == "failed"]
     pending = [f"{row} seed {seed}" for (row, seed), s in states.items() if s == "pending"]  # running elsewhere
     finished = len(states) - len(failed) - len(pending)
