@@ -42,6 +42,21 @@ def build(cache_cli, pipeline: Path, root: Path, store: Path) -> tuple[int, str]
     return code, out + err
 
 
+def small_egodex_store(tmp: Path, cache_cli, **episode) -> tuple[Path, Path]:
+    """Six tasks x two 40-frame episodes built with the small EgoDex pipeline (8 + 8 frames, 4 VLM
+    frames) through the CLI: (dataset root, store)."""
+    root = tmp / "egodex"
+    for k, task in enumerate(["fold", "pour", "stack", "wipe", "cut", "open"]):
+        for n in range(2):
+            egodex_episode(root, "part1", task, n, 40, 10 * k + n, **episode)
+    pipe = small_pipeline(tmp, "egodex", {"past_frames = 32": "past_frames = 8", "future_frames = 32": "future_frames = 8",
+                                          "vlm_frames = 32": "vlm_frames = 4"})
+    store = tmp / "egodex.zarr"
+    code, log = build(cache_cli, pipe, root, store)
+    assert code == 0, log
+    return root, store
+
+
 def egodex_episode(root: Path, split: str, task: str, n: int, frames: int, seed: int, *, video_frames=None,
                    drop_key=None, nan=False, size=32, in_view=False) -> np.ndarray:
     """One episode; `in_view`: every joint 1 m in front of the camera, inside its image (intrinsics for `size`)."""

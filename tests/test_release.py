@@ -23,7 +23,7 @@ from thinkjepa_train.models.world import WorldModel, batch_mean_guidance
 from thinkjepa_train.synthetic import write_synthetic_store
 
 from conftest import run_main
-from datautil import build, egodex_episode, small_pipeline
+from datautil import egodex_episode, small_egodex_store, small_pipeline
 from trainutil import batch_for, layout
 
 
@@ -184,21 +184,10 @@ class _Quiet:
 def egodex_store(tmp_path_factory, tiny_models):
     from thinkjepa_cache.cli import main as cache_main
 
-    tmp = tmp_path_factory.mktemp("egodex")
-    root = tmp / "egodex"
-    for k, task in enumerate(["fold", "pour", "stack", "wipe", "cut", "open"]):
-        for n in range(2):
-            egodex_episode(root, "part1", task, n, 40, 10 * k + n)
-    pipe = small_pipeline(tmp, "egodex", {"past_frames = 32": "past_frames = 8", "future_frames = 32": "future_frames = 8",
-                                          "vlm_frames = 32": "vlm_frames = 4"})
-
     def cache_cli(*args):
         return run_main(cache_main, [str(a) for a in args], _Quiet())
 
-    store = tmp / "egodex.zarr"
-    code, log = build(cache_cli, pipe, root, store)
-    assert code == 0, log
-    return store
+    return small_egodex_store(tmp_path_factory.mktemp("egodex"), cache_cli)[1]
 
 
 @pytest.mark.parametrize("name", ["release-v1", "release-v2"])

@@ -15,7 +15,7 @@ from thinkjepa_cache.store import Store
 from thinkjepa_train.cli import main as train_main
 
 from conftest import run_main
-from datautil import build, egodex_episode, small_pipeline
+from datautil import build, small_egodex_store, small_pipeline
 from test_datasets import bair_trajectory, tfrecord
 
 SIZE = (96, 128)  # h, w of the EgoDex clips here
@@ -39,15 +39,7 @@ def decode(path: Path) -> np.ndarray:
 def egodex(tmp_path_factory, tiny_models):
     """An EgoDex store whose joints are all in view of the camera, and a run trained on it."""
     tmp = tmp_path_factory.mktemp("render")
-    root = tmp / "egodex"
-    for k, task in enumerate(["fold", "pour", "stack", "wipe", "cut", "open"]):
-        for n in range(2):
-            egodex_episode(root, "part1", task, n, 40, 10 * k + n, size=SIZE, in_view=True)
-    pipe = small_pipeline(tmp, "egodex", {"past_frames = 32": "past_frames = 8", "future_frames = 32": "future_frames = 8",
-                                          "vlm_frames = 32": "vlm_frames = 4"})
-    store = tmp / "egodex.zarr"
-    code, log = build(lambda *a: cli(cache_main, *a), pipe, root, store)
-    assert code == 0, log
+    root, store = small_egodex_store(tmp, lambda *a: cli(cache_main, *a), size=SIZE, in_view=True)
     run = tmp / "run"
     code, _, err = cli(train_main, "fit", "--store", store, "--out", run, "--epochs", 1, "--batch-size", 4, "--dim", 32,
                        "--depth", 1, "--heads", 2, "--eval-split", "test", "--no-progress")

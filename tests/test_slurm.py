@@ -26,6 +26,7 @@ from thinkjepa_train.synthetic import write_synthetic_store
 
 from conftest import run_main
 from storeutil import assert_same, contents
+from trainutil import two_row_grid
 
 pytestmark = pytest.mark.slurm
 DAEMONS = ("munged", "slurmctld", "slurmd")
@@ -169,27 +170,7 @@ def test_bad_slurm_options_are_one_line_before_any_work(slurm, sim_root, tmp_pat
     assert not store.exists()
 
 
-GRID = """
-[grid]
-title = "slurm grid"
-seeds = [0]
-split = "test"
-metrics = ["acc", "auc"]
-
-[base]
-epochs = 2
-dim = 32
-depth = 1
-heads = 2
-batch_size = 8
-
-[rows.film]
-label = "FiLM"
-
-[rows.none]
-label = "none"
-conditioning = "none"
-"""
+GRID = two_row_grid("slurm grid", 2)
 
 
 def grid_metrics(out: Path) -> dict:

@@ -15,6 +15,7 @@ from thinkjepa_train.synthetic import write_synthetic_store
 from thinkjepa_train.tracking import Tracker, Trackers, flatten
 
 from conftest import run_main
+from trainutil import two_row_grid
 
 
 def train_cli(capsys, *args):
@@ -177,28 +178,7 @@ def test_a_grid_names_each_cells_tracker_run_by_grid_row_and_seed(store, tmp_pat
 
     from thinkjepa_train.grid import load_grid, run_grid
 
-    text = """
-[grid]
-title = "tracked"
-seeds = [0]
-split = "test"
-metrics = ["acc", "auc"]
-trackers = ["tensorboard"]
-
-[base]
-epochs = 1
-dim = 32
-depth = 1
-heads = 2
-batch_size = 8
-
-[rows.film]
-label = "FiLM"
-
-[rows.none]
-label = "none"
-conditioning = "none"
-"""
+    text = two_row_grid("tracked", 1, 'trackers = ["tensorboard"]')
     (tmp_path / "tracked.toml").write_text(text)
     out = tmp_path / "out"
     states = run_grid(load_grid(tmp_path / "tracked.toml"), store, out, echo=lambda *a: None)

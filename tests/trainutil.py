@@ -10,6 +10,31 @@ QUIET = dict(progress=False, echo=lambda *a: None)
 SMALL = dict(dim=32, depth=2, heads=2, log_every=1000)
 
 
+def two_row_grid(title: str, epochs: int, grid_extra: str = "") -> str:
+    """A grid file's text: rows film and none, one seed, small predictors, the test split's acc and AUC."""
+    return f"""
+[grid]
+title = "{title}"
+seeds = [0]
+split = "test"
+metrics = ["acc", "auc"]
+{grid_extra}
+[base]
+epochs = {epochs}
+dim = 32
+depth = 1
+heads = 2
+batch_size = 8
+
+[rows.film]
+label = "FiLM"
+
+[rows.none]
+label = "none"
+conditioning = "none"
+"""
+
+
 def layout(**kw) -> Layout:
     base = dict(past_steps=2, future_steps=2, stored_future_steps=2, patches=4, grid=(2, 2), dim=32, frames_per_step=2,
                 vlm_layers=(0, 4, 8), vlm_dim=16, enc_tokens=12, ar_tokens=6, joints=4, action_dim=0)
