@@ -107,9 +107,12 @@ def trajectory_plot(run: Path, split: str, pred: np.ndarray, gt: np.ndarray, joi
 
 
 def _curve(ax, ys: list, label: str, xlabel: str) -> None:
+    from matplotlib.ticker import MaxNLocator
+
     xs = [k + 1 for k, y in enumerate(ys) if y is not None]
     ax.plot(xs, [y for y in ys if y is not None], marker=".", label=label)
     ax.set_xlabel(xlabel), ax.legend(fontsize="small")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # steps, frames and blocks count from 1
 
 
 def per_frame_plot(run: Path, split: str, curves: dict) -> Path | None:
