@@ -66,10 +66,11 @@ def audit_picture(loc, i: int, out: Path, root=None, manifest=None, thumbs: int 
     src = SourceFrames(st, root, manifest)
     strips = [("V-JEPA past (observed)", spread(past, thumbs), PAST), ("VLM frames", spread(vlm, thumbs), VLM),
               ("V-JEPA future (targets only)", spread(future, thumbs), FUTURE)]
-    try:
-        images = [src.read(i, nums) for _, nums, _ in strips]
+    try:  # one decode of the clip for all three strips
+        pixels = src.read(i, np.concatenate([nums for _, nums, _ in strips]))
     except SampleError as e:
         raise UserError(f"sample {i}: {e}") from None
+    images = np.split(pixels, np.cumsum([len(nums) for _, nums, _ in strips])[:-1])
     sid, split = st.strings("sample_id")[i], st.strings("split")[i]
     text = st.strings("text", shards=[i // st.shard_samples])[i]
     checks = audit_checks(past, future, vlm, boundary)

@@ -108,17 +108,14 @@ def directives(spec: SlurmSpec) -> list[str]:
 
 @contextmanager
 def slurm_dask_cluster(spec: SlurmSpec, workers: int | None, log_dir: Path, echo=print):
-    """A dask-jobqueue SLURMCluster scaled to the requested worker jobs; its jobs are cancelled on exit,
-    also on an error or Ctrl-C. Yields the scheduler address for a distributed.Client."""
+    """A dask-jobqueue SLURMCluster scaled to the requested worker jobs (`spec` already checked, by
+    cluster.check_cluster_options); its jobs are cancelled on exit, also on an error or Ctrl-C."""
     from dask_jobqueue import SLURMCluster
 
-    check_slurm(spec)
     per_job = max(1, spec.gpus)  # one worker per GPU
     jobs = spec.jobs or -(-(workers or 1) // per_job)
     log_dir.mkdir(parents=True, exist_ok=True)
-    extra = [d for d in directives(spec) if not d.startswith(("--time", "--partition", "--account"))]
-    if spec.gpus:
-        extra.append(f"--gpus={spec.gpus}")
+    extra = [*spec.extra, *([f"--gpus={spec.gpus}"] if spec.gpus else [])]  # time, partition, account: its own options
     cluster = SLURMCluster(
         cores=max(spec.cores, per_job), processes=per_job, memory=spec.memory, queue=spec.partition or None,
         account=spec.account or None, walltime=spec.time, job_extra_directives=extra,

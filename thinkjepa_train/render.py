@@ -62,13 +62,15 @@ def project(points: np.ndarray, intrinsics: np.ndarray, convention: str = "arkit
 def hand_edges(names: list[str]) -> list[tuple[int, int]]:
     """Bones between named hand joints (EgoDex's names): each finger's chain, the hand to each finger's
     first joint, the forearm to the hand."""
+    from thinkjepa_cache.datasets.egodex import FINGERS
+
     at = {n: k for k, n in enumerate(names)}
     edges = []
     for side in ("right", "left"):
         hand, fore = at.get(f"{side}Hand"), at.get(f"{side}Forearm")
         if hand is not None and fore is not None:
             edges.append((fore, hand))
-        for finger in ("LittleFinger", "RingFinger", "MiddleFinger", "IndexFinger", "Thumb"):
+        for finger in (*FINGERS, "Thumb"):
             chain = [at[n] for n in names if n.startswith(f"{side}{finger}")]
             edges += list(zip(chain, chain[1:]))
             if chain and hand is not None:
@@ -97,7 +99,7 @@ def pca_rgb(true: np.ndarray, pred: np.ndarray | None, grid: tuple[int, int]) ->
 
 # ---- drawing --------------------------------------------------------------------------------------
 class Canvas:
-    """Draws one output frame: panels side by side (the source frame first, scaled to `height`), points
+    """Draws one output frame: panels side by side (the source frame first, scaled to `width`), points
     and bones in source-pixel coordinates on the first panel, and a caption band below. One matplotlib
     figure reused for every frame; `draw()` returns [H, W, 3] uint8 with H a multiple of 4, W even."""
 
@@ -107,8 +109,7 @@ class Canvas:
 
         h, w = frame_hw
         self.src_hw = (h, w)
-        self.scale = width / w
-        self.ph = max(4, int(round(h * self.scale / 4)) * 4)
+        self.ph = max(4, int(round(h * width / w / 4)) * 4)
         self.pw = width
         cap = CAPTION_LINE_PX * caption_lines + 6
         self.height = self.ph + cap + (-(self.ph + cap)) % 4
@@ -118,14 +119,8 @@ class Canvas:
         top = 1 - self.ph / self.height
         self.axes = [self.fig.add_axes((k / panels, top, 1 / panels, self.ph / self.height)) for k in range(panels)]
         self.caption = self.fig.add_axes((0, 0, 1, top))
-        self.panels = panels
         self.fontsize = max(5.0, min(8.0, self.width / 60))
         self.chars = int(self.width / (0.6 * self.fontsize * 100 / 72))  # monospace characters per caption line
-
-    def to_output(self, uv: np.ndarray) -> np.ndarray:
-        """Source pixel coordinates [..., 2] (x, y) -> output pixel coordinates on the first panel."""
-        h, w = self.src_hw
-        return np.stack([(uv[..., 0] + 0.5) * self.pw / w - 0.5, (uv[..., 1] + 0.5) * self.ph / h - 0.5], -1)
 
     def draw(self, images: list[np.ndarray], caption: list[str], skeletons=()) -> np.ndarray:
         """images: per panel [h, w, 3] (uint8 or float in [0, 1]); skeletons: (uv [J, 2] source pixels, visible
@@ -225,9 +220,8 @@ def choose(model, data, cfg, dev, split: str, samples: list[int] | None, worst: 
     errors = {int(i): (name, float(e)) for i, e in zip(arrays["index"], err)}
     if samples is not None:
         return [int(i) for i in idx], errors
-    order = np.argsort(-np.nan_to_num(err, nan=-np.inf), kind="stable")  # worst first; NaN (undefined) last
-    if best:
-        order = np.argsort(np.nan_to_num(err, nan=np.inf), kind="stable")
+    key = np.nan_to_num(err, nan=np.inf) if best else -np.nan_to_num(err, nan=-np.inf)  # NaN (undefined) last
+    order = np.argsort(key, kind="stable")
     n = best or worst
     return [int(arrays["index"][k]) for k in order[:n]], errors
 

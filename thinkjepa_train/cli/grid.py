@@ -43,7 +43,7 @@ def run(
 ) -> None:
     """Run every row x seed not finished yet (resuming interrupted ones, retrying failed ones). Exit 0: all
     finished; 1: some cells failed (listed; the others ran); 2: a bad grid, stopped before any run."""
-    from ..grid import load_grid, run_grid
+    from ..grid import cells, load_grid, run_grid
 
     slurm_spec = check_cluster_options(workers, scheduler, cluster, slurm_config, slurm)
     if cell is not None and (workers or scheduler or slurm_spec):
@@ -51,8 +51,8 @@ def run(
     spec = load_grid(resolve_grid_file(grid))
     states = run_grid(spec, store, out, device, workers, scheduler, echo=typer.echo, slurm=slurm_spec, cell=cell)
     if cell is not None:
-        row, seed = [(r.name, s) for r in spec.rows for s in spec.seeds][cell]
-        states = {(row, seed): states[(row, seed)]}
+        row, seed = cells(spec)[cell]
+        states = {(row.name, seed): states[(row.name, seed)]}
     failed = [f"{row} seed {seed}" for (row, seed), s in states.items() if s == "failed"]
     pending = [f"{row} seed {seed}" for (row, seed), s in states.items() if s == "pending"]  # running elsewhere
     finished = len(states) - len(failed) - len(pending)

@@ -156,7 +156,7 @@ class Task:
 
     def horizon_metrics(self, horizons: list[int]):
         """`rollout`'s task metrics at each horizon (in frames): an object with add(batch, out) per
-        batch and result(h) per horizon, or None."""
+        batch and result(h) per horizon (and optionally curves(), per rolled-out frame), or None."""
         return None
 
     def sample_errors(self, arrays: dict[str, np.ndarray]) -> tuple[str, np.ndarray]:
