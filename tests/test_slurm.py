@@ -155,7 +155,8 @@ def test_a_slurm_build_with_two_worker_jobs_equals_the_local_build(slurm, sim_ro
     wait_until(queue_empty, 60, "the worker jobs to leave the queue")
     # an error on the cluster (this store was built with another config) still cancels the jobs
     code, out, err = cli(cache_main, "build", "--dataset", "physion-sim", "--root", sim_root, "--store", store,
-                         "--no-tokens", "--cluster", "slurm", *JOB, "--slurm", "jobs=2", "--no-progress", capsys=capsys)
+                         "--no-tokens", "--cluster", "slurm", *JOB, "--slurm", "jobs=2", "--slurm",
+                         f"log_dir={tmp_path / 'logs'}", "--no-progress", capsys=capsys)
     assert code == 2 and "was built with a different config" in err and "Traceback" not in err, err
     assert "cancelled job(s)" in out
     wait_until(queue_empty, 60, "the worker jobs to be cancelled after the error")
