@@ -165,7 +165,14 @@ class WandB(Tracker):
         self.run.log({key: item}, step=step)
 
     def close(self):
+        import wandb
+
         self.run.finish()
+        # finish() only tells W&B's service process the run ended; the service closes the run's file on its
+        # own time (seen empty right after finish under load, wandb 0.19). Tearing the service down waits
+        # for it, so RUN/wandb is complete when the command returns; skipped if another run is live.
+        if wandb.run is None:
+            wandb.teardown()
 
 
 class MLflow(Tracker):
