@@ -11,7 +11,7 @@ import torch
 
 from thinkjepa_train.config import TrainConfig
 from thinkjepa_train.loop import accumulation_plan, build_model, fit, make_optimizer, train_step
-from thinkjepa_train.models.predictor import flex_causal_attention, frame_causal_mask
+from thinkjepa_train.models.predictor import flex_causal_attention, frame_causal_attention, frame_causal_mask
 from thinkjepa_train.synthetic import write_synthetic_store
 
 from conftest import run_main
@@ -26,6 +26,48 @@ def test_flex_block_mask_equals_the_masked_reference(steps, per_step, b):
     ref = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=frame_causal_mask(steps, per_step))
     out = flex_causal_attention(q, k, v, per_step, compiled=False)
     assert float((out - ref).abs().max()) < 1e-5
+
+
+def masked_reference(q, k, v, steps, per_step):
+    return torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=frame_causal_mask(steps, per_step))
+
+
+@pytest.mark.parametrize("steps, per_step, b", [(4, 5, 2), (3, 7, 1), (1, 9, 3), (6, 4, 2)])
+def test_prefix_flash_attention_equals_the_masked_reference_outputs_and_gradients(steps, per_step, b):
+    """The CPU key-prefix path (the flash kernel's forward and backward, gradients accumulated by hand):
+    outputs and the gradients of q, k and v equal the dense-mask SDPA's in float64, on strided inputs
+    as the predictor passes them ([B, N, H, hd] memory seen as [B, H, N, hd])."""
+    torch.manual_seed(0)
+    n = steps * per_step
+    q, k, v = (torch.randn(b, n, 3, 8, dtype=torch.float64).transpose(1, 2).requires_grad_() for _ in range(3))
+    q2, k2, v2 = (t.detach().clone().requires_grad_() for t in (q, k, v))
+    out, ref = frame_causal_attention(q, k, v, per_step), masked_reference(q2, k2, v2, steps, per_step)
+    assert out.grad_fn.name().startswith("PrefixFlashAttention")
+    assert float((out - ref).abs().max()) < 1e-12
+    w = torch.randn(out.shape, dtype=torch.float64)
+    (out * w).sum().backward()
+    (ref * w).sum().backward()
+    for a, r in ((q, q2), (k, k2), (v, v2)):
+        assert float((a.grad - r.grad).abs().max()) < 1e-12
+
+
+def test_prefix_flash_attention_passes_gradcheck():
+    torch.manual_seed(0)
+    q, k, v = (torch.randn(2, 2, 3 * 3, 4, dtype=torch.float64, requires_grad=True) for _ in range(3))
+    assert torch.autograd.gradcheck(lambda q, k, v: frame_causal_attention(q, k, v, 3), (q, k, v))
+
+
+def test_prefix_flash_attention_under_bf16_autocast_runs_in_bf16_like_sdpa():
+    """Under CPU autocast it runs in bfloat16 as SDPA would: the output's dtype and values (to bf16
+    rounding) are the masked SDPA's under the same autocast, and float32 gradients come back."""
+    torch.manual_seed(0)
+    q, k, v = (torch.randn(2, 3, 4 * 16, 16, requires_grad=True) for _ in range(3))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out, ref = frame_causal_attention(q, k, v, 16), masked_reference(q, k, v, 4, 16)
+    assert out.dtype == ref.dtype == torch.bfloat16
+    assert float((out.float() - ref.float()).abs().max()) < 2e-2
+    out.float().sum().backward()
+    assert q.grad.dtype == torch.float32 and torch.isfinite(q.grad).all()
 
 
 def test_accumulation_plan_weights_by_samples():

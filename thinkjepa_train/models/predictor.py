@@ -116,15 +116,54 @@ def use_flex(q: torch.Tensor, dropout: float) -> bool:
     return True
 
 
+class PrefixFlashAttention(torch.autograd.Function):
+    """Frame-causal attention by key prefixes through the CPU flash kernel, forward and backward, with
+    its gradients written into one dq and accumulated into one dk and dv. Through autograd, each prefix
+    slice's backward fills a zero tensor of the whole q, k or v and adds it up: at batch 4 of the paper
+    predictor those fills were 15% of the step (page faults on fresh 25 MB buffers)."""
+
+    @staticmethod
+    def forward(ctx, q, k, v, p: int):
+        flash = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu
+        out = torch.empty_like(q)  # [B, H, N, hd]
+        lses = []
+        for lo in range(0, q.shape[2], p):
+            o, lse = flash(q[:, :, lo:lo + p], k[:, :, :lo + p], v[:, :, :lo + p])  # [B, H, p, hd], [B, H, p]
+            out[:, :, lo:lo + p] = o
+            lses.append(lse)
+        ctx.p = p
+        ctx.save_for_backward(q, k, v, out, *lses)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        q, k, v, out, *lses = ctx.saved_tensors
+        p, backward = ctx.p, torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward
+        dq, dk, dv = torch.empty_like(q), torch.zeros_like(k), torch.zeros_like(v)  # [B, H, N, hd]
+        for lo, lse in zip(range(0, q.shape[2], p), lses):
+            gq, gk, gv = backward(grad[:, :, lo:lo + p], q[:, :, lo:lo + p], k[:, :, :lo + p], v[:, :, :lo + p],
+                                  out[:, :, lo:lo + p], lse, 0.0, False)
+            dq[:, :, lo:lo + p] = gq
+            dk[:, :, :lo + p] += gk
+            dv[:, :, :lo + p] += gv
+        return dq, dk, dv, None
+
+
 def frame_causal_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, tokens_per_step: int,
                            dropout: float = 0.0, flex: bool | None = None) -> torch.Tensor:
     """Attention of q, k, v [B, H, N, hd] in which the queries of step t see the keys of steps <= t.
-    FlexAttention (flex None: where `use_flex` says) or one unmasked SDPA call per step on its key
+    FlexAttention (flex None: where `use_flex` says) or one unmasked attention per step on its key
     prefix: no mask is built and no hidden block is computed (the dense-mask form computes all steps^2
-    blocks; these compute steps (steps + 1) / 2)."""
+    blocks; these compute steps (steps + 1) / 2). On CPU without dropout the prefixes run through the
+    flash kernel directly (`PrefixFlashAttention`), elsewhere through SDPA and autograd."""
     if flex or (flex is None and use_flex(q, dropout)):
         return flex_causal_attention(q, k, v, tokens_per_step)
     p = tokens_per_step
+    if q.device.type == "cpu" and dropout == 0:
+        if torch.is_autocast_enabled("cpu"):  # what SDPA would run under autocast
+            q, k, v = (t.to(torch.get_autocast_dtype("cpu")) for t in (q, k, v))
+        dtype = torch.promote_types(torch.promote_types(q.dtype, k.dtype), v.dtype)
+        return PrefixFlashAttention.apply(q.to(dtype), k.to(dtype), v.to(dtype), p)
     outs = [F.scaled_dot_product_attention(q[:, :, lo:lo + p], k[:, :, :lo + p], v[:, :, :lo + p], dropout_p=dropout)
             for lo in range(0, q.shape[2], p)]  # each [B, H, p, hd]
     return torch.cat(outs, dim=2)  # [B, H, N, hd]
@@ -146,8 +185,8 @@ class Attention(nn.Module):
         """`pattern`: None (full), an int (frame-causal with that many tokens per step, by key prefixes)
         or a bool mask [N, N] (the dense reference)."""
         b, n, d = x.shape
-        qkv = self.qkv(x).reshape(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)  # [3, B, H, N, hd]
-        q, k, v = apply_rope(qkv[0], cos, sin), apply_rope(qkv[1], cos, sin), qkv[2]
+        q, k, v = (t.transpose(1, 2) for t in self.qkv(x).reshape(b, n, 3, self.heads, d // self.heads).unbind(2))  # [B, H, N, hd]
+        q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)  # (unbind's backward stacks; indexing zero-fills 3x)
         dropout = self.dropout if self.training else 0.0
         if isinstance(pattern, int):
             out = frame_causal_attention(q, k, v, pattern, dropout, self.flex)
