@@ -169,12 +169,17 @@ def main() -> None:
     print(f"store-fed / in-memory = {m['ratio']:.3f}  (goal >= 0.9)")
     print(f"paper predictor config (384/12/6, film, 8192 tokens, batch 1): {m['paper_steps_per_s']:.3f} train steps/s "
           f"on {m['threads']} CPU threads ({m['paper_params'] / 1e6:.1f}M parameters)")
+    from thinkjepa_train.config import TrainConfig
+    from thinkjepa_train.loop import precision
+
+    default = "causal/" + precision(TrainConfig(), torch.device("cpu"), width=384)
     for batch in [int(x) for x in a.attention_batches.split(",") if x]:
         t = attention_step_times(batch, a.attention_rounds)
         base = t["causal-mask/fp32"]
         print(f"training step, paper predictor, 4096 tokens, batch {batch}, median of {a.attention_rounds} alternating "
               f"rounds, {torch.get_num_threads()} threads: " + ", ".join(f"{f} {v:.2f} s ({base / v:.2f}x)" for f, v in t.items())
-              + "; ratios against causal-mask/fp32, the step before (the default then)")
+              + f"; ratios against causal-mask/fp32, the step before (the default then); the default now on this CPU "
+              f"(--precision auto): {default}, {base / t[default]:.2f}x")
     if a.compile:
         c = compile_step_times()
         print(f"--compile, paper predictor, batch 1, causal fp32: eager {c['eager']:.2f} s, compiled {c['compiled']:.2f} s "

@@ -5,7 +5,8 @@ scaled_dot_product_attention, and per-block hooks for FiLM, adaLN and cross-atte
 
 Causal attention never computes the blocks a frame-causal mask hides (about half), forward or backward:
 on CUDA through FlexAttention with a block mask (compiled once per shape), elsewhere, and with attention
-dropout, by key prefixes (`frame_causal_attention`; FlexAttention has no CPU backward in torch 2.13).
+dropout, by key prefixes (`frame_causal_attention`; FlexAttention has no CPU backward in torch 2.13), on
+CPU through the flash kernel's forward and backward directly (`PrefixFlashAttention`).
 `attention="causal-mask"` is the same pattern through a dense boolean mask, the reference both are
 tested against and benchmarked beside."""
 
