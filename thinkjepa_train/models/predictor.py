@@ -163,8 +163,7 @@ def frame_causal_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, to
     if q.device.type == "cpu" and dropout == 0:
         if torch.is_autocast_enabled("cpu"):  # what SDPA would run under autocast
             q, k, v = (t.to(torch.get_autocast_dtype("cpu")) for t in (q, k, v))
-        dtype = torch.promote_types(torch.promote_types(q.dtype, k.dtype), v.dtype)
-        return PrefixFlashAttention.apply(q.to(dtype), k.to(dtype), v.to(dtype), p)
+        return PrefixFlashAttention.apply(q, k, v, p)
     outs = [F.scaled_dot_product_attention(q[:, :, lo:lo + p], k[:, :, :lo + p], v[:, :, :lo + p], dropout_p=dropout)
             for lo in range(0, q.shape[2], p)]  # each [B, H, p, hd]
     return torch.cat(outs, dim=2)  # [B, H, N, hd]
