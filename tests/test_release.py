@@ -48,10 +48,12 @@ def test_vjepa2_rotary_layout_on_a_two_token_example():
             3 * math.cos(a) - 4 * math.sin(a), 4 * math.cos(b) + 3 * math.sin(b)]
     torch.testing.assert_close(out[1, :4], torch.tensor(want))
     torch.testing.assert_close(out[1, 4:], x[0, 0, 1, 4:])  # the h and w axes are at position 0
-    # flat-v1 puts the step on the second axis: (0, t, p) = (0, 1, 0), so channels 4..7 turn instead
-    out_v1 = apply_rope(x, *rope_tables(2, (1, 1), 12, "vjepa2", "flat-v1"))[0, 0]
-    torch.testing.assert_close(out_v1[1, :4], x[0, 0, 1, :4])
-    torch.testing.assert_close(out_v1[1, 4:8], torch.tensor([5 * math.cos(a) - 6 * math.sin(a), 6 * math.cos(b) + 5 * math.sin(b),
+    # flat-v1 puts the step on the second axis while steps < tokens a step: 2 steps of 2 tokens, token 2
+    # is (t // 2, t % 2, p) = (0, 1, 0), so channels 4..7 turn instead
+    x4 = torch.arange(1.0, 13.0).reshape(1, 1, 1, 12).expand(1, 1, 4, 12)
+    out_v1 = apply_rope(x4, *rope_tables(2, (1, 2), 12, "vjepa2", "flat-v1"))[0, 0]
+    torch.testing.assert_close(out_v1[2, :4], x4[0, 0, 2, :4])
+    torch.testing.assert_close(out_v1[2, 4:8], torch.tensor([5 * math.cos(a) - 6 * math.sin(a), 6 * math.cos(b) + 5 * math.sin(b),
                                                              7 * math.cos(a) - 8 * math.sin(a), 8 * math.cos(b) + 7 * math.sin(b)]))
     # ours: a pair shares one frequency: channels (0, 1) both turn by 1, (2, 3) both by 0.01
     axial = apply_rope(x, *rope_tables(2, (1, 1), 12, "axial", "grid"))[0, 0]
@@ -251,8 +253,16 @@ def release_checkpoint(W: int, D: int, Dc: int, depth: int, joints: int, hidden:
     scheduler = {"milestones": collections.Counter({66: 1, 133: 1}), "gamma": 0.1, "last_epoch": 12}
     return {"epoch": 11, "cls_model": cls, "optimizer": {"state": {}, "param_groups": [{"lr": 1e-3, "params": [0]}]},
             "best": {"epoch": 9, "ade": 0.07}, "predictor": pred, "optimizer_pred": {"state": {}, "param_groups": []},
-            "scheduler": scheduler, "scaler": {}, "args": {"epochs": 200, "thinkjepa_vlm_old_dim": 0, "lr": 1e-3},
-            "target_epochs": 200}
+            "scheduler": scheduler, "scaler": {}, "args": dict(RELEASE_ARGS), "target_epochs": 200}
+
+
+# vars(args) of the release's parser for its README's training command with --trajmode traj, at the
+# synthetic store's 4 + 4 frames (tests/test_release_args.py checks each argument's effect)
+RELEASE_ARGS = {"epochs": 200, "predictor": "thinkjepa", "backbone": "vjepa", "optimize_together_downstream": True,
+                "seed": 42, "train_batch_size": 16, "past_T": 4, "future_T": 4, "temporal_stride": 1, "trajmode": "traj",
+                "thinkjepa_vlm_source": "both", "thinkjepa_vlm_layer_selector": "last", "thinkjepa_vlm_cond_mode": "film",
+                "lr": 1e-3, "lr_pred": 1e-4, "use_npz_cache": True, "skip_vjepa": True, "thinkjepa_vlm_old_dim": 0,
+                "joint_pred": False}
 
 
 class PickledCode:
@@ -300,6 +310,36 @@ def test_import_release_checkpoint_loads_every_parameter_and_evaluates(traj_stor
                 ["tabulate", run]):
         code, out, err = train_cli(capsys, *cmd)
         assert code == 0, (cmd, err)
+
+
+def test_import_release_takes_its_options_from_the_checkpoints_args(traj_store, tmp_path, capsys):
+    """The args' layer selector, head input and windows set the run; --print-config shows it and writes
+    nothing; --set overrides; a value we do not reproduce is one line."""
+    doc = release_checkpoint(32, 32, 16, 2, 4, 16)
+    doc["args"].update(thinkjepa_vlm_layer_selector="index", thinkjepa_vlm_layer_index=1, joint_pred=True)
+    src = tmp_path / "ckpt.pt"
+    torch.save(doc, src)
+    base = ["import-release", src, "--store", traj_store, "--profile", "release-v1", "--heads", 2]
+    code, out, err = train_cli(capsys, *base, "--print-config")
+    assert code == 0, err
+    cfg = json.loads(out)
+    assert (cfg["layers"], cfg["head_input"], cfg["future_steps"], cfg["epochs"]) == ("4", "all", 2, 200)
+    assert list(tmp_path.iterdir()) == [src]  # nothing written
+    code, out, err = train_cli(capsys, *base, "--print-config", "--set", "layers=all", "--set", "epochs=3")
+    assert code == 0 and (json.loads(out)["layers"], json.loads(out)["epochs"]) == ("all", 3), err
+    code, _, err = train_cli(capsys, *base, "--out", tmp_path / "run")
+    assert code == 0, err
+    from thinkjepa_train.loop import load_run
+
+    model, data, c = load_run(tmp_path / "run", None, torch.device("cpu"))
+    assert data.layout.vlm_layers == (4,) and c.head_input == "all"
+    code, _, err = train_cli(capsys, *base, "--print-config", "--set", "no_such=1")
+    assert code == 2 and "no_such" in err, err
+    doc["args"]["trajmode"] = "track"
+    torch.save(doc, src)
+    code, _, err = train_cli(capsys, *base, "--out", tmp_path / "run2")
+    assert code == 2 and "args.trajmode = 'track'" in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "run2").exists()
 
 
 def test_import_release_maps_the_old_names_too(traj_store, tmp_path, capsys):

@@ -9,7 +9,16 @@ values, a busy store or run folder) or an interrupt (click's "Aborted!"); 2 a us
 from __future__ import annotations
 
 import errno
+import re
 import sys
+
+ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]|\x1b\][^\x07]*\x07")  # terminal control sequences (CSI, OSC)
+
+
+def plain(text: str) -> str:
+    """text without terminal control codes, which libraries put in messages (torch's bold WeightsUnpickler
+    lines) and which a log file or a pipe would show as garbage."""
+    return ANSI.sub("", text)
 
 
 class UserError(Exception):
@@ -108,5 +117,5 @@ def run_cli(app, debug_flag: str = "--debug") -> None:
         if debug:
             raise
         code, line = describe(e)
-        print(f"error: {line}", file=sys.stderr)
+        print(f"error: {plain(line)}", file=sys.stderr)
         sys.exit(code)

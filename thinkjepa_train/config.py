@@ -55,8 +55,8 @@ class TrainConfig:
                                    "+ queries, the release) | causal-mask (causal through a dense mask: the reference).")
     rope: str = opt("axial", "Rotary layout: axial (a channel pair per frequency) | vjepa2 (V-JEPA 2's tiled frequencies, "
                              "the release's).")
-    rope_positions: str = opt("grid", "Rotary coordinates of token p of step t: grid (t, row, col) | flat-v1 (0, t, p) | "
-                                      "flat-v2 (t, p, 0), the release's v1 and v2.")
+    rope_positions: str = opt("grid", "Rotary coordinates of token p of step t (P tokens a step): grid (t, row, col) | flat-v1 "
+                                      "(t // P, t % P, p), (0, t, p) while t < P | flat-v2 (t, p, 0), the release's v1 and v2.")
     latent_view: str = opt("tubelet", "tubelet (a step is one tubelet's P tokens) | frames (each tubelet's P tokens as "
                                       "frames_per_step frames of P/frames_per_step tokens: the release's [frames, 128] view).")
     norm_eps: float = opt(1e-5, "LayerNorm eps of the predictor's blocks and output norm (the release: 1e-6).")

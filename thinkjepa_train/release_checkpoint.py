@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.errors import UserError, plain
 from thinkjepa_cache.jsonio import atomic_write, json_safe
 
 from . import checkpoint
@@ -47,7 +47,7 @@ def read_release_checkpoint(path: Path) -> dict:
     try:
         doc = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        first = plain(str(e)).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise UserError(f"{path}: refused: loading it needs pickled code, not only tensors ({first[:160]}); "
                         "only checkpoints that torch.load(weights_only=True) reads are imported") from None
     except (RuntimeError, EOFError, OSError) as e:
@@ -119,8 +119,29 @@ def sizes_from_weights(state: dict[str, torch.Tensor]) -> dict:
     return sizes
 
 
+def import_config(doc: dict, state: dict, profile: str, store: str, heads: int = 6, overrides: dict | None = None,
+                  ignore_args: set[str] = frozenset()) -> TrainConfig:
+    """The run config of an imported checkpoint: the profile, then the sizes its weight shapes give, then
+    every option its own `args` determine (release_args), then `overrides` (the --set flags)."""
+    from thinkjepa_cache.store import Store
+
+    from .release_args import options_from_args
+
+    if profile not in PROFILES:
+        raise UserError(f"--profile must be {' or '.join(PROFILES)}, got {profile!r}")
+    values = TrainConfig.from_file(profile)
+    values.update(sizes_from_weights(state))
+    values.update({"heads": heads, "store": store, "device": "cpu"})
+    args = doc.get("args")
+    if isinstance(args, dict):
+        values.update(check_values(options_from_args(args, profile, Store.open(store).header, ignore_args),
+                                   "the checkpoint's args"))
+    values.update(check_values(overrides or {}, "import-release --set"))
+    return TrainConfig(**values).validate()
+
+
 def import_checkpoint(source: Path, out: Path, profile: str, store: str, heads: int = 6, overrides: dict | None = None,
-                      echo=print) -> Path:
+                      ignore_args: set[str] = frozenset(), echo=print) -> Path:
     """Write run folder `out` from release checkpoint `source` for a model of `profile` over `store`."""
     from .data import StoreData
     from .loop import Progress
@@ -132,11 +153,8 @@ def import_checkpoint(source: Path, out: Path, profile: str, store: str, heads: 
         raise UserError(f"{out} already holds a run; choose another --out")
     doc = read_release_checkpoint(source)
     state, unknown = mapped_state(doc)
-    values = TrainConfig.from_file(profile)
-    values.update(sizes_from_weights(state))
-    values.update({"heads": heads, "store": store, "device": "cpu"})
-    values.update(check_values(overrides or {}, "import-release"))
-    cfg = TrainConfig(**values).validate()
+    cfg = import_config(doc, state, profile, store, heads, overrides, ignore_args)
+    values = cfg.to_dict()
     data = StoreData(cfg)
     model = WorldModel(cfg, data.layout, data.task)
     ours = model.state_dict()

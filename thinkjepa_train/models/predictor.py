@@ -29,15 +29,22 @@ ROPE_POSITIONS = ("grid", "flat-v1", "flat-v2")
 
 def token_positions(steps: int, grid: tuple[int, int], positions: str) -> tuple[torch.Tensor, ...]:
     """The three rotary coordinates of the N = steps*h*w tokens (flat index n = t*P + p, P = h*w):
-    grid (t, row, col), ours; flat-v1 (0, t, p) and flat-v2 (t, p, 0), what the release's V-JEPA 2
-    rotary code computes from the flat index under v1's and v2's grid arguments (REFERENCE 4b)."""
+    grid (t, row, col), ours; flat-v1 and flat-v2, what the release's V-JEPA 2 rotary code computes from
+    the flat index under v1's and v2's grid arguments (REFERENCE 4b).
+
+    v1 builds its blocks with grid_size = P and passes no grid, so the code splits n by P*P tokens per
+    "frame" and P per "row": (n // P^2, n % P^2 // P, n % P) = (t // P, t % P, p), which is (0, t, p)
+    while t < P. v2 passes (T, P, 1): (n // P, n % P, 0) = (t, p, 0)."""
     h, w = grid
     t, y, x = (a.reshape(-1).double() for a in torch.meshgrid(torch.arange(steps), torch.arange(h), torch.arange(w), indexing="ij"))
     if positions == "grid":
         return t, y, x
     p = y * w + x  # [N] the patch's flat index within its step
-    zero = torch.zeros_like(t)
-    return (zero, t, p) if positions == "flat-v1" else (t, p, zero)
+    if positions == "flat-v1":
+        n = t * (h * w) + p  # [N] the flat token index
+        P = float(h * w)
+        return torch.div(n, P * P, rounding_mode="floor"), torch.div(n % (P * P), P, rounding_mode="floor"), n % P
+    return t, p, torch.zeros_like(t)
 
 
 @functools.lru_cache(maxsize=32)
