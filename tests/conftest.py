@@ -1,4 +1,6 @@
-"""Shared fixtures: a small simulated dataset, made once per session, and an in-process CLI runner."""
+"""Shared fixtures (a small simulated dataset, made once per session, and an in-process CLI runner) and
+the test tiers (docs/testing.md): every test file declares one tier with `pytestmark`, and a unit test
+may not use the fixtures that simulate data or build stores, nor start the CLI in a subprocess."""
 
 from __future__ import annotations
 
@@ -12,6 +14,55 @@ import pytest
 
 # Tiny models are made once per test session in a private folder, never in the user's cache.
 os.environ["THINKJEPA_HOME"] = tempfile.mkdtemp(prefix="thinkjepa-test-home-")
+
+
+TIERS = ("unit", "integration", "slow", "gpu")  # a file's tier; `slow` may also mark single tests of a file
+# fixtures that simulate a dataset, build a store or start a server: not in the unit tier
+HEAVY_FIXTURES = {"sim_root", "sim_store", "tiny_models", "cue_store", "s3", "egodex", "egodex_store", "traj_store",
+                  "syn", "store", "fit_store", "exact_store", "v1_store", "imported", "trained", "scored", "tampered",
+                  "clips", "slurm", "local_torchrun"}
+
+
+def file_tier(module) -> str | None:
+    """The tier a test module declares in its `pytestmark` (one of TIERS), None if it declares none."""
+    marks = getattr(module, "pytestmark", [])
+    marks = marks if isinstance(marks, list) else [marks]
+    found = [m.name for m in marks if m.name in TIERS]
+    return found[0] if len(found) == 1 else None
+
+
+def pytest_collection_modifyitems(config, items):
+    """Refuse a test whose file declares no tier, and a unit test that uses a heavy fixture."""
+    bad = []
+    for item in items:
+        tier = file_tier(item.module)
+        if tier is None:
+            bad.append(f"{item.nodeid}: its file declares no tier (pytestmark = pytest.mark.<{'|'.join(TIERS)}>)")
+        elif tier == "unit" and HEAVY_FIXTURES & set(item.fixturenames):
+            heavy = sorted(HEAVY_FIXTURES & set(item.fixturenames))
+            bad.append(f"{item.nodeid}: a unit test may not use {heavy} (move it to an integration file)")
+    if bad:
+        raise pytest.UsageError("test tiers (docs/testing.md):\n  " + "\n  ".join(bad))
+
+
+@pytest.fixture(autouse=True)
+def _unit_tests_start_no_cli(request, monkeypatch):
+    """In the unit tier, starting a thinkjepa command (or any Python) in a subprocess is an error."""
+    if file_tier(request.module) != "unit":
+        yield
+        return
+    import subprocess
+
+    real = subprocess.Popen.__init__
+
+    def refuse(self, args, *a, **k):
+        argv = [args] if isinstance(args, (str, bytes)) else list(args)
+        if any("thinkjepa" in str(x) or "python" in str(x) for x in argv):
+            raise AssertionError(f"a unit test started a subprocess {argv[:3]}: move it to an integration file")
+        return real(self, args, *a, **k)
+
+    monkeypatch.setattr(subprocess.Popen, "__init__", refuse)
+    yield
 
 
 def run_main(main, args: list[str], capsys) -> tuple[int, str, str]:

@@ -27,6 +27,8 @@ from thinkjepa_cache.preprocess import qwen_patchify, smart_resize, vjepa_pixels
 from thinkjepa_cache.store import Store, dask_array
 from thinkjepa_cache.video import read_frames, write_mp4
 
+pytestmark = pytest.mark.integration
+
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -385,3 +387,16 @@ def test_vlm_without_deepstack_changes_layers_after_the_injection_only(sim_root,
     assert not np.array_equal(a[:, 1], b[:, 1])
     assert np.array_equal(st.read("vjepa/past", slice(0, 8)), ref.read("vjepa/past", slice(0, 8)))
     assert st.attrs["build"]["pipeline"]["vlm"]["deepstack"] is False
+
+
+def test_overwrite_never_deletes_a_folder_that_is_not_a_store(sim_root, tmp_path, cache_cli):
+    """--store pointed at the dataset root itself (or any folder of the user's): refused with one line,
+    with or without --overwrite, and every file is still there, byte for byte."""
+    root = tmp_path / "data"
+    shutil.copytree(sim_root, root)
+    before = {p.relative_to(root): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+    for extra in ([], ["--overwrite"]):
+        code, _, err = cache_cli("build", "--dataset", "physion-sim", "--root", root, "--store", root, "--models", "tiny",
+                                 "--no-progress", *extra)
+        assert code == 2 and "not a thinkjepa store; nothing was changed" in err and len(err.strip().splitlines()) == 1, err
+    assert {p.relative_to(root): p.read_bytes() for p in root.rglob("*") if p.is_file()} == before

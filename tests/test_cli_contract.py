@@ -14,6 +14,8 @@ from safetensors.torch import load_file
 from conftest import run_main
 from thinkjepa_train.synthetic import write_synthetic_store
 
+pytestmark = pytest.mark.integration
+
 REPO = Path(__file__).resolve().parents[1]
 SMALL = ["--dim", "32", "--depth", "2", "--heads", "2", "--epochs", "2", "--no-progress"]
 

@@ -23,6 +23,8 @@ from thinkjepa_cache.store import Store
 
 from datautil import build, egodex_episode, small_pipeline, video
 
+pytestmark = pytest.mark.integration
+
 def assert_failed_with(store: Path, *fragments: str) -> None:
     """Each fragment appears in some recorded failure reason."""
     reasons = list(Store.open(store).failures().values())

@@ -15,6 +15,8 @@ import torch
 from storeutil import assert_same, contents
 from thinkjepa_cache.store import Store
 
+pytestmark = pytest.mark.integration
+
 
 def assert_same_arrays(a, b):
     assert_same(contents(a), contents(b))

@@ -16,6 +16,8 @@ import zarr
 from storeutil import assert_same, contents, sigkill_mid_build
 from thinkjepa_cache.store import Store, open_xarray
 
+pytestmark = pytest.mark.integration
+
 GROUPS = ("", "vjepa", "vlm", "frames", "meta", "targets")
 
 

@@ -21,6 +21,8 @@ import zarr
 from conftest import run_main
 from thinkjepa_train.synthetic import write_synthetic_store
 
+pytestmark = pytest.mark.integration
+
 BIN = Path(sys.executable).parent
 SMALL = ["--dim", "32", "--depth", "2", "--heads", "2", "--epochs", "1", "--no-progress"]
 

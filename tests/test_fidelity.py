@@ -11,6 +11,8 @@ from thinkjepa_train.data import StoreData
 from thinkjepa_train.models.predictor import Predictor
 from thinkjepa_train.synthetic import write_synthetic_store
 
+pytestmark = pytest.mark.integration
+
 
 @pytest.fixture(scope="module")
 def syn(tmp_path_factory):

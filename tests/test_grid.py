@@ -18,6 +18,8 @@ from conftest import run_main
 from thinkjepa_train.grid import load_grid, run_grid
 from thinkjepa_train.synthetic import write_synthetic_store
 
+pytestmark = pytest.mark.integration
+
 REPO = Path(__file__).resolve().parents[1]
 GRID = """
 [grid]

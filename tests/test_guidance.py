@@ -1,4 +1,4 @@
-"""Guidance carries what the VLM sees: identity at init with a live gradient, and the end-to-end cue test.
+"""Guidance carries what the VLM sees: the end-to-end cue test (guidance at init: test_guidance_init.py).
 
 The cue test makes its own videos in the Physion layout (thinkjepa_cache.simulate.cue): a bright square
 on the frames that only the VLM samples marks the positive trials. It builds them with the tiny models
@@ -16,62 +16,10 @@ import torch
 from conftest import run_main
 from thinkjepa_train.config import TrainConfig
 from thinkjepa_train.loop import evaluate, fit, load_run
-from thinkjepa_train.models.world import WorldModel
 
-from trainutil import QUIET, SMALL, batch_for, layout
+from trainutil import QUIET
 
-
-
-@pytest.mark.parametrize("init", ["zero", "tanh-gate"])
-@pytest.mark.parametrize("cond", ["film", "xattn", "adaln"])
-def test_guidance_is_an_identity_at_init(cond, init):
-    lay = layout()
-    m = WorldModel(TrainConfig(conditioning=cond, guidance_init=init, **SMALL), lay, "contact")
-    plain = WorldModel(TrainConfig(conditioning="none", **SMALL), lay, "contact")
-    plain.predictor.load_state_dict({k: v for k, v in m.predictor.state_dict().items() if k in plain.predictor.state_dict()})
-    b = batch_for(lay)
-    with torch.no_grad():
-        assert torch.equal(m.predictor(b["past"], 2, m.guidance(b)), plain.predictor(b["past"], 2))
-
-
-@pytest.mark.parametrize("cond", ["film", "xattn", "adaln"])
-def test_default_guidance_gets_a_gradient_at_step_zero(cond):
-    """The default (zero-initialised output layers): the layer that makes the guidance learns from step 0."""
-    lay = layout()
-    m = WorldModel(TrainConfig(conditioning=cond, **SMALL), lay, "contact")
-    b = batch_for(lay)
-    m(b)["future_hat"].square().mean().backward()
-    grads = {n: p.grad for n, p in m.named_parameters() if p.grad is not None}
-    if cond == "xattn":
-        out_layers = [f"predictor.blocks.{i}.xattn.proj.weight" for i in range(2)]
-    else:
-        out_layers = [f"conditioner.mlps.{i}.3.weight" for i in range(2)]
-    for name in out_layers:
-        assert grads[name].abs().sum() > 0, name
-    assert all(name in {n for n, _ in m.named_parameters()} for name in out_layers)
-
-
-def test_release_gates_starve_the_film_mlp_at_step_zero():
-    """The tanh-gate form: only the gate has a gradient at step 0; the MLP gets none until the gate opens."""
-    lay = layout()
-    m = WorldModel(TrainConfig(conditioning="film", guidance_init="tanh-gate", **SMALL), lay, "contact")
-    m(batch_for(lay))["future_hat"].square().mean().backward()
-    assert m.conditioner.gates.grad.abs().sum() > 0
-    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in m.conditioner.mlps.parameters())
-
-
-def test_guidance_lr_is_its_own_optimizer_group():
-    from thinkjepa_train.loop import make_optimizer
-
-    lay = layout()
-    m = WorldModel(TrainConfig(conditioning="xattn", **SMALL), lay, "contact")
-    opt = make_optimizer(m, TrainConfig(conditioning="xattn", guidance_lr=5e-3, **SMALL))
-    lrs = [g["lr"] for g in opt.param_groups]
-    assert lrs == [1e-4, 5e-3, 1e-3]
-    guidance = {id(p) for p in opt.param_groups[1]["params"]}
-    assert id(m.predictor.blocks[0].xattn.proj.weight) in guidance and id(m.conditioner.proj.weight) in guidance
-    assert id(m.predictor.blocks[0].attn.qkv.weight) not in guidance
-    assert sum(len(g["params"]) for g in opt.param_groups) == len(list(m.parameters()))
+pytestmark = pytest.mark.integration
 
 
 @pytest.fixture(scope="module")
@@ -132,12 +80,6 @@ def test_tanh_gate_is_one_flag_away_and_guidance_diagnostics_show_its_gate(cue_s
     metrics = fit(cfg, tmp_path / "tanh", **QUIET).metrics
     assert {"block", "gamma", "beta", "gate", "ratio"} == set(metrics["guidance"][0])
     assert 0 < metrics["guidance"][0]["gate"] < 0.01  # after 16 steps at lr 1e-4 the gate is still nearly shut
-
-
-def test_runs_saved_before_guidance_init_existed_load_with_the_gates_they_were_trained_with():
-    old = {k: v for k, v in TrainConfig().to_dict().items() if k not in ("guidance_init", "guidance_lr", "select")}
-    assert TrainConfig.from_dict(old).guidance_init == "tanh-gate"
-    assert TrainConfig.from_dict(TrainConfig().to_dict()).guidance_init == "zero"
 
 
 def test_v1s_batch_averaged_guidance_cannot_carry_a_per_sample_cue(cue_store, tmp_path):

@@ -15,6 +15,8 @@ from thinkjepa_train.config import TrainConfig
 from thinkjepa_train.data import StoreData
 from thinkjepa_train.synthetic import write_synthetic_store
 
+pytestmark = pytest.mark.integration
+
 
 @pytest.fixture
 def syn(tmp_path):

@@ -17,6 +17,8 @@ import pytest
 from storeutil import assert_same, contents, sigkill_mid_build
 from thinkjepa_cache.lease import Busy, Lease, run_lease, store_lease
 
+pytestmark = pytest.mark.integration
+
 SMALL = ["--dim", "32", "--depth", "2", "--heads", "2", "--no-progress"]
 
 

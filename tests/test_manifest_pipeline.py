@@ -15,6 +15,8 @@ import pytest
 from thinkjepa_cache.manifest import assign_splits, read_manifest, write_manifest
 from thinkjepa_cache.pipeline import available_datasets, pipeline_from_dict, resolve_pipeline
 
+pytestmark = pytest.mark.integration
+
 
 def test_manifest_command_splits_deterministically(cache_cli, sim_root, tmp_path):
     a, b = tmp_path / "a.parquet", tmp_path / "b.parquet"

@@ -5,6 +5,8 @@ import pytest
 
 from thinkjepa_train.metrics import contact_metrics, latent_metrics, roc_auc, roc_curve, trajectory_metrics
 
+pytestmark = pytest.mark.unit
+
 
 def test_trajectory_metrics_by_hand():
     gt = np.zeros((2, 2, 2, 3))

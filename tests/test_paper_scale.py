@@ -14,6 +14,8 @@ import pytest
 from thinkjepa_cache.store import Store
 from thinkjepa_cache.video import write_mp4
 
+pytestmark = pytest.mark.integration
+
 
 def qwen3vl_2b_config(vocab: dict[str, int]):
     """Qwen3-VL-2B-Thinking's architecture (REFERENCE section 1) around the local tokenizer's ids."""

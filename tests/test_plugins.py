@@ -4,6 +4,8 @@ fit, and `manifest --list` say where it comes from; no project file knows it."""
 
 from __future__ import annotations
 
+import pytest
+
 import csv
 import json
 import os
@@ -12,6 +14,8 @@ import sys
 from pathlib import Path
 
 from datautil import video
+
+pytestmark = pytest.mark.integration
 
 PLUGINS = Path(__file__).parent / "plugins"
 

@@ -11,6 +11,8 @@ from thinkjepa_cache.prompt_baseline import interpolate, parse_waypoints, score
 
 from datautil import egodex_episode, small_pipeline
 
+pytestmark = pytest.mark.integration
+
 
 def test_answers_parse_after_the_thinking_span_and_bad_ones_do_not():
     good = '<think>maybe {"right": [[9, 9, 9]]}</think> Sure: {"right": [[0, 0, 0], [1, 0, 0]], "left": [[0, 1, 0], [0, 1, 2]]}'

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import pytest
+
 import csv
 import os
 import re
 from pathlib import Path
 
 from datautil import video
+
+pytestmark = pytest.mark.integration
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "python.md"
 

@@ -17,6 +17,8 @@ from thinkjepa_cache.store import FORMAT_VERSION, Store
 from thinkjepa_train.config import TrainConfig
 from thinkjepa_train.data import StoreData
 
+pytestmark = pytest.mark.integration
+
 
 def write_video(path, n: int, size: tuple[int, int], pix_fmt: str = "yuv420p", vfr: bool = False) -> None:
     h, w = size

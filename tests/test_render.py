@@ -18,6 +18,8 @@ from conftest import run_main
 from datautil import build, small_egodex_store, small_pipeline
 from test_datasets import bair_trajectory, tfrecord
 
+pytestmark = pytest.mark.integration
+
 SIZE = (96, 128)  # h, w of the EgoDex clips here
 
 

@@ -15,6 +15,8 @@ from thinkjepa_cache.simulate.dataset import SimOptions, simulate_dataset
 from thinkjepa_cache.simulate.engine import run_trial
 from thinkjepa_cache.video import probe, read_frames
 
+pytestmark = pytest.mark.integration
+
 
 def _digest(root):
     """Bytes of every file, except mp4s, whose decoded frames stand in for them (see docs/simulate.md)."""
@@ -89,9 +91,14 @@ def test_simulate_refuses_non_empty_folder(cache_cli, tmp_path):
     assert "not empty" in err and "--overwrite" in err and len(err.strip().splitlines()) == 1
     assert [p.name for p in out.iterdir()] == ["keep.txt"]
     assert not (tmp_path / "d.partial").exists()
-    code, out_text, _ = cache_cli("simulate", "--out", out, "--per-scenario", "2", "--scenarios", "drop", "--overwrite")
-    assert code == 0 and "wrote 2 trials" in out_text
-    assert not (out / "keep.txt").exists()
+    # --overwrite replaces only a dataset simulate wrote (its simulate.json): the user's folder stays
+    code, _, err = cache_cli("simulate", "--out", out, "--per-scenario", "2", "--scenarios", "drop", "--overwrite")
+    assert code == 2 and "simulate did not write" in err and len(err.strip().splitlines()) == 1, err
+    assert [p.name for p in out.iterdir()] == ["keep.txt"] and (out / "keep.txt").read_text() == "mine"
+    made = tmp_path / "made"
+    assert cache_cli("simulate", "--out", made, "--per-scenario", "1", "--scenarios", "drop")[0] == 0
+    code, out_text, _ = cache_cli("simulate", "--out", made, "--per-scenario", "2", "--scenarios", "drop", "--overwrite")
+    assert code == 0 and "wrote 2 trials" in out_text and len(list((made / "Drop" / "mp4s-redyellow").iterdir())) == 2
 
 
 def test_unknown_scenario_is_a_user_error(cache_cli, tmp_path):

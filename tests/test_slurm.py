@@ -28,7 +28,7 @@ from conftest import run_main
 from storeutil import assert_same, contents
 from trainutil import two_row_grid
 
-pytestmark = pytest.mark.slurm
+pytestmark = [pytest.mark.integration, pytest.mark.slurm]
 DAEMONS = ("munged", "slurmctld", "slurmd")
 
 

@@ -3,6 +3,8 @@ they resolve, and their one-line refusals (the real-Slurm runs are tests/test_sl
 
 from __future__ import annotations
 
+import pytest
+
 import json
 
 from thinkjepa_cache.slurm import SlurmSpec
@@ -10,6 +12,8 @@ from thinkjepa_train.cli import main as train_main
 from thinkjepa_train.synthetic import write_synthetic_store
 
 from conftest import run_main
+
+pytestmark = pytest.mark.integration
 
 
 def cli(capsys, *args):

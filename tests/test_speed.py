@@ -17,6 +17,8 @@ from thinkjepa_train.synthetic import write_synthetic_store
 from conftest import run_main
 from trainutil import QUIET, SMALL, batch_for, layout
 
+pytestmark = pytest.mark.integration
+
 
 @pytest.mark.parametrize("steps, per_step, b", [(4, 5, 2), (3, 7, 1), (2, 256, 2), (5, 128, 1)])
 def test_flex_block_mask_equals_the_masked_reference(steps, per_step, b):

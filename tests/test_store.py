@@ -21,6 +21,8 @@ from thinkjepa_train.config import TrainConfig
 from thinkjepa_train.data import StoreData
 from thinkjepa_train.synthetic import write_synthetic_store
 
+pytestmark = pytest.mark.integration
+
 SMALL = dict(dim=32, depth=2, heads=2, epochs=2, log_every=1000, batch_size=4)
 
 

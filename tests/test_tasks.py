@@ -21,6 +21,8 @@ from thinkjepa_cache.store import Store, TargetSpec
 from thinkjepa_train.synthetic import write_synthetic_store
 from thinkjepa_train.tasks import Accumulator, Task, get_task, register, reported_metrics
 
+pytestmark = pytest.mark.integration
+
 FAST = ["--dim", "32", "--depth", "2", "--heads", "2", "--log-every", "1000", "--no-progress"]
 
 

@@ -7,6 +7,8 @@ import pytest
 
 from conftest import run_main
 
+pytestmark = pytest.mark.unit
+
 PIPELINE = "[dataset]\nname = 'x'\n[sampling]\n{line}\n"
 CONFIG = "{line}\n"
 GRID = "[grid]\nmetrics = ['acc']\n[base]\nepochs = 1\n[rows.a]\n{line}\n"

@@ -17,6 +17,8 @@ from thinkjepa_train.tracking import Tracker, Trackers, flatten
 from conftest import run_main
 from trainutil import two_row_grid
 
+pytestmark = pytest.mark.integration
+
 
 def train_cli(capsys, *args):
     return run_main(train_main, [str(a) for a in args], capsys)

@@ -20,6 +20,8 @@ from thinkjepa_train.synthetic import THINK_IDS, write_synthetic_store
 
 from trainutil import QUIET, SMALL, batch_for, layout
 
+pytestmark = pytest.mark.integration
+
 @pytest.fixture(scope="module")
 def syn(tmp_path_factory) -> Path:
     return write_synthetic_store(tmp_path_factory.mktemp("syn") / "syn.zarr")

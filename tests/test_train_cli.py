@@ -11,6 +11,8 @@ import pytest
 
 from conftest import run_main
 
+pytestmark = pytest.mark.integration
+
 
 @pytest.fixture
 def train_cli(capsys):

@@ -16,6 +16,8 @@ from thinkjepa_cache.video import write_mp4
 
 from conftest import run_main
 
+pytestmark = pytest.mark.integration
+
 
 def clip(path, n: int, size: tuple[int, int], fps: int, seed: int) -> None:
     frames = np.random.default_rng(seed).integers(0, 255, (n, *size, 3), dtype=np.uint8)

@@ -140,6 +140,9 @@ def available_memory() -> int:
 
 def open_or_create(loc: str, pipe: Pipeline, models: Models, rows: list[dict], overwrite: bool) -> Store:
     config = build_config(pipe, models, rows)
+    if exists(loc) and not Store.is_ours(loc):  # never delete or write into what a build did not make
+        raise UserError(f"{loc} holds files that are not a thinkjepa store; nothing was changed there: choose a new or "
+                        "empty --store (--overwrite replaces only a thinkjepa store)")
     if overwrite or Store.is_creating(loc):  # a store half-made by a killed build is ours to recreate
         delete(loc)
     if exists(loc):

@@ -25,10 +25,16 @@ def simulate(
     size: int = typer.Option(DEFAULT.size, help="Video width and height in pixels."),
     seed: int = typer.Option(DEFAULT.seed, help="Seed: the same seed gives the same trials, labels and decoded frames."),
     workers: int = typer.Option(1, help="Parallel worker processes."),
-    overwrite: bool = typer.Option(False, help="Replace a non-empty --out."),
+    overwrite: bool = typer.Option(False, help="Replace a dataset this command wrote before (its simulate.json); any other non-empty --out is refused."),
     no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
+    cue: int = typer.Option(0, help="Instead of physics, N trials of the cue dataset: the label is drawn only on "
+                                    "frames the VLM samples and no V-JEPA window covers (physion-sim's sampling; "
+                                    "docs/train.md, \"Guidance\"). --scenarios and --workers do not apply."),
 ) -> None:
     """Simulate a Physion-style object-contact dataset (labels from engine contact points)."""
+    if cue:
+        write_cue(out, cue, frames, size, fps, seed)
+        return
     from ..simulate.dataset import simulate_dataset  # imports pybullet, which prints a banner
 
     opts = SimOptions(scenarios=[s.strip() for s in scenarios.split(",") if s.strip()], per_scenario=per_scenario,
@@ -37,3 +43,22 @@ def simulate(
     with progress_bar("simulate", total, not no_progress) as advance:
         n = simulate_dataset(out, opts, workers=workers, overwrite=overwrite, progress=advance)
     typer.echo(f"wrote {n} trials to {out}")
+
+
+def write_cue(out: Path, trials: int, frames: int, size: int, fps: int, seed: int) -> None:
+    """The cue dataset in the Physion layout, with physion-sim's sampling (so `build --dataset physion-sim
+    --root OUT` caches it)."""
+    from ..errors import UserError
+    from ..pipeline import resolve_pipeline
+    from ..simulate.cue import write_cue_dataset
+
+    if trials < 2:
+        raise UserError(f"--cue {trials}: the cue dataset needs at least 2 trials (labels alternate)")
+    if out.exists() and any(out.iterdir()):
+        raise UserError(f"--out {out} is not empty; the cue dataset is written into a new or empty folder")
+    try:
+        write_cue_dataset(out, resolve_pipeline("physion-sim").sampling, trials=trials, frames=frames, size=size, fps=fps,
+                          seed=seed)
+    except ValueError as e:  # clips too short for a frame only the VLM sees
+        raise UserError(f"--cue: {e}") from None
+    typer.echo(f"wrote {trials} cue trials to {out}")

@@ -79,6 +79,9 @@ def simulate_dataset(out: Path, opts: SimOptions, workers: int = 1, overwrite: b
     if out.exists() and any(out.iterdir()):
         if not overwrite:
             raise UserError(f"{out} is not empty; choose an empty folder or pass --overwrite")
+        if not (out / "simulate.json").is_file():  # --overwrite replaces only a dataset this command made
+            raise UserError(f"{out} holds files that simulate did not write (no simulate.json); nothing was changed "
+                            "there: choose an empty folder")
     tmp = out.with_name(out.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
     for s in opts.scenarios:

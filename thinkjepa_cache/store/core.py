@@ -226,6 +226,18 @@ class Store:
         except Exception:
             return False
 
+    @staticmethod
+    def is_ours(loc) -> bool:
+        """Whether the location's root is a thinkjepa store, committed or half-made (its own header says
+        so): the only thing --overwrite may delete."""
+        try:
+            root = zarr.open_group(store=kv_store(location(loc), read_only=True), mode="r", zarr_format=3,
+                                   use_consolidated=False)
+            attrs = root.attrs
+            return attrs.get("format") == FORMAT or bool(attrs.get(CREATING))
+        except Exception:
+            return False
+
     # ---- attributes and schema ----------------------------------------------------------
     @property
     def attrs(self) -> dict:
