@@ -14,6 +14,8 @@ import pytest
 
 # Tiny models are made once per test session in a private folder, never in the user's cache.
 os.environ["THINKJEPA_HOME"] = tempfile.mkdtemp(prefix="thinkjepa-test-home-")
+if os.environ.get("PYTEST_XDIST_WORKER"):  # parallel test processes (docs/testing.md): one core each, and the
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # CLI subprocesses they start inherit it
 
 
 TIERS = ("unit", "integration", "slow", "gpu")  # a file's tier; `slow` may also mark single tests of a file

@@ -35,6 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 
+@pytest.mark.lowest
 def test_store_verifies_and_reads_with_dask(sim_store, cache_cli):
     code, out, _ = cache_cli("verify", sim_store)
     assert code == 0 and "24 committed samples checked, 0 problem(s)" in out
@@ -110,6 +111,7 @@ def exact_store(sim_root, tiny_models, tmp_path_factory):
     return p, models, rows, tmp / "exact.zarr"
 
 
+@pytest.mark.lowest
 def test_vjepa_parity(exact_store, sim_root):
     from transformers import VJEPA2Model
 
@@ -125,6 +127,7 @@ def test_vjepa_parity(exact_store, sim_root):
             assert torch.equal(torch.from_numpy(st.read(name, 0)), expect), name
 
 
+@pytest.mark.lowest
 def test_vlm_parity_with_generation_raw_layer_outputs(exact_store, sim_root):
     """Stored layer l = the raw output of decoder layer l, as a forward hook sees it during generation
     (the release's definition): the prefill for enc, one state per fed-back generated token for ar."""
@@ -171,6 +174,7 @@ def test_vlm_parity_with_generation_raw_layer_outputs(exact_store, sim_root):
     assert last in p.vlm.layers
 
 
+@pytest.mark.lowest
 def test_qwen_patchify_and_resize_match_transformers():
     import transformers.models.qwen3_vl.video_processing_qwen3_vl as vp
 
@@ -198,6 +202,7 @@ def test_full_video_processor_parity_where_torchvision_works():
     torch.testing.assert_close(ours[0], ref["pixel_values_videos"])
 
 
+@pytest.mark.lowest
 def test_two_builds_are_identical(sim_root, sim_store, pipe, tiny_models, tmp_path):
     run_build(pipe, sim_rows(sim_root, pipe), sim_root, tmp_path / "again.zarr", tiny_models, decode_workers=2)
     _assert_same_arrays(_arrays(sim_store), _arrays(tmp_path / "again.zarr"))

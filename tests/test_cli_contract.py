@@ -14,7 +14,7 @@ from safetensors.torch import load_file
 from conftest import run_main
 from thinkjepa_train.synthetic import write_synthetic_store
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.lowest]  # version-sensitive APIs: CI runs these on the oldest versions too
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = ["--dim", "32", "--depth", "2", "--heads", "2", "--epochs", "2", "--no-progress"]

@@ -23,7 +23,7 @@ from thinkjepa_cache.store import Store
 
 from datautil import build, egodex_episode, small_pipeline, video
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.lowest]  # version-sensitive APIs: CI runs these on the oldest versions too
 
 def assert_failed_with(store: Path, *fragments: str) -> None:
     """Each fragment appears in some recorded failure reason."""

@@ -16,7 +16,7 @@ import zarr
 from storeutil import assert_same, contents, sigkill_mid_build
 from thinkjepa_cache.store import Store, open_xarray
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.lowest]  # version-sensitive APIs: CI runs these on the oldest versions too
 
 GROUPS = ("", "vjepa", "vlm", "frames", "meta", "targets")
 

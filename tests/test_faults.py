@@ -11,7 +11,6 @@ import os
 import shutil
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -85,20 +84,26 @@ def _usage_cases():
     return cases
 
 
-def test_every_usage_error_of_every_command_is_a_usage_line_and_exit_2(tmp_path):
+def test_every_usage_error_of_every_command_is_a_usage_line_and_exit_2(tmp_path, capsys, monkeypatch):
+    """Every command of both CLIs, three kinds of mistake, through the CLIs' own main() in this process
+    (the console scripts call exactly that); one case per CLI also through its installed script."""
+    from thinkjepa_cache.cli import main as cache_main
+    from thinkjepa_train.cli import main as train_main
+
     cases = _usage_cases()
-    assert len(cases) > 30  # every command of both CLIs, three kinds of mistake
-
-    def run(case):
-        script, argv, _ = case
-        return subprocess.run([str(BIN / script), *argv], capture_output=True, text=True, cwd=tmp_path, timeout=120)
-
-    with ThreadPoolExecutor(4) as pool:
-        results = list(pool.map(run, cases))
+    assert len(cases) > 30
+    monkeypatch.chdir(tmp_path)
+    mains = {"thinkjepa-cache": cache_main, "thinkjepa-train": train_main}
     bad = []
-    for (script, argv, fragment), r in zip(cases, results):
-        if r.returncode != 2 or "Traceback" in r.stderr or "Usage:" not in r.stderr or fragment not in r.stderr:
-            bad.append(f"{script} {' '.join(argv)}: exit {r.returncode}: {r.stderr[-300:]}")
+    for script, argv, fragment in cases:
+        code, _, err = run_main(mains[script], argv, capsys)
+        if code != 2 or "Traceback" in err or "Usage:" not in err or fragment not in err:
+            bad.append(f"{script} {' '.join(argv)}: exit {code}: {err[-300:]}")
+    for script in mains:  # the real console scripts, in their own processes
+        script_case = next(c for c in cases if c[0] == script)
+        r = subprocess.run([str(BIN / script), *script_case[1]], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+        if r.returncode != 2 or "Traceback" in r.stderr or script_case[2] not in r.stderr:
+            bad.append(f"{script} (script) {' '.join(script_case[1])}: exit {r.returncode}: {r.stderr[-300:]}")
     assert not bad, bad
     assert not any(tmp_path.iterdir())  # nothing was written by any of them
 

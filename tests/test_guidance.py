@@ -44,34 +44,50 @@ def cue_store(tmp_path_factory, pipe, tiny_models):
     return path
 
 
-def test_film_reads_a_cue_only_the_vlm_sees_at_the_default_settings(cue_store, tmp_path, capsys):
-    """Default-length run: film is well above none and close to vlm-only on held-out samples, permuting
-    the VLM features across samples at eval removes the gain; diagnostics land in the run's files."""
+def cli(*args) -> tuple[int, str, str]:
+    """thinkjepa-train in-process, its output captured (module-scoped fixtures cannot use capsys)."""
+    import contextlib
+    import io
+
     from thinkjepa_train.cli import main
 
-    run = tmp_path / "film"
-    code, out, err = run_main(main, ["fit", "--store", cue_store, "--out", run, "--no-progress"], capsys)
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+
+        class Capture:  # run_main's capsys: the text written so far
+            def readouterr(self):
+                return type("R", (), {"out": out.getvalue(), "err": err.getvalue()})()
+
+        return run_main(main, [str(a) for a in args], Capture())
+
+
+@pytest.fixture(scope="module")
+def film_run(cue_store, tmp_path_factory):
+    """The default run (`fit --store cue.zarr`, nothing else) and its test evaluation, through the CLI:
+    shared by the cue test and the batch-mean test, which needs a per-sample run of the same settings."""
+    run = tmp_path_factory.mktemp("cue-runs") / "film"
+    fit_code, fit_out, fit_err = cli("fit", "--store", cue_store, "--out", run, "--no-progress")
+    assert fit_code == 0, fit_err
+    code, out, err = cli("eval", "--run", run, "--split", "test")
     assert code == 0, err
-    assert "warning: the val split has 12 samples" in out
-    code, out, err = run_main(main, ["eval", "--run", run, "--split", "test"], capsys)
-    assert code == 0, err
+    return run, fit_out, out
+
+
+def test_film_reads_a_cue_only_the_vlm_sees_at_the_default_settings(film_run, cue_store, tmp_path):
+    """Default-length run: film is well above none on held-out samples, and permuting the VLM features
+    across samples at eval removes the gain; diagnostics land in the run's files."""
+    run, fit_out, eval_out = film_run
+    assert "warning: the val split has 12 samples" in fit_out
     film = json.loads((run / "eval-test.json").read_text())
     gain = film["guidance_gain"]
-    assert "guidance gain (auc" in out and f"{gain['gain']:+.4f}" in out
+    assert "guidance gain (auc" in eval_out and f"{gain['gain']:+.4f}" in eval_out
     evals = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if '"eval"' in x]
     assert len(evals) == 20 and all(len(r["guidance"]) == 4 for r in evals)  # every eval, every block
     assert {"gamma", "beta", "ratio"} <= set(evals[-1]["guidance"][0])
     assert evals[-1]["guidance"][-1]["ratio"] > 3 * evals[0]["guidance"][-1]["ratio"] > 0  # guidance opens
     assert (run / "guidance.png").is_file() and (run / "curves.png").is_file()
-
-    acc = {"film": film["acc"]}
-    for name, kw in (("none", dict(conditioning="none")), ("vlm-only", dict(model="vlm-only"))):
-        cfg = TrainConfig(store=str(cue_store), **kw)
-        fit(cfg, tmp_path / name, **QUIET)
-        model, data, c = load_run(tmp_path / name, None, torch.device("cpu"))
-        acc[name] = evaluate(model, data, "test", torch.device("cpu"), c).metrics["acc"]
-    assert acc["film"] >= acc["none"] + 0.25, acc
-    assert acc["film"] >= acc["vlm-only"] - 0.1, acc
+    none = default_run_accuracy(cue_store, tmp_path / "none", conditioning="none")
+    assert film["acc"] >= none + 0.25, (film["acc"], none)
     assert gain["own"] > 0.9 and gain["permuted"] < 0.7 and gain["gain"] > 0.25, gain
 
 
@@ -82,15 +98,26 @@ def test_tanh_gate_is_one_flag_away_and_guidance_diagnostics_show_its_gate(cue_s
     assert 0 < metrics["guidance"][0]["gate"] < 0.01  # after 16 steps at lr 1e-4 the gate is still nearly shut
 
 
-def test_v1s_batch_averaged_guidance_cannot_carry_a_per_sample_cue(cue_store, tmp_path):
+def test_v1s_batch_averaged_guidance_cannot_carry_a_per_sample_cue(film_run, cue_store, tmp_path):
     """The release v1 bug the v1 profile reproduces (docs/release.md): with the VLM features averaged
-    over the batch, every sample of a batch gets the same FiLM, so the cue only the VLM sees is lost."""
-    accs = {}
-    for name, mean in (("per-sample", False), ("batch-mean", True)):
-        cfg = TrainConfig(store=str(cue_store), guidance_batch_mean=mean)
-        fit(cfg, tmp_path / name, **QUIET)
-        model, data, c = load_run(tmp_path / name, None, torch.device("cpu"))
-        accs[name] = evaluate(model, data, "test", torch.device("cpu"), c).metrics
-    print({k: round(v["acc"], 3) for k, v in accs.items()})
-    assert accs["per-sample"]["acc"] >= accs["batch-mean"]["acc"] + 0.2, accs
-    assert accs["batch-mean"]["acc"] <= 0.75, accs
+    over the batch, every sample of a batch gets the same FiLM, so the cue only the VLM sees is lost.
+    The per-sample run is the default one (guidance_batch_mean = false)."""
+    per_sample = json.loads((film_run[0] / "eval-test.json").read_text())["acc"]
+    batch_mean = default_run_accuracy(cue_store, tmp_path / "batch-mean", guidance_batch_mean=True)
+    assert per_sample >= batch_mean + 0.2, (per_sample, batch_mean)
+    assert batch_mean <= 0.75, batch_mean
+
+
+@pytest.mark.slow
+def test_film_is_close_to_the_vlm_only_model(film_run, cue_store, tmp_path):
+    """The guided predictor reads the cue about as well as the VLM-only model (V-JEPA input zeroed)."""
+    film = json.loads((film_run[0] / "eval-test.json").read_text())["acc"]
+    vlm_only = default_run_accuracy(cue_store, tmp_path / "vlm-only", model="vlm-only")
+    assert film >= vlm_only - 0.1, (film, vlm_only)
+
+
+def default_run_accuracy(store, out, **options) -> float:
+    """Test-split accuracy of a default-length run with these options."""
+    fit(TrainConfig(store=str(store), **options), out, **QUIET)
+    model, data, c = load_run(out, None, torch.device("cpu"))
+    return evaluate(model, data, "test", torch.device("cpu"), c).metrics["acc"]

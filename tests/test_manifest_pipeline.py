@@ -43,6 +43,7 @@ def test_grouped_split_keeps_groups_whole():
     assert Counter(next(iter(s)) for s in by_group.values()) == {"train": 8, "val": 1, "test": 1}
 
 
+@pytest.mark.lowest
 @pytest.mark.parametrize("fmt", ["parquet", "csv", "jsonl"])
 def test_manifest_formats_round_trip(tmp_path, fmt):
     (tmp_path / "v.mp4").write_bytes(b"x")

@@ -147,8 +147,14 @@ def test_auto_precision_is_resolved_by_device_and_width_and_recorded(tmp_path):
     assert meta["config"]["precision"] == "fp32"
 
 
-def test_compiled_predictor_trains_like_eager():
-    """--compile: torch.compile of the predictor in place (parameter names unchanged), the same losses."""
+@pytest.mark.parametrize("backend", ["aot_eager", pytest.param("inductor", marks=pytest.mark.slow)])
+def test_compiled_predictor_trains_like_eager(backend, monkeypatch):
+    """--compile: torch.compile of the predictor in place (parameter names unchanged), the same losses.
+    By default through dynamo and AOT autograd only (`aot_eager`: the same graph capture, forward and
+    backward, seconds instead of inductor's minutes of C++ compilation); the product's own backend,
+    inductor, in the slow tier."""
+    real = torch.nn.Module.compile
+    monkeypatch.setattr(torch.nn.Module, "compile", lambda self, **kw: real(self, backend=backend, **kw))
     lay = layout()
     batch = batch_for(lay)
     losses, names = {}, {}

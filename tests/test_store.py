@@ -26,6 +26,7 @@ pytestmark = pytest.mark.integration
 SMALL = dict(dim=32, depth=2, heads=2, epochs=2, log_every=1000, batch_size=4)
 
 
+@pytest.mark.lowest
 def test_writer_schema_is_the_store_schema_and_verify_agrees(sim_store, pipe, tiny_models, tmp_path):
     st = Store.open(sim_store)
     writer = {sp.name: sp for sp in array_specs(pipe, tiny_models)}
@@ -110,6 +111,7 @@ def v1_store(sim_store, tmp_path):
     return path
 
 
+@pytest.mark.lowest
 def test_v1_stores_read_and_upgrade_to_what_a_v2_build_trains(v1_store, sim_store, tmp_path, cache_cli):
     from thinkjepa_train.loop import fit
 

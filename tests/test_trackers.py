@@ -17,7 +17,7 @@ from thinkjepa_train.tracking import Tracker, Trackers, flatten
 from conftest import run_main
 from trainutil import two_row_grid
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.lowest]  # version-sensitive APIs: CI runs these on the oldest versions too
 
 
 def train_cli(capsys, *args):

@@ -70,6 +70,16 @@ def test_user_errors_are_one_line(sim_store, tmp_path, train_cli):
     assert code == 2 and "not in the store" in err
 
 
+def test_fit_never_writes_into_a_folder_of_the_users(sim_store, tmp_path, train_cli):
+    """A non-empty --out that is not a run (here: the user's own config.json) is refused, untouched."""
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "config.json").write_text('{"lr": 0.1}\n')
+    code, _, err = train_cli("fit", "--store", sim_store, "--out", mine, "--epochs", "1", "--no-progress")
+    assert code == 2 and "not a thinkjepa run; nothing was written" in err and len(err.strip().splitlines()) == 1, err
+    assert [p.name for p in mine.iterdir()] == ["config.json"] and (mine / "config.json").read_text() == '{"lr": 0.1}\n'
+
+
 def test_default_run_folder_chains_from_the_build(sim_store, tmp_path):
     """`thinkjepa-train fit --store cache.zarr` as the README writes it: default run folder, console script."""
     import shutil

@@ -16,7 +16,7 @@ from thinkjepa_cache.video import write_mp4
 
 from conftest import run_main
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.lowest]  # version-sensitive APIs: CI runs these on the oldest versions too
 
 
 def clip(path, n: int, size: tuple[int, int], fps: int, seed: int) -> None:

@@ -33,8 +33,9 @@ def collect(out: Path) -> tuple[dict, list[dict]]:
             rec = finished_record(d)
             if rec is not None:
                 for m in grid["metrics"]:
-                    if m in rec["metrics"]:  # e.g. no guidance gain for an unguided row
-                        values[m].append(float(rec["metrics"][m]))
+                    v = rec["metrics"].get(m)  # absent: e.g. no guidance gain for an unguided row; null: undefined
+                    if v is not None and v == v:  # (an AUC, or a gain from one, on a one-class split)
+                        values[m].append(float(v))
                 for g, gm in {**rec.get("by", {}).get("groups", {}), **({"mean": rec["by"]["mean"]} if "by" in rec else {})}.items():
                     for m in grid["metrics"]:
                         if gm.get(m) is not None and gm[m] == gm[m]:

@@ -371,6 +371,22 @@ def stop_requested(stop_file: Path, rank: int, world: int, device: torch.device)
     return bool(t.item())
 
 
+def is_run_folder(out: Path) -> bool:
+    """Whether fit may write into `out`: it is missing or empty, or a run folder by its own records (a
+    config.json that fit wrote, a checkpoint record, or only the run's lease), never a folder of the
+    user's that happens to hold a config.json."""
+    if not out.is_dir():
+        return True
+    names = {p.name for p in out.iterdir()}
+    if names <= {".lease"} or "last.json" in names or "best.json" in names:
+        return True
+    try:
+        doc = json.loads((out / "config.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and {"config", "layout", "task"} <= set(doc)
+
+
 def open_run_folder(out: Path, resume: bool) -> bool:
     """Make the run folder; True when there is a run in it to resume. A folder holding a run is refused
     without --resume; --resume on a folder with no checkpoint starts the run."""
@@ -409,6 +425,9 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: is a file, not a run folder; choose another --out")
+    if lease is None and rank == 0 and not is_run_folder(out):
+        raise UserError(f"--out {out}: the folder holds files that are not a thinkjepa run; nothing was written there: "
+                        "choose a new or empty folder")
     if lease is None and rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         with run_lease(out) as held:

@@ -34,7 +34,8 @@ def table(runs: list[Path], split: str) -> str:
     lines = [f"| run | model | conditioning | {' | '.join(cols)} | guidance gain |", "|" + " --- |" * (len(cols) + 4)]
     for run, m in zip(runs, rows):
         g = m.get("guidance_gain")
-        gain = f"{g['gain']:+.3f} {g['metric']}" if g else "-"  # own minus permuted VLM features
+        # own minus permuted VLM features; undefined (null) where its metric is, e.g. AUC on a one-class split
+        gain = f"{g['gain']:+.3f} {g['metric']}" if g and g.get("gain") is not None and g["gain"] == g["gain"] else "-"
         lines.append(f"| {run.name} | {m['model']} | {m['conditioning']} | " + " | ".join(cell(m[c]) for c in cols)
                      + f" | {gain} |")
         by = m.get("by")
