@@ -396,3 +396,33 @@ def test_the_boundary_maps_each_kind_of_failure_to_its_exit_code_and_one_line():
     wrapped = RuntimeFailure("Caught RuntimeFailure in DataLoader worker process 0.\nOriginal Traceback (most recent "
                              "call last):\n  File ...\nthinkjepa_cache.errors.RuntimeFailure: cache.zarr: shard 3 is bad\n")
     assert describe(wrapped) == (1, "cache.zarr: shard 3 is bad")  # what torch re-raises from a loader worker
+
+
+def test_a_run_refuses_a_store_rebuilt_in_place_and_non_finite_weights(tmp_path, capsys):
+    """eval on a run whose store was rebuilt at the same path with other data is one line (naming the
+    store explicitly proceeds); a checkpoint whose weights are non-finite, with a matching hash, too."""
+    from safetensors.torch import load_file, save_file
+
+    from thinkjepa_train.checkpoint import sha256_file
+    from thinkjepa_train.cli import main as train_main
+
+    store, run = tmp_path / "s.zarr", tmp_path / "run"
+    write_synthetic_store(store, n=16, task="contact", seed=0)
+    code, _, err = run_main(train_main, ["fit", "--store", store, "--out", run, *SMALL], capsys)
+    assert code == 0, err
+    assert run_main(train_main, ["eval", "--run", run], capsys)[0] == 0
+    shutil.rmtree(store)
+    write_synthetic_store(store, n=16, task="contact", seed=1)  # other data, the same path and layout
+    code, _, err = run_main(train_main, ["eval", "--run", run], capsys)
+    assert code == 2 and "is not the store" in err and f"--store {store}" in err and len(err.strip().splitlines()) == 1, err
+    code, _, err = run_main(train_main, ["eval", "--run", run, "--store", store], capsys)
+    assert code == 0, err
+    weights = run / "best.safetensors"
+    tensors = load_file(str(weights))
+    key = next(k for k in tensors if k.startswith("model.") and tensors[k].is_floating_point())
+    tensors[key][...] = float("nan")
+    save_file(tensors, str(weights))
+    doc = json.loads((run / "best.json").read_text())
+    (run / "best.json").write_text(json.dumps({**doc, "weights_sha256": sha256_file(weights)}))
+    code, _, err = run_main(train_main, ["eval", "--run", run, "--store", store, "--checkpoint", "best"], capsys)
+    assert code == 2 and "non-finite" in err and key[6:] in err and len(err.strip().splitlines()) == 1, err

@@ -43,6 +43,24 @@ def test_a_held_lease_refuses_a_second_writer_naming_the_holder_and_is_free_afte
     store_lease(target).release()  # free again
 
 
+def test_one_store_or_run_folder_has_one_lease_whatever_path_names_it(tmp_path):
+    """Keyed by the resolved location: a symlink, a `..` detour or a trailing slash reach the same lease."""
+    (tmp_path / "real.zarr").mkdir()
+    (tmp_path / "link.zarr").symlink_to(tmp_path / "real.zarr")
+    (tmp_path / "sub").mkdir()
+    first = store_lease(str(tmp_path / "real.zarr"))
+    for other in (tmp_path / "link.zarr", tmp_path / "sub" / ".." / "real.zarr", f"{tmp_path / 'real.zarr'}/"):
+        with pytest.raises(Busy):
+            store_lease(str(other))
+    first.release()
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run-link").symlink_to(tmp_path / "run")
+    held = run_lease(tmp_path / "run")
+    with pytest.raises(Busy):
+        run_lease(tmp_path / "run-link")
+    held.release()
+
+
 def test_a_dead_holder_on_this_host_is_taken_over_at_once(tmp_path):
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()

@@ -101,6 +101,10 @@ def test_shipped_pipelines_validate():
     ("[dataset]\nname='x'\n[vlm]\nlayers=[0, 'a']", "'vlm.layers' must be"),
     ("[dataset]\nname='x'\n[extras]\na=1", "unknown section [extras]"),
     ("[dataset]\nname='x'\n[sampling]\npast_frames=7", "must be even"),
+    ("[dataset]\nname='x'\n[store]\nclevel=12", "'store.clevel' must be 0..9"),
+    ("[dataset]\nname='x'\n[vlm]\nframe_size=0", "'vlm.frame_size' must be >= 1, got 0"),
+    ("[dataset]\nname='x'\n[vlm]\nframe_size=-64", "'vlm.frame_size' must be >= 1, got -64"),
+    ("[dataset]\nname='x'\n[vjepa]\nbatch_size=0", "'vjepa.batch_size' must be >= 1"),
 ])
 def test_bad_pipeline_names_file_and_key(tmp_path, cache_cli, text, needle):
     path = tmp_path / "p.toml"

@@ -62,3 +62,39 @@ def test_slurm_options_from_a_table_then_flags(tmp_path):
     cfg.write_text('[slurm]\ncores = 2\nextra = ["--qos=a"]\n')
     spec = SlurmSpec.from_options(cfg, ["cores=4", "extra=--constraint=b", "gpus=2"])
     assert (spec.cores, spec.gpus, spec.extra) == (4, 2, ["--qos=a", "--constraint=b"])  # flags over the table
+
+
+def test_slurm_fit_script_passes_any_path_to_torchrun_unchanged(tmp_path, capsys):
+    """The generated job, run by bash under stub srun / scontrol and a stub Python that records its argv:
+    a run folder whose path holds spaces, quotes, `$(...)`, backticks and a `;` reaches torchrun as one
+    argument each, exactly (it was once re-parsed inside a single-quoted `bash -c`)."""
+    import os
+    import stat
+    import subprocess
+
+    store = write_synthetic_store(tmp_path / "syn.zarr", n=16)
+    stubs = tmp_path / "stubs"
+    stubs.mkdir()
+    record = tmp_path / "argv.json"
+    scripts = {"srun": '#!/bin/bash\nwhile [[ "$1" == --* ]]; do shift; done\nexec "$@"\n',
+               "scontrol": "#!/bin/bash\necho node1\n",
+               "python": f'#!/usr/bin/env python3\nimport json, sys\nopen({str(record)!r}, "w").write(json.dumps(sys.argv[1:]))\n'}
+    for name, text in scripts.items():
+        (stubs / name).write_text(text)
+        (stubs / name).chmod((stubs / name).stat().st_mode | stat.S_IEXEC)
+    run = tmp_path / "my runs" / "it's $(touch PWNED) `id`; a \"b\""
+    code, out, err = cli(capsys, "slurm", "fit", "--dry-run", "--slurm", f"python={stubs / 'python'}",
+                         "--store", store, "--out", run, "--epochs", 1)
+    assert code == 0, err
+    env = {**os.environ, "PATH": f"{stubs}:{os.environ['PATH']}", "SLURM_NNODES": "1", "SLURM_NODEID": "0",
+           "SLURM_JOB_ID": "7", "SLURM_JOB_NODELIST": "node1"}
+    res = subprocess.run(["bash", str(run / "slurm-fit.sbatch")], env=env, cwd=tmp_path, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    argv = json.loads(record.read_text())
+    resolved = run.resolve()
+    assert argv == ["-m", "torch.distributed.run", "--nproc-per-node", "1", "--nnodes", "1", "--node-rank", "0",
+                    "--master-addr", "node1", "--master-port", str(20000 + 7), "-m", "thinkjepa_train", "fit",
+                    "--config", str(resolved / "slurm-config.json"), "--out", str(resolved), "--resume", "--no-progress"]
+    assert not list(tmp_path.rglob("PWNED"))  # nothing in the path ran
+    code, _, err = cli(capsys, "slurm", "fit", "--dry-run", "--store", store, "--out", tmp_path / "a\nb")
+    assert code == 2 and "newline" in err and len(err.strip().splitlines()) == 1, err

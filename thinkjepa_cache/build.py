@@ -105,12 +105,15 @@ SIZED_BY = {"vjepa/past": "sampling.past_frames", "vjepa/future": "sampling.futu
 WORKING_COPIES = 3  # a shard in memory: the padded numpy rows, the models' outputs, their float32 copies for the means
 
 
-def check_shard_memory(pipe: Pipeline, models: Models) -> None:
+def check_shard_memory(pipe: Pipeline, models: Models, samples: int | None = None) -> None:
     """Refuse, before anything is created, a pipeline whose one shard cannot fit in memory (a typo such
-    as a huge token or frame count would otherwise fail in an allocation after the store was made)."""
+    as a huge token or frame count would otherwise fail in an allocation after the store was made). A
+    shard holds at most `samples` (the manifest's rows): a large shard_samples on a small dataset is
+    only as big as the dataset."""
     sizes = {sp.name: int(np.prod(sp.shape, dtype=np.int64)) * np.dtype(sp.dtype).itemsize
              for sp in array_specs(pipe, models)}
-    need = WORKING_COPIES * sum(sizes.values()) * pipe.store.shard_samples
+    per_shard = pipe.store.shard_samples if samples is None else max(1, min(pipe.store.shard_samples, samples))
+    need = WORKING_COPIES * sum(sizes.values()) * per_shard
     avail = available_memory()
     if need <= 0.8 * avail:
         return
@@ -118,8 +121,8 @@ def check_shard_memory(pipe: Pipeline, models: Models) -> None:
     key = next((v for k, v in SIZED_BY.items() if name.startswith(k)), "the pipeline")
     section, _, field_name = key.partition(".")
     value = getattr(getattr(pipe, section, None), field_name.split(" ")[0], None) if field_name else None
-    raise UserError(f"{pipe.dataset.name}: one shard needs about {need / 1e9:.1f} GB of memory (store.shard_samples = "
-                    f"{pipe.store.shard_samples}; the largest array, {name}, takes {sizes[name] / 1e6:.0f} MB a sample "
+    raise UserError(f"{pipe.dataset.name}: one shard needs about {need / 1e9:.1f} GB of memory ({per_shard} samples a "
+                    f"shard; the largest array, {name}, takes {sizes[name] / 1e6:.0f} MB a sample "
                     f"and is sized by {key}{f' = {value}' if value is not None else ''}), more than the "
                     f"{avail / 1e9:.1f} GB available; lower {key} or store.shard_samples")
 
@@ -305,7 +308,7 @@ def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path, models: 
     lease instead and passes `fence`, called before each shard's commit.
     """
     if fence is None:
-        check_shard_memory(pipe, models)  # before anything is made, the lease included
+        check_shard_memory(pipe, models, len(rows))  # before anything is made, the lease included
         with store_lease(location(store_path)) as lease:
             return run_build(pipe, rows, root, store_path, models, overwrite=overwrite, retry_failed=retry_failed,
                              limit=limit, decode_workers=decode_workers, progress=progress, shards=shards,

@@ -50,7 +50,7 @@ def _models() -> Models:
 
 
 def _create(pipe: Pipeline, rows: list[dict], store_path: str, overwrite: bool) -> None:
-    check_shard_memory(pipe, _models())
+    check_shard_memory(pipe, _models(), len(rows))
     open_or_create(store_path, pipe, _models(), rows, overwrite)
 
 

@@ -279,7 +279,8 @@ def store_lease(loc: str, wait: float = 0.0) -> Lease:
 
 def run_lease(run, wait: float = 0.0) -> Lease:
     """The lease of a run folder (`<run>/.lease/`), taken."""
-    return Lease(os.path.join(str(run), ".lease"), str(run)).acquire(wait)
+    run = os.path.realpath(str(run))  # keyed by the folder itself, not the path typed
+    return Lease(os.path.join(run, ".lease"), run).acquire(wait)
 
 
 def fence(folder: str, number: int, target: str) -> None:
@@ -291,4 +292,7 @@ def fence(folder: str, number: int, target: str) -> None:
 
 
 def store_lease_folder(loc: str) -> str:
-    return str(loc).rstrip("/") + ".lease"
+    loc = str(loc).rstrip("/")
+    if "://" not in loc or loc.startswith("file://"):  # one store, one lease, whichever path (symlink, ..) names it
+        loc = os.path.realpath(loc.removeprefix("file://"))
+    return loc + ".lease"

@@ -75,9 +75,12 @@ def validate_rows(rows: list[dict], source: str, root: Path | None, extra_roots:
         row = {k: r.get(k) if r.get(k) is not None else v for k, v in OPTIONAL.items()}
         row.update({c: r[c] for c in REQUIRED})
         try:
-            row["label"] = int(row["label"])
+            label = row["label"]
+            if isinstance(label, bool) or not float(label).is_integer():  # 0.9 is not class 0; inf, nan neither
+                raise ValueError(f"label {label!r} is not a whole number")
+            row["label"] = int(label)
             json.loads(row["extra"])
-        except (TypeError, ValueError) as e:
+        except (TypeError, ValueError, OverflowError) as e:
             raise UserError(f"{where} ({sid}): bad label or extra ({e})") from None
         if root is not None:
             for c in ("video", "annotation"):

@@ -182,6 +182,15 @@ def validate(p: Pipeline, file: str) -> Pipeline:
         raise UserError(f"{file}: 'store.dtype' must be bfloat16, float16 or float32, got {p.store.dtype!r}")
     if p.store.shard_samples < 1:
         raise UserError(f"{file}: 'store.shard_samples' must be >= 1")
+    if not 0 <= p.store.clevel <= 9:  # Blosc's zstd levels; checked here, before any store is made
+        raise UserError(f"{file}: 'store.clevel' must be 0..9 (Blosc compression level), got {p.store.clevel}")
+    for key in ("frame_size", "min_pixels", "max_pixels", "batch_size"):
+        if getattr(v, key) < 1:
+            raise UserError(f"{file}: 'vlm.{key}' must be >= 1, got {getattr(v, key)}")
+    if v.min_pixels > v.max_pixels:
+        raise UserError(f"{file}: 'vlm.min_pixels' ({v.min_pixels}) must be <= 'vlm.max_pixels' ({v.max_pixels})")
+    if p.vjepa.batch_size < 1:
+        raise UserError(f"{file}: 'vjepa.batch_size' must be >= 1, got {p.vjepa.batch_size}")
     check_split_ratios({"train": p.split.train, "val": p.split.val, "test": p.split.test}, f"{file}: ")
     if p.split.method not in ("", "release-v1", "release-v2"):
         raise UserError(f"{file}: 'split.method' must be release-v1 or release-v2 (or left out: the dataset's own split), "

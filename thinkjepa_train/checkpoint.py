@@ -76,6 +76,10 @@ def load(run: Path, name: str, model: torch.nn.Module, optimizer: torch.optim.Op
                         "use the other checkpoint or retrain")
     tensors = load_file(str(weights))
     state = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
+    bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:  # never written by save(): a file made or edited elsewhere; it would predict NaN with exit 0
+        raise UserError(f"{weights}: {len(bad)} weight tensor(s) are non-finite ({', '.join(bad[:3])}); this checkpoint "
+                        "cannot predict anything: use the other one (--checkpoint) or retrain")
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise UserError(f"{weights}: weights do not fit this model (missing {missing[:3]}, unexpected {unexpected[:3]})")

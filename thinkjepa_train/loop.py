@@ -546,6 +546,13 @@ def load_run(run: Path, which: str | None, device: torch.device, store: str | No
         cfg.store = store
     cfg.device = str(device)
     data = data if data is not None else StoreData(cfg)
+    trained_on = doc.get("store")
+    if not store and isinstance(trained_on, dict) and "build" in trained_on:  # the run's own store, by identity
+        now = data.fingerprint
+        if (trained_on["build"], trained_on.get("created")) != (now["build"], now["created"]):
+            raise UserError(f"{cfg.store} is not the store {run} was trained on (that one was created "
+                            f"{trained_on.get('created')}, this one {now['created']}{'' if trained_on['build'] == now['build'] else ' with another build config'}); "
+                            f"to use it anyway, name it: --store {cfg.store}")
     if data.layout.to_dict() != doc["layout"]:
         raise UserError(f"{cfg.store}: its layout differs from the one {run} was trained on")
     model = WorldModel(cfg, data.layout, data.task).to(device)

@@ -65,9 +65,10 @@ def as_label(value, where: str) -> int:
     if value is None or str(value).strip() == "":
         return -1
     try:
-        v = int(float(value))
+        f = float(value)
     except ValueError:
         raise UserError(f"{where}: label must be 0 or 1 (or empty), got {value!r}") from None
+    v = int(f) if f in (0.0, 1.0) else None  # 0.9, 1.7, inf, nan: refused, never rounded into a class
     if v not in (0, 1):
         raise UserError(f"{where}: label must be 0 or 1 (or empty), got {value!r}")
     return v

@@ -43,9 +43,15 @@ def fit_script(spec, run: Path) -> str:
     run = run.resolve()
     procs = spec.procs_per_node or max(1, spec.gpus)
     cpus = max(spec.cores, procs)
-    fit_cmd = shlex.join([spec.python_exe, "-m", "torch.distributed.run", "--nproc-per-node", str(procs)])
-    train = shlex.join(["-m", "thinkjepa_train", "fit", "--config", str(run / "slurm-config.json"), "--out", str(run),
-                        "--resume", "--no-progress"])
+    if "\n" in str(run):
+        raise UserError(f"slurm fit --out {str(run)!r}: a run folder with a newline in its path cannot be an #SBATCH "
+                        "--output line; choose another --out")
+    # per node, srun starts `bash -c NODE python ARGS...`: the node's own rank is expanded there, and every
+    # path reaches torchrun as its own argv word (shlex-quoted once, by this batch shell), never re-parsed
+    node = (f'exec "$1" -m torch.distributed.run --nproc-per-node {procs} --nnodes "$SLURM_NNODES" '
+            '--node-rank "$SLURM_NODEID" --master-addr "$MASTER_ADDR" --master-port "$MASTER_PORT" "${@:2}"')
+    argv = [spec.python_exe, "-m", "thinkjepa_train", "fit", "--config", str(run / "slurm-config.json"), "--out", str(run),
+            "--resume", "--no-progress"]
     more = ["--requeue", *([f"--signal=B:USR1@{spec.signal_seconds}"] if spec.signal_seconds else [])]
     lines = header(spec, "thinkjepa-fit", run / "slurm-%j.out", spec.nodes, cpus, more)
     lines += [
@@ -56,8 +62,7 @@ def fit_script(spec, run: Path) -> str:
         'echo "thinkjepa: job $SLURM_JOB_ID (restart ${SLURM_RESTART_COUNT:-0}) on $SLURM_JOB_NODELIST, '
         'rendezvous $MASTER_ADDR:$MASTER_PORT"',
         "trap 'echo \"thinkjepa: USR1: checkpointing at the next step\"; touch \"$THINKJEPA_STOP_FILE\"' USR1",
-        f"srun --kill-on-bad-exit=1 bash -c '{fit_cmd} --nnodes \"$SLURM_NNODES\" --node-rank \"$SLURM_NODEID\" "
-        f"--master-addr \"$MASTER_ADDR\" --master-port \"$MASTER_PORT\" {train}' &",
+        f"srun --kill-on-bad-exit=1 bash -c {shlex.quote(node)} thinkjepa-node {shlex.join(argv)} &",
         "child=$!",
         'while true; do wait "$child"; rc=$?; kill -0 "$child" 2>/dev/null || break; done  # a trap interrupts wait',
         'if [ -f "$THINKJEPA_STOP_FILE" ]; then',
