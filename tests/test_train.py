@@ -185,6 +185,34 @@ def test_resume_ends_with_the_same_weights(syn, tmp_path):
             assert torch.equal(a[k], b[k]), k
 
 
+def test_fit_out_run_resume_alone_continues_from_the_runs_own_config(syn, tmp_path, capsys):
+    """`fit --out RUN --resume` with no other flag (not even --store): the run's config.json, then the same
+    weights as an uninterrupted run; a flag that would change the run, or a run whose last checkpoint is
+    gone, is one line and leaves the folder as it was (no tracker started)."""
+    from safetensors.torch import load_file
+
+    from conftest import run_main
+    from thinkjepa_train.cli import main as train_main
+
+    cfg = TrainConfig(store=str(syn), epochs=2, checkpoint_every=3, batch_size=4, **SMALL)  # not the default batch
+    fit(cfg, tmp_path / "clean", **QUIET)
+    fit(cfg, tmp_path / "cut", stop_after=4, **QUIET)
+    cut = tmp_path / "cut"
+    before = sorted(p.name for p in cut.iterdir())
+    code, _, err = run_main(train_main, ["fit", "--out", cut, "--resume", "--lr", "5e-4", "--tracker", "tensorboard",
+                                         "--no-progress"], capsys)
+    assert code == 2 and "lr: run has 0.0001, now 0.0005" in err and len(err.strip().splitlines()) == 1, err
+    assert sorted(p.name for p in cut.iterdir()) == before  # no tracker folder, nothing written
+    code, _, err = run_main(train_main, ["fit", "--out", cut, "--resume", "--no-progress"], capsys)
+    assert code == 0, err
+    a, b = load_file(tmp_path / "clean" / "last.safetensors"), load_file(cut / "last.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a if k.startswith(("model.", "optim.")))
+    for name in ("last.json", "last.safetensors", "best.json", "best.safetensors"):
+        (cut / name).unlink()
+    code, _, err = run_main(train_main, ["fit", "--out", cut, "--resume", "--no-progress"], capsys)
+    assert code == 2 and "nothing to resume from" in err and len(err.strip().splitlines()) == 1, err
+
+
 def test_resume_refuses_a_changed_config_and_a_rerun_without_resume(syn, tmp_path):
     cfg = TrainConfig(store=str(syn), epochs=1, **SMALL)
     fit(cfg, tmp_path / "r", **QUIET)

@@ -13,6 +13,7 @@ import numpy as np
 from .errors import SampleError, UserError
 from .source_frames import SourceFrames
 from .store import Store
+from .jsonio import atomic_path
 
 PAST, FUTURE, VLM, BOUNDARY = "tab:blue", "tab:orange", "tab:green", "tab:red"
 
@@ -109,6 +110,7 @@ def audit_picture(loc, i: int, out: Path, root=None, manifest=None, thumbs: int 
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=90)
+    with atomic_path(out) as tmp:  # a reader never sees half a PNG
+        fig.savefig(tmp, dpi=90)
     plt.close(fig)
     return checks

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 
@@ -34,5 +35,23 @@ def atomic_write(path, data: bytes | str) -> None:
     except OSError as e:
         e.filename = e.filename or str(path)  # a failed write() names no file; say which one it was
         raise
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def atomic_path(path):
+    """A temporary path beside `path` for a writer that wants a file name (matplotlib, pyarrow, csv);
+    renamed onto `path` when the block ends without error, removed otherwise: a reader sees the old
+    file or the new one, never half of one."""
+    import os
+    import uuid
+    from pathlib import Path
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

@@ -14,6 +14,7 @@ import numpy as np
 from thinkjepa_cache.errors import UserError
 
 from .grid import cell_dir, finished_record, lower_is_better
+from thinkjepa_cache.jsonio import atomic_path, atomic_write
 
 
 def collect(out: Path) -> tuple[dict, list[dict]]:
@@ -109,7 +110,7 @@ def by_tables(grid: dict, rows: list[dict]) -> list[str]:
 
 
 def write_csv(path: Path, grid: dict, rows: list[dict]) -> None:
-    with open(path, "w", newline="") as f:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["row", "label", "seeds_finished", "seeds_failed", "seeds_pending"]
                    + [f"{m}_{k}" for m in grid["metrics"] for k in ("mean", "std", "paper")] + ["errors"])
@@ -144,7 +145,8 @@ def plot(path: Path, grid: dict, rows: list[dict]) -> None:
     axes[0][0].legend(fontsize=7)
     fig.suptitle(grid["title"], fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with atomic_path(path) as tmp:  # a reader never sees half a PNG
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
 
 
@@ -153,7 +155,7 @@ def write_table(out) -> str:
     out = Path(out)
     grid, rows = collect(out)
     text = markdown(grid, rows)
-    (out / "table.md").write_text(text + "\n")
+    atomic_write(out / "table.md", text + "\n")
     write_csv(out / "table.csv", grid, rows)
     plot(out / "table.png", grid, rows)
     return text

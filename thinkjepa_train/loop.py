@@ -389,11 +389,37 @@ def is_run_folder(out: Path) -> bool:
 
 def open_run_folder(out: Path, resume: bool) -> bool:
     """Make the run folder; True when there is a run in it to resume. A folder holding a run is refused
-    without --resume; --resume on a folder with no checkpoint starts the run."""
+    without --resume; --resume on a folder with no run yet starts it (a Slurm job's first start), but on a
+    run whose last checkpoint is gone (an epoch was evaluated, so one was saved) it is refused: starting
+    again from step 0 would append a second run to its log."""
     if (out / "last.json").exists() and not resume:
         raise UserError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    if resume and not (out / "last.json").exists() and (logged_an_epoch(out) or (out / "best.json").exists()):
+        raise UserError(f"--resume: {out} holds a run but its last checkpoint (last.json, last.safetensors) is gone, so "
+                        "there is nothing to resume from; restore it, or start a new run in another --out")
     out.mkdir(parents=True, exist_ok=True)
     return resume and (out / "last.json").exists()
+
+
+def logged_an_epoch(out: Path) -> bool:
+    """Whether the run's log holds an eval row (written at an epoch's end, after its checkpoint)."""
+    try:
+        return any('"kind": "eval"' in line for line in (out / "metrics.jsonl").read_text().splitlines())
+    except OSError:
+        return False
+
+
+def check_resume(out: Path, cfg: TrainConfig, data: StoreData) -> None:
+    """Before anything starts (trackers included): the run's last config against this one (all but
+    RESUME_MAY_CHANGE and the precision auto resolves later) and the store against the run's."""
+    doc = checkpoint.load_meta(out, "last")
+    saved, now = TrainConfig.from_dict(doc["config"]).to_dict(), cfg.to_dict()
+    diff = [k for k in now if k not in RESUME_MAY_CHANGE | {"precision"} and now[k] != saved[k]]
+    if diff:
+        raise UserError(f"--resume: the config differs from the run's ({', '.join(f'{k}: run has {saved[k]!r}, now {now[k]!r}' for k in diff[:3])}"
+                        f"{' ...' if len(diff) > 3 else ''}); only {', '.join(sorted(RESUME_MAY_CHANGE))} may change")
+    if doc["store"]["build"] != data.fingerprint["build"]:
+        raise UserError(f"--resume: {cfg.store} is not the store this run was trained on")
 
 
 def restore_run(out: Path, model: WorldModel, opt, cfg: TrainConfig, data: StoreData) -> Progress:
@@ -438,6 +464,8 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     data = data if data is not None else StoreData(cfg)
     task = data.task
     resume = open_run_folder(out, resume)
+    if resume:
+        check_resume(out, cfg, data)  # a refused resume starts no tracker and writes nothing
     names = (recorded_trackers(out) if resume else []) if trackers is None else trackers
     mirror = start_trackers(out, names, tracker_label or out.name, cfg.to_dict()) if rank == 0 else Trackers(out, [])
     try:

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from thinkjepa_cache.jsonio import atomic_path
 
 
 def _pyplot():
@@ -45,7 +46,8 @@ def learning_curves(run: Path) -> Path:
     b.set_ylim(0, 1.02)
     fig.tight_layout()
     path = run / "curves.png"
-    fig.savefig(path, dpi=100)
+    with atomic_path(path) as tmp:  # a reader never sees half a PNG
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
     if any(r.get("guidance") for r in evals):
         guidance_plot(run, evals)
@@ -68,7 +70,8 @@ def guidance_plot(run: Path, evals: list[dict]) -> Path:
     axes[0, 0].legend(fontsize="small")
     fig.tight_layout()
     path = run / "guidance.png"
-    fig.savefig(path, dpi=100)
+    with atomic_path(path) as tmp:  # a reader never sees half a PNG
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
     return path
 
@@ -82,7 +85,8 @@ def roc_plot(run: Path, split: str, fpr: np.ndarray, tpr: np.ndarray, auc: float
     ax.set_title(f"contact ROC ({split})")
     fig.tight_layout()
     path = run / f"roc-{split}.png"
-    fig.savefig(path, dpi=100)
+    with atomic_path(path) as tmp:  # a reader never sees half a PNG
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
     return path
 
@@ -101,7 +105,8 @@ def trajectory_plot(run: Path, split: str, pred: np.ndarray, gt: np.ndarray, joi
     axes[0, 0].legend()
     fig.tight_layout()
     path = run / f"trajectories-{split}.png"
-    fig.savefig(path, dpi=100)
+    with atomic_path(path) as tmp:  # a reader never sees half a PNG
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
     return path
 
@@ -129,7 +134,8 @@ def per_frame_plot(run: Path, split: str, curves: dict) -> Path | None:
         ax.set_ylabel("m" if key.startswith("ade") else "L2 per token"), ax.set_title(f"{split}: {key}")
     fig.tight_layout()
     path = run / f"per-frame-{split}.png"
-    fig.savefig(path, dpi=100)
+    with atomic_path(path) as tmp:  # a reader never sees half a PNG
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
     return path
 
@@ -148,6 +154,7 @@ def rollout_plot(run: Path, split: str, curves: dict, name: str) -> Path:
         ax.set_ylabel(ylabel), ax.set_title(f"{split} rollout: {key}")
     fig.tight_layout()
     path = run / f"{name}.png"
-    fig.savefig(path, dpi=100)
+    with atomic_path(path) as tmp:  # a reader never sees half a PNG
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
     return path

@@ -85,9 +85,9 @@ def prompt_baseline(
     result = {"dataset": pipe.dataset.name, "split": split, "prompt": prompt, "waypoints": waypoints,
               "max_new_tokens": max_new_tokens, "vlm": thinker.identity, "target": "trajectory_camera",
               **score(answers, targets, valid), "failed": failures, "answers": records}
-    from ..jsonio import json_safe
+    from ..jsonio import atomic_write, json_safe
 
-    out.write_text(json.dumps(json_safe(result), indent=1) + "\n")
+    atomic_write(out, json.dumps(json_safe(result), indent=1) + "\n")
     m = {k: result[k] for k in ("samples", "parsed", "parse_rate", "ade", "fde", "acc")}
     typer.echo("  ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}" for k, v in m.items()))
     typer.echo(f"wrote {out}" + (f" ({len(failures)} samples failed to decode)" if failures else ""))

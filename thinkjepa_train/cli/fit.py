@@ -35,6 +35,8 @@ def _fit(config: Optional[Path], out: Optional[Path], resume: bool, progress: bo
     from ..loop import fit as run_fit
     from ..tracking import check_names
 
+    if resume and config is None and out is not None and (out / "config.json").is_file():
+        config = out / "config.json"  # `fit --out RUN --resume`: the run's own config; flags still checked against it
     cfg = resolve_config(config, flags)
     trackers = None if tracker is None else check_names([n for t in tracker for n in t.split(",")])
     out = out or default_out(cfg)
@@ -81,7 +83,9 @@ fit.__signature__ = inspect.Signature(
     + [inspect.Parameter("out", inspect.Parameter.KEYWORD_ONLY, annotation=Optional[Path],
                          default=typer.Option(None, help="Run folder (default runs/<task>-<conditioning or model>).")),
        inspect.Parameter("resume", inspect.Parameter.KEYWORD_ONLY, annotation=bool,
-                         default=typer.Option(False, help="Continue the run in --out from its last checkpoint (start it if there is none).")),
+                         default=typer.Option(False, help="Continue the run in --out from its last checkpoint, with its own config.json "
+                                                         "(no other flag needed; one that would change the run is refused); "
+                                                         "a folder with no run yet starts it.")),
        inspect.Parameter("progress", inspect.Parameter.KEYWORD_ONLY, annotation=bool, default=typer.Option(True)),
        inspect.Parameter("tracker", inspect.Parameter.KEYWORD_ONLY, annotation=Optional[list[str]],
                          default=typer.Option(None, help="Mirror the run into tensorboard | wandb | mlflow (repeatable; "

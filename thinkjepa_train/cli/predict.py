@@ -74,8 +74,11 @@ def videos_target_names(header) -> list[str]:
 def write_predictions(model, data, cfg, dev, split: str, path: Path) -> None:
     import pyarrow.parquet as pq
 
+    from thinkjepa_cache.jsonio import atomic_path
+
     from ..loop import predictions
 
     table = predictions(model, data, cfg, dev, split)
-    pq.write_table(table, path)
+    with atomic_path(path) as tmp:  # a reader sees the old table or the new one, never half of one
+        pq.write_table(table, tmp)
     typer.echo(f"wrote {table.num_rows} predictions to {path}")

@@ -55,5 +55,7 @@ def tabulate(
     """Print a markdown table of the runs' metrics on one split."""
     text = table(runs, split)
     if out:
-        out.write_text(text + "\n")
+        from thinkjepa_cache.jsonio import atomic_write
+
+        atomic_write(out, text + "\n")
     typer.echo(text)
