@@ -380,6 +380,55 @@ def test_verify_uncommit_then_a_rerun_of_the_build_repairs_a_damaged_shard(sim_r
     assert_same(contents(store), contents(sim_store))
 
 
+def _flip(path: Path, at: int) -> None:
+    data = bytearray(path.read_bytes())
+    for k in range(at, at + 8):
+        data[k % len(data)] ^= 0x5A
+    path.write_bytes(bytes(data))
+
+
+# Each damages or loses one file; two sets of four, each kind in a shard of its own (0, 1, 2) or the samples
+# table, so one rebuild per set repairs four kinds at once. (file, damage, what verify names)
+DAMAGE = {
+    "indexes, chunks, tables": [
+        ("vjepa/past/c/0/0/0/0", lambda f: _flip(f, -8), "vjepa/past"),  # the shard index (at the end)
+        ("targets/contact/c/1", Path.unlink, "targets/contact: shard 1"),  # a deleted chunk of a small array
+        ("tables/shards/00002.parquet", lambda f: _flip(f, 40), "tables/shards/00002.parquet"),  # one flipped byte run
+        ("tables/samples.parquet", lambda f: _flip(f, 40), "tables/samples.parquet"),  # splits, ids, sources
+    ],
+    "truncations and losses": [
+        ("vjepa/future/c/0/0/0/0", lambda f: f.write_bytes(f.read_bytes()[:1000]), "vjepa/future"),  # truncated shard
+        ("frames/past/c/1/0", Path.unlink, "frames/past: shard 1"),
+        ("tables/shards/00002.parquet", Path.unlink, "tables/shards/00002.parquet"),
+        ("tables/samples.parquet", lambda f: f.write_bytes(b"not parquet" * 20), "tables/samples.parquet"),
+    ],
+}
+
+
+@pytest.mark.parametrize("kinds", DAMAGE)
+def test_any_damaged_file_is_found_by_verify_and_repaired_by_uncommit_and_a_rebuild(kinds, sim_root, sim_store, tmp_path,
+                                                                                       capsys):
+    """Arrays of every kind, their shard indexes and the Parquet tables: verify reports each damaged or lost
+    file (exit 1), `verify --uncommit` and a rerun of the build repair them, and the store then equals a
+    clean build."""
+    from storeutil import assert_same, contents
+    from thinkjepa_cache.cli import main
+
+    store = tmp_path / "damaged.zarr"
+    shutil.copytree(sim_store, store)
+    for name, damage, _ in DAMAGE[kinds]:
+        damage(store / name)
+    code, out, err = run_main(main, ["verify", store, "--uncommit"], capsys)
+    assert code == 1 and all(says in out for _, _, says in DAMAGE[kinds]), (out, err)
+    assert "uncommitted shard(s) 0, 1, 2" in out, out
+    code, out, err = run_main(main, ["build", "--dataset", "physion-sim", "--root", sim_root, "--store", store,
+                                     "--models", "tiny", "--no-progress"], capsys)
+    assert code == 0 and "24 samples written" in out, err
+    code, out, err = run_main(main, ["verify", store], capsys)
+    assert code == 0, (out, err)
+    assert_same(contents(store), contents(sim_store))
+
+
 def test_the_boundary_maps_each_kind_of_failure_to_its_exit_code_and_one_line():
     import errno
 

@@ -23,11 +23,12 @@ from .decode import PreparedSample, prepare_sample
 from .encoders.qwen import QwenThinker
 from .encoders.resolve import ModelChoice
 from .encoders.vjepa import VJEPAEncoder
-from .errors import SampleError, UserError
+from .errors import CorruptData, SampleError, UserError
+from .inspection import schema_problems
 from .lease import store_lease
 from .pipeline import Pipeline
 from .store import (ArraySpec, Store, StoreDims, StoreHeader, config_difference, delete, encode, exists, fingerprint, location,
-                    store_schema, stream_means)
+                    store_schema, stream_means, tables)
 
 
 @dataclass
@@ -154,14 +155,27 @@ def open_or_create(loc: str, pipe: Pipeline, models: Models, rows: list[dict], o
         if diff:
             raise UserError(f"{loc} was built with a different config ({diff[0]}"
                             f"{f'; and {len(diff) - 1} more' if len(diff) > 1 else ''}); pass --overwrite or use another --store")
+        damage = schema_problems(store)  # e.g. an array's zarr.json deleted: its samples are not "already done"
+        if damage:
+            raise UserError(f"{loc}: {damage[0]}; the store's layout itself is damaged, which a resume cannot repair: "
+                            "rebuild it with --overwrite (or restore the file)")
+        try:
+            store.table(tables.SAMPLES)
+        except CorruptData:  # derived from the manifest alone: rewritten, exactly as at creation
+            store.put_table(tables.SAMPLES, {"sample": np.arange(len(rows)), **sample_columns(rows)})
         return store
     header = StoreHeader(pipe.dataset.name, pipe.dataset.task, store_dims(pipe, models), len(rows),
                          min(pipe.store.shard_samples, len(rows)), tuple(pipe.vlm.layers), pipe.vlm.prompt,
                          models.identity(), models.vlm.special_ids, config)
-    samples = {"sample_id": [r["sample_id"] for r in rows], "split": [r["split"] for r in rows],
-               "source": [r["video"] for r in rows], "group": [r.get("group", "") for r in rows],
-               "label": [r.get("label", -1) for r in rows]}
-    return Store.create(loc, header, pipe.store.clevel, samples=samples)
+    return Store.create(loc, header, pipe.store.clevel, samples=sample_columns(rows))
+
+
+def sample_columns(rows: list[dict]) -> dict[str, list]:
+    """The samples table's columns, from the manifest rows (written at creation, and again by a build
+    that finds the table damaged)."""
+    return {"sample_id": [r["sample_id"] for r in rows], "split": [r["split"] for r in rows],
+            "source": [r["video"] for r in rows], "group": [r.get("group", "") for r in rows],
+            "label": [r.get("label", -1) for r in rows]}
 
 
 class DecodeAhead:

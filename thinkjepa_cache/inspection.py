@@ -9,7 +9,7 @@ import json
 import numpy as np
 
 from .errors import CorruptData
-from .store import Store, dask_array
+from .store import Store, dask_array, tables
 from .store.schema import STRING_ARRAYS_V1
 
 
@@ -93,12 +93,13 @@ def verify_report(loc) -> tuple[list[str], int, set[int]]:
         return problems, 0, damaged
     done = st.done_mask()
     idx = np.flatnonzero(done)
-    names = [n for n in st.array_names() if n not in ("done", "failed")]
-    lost = st.missing_shards([n for n in names if n.startswith(("vjepa/", "vlm/"))] + ["done"])
+    names = [n for n in st.array_names() if n not in ("done", "failed", tables.NODE)]
+    lost = st.missing_shards(names + ["done"])  # any array: a missing chunk would read as its fill value
     problems += st.attrs_problems() + [st.missing_text(*m) for m in lost]
     for _, sh, _ in lost:  # a lost shard object: every committed sample of it is damaged
         lo, hi = st.shard_range(sh)
         damaged.update(int(i) for i in idx if lo <= i < hi)
+    problems += table_problems(st, idx, damaged)
     enc_len, ar_len = st.read("vlm/enc_len", slice(None)), st.read("vlm/ar_len", slice(None))
     s_enc, s_ar = st.shape("vlm/enc_ids")[1], st.shape("vlm/ar_ids")[1]
     for i in idx:
@@ -118,6 +119,27 @@ def verify_report(loc) -> tuple[list[str], int, set[int]]:
         if st.read("frames/past", int(i)).max() >= b or st.read("frames/vlm", int(i)).max() >= b:
             problems.append(f"sample {i}: past or VLM frame indices reach the boundary {b} (leakage)")
     return problems, len(idx), damaged
+
+
+def table_problems(st: Store, idx: np.ndarray, damaged: set[int]) -> list[str]:
+    """The Parquet tables readers trust (splits, ids, sources; per shard the text and failure reasons):
+    each present and passing its page checksums. A damaged shard table damages its committed samples
+    (uncommit + rebuild rewrites it); a damaged samples table is rewritten from the manifest by a build."""
+    if st.version < 2 and not st.has(tables.NODE):
+        return []
+    problems = []
+    try:
+        st.table(tables.SAMPLES)
+    except CorruptData as e:
+        problems.append(f"{tables.SAMPLES}: {e.reason} (rerun the build: it rewrites this table from the manifest)")
+    for sh in sorted({int(i) // st.shard_samples for i in idx}):
+        try:
+            st.table(tables.shard_key(sh))
+        except CorruptData as e:
+            lo, hi = st.shard_range(sh)
+            problems.append(f"{tables.shard_key(sh)}: {e.reason} (samples {lo}-{hi - 1})")
+            damaged.update(int(i) for i in idx if lo <= i < hi)
+    return problems
 
 
 def inspect_text(loc) -> str:

@@ -366,6 +366,18 @@ class Store:
                         out.append((name, sh, key))
         return out
 
+    def drop_shard_object(self, name: str, shard: int) -> None:
+        """Delete the stored object(s) of one shard of a sharded array before the shard is written whole:
+        zarr's sharded writer reads an existing shard's index first, so a damaged or truncated one would
+        make every rebuild of it fail ("checksum do not match")."""
+        arr = self._array(name)
+        if not arr.shards:
+            return
+        per = arr.shards[0]
+        lo, hi = self.shard_range(shard)
+        for obj in sorted({i // per for i in range(lo, hi)}):
+            sync(self.kv.delete(f"{name}/c/" + "/".join([str(obj)] + ["0"] * (arr.ndim - 1))))
+
     def missing_text(self, name: str, shard: int, key: str) -> str:
         lo, hi = self.shard_range(shard)
         return f"{name}: shard {shard} (samples {lo}-{hi - 1}) is missing from the store ({key})"
@@ -392,6 +404,7 @@ class Store:
             for name, values in data.items():
                 if values.shape[0] != hi - lo:
                     raise ValueError(f"{name}: shard {shard} needs {hi - lo} rows, got {values.shape[0]}")
+                self.drop_shard_object(name, shard)  # a damaged old shard index is never read back
                 self.write(name, lo, values)
             texts = texts if texts is not None else [""] * (hi - lo)
             put_bytes(self.kv, tables.shard_key(shard),
@@ -420,12 +433,12 @@ class Store:
             name = {v: k for k, v in STRING_ARRAYS_V1.items()}[column]
             return np.array(self._array(name)[:].tolist(), dtype=str)
         if column in SAMPLE_COLUMNS or column in self.sample_columns():
-            return tables.decode_table(get_bytes(self.kv, tables.SAMPLES))[column].astype(str)
+            return self.table(tables.SAMPLES)[column].astype(str)
         out = np.full(self.num_samples, "", dtype=object)
         for sh in range(self.num_shards) if shards is None else shards:
             raw = get_bytes(self.kv, tables.shard_key(sh))
             if raw is not None:
-                t = tables.decode_table(raw)
+                t = tables.decode_table(raw, f"{self.location}: {tables.shard_key(sh)}")
                 out[t["sample"]] = t[column]
         return out.astype(str)
 
@@ -434,7 +447,18 @@ class Store:
         since they were recorded, the manifest's group and label (what `eval --by` groups on)."""
         if self.version < 2 and not self._has_tables():
             return list(SAMPLE_COLUMNS)
-        return [c for c in tables.decode_table(get_bytes(self.kv, tables.SAMPLES)) if c != "sample"]
+        return [c for c in self.table(tables.SAMPLES) if c != "sample"]
+
+    def put_table(self, key: str, columns: dict) -> None:
+        put_bytes(self.kv, key, tables.encode_table(columns))
+
+    def table(self, key: str) -> dict[str, np.ndarray]:
+        """One Parquet table of the store, its page checksums verified; missing or damaged: CorruptData."""
+        raw = get_bytes(self.kv, key)
+        if raw is None:
+            raise CorruptData(f"{self.location}: {key} is missing from the store; run `thinkjepa-cache verify {self.location}`",
+                              "missing")
+        return tables.decode_table(raw, f"{self.location}: {key}")
 
     def _has_tables(self) -> bool:
         return bool(sync(self.kv.exists(tables.SAMPLES)))

@@ -39,11 +39,19 @@ def encode_table(columns: dict) -> bytes:
     table = pa.table({k: pa.array(np.asarray(v).tolist() if k == "sample" else [str(x) for x in v],
                                   type=pa.int64() if k == "sample" else pa.string()) for k, v in columns.items()})
     sink = pa.BufferOutputStream()
-    pq.write_table(table, sink)
+    pq.write_table(table, sink, write_page_checksum=True)  # a CRC per page: a flipped bit is found on read
     return sink.getvalue().to_pybytes()
 
 
-def decode_table(raw: bytes) -> dict[str, np.ndarray]:
-    t = pq.read_table(pa.BufferReader(raw))
-    return {name: np.asarray(t.column(name).to_pylist(), dtype=np.int64 if name == "sample" else object)
-            for name in t.column_names}
+def decode_table(raw: bytes, where: str = "table") -> dict[str, np.ndarray]:
+    """The table's columns; a file that does not parse or fails a page checksum is CorruptData naming it
+    (tables written before page checksums read as before)."""
+    from ..errors import CorruptData
+
+    try:
+        t = pq.read_table(pa.BufferReader(raw), page_checksum_verification=True)
+        return {name: np.asarray(t.column(name).to_pylist(), dtype=np.int64 if name == "sample" else object)
+                for name in t.column_names}
+    except (pa.ArrowException, OSError, ValueError) as e:
+        reason = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
+        raise CorruptData(f"{where}: damaged ({reason}); run `thinkjepa-cache verify` and rebuild", reason) from None
