@@ -111,8 +111,16 @@ def run_cli(app, debug_flag: str = "--debug") -> None:
         sys.argv.remove(debug_flag)
     try:
         app(standalone_mode=True)  # exits itself: typer.Exit(code), click usage errors (2), Ctrl-C (Abort, 1)
-    except SystemExit:
+    except SystemExit as e:
+        # Ctrl-C: click prints "Aborted!" and exits 1; newer typer (0.29 here) turns it into a silent Exit(130).
+        # No command of ours exits 130, so that is the interrupt: said in one line, exit 1, whichever typer.
+        if e.code == 130:
+            print("Aborted! (interrupted; committed work is kept: rerun the command to resume)", file=sys.stderr)
+            sys.exit(1)
         raise
+    except KeyboardInterrupt:  # outside the command (e.g. while typer starts)
+        print("Aborted! (interrupted; committed work is kept: rerun the command to resume)", file=sys.stderr)
+        sys.exit(1)
     except Exception as e:
         if debug:
             raise

@@ -122,6 +122,7 @@ def slurm_dask_cluster(spec: SlurmSpec, workers: int | None, log_dir: Path, echo
         job_script_prologue=[spec.env] if spec.env else [], python=spec.python_exe, log_directory=str(log_dir),
         worker_extra_args=["--nthreads", "1"], job_name="thinkjepa-dask", scheduler_options={"dashboard_address": ":0"})
     try:
+        test_submit(cluster.job_script(), log_dir)  # a job Slurm will refuse stops here, in seconds, with its reason
         cluster.scale(jobs=jobs)
         echo(f"slurm: dask scheduler {cluster.scheduler_address}; {jobs} worker job(s) submitted (logs in {log_dir})")
         yield cluster
@@ -130,6 +131,22 @@ def slurm_dask_cluster(spec: SlurmSpec, workers: int | None, log_dir: Path, echo
         cluster.close()  # scancels every job it submitted
         if ids:
             echo(f"slurm: cancelled job(s) {', '.join(ids)}")
+
+
+def test_submit(script: str, folder: Path) -> None:
+    """`sbatch --test-only` on the worker job: Slurm validates it (memory, CPUs, GPUs, partition, time
+    against the nodes) and submits nothing. A refusal is one line with sbatch's own reason, where waiting
+    for workers would only time out."""
+    path = folder / "thinkjepa-dask-worker.sbatch"
+    path.write_text(script)
+    try:
+        out = subprocess.run(["sbatch", "--test-only", str(path)], capture_output=True, text=True, timeout=60)
+    except subprocess.TimeoutExpired:
+        raise UserError("--cluster slurm: sbatch --test-only did not answer in 60 s (is slurmctld up?)") from None
+    if out.returncode != 0:
+        reason = [ln for ln in (out.stderr or out.stdout).strip().splitlines() if ln.strip()][-1:] or ["(no message)"]
+        raise UserError(f"--cluster slurm: Slurm refuses the worker job ({reason[0].strip()}); change the --slurm "
+                        f"options it names (the job script: {path})")
 
 
 def job_ids(cluster) -> list[str]:
