@@ -153,7 +153,20 @@ def test_a_tracker_that_cannot_start_stops_fit_before_training(store, tmp_path, 
     code, _, err = train_cli(capsys, "fit", "--store", store, "--out", run, "--dim", 32, "--depth", 1, "--heads", 2,
                              "--epochs", 1, "--no-progress", "--tracker", "mlflow")
     assert code == 2 and "--tracker mlflow could not start" in err and "Traceback" not in err
-    assert not (run / "last.json").exists() and not (run / "metrics.jsonl").exists()
+    assert not run.exists()  # the refused start left nothing behind, the run's lease folder included
+    import socket
+    import time
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()  # nothing listens there: an unreachable tracking server
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"http://127.0.0.1:{port}")
+    start = time.monotonic()
+    code, _, err = train_cli(capsys, "fit", "--store", store, "--out", run, "--dim", 32, "--depth", 1, "--heads", 2,
+                             "--epochs", 1, "--no-progress", "--tracker", "mlflow")
+    assert code == 2 and "--tracker mlflow could not start" in err and time.monotonic() - start < 60, err
+    assert not run.exists()
     code, _, err = train_cli(capsys, "fit", "--store", store, "--out", run, "--epochs", 1, "--tracker", "tensorbored")
     assert code == 2 and "known trackers are tensorboard, wandb, mlflow" in err
 

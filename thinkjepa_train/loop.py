@@ -13,6 +13,7 @@ import json
 import math
 import os
 import random
+import shutil
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
@@ -455,10 +456,16 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
         raise UserError(f"--out {out}: the folder holds files that are not a thinkjepa run; nothing was written there: "
                         "choose a new or empty folder")
     if lease is None and rank == 0:
+        created = not out.exists()
         out.mkdir(parents=True, exist_ok=True)
-        with run_lease(out) as held:
-            return fit(cfg, out, resume, progress, stop_after, rank, world, echo, held, data, trackers, tracker_label,
-                       stop_file)
+        try:
+            with run_lease(out) as held:
+                return fit(cfg, out, resume, progress, stop_after, rank, world, echo, held, data, trackers, tracker_label,
+                           stop_file)
+        except BaseException:
+            if created and {p.name for p in out.iterdir()} <= {".lease"}:  # a refused or failed start: leave nothing
+                shutil.rmtree(out, ignore_errors=True)
+            raise
     commit = lease.check if lease is not None else (lambda: None)
     device = pick_device(cfg.device, int(os.environ.get("LOCAL_RANK", 0)))
     data = data if data is not None else StoreData(cfg)

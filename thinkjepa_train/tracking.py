@@ -185,6 +185,11 @@ class MLflow(Tracker):
         super().__init__(run, label, config, state)
         import os
 
+        # bounded start-up against an unreachable server: MLflow's defaults retry 7 times with backoff
+        # (about 4 minutes); here 2 retries of at most 10 s each, unless the user set them (docs/train.md)
+        for key, value in (("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2"), ("MLFLOW_HTTP_REQUEST_TIMEOUT", "10"),
+                           ("MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR", "1")):
+            os.environ.setdefault(key, value)
         import mlflow
         from mlflow.tracking import MlflowClient
 
