@@ -173,7 +173,7 @@ def test_bad_slurm_options_are_one_line_before_any_work(slurm, sim_root, tmp_pat
         assert code == 2 and needle in err and "Traceback" not in err, (extra, err)
     start = time.monotonic()  # a worker job Slurm refuses (more memory than the node has): its reason, at once
     code, _, err = cli(cache_main, *base, "--slurm", "memory=100000GB", "--slurm", "wait=600", capsys=capsys)
-    assert code == 2 and "Slurm refuses the worker job" in err and "emory" in err, err
+    assert code == 2 and "Slurm refuses the worker job" in err and ("emory" in err or "node configuration" in err), err
     assert time.monotonic() - start < 60 and len(err.strip().splitlines()) == 1
     monkeypatch.setenv("PATH", str(tmp_path))  # no sbatch
     code, _, err = cli(cache_main, *base, capsys=capsys)

@@ -97,7 +97,9 @@ def describe(e: BaseException) -> tuple[int, str]:
     if isinstance(e, OSError):
         where = f": {e.filename}" if e.filename else ""
         return 1, f"{e.strerror or type(e).__name__}{where}" + ("" if e.strerror else f" ({e})")
-    if isinstance(e, MemoryError):
+    if isinstance(e, MemoryError) or (isinstance(e, RuntimeError) and any(
+            s in str(e) for s in ("can't allocate memory", "not enough memory", "CUDA out of memory", "out of memory"))):
+        # torch reports a failed allocation as a RuntimeError (DefaultCPUAllocator, CUDA), numpy as MemoryError
         return 1, "out of memory: use a smaller --batch-size (or shard_samples in the pipeline) and rerun"
     first = str(e).splitlines()[0] if str(e) else ""
     return 1, f"unexpected {type(e).__name__}: {first} (this is a bug: rerun with --debug for the traceback and report it)"

@@ -374,18 +374,21 @@ def stop_requested(stop_file: Path, rank: int, world: int, device: torch.device)
 
 def is_run_folder(out: Path) -> bool:
     """Whether fit may write into `out`: it is missing or empty, or a run folder by its own records (a
-    config.json that fit wrote, a checkpoint record, or only the run's lease), never a folder of the
-    user's that happens to hold a config.json."""
+    config.json that fit wrote, a checkpoint record, the slurm-config.json of `slurm fit`, or only the
+    run's lease), never a folder of the user's that happens to hold a config.json."""
     if not out.is_dir():
         return True
     names = {p.name for p in out.iterdir()}
     if names <= {".lease"} or "last.json" in names or "best.json" in names:
         return True
-    try:
-        doc = json.loads((out / "config.json").read_text())
-    except (OSError, ValueError):
-        return False
-    return isinstance(doc, dict) and {"config", "layout", "task"} <= set(doc)
+    for name, keys in (("config.json", {"config", "layout", "task"}), ("slurm-config.json", {"config"})):
+        try:  # fit's own record, or the config `slurm fit` resolved for the job it submitted into this folder
+            doc = json.loads((out / name).read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(doc, dict) and keys <= set(doc):
+            return True
+    return False
 
 
 def open_run_folder(out: Path, resume: bool) -> bool:
