@@ -343,6 +343,20 @@ def test_a_pipeline_too_big_for_memory_is_refused_before_the_store_is_made(sim_r
     assert not (tmp_path / "s.zarr").exists() and not (tmp_path / "s.zarr.lease").exists()
 
 
+def test_a_shard_is_only_as_big_as_the_dataset(pipe, tiny_models):
+    """A huge store.shard_samples on a 24-sample dataset: one shard holds 24 samples, so the memory check
+    passes; the same value checked as if the shard were full is refused."""
+    import dataclasses
+
+    from thinkjepa_cache.build import check_shard_memory
+    from thinkjepa_cache.errors import UserError
+
+    big = dataclasses.replace(pipe, store=dataclasses.replace(pipe.store, shard_samples=10**7))
+    check_shard_memory(big, tiny_models, 24)
+    with pytest.raises(UserError, match=r"GB of memory \(10000000 samples a shard"):
+        check_shard_memory(big, tiny_models)
+
+
 def test_object_storage_faults_are_the_same_line_from_every_command(s3, tmp_path, sim_root, monkeypatch):
     """A bucket that does not exist and missing credentials, against a real S3 API server."""
     url = s3()
