@@ -105,3 +105,27 @@ def test_unknown_scenario_is_a_user_error(cache_cli, tmp_path):
     code, _, err = cache_cli("simulate", "--out", tmp_path / "x", "--scenarios", "drop,fly")
     assert code == 2 and "fly" in err
     assert not (tmp_path / "x").exists() and not (tmp_path / "x.partial").exists()
+
+
+def test_the_cue_dataset_marks_only_vlm_frames_and_reruns(cache_cli, tmp_path):
+    """simulate --cue: the Physion layout with physion-sim's sampling, labels alternating, the cue on frames
+    only the VLM samples; a rerun with the same options keeps it, other files in --out are refused."""
+    import csv
+
+    from thinkjepa_cache.pipeline import resolve_pipeline
+    from thinkjepa_cache.simulate.cue import cue_frames
+    from thinkjepa_cache.video import read_frames
+
+    out = tmp_path / "cue"
+    code, text, err = cache_cli("simulate", "--cue", "4", "--out", out)
+    assert code == 0 and "wrote 4 cue trials" in text, err
+    labels = dict(list(csv.reader((out / "labels.csv").open()))[1:])
+    assert labels == {"cue_0000": "True", "cue_0001": "False", "cue_0002": "True", "cue_0003": "False"}
+    marked = cue_frames(48, resolve_pipeline("physion-sim").sampling)
+    pos = read_frames(out / "Cue" / "mp4s-redyellow" / "cue_0000.mp4", marked)
+    neg = read_frames(out / "Cue" / "mp4s-redyellow" / "cue_0001.mp4", marked)
+    assert pos[:, :8, :8].min() > 200 and neg[:, :8, :8].max() < 250  # the white square, on the positive only
+    code, text, _ = cache_cli("simulate", "--cue", "4", "--out", out)
+    assert code == 0 and "already holds these 4 cue trials" in text
+    code, _, err = cache_cli("simulate", "--cue", "6", "--out", out)
+    assert code == 2 and "not empty" in err

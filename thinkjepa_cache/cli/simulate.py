@@ -52,8 +52,15 @@ def write_cue(out: Path, trials: int, frames: int, size: int, fps: int, seed: in
     from ..pipeline import resolve_pipeline
     from ..simulate.cue import write_cue_dataset
 
+    import json
+
     if trials < 2:
         raise UserError(f"--cue {trials}: the cue dataset needs at least 2 trials (labels alternate)")
+    record = {"cue": trials, "frames": frames, "size": size, "fps": fps, "seed": seed}
+    marker = out / "cue.json"
+    if marker.is_file() and json.loads(marker.read_text()) == record:  # a rerun of the README's demo
+        typer.echo(f"{out} already holds these {trials} cue trials")
+        return
     if out.exists() and any(out.iterdir()):
         raise UserError(f"--out {out} is not empty; the cue dataset is written into a new or empty folder")
     try:
@@ -61,4 +68,5 @@ def write_cue(out: Path, trials: int, frames: int, size: int, fps: int, seed: in
                           seed=seed)
     except ValueError as e:  # clips too short for a frame only the VLM sees
         raise UserError(f"--cue: {e}") from None
+    marker.write_text(json.dumps(record) + "\n")  # last: the dataset is complete
     typer.echo(f"wrote {trials} cue trials to {out}")
