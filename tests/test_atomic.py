@@ -25,9 +25,9 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
 
 
 def test_a_matplotlib_figure_lands_whole(tmp_path):
-    from thinkjepa_train.plots import _pyplot
+    from thinkjepa_train.plots import pyplot
 
-    plt = _pyplot()
+    plt = pyplot()
     fig = plt.figure()
     with atomic_path(tmp_path / "f.png") as tmp:
         fig.savefig(tmp)

@@ -98,11 +98,14 @@ def describe(e: BaseException) -> tuple[int, str]:
         where = f": {e.filename}" if e.filename else ""
         return 1, f"{e.strerror or type(e).__name__}{where}" + ("" if e.strerror else f" ({e})")
     if isinstance(e, MemoryError) or (isinstance(e, RuntimeError) and any(
-            s in str(e) for s in ("can't allocate memory", "not enough memory", "CUDA out of memory", "out of memory"))):
+            s in str(e) for s in ("can't allocate memory", "not enough memory", "out of memory"))):
         # torch reports a failed allocation as a RuntimeError (DefaultCPUAllocator, CUDA), numpy as MemoryError
         return 1, "out of memory: use a smaller --batch-size (or shard_samples in the pipeline) and rerun"
     first = str(e).splitlines()[0] if str(e) else ""
     return 1, f"unexpected {type(e).__name__}: {first} (this is a bug: rerun with --debug for the traceback and report it)"
+
+
+ABORTED = "Aborted! (interrupted; committed work is kept: rerun the command to resume)"
 
 
 def run_cli(app, debug_flag: str = "--debug") -> None:
@@ -117,11 +120,11 @@ def run_cli(app, debug_flag: str = "--debug") -> None:
         # Ctrl-C: click prints "Aborted!" and exits 1; newer typer (0.29 here) turns it into a silent Exit(130).
         # No command of ours exits 130, so that is the interrupt: said in one line, exit 1, whichever typer.
         if e.code == 130:
-            print("Aborted! (interrupted; committed work is kept: rerun the command to resume)", file=sys.stderr)
+            print(ABORTED, file=sys.stderr)
             sys.exit(1)
         raise
     except KeyboardInterrupt:  # outside the command (e.g. while typer starts)
-        print("Aborted! (interrupted; committed work is kept: rerun the command to resume)", file=sys.stderr)
+        print(ABORTED, file=sys.stderr)
         sys.exit(1)
     except Exception as e:
         if debug:

@@ -18,25 +18,17 @@ def json_safe(obj):
 
 
 def atomic_write(path, data: bytes | str) -> None:
-    """Write a file by rename from a temporary name unique to this process and call, so two writers
-    never share a temporary file and a reader sees the old file or the new one, never half of one."""
-    import os
-    import uuid
-    from pathlib import Path
-
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+    """Write a file by rename from a temporary name unique to this process and call (`atomic_path`), so
+    two writers never share a temporary file and a reader sees the old file or the new one, never half."""
     try:
-        if isinstance(data, str):
-            tmp.write_text(data)
-        else:
-            tmp.write_bytes(data)
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            if isinstance(data, str):
+                tmp.write_text(data)
+            else:
+                tmp.write_bytes(data)
     except OSError as e:
         e.filename = e.filename or str(path)  # a failed write() names no file; say which one it was
         raise
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 @contextlib.contextmanager

@@ -13,8 +13,10 @@ import numpy as np
 
 from thinkjepa_cache.errors import UserError
 
-from .grid import cell_dir, finished_record, lower_is_better
 from thinkjepa_cache.jsonio import atomic_path, atomic_write
+
+from .grid import cell_dir, finished_record, lower_is_better
+from .plots import pyplot, save_figure
 
 
 def collect(out: Path) -> tuple[dict, list[dict]]:
@@ -124,11 +126,7 @@ def write_csv(path: Path, grid: dict, rows: list[dict]) -> None:
 
 
 def plot(path: Path, grid: dict, rows: list[dict]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     metrics = grid["metrics"]
     fig, axes = plt.subplots(1, len(metrics), figsize=(3.2 * len(metrics), 3.2), squeeze=False)
     x = np.arange(len(rows))
@@ -145,9 +143,7 @@ def plot(path: Path, grid: dict, rows: list[dict]) -> None:
     axes[0][0].legend(fontsize=7)
     fig.suptitle(grid["title"], fontsize=9)
     fig.tight_layout()
-    with atomic_path(path) as tmp:  # a reader never sees half a PNG
-        fig.savefig(tmp, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)
 
 
 def write_table(out) -> str:

@@ -417,28 +417,27 @@ def check_resume(out: Path, cfg: TrainConfig, data: StoreData) -> None:
     """Before anything starts (trackers included): the run's last config against this one (all but
     RESUME_MAY_CHANGE and the precision auto resolves later) and the store against the run's."""
     doc = checkpoint.load_meta(out, "last")
-    saved, now = TrainConfig.from_dict(doc["config"]).to_dict(), cfg.to_dict()
-    diff = [k for k in now if k not in RESUME_MAY_CHANGE | {"precision"} and now[k] != saved[k]]
+    check_unchanged(TrainConfig.from_dict(doc["config"]).to_dict(), cfg.to_dict(), skip={"precision"})
+    if doc["store"]["build"] != data.fingerprint["build"]:
+        raise UserError(f"--resume: {cfg.store} is not the store this run was trained on")
+
+
+def check_unchanged(saved: dict, now: dict, skip: set[str] = frozenset()) -> None:
+    """Refuse a resume whose config differs from the run's in anything but RESUME_MAY_CHANGE (and `skip`)."""
+    diff = [k for k in now if k not in RESUME_MAY_CHANGE | skip and now[k] != saved[k]]
     if diff:
         raise UserError(f"--resume: the config differs from the run's ({', '.join(f'{k}: run has {saved[k]!r}, now {now[k]!r}' for k in diff[:3])}"
                         f"{' ...' if len(diff) > 3 else ''}); only {', '.join(sorted(RESUME_MAY_CHANGE))} may change")
-    if doc["store"]["build"] != data.fingerprint["build"]:
-        raise UserError(f"--resume: {cfg.store} is not the store this run was trained on")
 
 
-def restore_run(out: Path, model: WorldModel, opt, cfg: TrainConfig, data: StoreData) -> Progress:
-    """Weights, optimizer and RNG from `last`, after checking that the config (but RESUME_MAY_CHANGE)
-    and the store are the run's; returns where the run stood."""
+def restore_run(out: Path, model: WorldModel, opt, cfg: TrainConfig) -> Progress:
+    """Weights, optimizer and RNG from `last`; returns where the run stood. check_resume has compared
+    the rest of the config and the store before anything started; the precision `auto` resolved to
+    needs the built model, so it is compared here."""
     doc = checkpoint.load(out, "last", model, opt, restore_rng=True)
-    saved, now = TrainConfig.from_dict(doc["config"]).to_dict(), cfg.to_dict()
-    if saved["precision"] == "auto":  # a run saved before precision was recorded resolved
-        saved["precision"] = now["precision"]
-    diff = [k for k in now if k not in RESUME_MAY_CHANGE and now[k] != saved[k]]
-    if diff:
-        raise UserError(f"--resume: the config differs from the run's ({diff[0]}: run has {saved[diff[0]]!r}, "
-                        f"now {now[diff[0]]!r}); only {', '.join(sorted(RESUME_MAY_CHANGE))} may change")
-    if doc["store"]["build"] != data.fingerprint["build"]:
-        raise UserError(f"--resume: {cfg.store} is not the store this run was trained on")
+    saved = TrainConfig.from_dict(doc["config"]).precision
+    if saved != "auto":  # "auto": a run saved before precision was recorded resolved
+        check_unchanged({"precision": saved}, {"precision": cfg.precision})
     return Progress.from_meta(doc)
 
 
@@ -495,7 +494,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
         per_epoch = sum(stepped for _, stepped in plan)  # optimiser steps
         total = per_epoch * cfg.epochs
         scaler = torch.amp.GradScaler("cuda") if cfg.precision == "fp16" else None
-        state = restore_run(out, model, opt, cfg, data) if resume else Progress()
+        state = restore_run(out, model, opt, cfg) if resume else Progress()
         if resume and rank == 0:
             echo(f"resumed at step {state.step} (epoch {state.epoch}, batch {state.batch_in_epoch})")
         if not resume and rank == 0:

@@ -6,16 +6,25 @@ import json
 from pathlib import Path
 
 import numpy as np
+
 from thinkjepa_cache.jsonio import atomic_path
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib's pyplot on the Agg backend (no display)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def save_figure(fig, path: Path, dpi: int = 100) -> None:
+    """Save by rename (a reader never sees half a PNG) and close the figure."""
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi)
+    pyplot().close(fig)
 
 
 SCORE_KEYS = ("auc", "acc", "balanced_acc")  # in [0, 1], higher is better
@@ -28,7 +37,7 @@ def learning_curves(run: Path) -> Path:
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
     train = [r for r in rows if r["kind"] == "train"]
     evals = [r for r in rows if r["kind"] == "eval"]
-    plt = _pyplot()
+    plt = pyplot()
     fig, (a, b, c) = plt.subplots(1, 3, figsize=(14, 3.5))
     a.plot([r["step"] for r in train], [r["loss"] for r in train], label="loss")
     for part in ("latent", "task"):
@@ -46,9 +55,7 @@ def learning_curves(run: Path) -> Path:
     b.set_ylim(0, 1.02)
     fig.tight_layout()
     path = run / "curves.png"
-    with atomic_path(path) as tmp:  # a reader never sees half a PNG
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path)
     if any(r.get("guidance") for r in evals):
         guidance_plot(run, evals)
     return path
@@ -59,7 +66,7 @@ def guidance_plot(run: Path, evals: list[dict]) -> Path:
     evals = [r for r in evals if r.get("guidance")]
     blocks = [g["block"] for g in evals[-1]["guidance"]]
     size_keys = [k for k in ("gamma", "beta", "scale", "shift", "gate") if k in evals[-1]["guidance"][0]]
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 1 + len(size_keys), figsize=(4.5 * (1 + len(size_keys)), 3.5), squeeze=False)
     steps = [r["step"] for r in evals]
     for ax, key in zip(axes[0], ["ratio", *size_keys]):
@@ -70,14 +77,12 @@ def guidance_plot(run: Path, evals: list[dict]) -> Path:
     axes[0, 0].legend(fontsize="small")
     fig.tight_layout()
     path = run / "guidance.png"
-    with atomic_path(path) as tmp:  # a reader never sees half a PNG
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
 def roc_plot(run: Path, split: str, fpr: np.ndarray, tpr: np.ndarray, auc: float) -> Path:
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(4, 4))
     ax.plot(fpr, tpr, label=f"AUC {auc:.3f}")
     ax.plot([0, 1], [0, 1], "--", color="grey")
@@ -85,15 +90,13 @@ def roc_plot(run: Path, split: str, fpr: np.ndarray, tpr: np.ndarray, auc: float
     ax.set_title(f"contact ROC ({split})")
     fig.tight_layout()
     path = run / f"roc-{split}.png"
-    with atomic_path(path) as tmp:  # a reader never sees half a PNG
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
 def trajectory_plot(run: Path, split: str, pred: np.ndarray, gt: np.ndarray, joints=(25, 51)) -> Path:
     """x-z paths of a few joints of the first samples: true solid, predicted dashed."""
-    plt = _pyplot()
+    plt = pyplot()
     n = min(3, len(pred))
     fig, axes = plt.subplots(1, n, figsize=(4 * n, 3.5), squeeze=False)
     for s in range(n):
@@ -105,9 +108,7 @@ def trajectory_plot(run: Path, split: str, pred: np.ndarray, gt: np.ndarray, joi
     axes[0, 0].legend()
     fig.tight_layout()
     path = run / f"trajectories-{split}.png"
-    with atomic_path(path) as tmp:  # a reader never sees half a PNG
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
@@ -126,7 +127,7 @@ def per_frame_plot(run: Path, split: str, curves: dict) -> Path | None:
     shown = {k: v for k, v in curves.items() if v}
     if not shown:
         return None
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(shown), figsize=(4.5 * len(shown), 3.5), squeeze=False)
     for ax, (key, ys) in zip(axes[0], shown.items()):
         per_frame = key.endswith("per_frame")
@@ -134,9 +135,7 @@ def per_frame_plot(run: Path, split: str, curves: dict) -> Path | None:
         ax.set_ylabel("m" if key.startswith("ade") else "L2 per token"), ax.set_title(f"{split}: {key}")
     fig.tight_layout()
     path = run / f"per-frame-{split}.png"
-    with atomic_path(path) as tmp:  # a reader never sees half a PNG
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
@@ -147,14 +146,12 @@ def rollout_plot(run: Path, split: str, curves: dict, name: str) -> Path:
               ("stability", "block", "block FD / first block FD"),
               ("ade_per_frame", "rolled-out frame", "m")]
     panels = [p for p in panels if curves.get(p[0])]
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 3.5), squeeze=False)
     for ax, (key, xlabel, ylabel) in zip(axes[0], panels):
         _curve(ax, curves[key], key, xlabel)
         ax.set_ylabel(ylabel), ax.set_title(f"{split} rollout: {key}")
     fig.tight_layout()
     path = run / f"{name}.png"
-    with atomic_path(path) as tmp:  # a reader never sees half a PNG
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path)
     return path

@@ -119,6 +119,11 @@ def sizes_from_weights(state: dict[str, torch.Tensor]) -> dict:
     return sizes
 
 
+def check_profile(profile: str) -> None:
+    if profile not in PROFILES:
+        raise UserError(f"--profile must be {' or '.join(PROFILES)}, got {profile!r}")
+
+
 def import_config(doc: dict, state: dict, profile: str, store: str, heads: int = 6, overrides: dict | None = None,
                   ignore_args: set[str] = frozenset()) -> TrainConfig:
     """The run config of an imported checkpoint: the profile, then the sizes its weight shapes give, then
@@ -127,8 +132,7 @@ def import_config(doc: dict, state: dict, profile: str, store: str, heads: int =
 
     from .release_args import options_from_args
 
-    if profile not in PROFILES:
-        raise UserError(f"--profile must be {' or '.join(PROFILES)}, got {profile!r}")
+    check_profile(profile)
     values = TrainConfig.from_file(profile)
     values.update(sizes_from_weights(state))
     values.update({"heads": heads, "store": store, "device": "cpu"})
@@ -147,14 +151,12 @@ def import_checkpoint(source: Path, out: Path, profile: str, store: str, heads: 
     from .loop import Progress
     from .models.world import WorldModel
 
-    if profile not in PROFILES:
-        raise UserError(f"--profile must be {' or '.join(PROFILES)}, got {profile!r}")
+    check_profile(profile)  # before the file is read: a wrong flag is named first
     if (out / "last.json").exists() or (out / "config.json").exists():
         raise UserError(f"{out} already holds a run; choose another --out")
     doc = read_release_checkpoint(source)
     state, unknown = mapped_state(doc)
     cfg = import_config(doc, state, profile, store, heads, overrides, ignore_args)
-    values = cfg.to_dict()
     data = StoreData(cfg)
     model = WorldModel(cfg, data.layout, data.task)
     ours = model.state_dict()
@@ -181,6 +183,6 @@ def import_checkpoint(source: Path, out: Path, profile: str, store: str, heads: 
             **progress.to_meta(), "store": data.fingerprint, "imported_from": record["sha256"]}
     for name in ("best", "last"):
         checkpoint.save(out, name, model, None, meta)
-    echo(f"imported {len(state)} tensors from {source} ({profile}, sizes {values['dim']}/{values['depth']}/{heads}) "
+    echo(f"imported {len(state)} tensors from {source} ({profile}, sizes {cfg.dim}/{cfg.depth}/{heads}) "
          f"-> {out}")
     return out

@@ -4,6 +4,7 @@ The defaults are SimOptions' (thinkjepa_cache/simulate/options.py), the one plac
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import typer
@@ -49,10 +50,9 @@ def write_cue(out: Path, trials: int, frames: int, size: int, fps: int, seed: in
     """The cue dataset in the Physion layout, with physion-sim's sampling (so `build --dataset physion-sim
     --root OUT` caches it)."""
     from ..errors import UserError
+    from ..jsonio import atomic_write
     from ..pipeline import resolve_pipeline
     from ..simulate.cue import write_cue_dataset
-
-    import json
 
     if trials < 2:
         raise UserError(f"--cue {trials}: the cue dataset needs at least 2 trials (labels alternate)")
@@ -68,5 +68,5 @@ def write_cue(out: Path, trials: int, frames: int, size: int, fps: int, seed: in
                           seed=seed)
     except ValueError as e:  # clips too short for a frame only the VLM sees
         raise UserError(f"--cue: {e}") from None
-    marker.write_text(json.dumps(record) + "\n")  # last: the dataset is complete
+    atomic_write(marker, json.dumps(record) + "\n")  # last: the dataset is complete
     typer.echo(f"wrote {trials} cue trials to {out}")

@@ -217,26 +217,25 @@ class Store:
         return st
 
     @staticmethod
+    def _root_attrs(loc) -> dict:
+        """The root group's attributes as stored, {} where there is no readable Zarr group."""
+        try:
+            return dict(zarr.open_group(store=kv_store(location(loc), read_only=True), mode="r", zarr_format=3,
+                                        use_consolidated=False).attrs)
+        except Exception:
+            return {}
+
+    @staticmethod
     def is_creating(loc) -> bool:
         """A root left by a build killed while creating (safe to delete and recreate)."""
-        try:
-            root = zarr.open_group(store=kv_store(location(loc), read_only=True), mode="r", zarr_format=3,
-                                   use_consolidated=False)
-            return bool(root.attrs.get(CREATING))
-        except Exception:
-            return False
+        return bool(Store._root_attrs(loc).get(CREATING))
 
     @staticmethod
     def is_ours(loc) -> bool:
         """Whether the location's root is a thinkjepa store, committed or half-made (its own header says
         so): the only thing --overwrite may delete."""
-        try:
-            root = zarr.open_group(store=kv_store(location(loc), read_only=True), mode="r", zarr_format=3,
-                                   use_consolidated=False)
-            attrs = root.attrs
-            return attrs.get("format") == FORMAT or bool(attrs.get(CREATING))
-        except Exception:
-            return False
+        attrs = Store._root_attrs(loc)
+        return attrs.get("format") == FORMAT or bool(attrs.get(CREATING))
 
     # ---- attributes and schema ----------------------------------------------------------
     @property
@@ -355,28 +354,25 @@ class Store:
         shards = sorted({int(i) // self.shard_samples for i in np.flatnonzero(done)})
         out = []
         for name in names:
-            arr = self._array(name)
-            per_chunk = (arr.shards or arr.chunks)[0]  # samples per stored object along axis 0
             stored = set(keys(self.kv, f"{name}/c/"))
-            for sh in shards:
-                lo, hi = self.shard_range(sh)
-                for obj in sorted({i // per_chunk for i in range(lo, hi)}):
-                    key = f"{name}/c/" + "/".join([str(obj)] + ["0"] * (arr.ndim - 1))
-                    if key not in stored:
-                        out.append((name, sh, key))
+            out += [(name, sh, key) for sh in shards for key in self._object_keys(name, sh) if key not in stored]
         return out
+
+    def _object_keys(self, name: str, shard: int) -> list[str]:
+        """The keys of the stored objects (shards, or chunks of unsharded arrays) holding one shard's rows."""
+        arr = self._array(name)
+        per_object = (arr.shards or arr.chunks)[0]  # samples per stored object along axis 0
+        lo, hi = self.shard_range(shard)
+        return [f"{name}/c/" + "/".join([str(obj)] + ["0"] * (arr.ndim - 1))
+                for obj in sorted({i // per_object for i in range(lo, hi)})]
 
     def drop_shard_object(self, name: str, shard: int) -> None:
         """Delete the stored object(s) of one shard of a sharded array before the shard is written whole:
         zarr's sharded writer reads an existing shard's index first, so a damaged or truncated one would
         make every rebuild of it fail ("checksum do not match")."""
-        arr = self._array(name)
-        if not arr.shards:
-            return
-        per = arr.shards[0]
-        lo, hi = self.shard_range(shard)
-        for obj in sorted({i // per for i in range(lo, hi)}):
-            sync(self.kv.delete(f"{name}/c/" + "/".join([str(obj)] + ["0"] * (arr.ndim - 1))))
+        if self._array(name).shards:
+            for key in self._object_keys(name, shard):
+                sync(self.kv.delete(key))
 
     def missing_text(self, name: str, shard: int, key: str) -> str:
         lo, hi = self.shard_range(shard)
