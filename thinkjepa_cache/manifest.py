@@ -234,12 +234,13 @@ def load_rows(pipe, root: Path | None, manifest: Path | None, simulate_ok: bool 
         else:
             raise UserError(f"dataset folder {root} not found; pass --root or set {pipe.root_env_var()} "
                             f"(get the data: {pipe.dataset.source})")
+    adapter = get_adapter(pipe.dataset.adapter)
+    adapter.resolve(pipe, root)
     if manifest is not None:
         return root, read_manifest(Path(manifest), root, extra_roots)
     default = root / "manifest.parquet"
     if default.is_file():
         return root, read_manifest(default, root, extra_roots)
-    adapter = get_adapter(pipe.dataset.adapter)
     rows = pipeline_splits(pipe, adapter, adapter.walk(root))
     return root, validate_rows(rows, str(root), root, extra_roots)
 

@@ -36,6 +36,11 @@ class DatasetSection:
     source: str = ""  # where to get the data, shown when the folder is missing
     targets: list[str] = field(default_factory=list)  # videos: numeric labels-table columns stored as targets/<name>
     unlabelled: bool = False  # videos: a clip with no label stores -1 (predict --videos; never trained on)
+    camera: str = ""  # lerobot: the video key read (default: the dataset's first)
+    action_key: str = "action"  # lerobot: the frame column stored as targets/actions
+    state_key: str = "observation.state"  # lerobot: stored as targets/state ("" = none)
+    action_dim: int = 0  # lerobot: filled from meta/info.json when the store is built
+    state_dim: int = 0
 
 
 @dataclass

@@ -74,6 +74,37 @@ def read_frames(path: str | os.PathLike, indices: np.ndarray) -> np.ndarray:
     return np.stack([got[i] for i in indices.tolist()])
 
 
+def read_at_times(path: str | os.PathLike, times: np.ndarray, tolerance: float) -> np.ndarray:
+    """RGB frames [len(times), H, W, 3] uint8 whose timestamps are within `tolerance` seconds of `times`
+    (a LeRobot video holds several episodes, addressed by time). Seeks to the first wanted time, decodes
+    on until the last; a time no frame matches is a SampleError naming the file and the time."""
+    times = np.asarray(times, dtype=np.float64)
+    lo, hi = float(times.min()), float(times.max())
+    got: dict[int, np.ndarray] = {}
+    t = 0.0
+
+    def failure(e: Exception) -> str:
+        return f"decode error near t={t:.3f}s: {type(e).__name__}: {e}"
+
+    with _video(path, failure) as (c, s):
+        if lo > tolerance and s.time_base is not None:
+            c.seek(int((lo - tolerance) / s.time_base), stream=s, backward=True, any_frame=False)
+        for frame in c.decode(s):
+            t = float(frame.time or 0.0)
+            if t > hi + tolerance:
+                break
+            near = np.flatnonzero(np.abs(times - t) <= tolerance)
+            if near.size:
+                img = frame.to_ndarray(format="rgb24")
+                for j in near.tolist():
+                    got.setdefault(j, img)
+    missing = [j for j in range(len(times)) if j not in got]
+    if missing:
+        raise SampleError(f"{path}: no frame within {tolerance:.4f}s of t={times[missing[0]]:.4f}s "
+                          f"(the episode's timestamps do not match its video; last frame decoded at t={t:.4f}s)")
+    return np.stack([got[j] for j in range(len(times))])
+
+
 def rgb_to_yuv420p(img: np.ndarray) -> np.ndarray:
     """[H, W, 3] uint8 RGB -> [H*3/2, W] planar yuv420p (BT.601, limited range, 2x2 chroma mean).
 

@@ -11,7 +11,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 
 
 def _register() -> None:
-    from . import build, import_release, manifest, prompt_baseline, simulate, store_tools  # noqa: F401  (commands attach to `app`)
+    from . import build, collect, import_release, manifest, prompt_baseline, simulate, store_tools  # noqa: F401  (commands attach to `app`)
 
 
 _register()

@@ -38,6 +38,7 @@ def manifest(
     if not root.is_dir():
         raise UserError(f"dataset folder {root} not found; pass --root or set {pipe.root_env_var()} ({pipe.dataset.source})")
     adapter = get_adapter(pipe.dataset.adapter)
+    adapter.resolve(pipe, root)
     sp = pipe.split
     ratios = check_split_ratios({"train": sp.train if train is None else train, "val": sp.val if val is None else val,
                                  "test": sp.test if test is None else test})

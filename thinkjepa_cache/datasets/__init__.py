@@ -15,11 +15,13 @@ from .bair import BAIRAdapter
 from .base import DatasetAdapter
 from .egodex import EgoDexAdapter
 from .egoexo4d import EgoExo4DAdapter
+from .lerobot import LeRobotAdapter
 from .physion import PhysionAdapter
 from .videos import VideosAdapter
 
 ADAPTERS: dict[str, type[DatasetAdapter]] = {"physion": PhysionAdapter, "egodex": EgoDexAdapter,
-                                             "egoexo4d": EgoExo4DAdapter, "bair": BAIRAdapter, "videos": VideosAdapter}
+                                             "egoexo4d": EgoExo4DAdapter, "bair": BAIRAdapter, "videos": VideosAdapter,
+                                             "lerobot": LeRobotAdapter}
 GROUP = "thinkjepa.datasets"
 
 

@@ -22,6 +22,17 @@ class DatasetAdapter:
     name = "base"
     split_by = "stratify"  # "group": whole groups go to one split; "preset": walk() sets test rows
     group_name = "group"  # what the manifest's group is, for `eval --by` (Physion: scenario, EgoDex: task)
+    pipe: Pipeline | None = None
+
+    def resolve(self, pipe: Pipeline, root: Path) -> None:
+        """Called once the dataset's folder is known, before `walk`: keep the pipeline, and fill in what the
+        dataset itself says (LeRobot: camera, action and state widths), in place, so the store records it."""
+        self.pipe = pipe
+
+    def pipeline(self) -> Pipeline:
+        if self.pipe is None:
+            raise RuntimeError(f"{type(self).__name__}.walk needs resolve(pipe, root) first")
+        return self.pipe
 
     def walk(self, root: Path) -> list[dict]:
         """Manifest rows (without split) for everything found under root."""

@@ -1,0 +1,47 @@
+"""`thinkjepa-cache collect`: record a Gymnasium environment's episodes as a LeRobot v3.0 dataset.
+
+The defaults are CollectOptions' (thinkjepa_cache/collect.py)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from ..collect import CollectOptions
+from ..errors import UserError
+from ..progress import progress_bar
+from . import app
+
+DEFAULT = CollectOptions()
+
+
+@app.command()
+def collect(
+    out: Path = typer.Option(..., "--out", help="Folder of the dataset (new, or a collection to resume or extend)."),
+    env: str = typer.Option(DEFAULT.env, help="Gymnasium environment id with image observations (or render_mode rgb_array)."),
+    episodes: int = typer.Option(DEFAULT.episodes, help="Episodes to record; episode e is reset with seed + e."),
+    policy: str = typer.Option(DEFAULT.policy, help="random, or module:callable, a factory (env, seed) -> policy(obs, info) -> action."),
+    action_repeat: int = typer.Option(DEFAULT.action_repeat, help="random: hold each drawn action this many steps."),
+    max_steps: int = typer.Option(DEFAULT.max_steps, help="Steps per episode at most (0: the env's own time limit)."),
+    seed: int = typer.Option(DEFAULT.seed, help="Seed of the resets and the policy: the same seed gives the same dataset."),
+    env_kwargs: str = typer.Option("{}", help="JSON object of keyword arguments for gymnasium.make."),
+    task: str = typer.Option(DEFAULT.task, help="The episodes' task string (default: the env's own)."),
+    no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
+) -> None:
+    """Record episodes (frames, actions, rewards, success, state) as a LeRobot v3.0 dataset; resumable."""
+    try:
+        kwargs = json.loads(env_kwargs)
+    except ValueError as e:
+        raise UserError(f"--env-kwargs: not JSON ({e})") from None
+    if not isinstance(kwargs, dict):
+        raise UserError("--env-kwargs: give a JSON object, e.g. '{\"size\": 64}'")
+    from ..collect import collect as run  # imports gymnasium and the physics engine
+
+    opts = CollectOptions(env=env, episodes=episodes, policy=policy, action_repeat=action_repeat, max_steps=max_steps,
+                          seed=seed, env_kwargs=kwargs, task=task)
+    with progress_bar("collect", episodes, not no_progress) as advance:
+        res = run(out, opts, progress=advance)
+    typer.echo(f"{out}: {res['episodes']} episodes ({res['resumed']} resumed), {res['frames']} frames, "
+               f"{res['successes']} reached the goal")
