@@ -112,6 +112,8 @@ class PusherEnv(gym.Env):
     # -- Gymnasium API ---------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        pb.resetSimulation(physicsClientId=self.client)  # no contact cache or solver state from the last episode
+        self._build()
         rng = self.np_random
         box = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(-math.pi, math.pi)])
         angle = rng.uniform(-math.pi, math.pi)

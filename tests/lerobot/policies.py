@@ -1,0 +1,71 @@
+"""Environments and policies the collect tests name with `--env` / `--policy module:callable`: a second,
+tiny Gymnasium env with image observations (a dot that moves), one without any, and a random policy
+that kills its own process once at a chosen episode and step (THINKJEPA_TEST_KILL_AT="episode,step")."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import gymnasium as gym
+import numpy as np
+
+
+class DotEnv(gym.Env):
+    """A white dot on a black 32x32 image, moved by the action; success when it reaches the centre."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
+
+    def __init__(self, render_mode=None):
+        self.observation_space = gym.spaces.Box(0, 255, (32, 32, 3), np.uint8)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.pos = np.zeros(2)
+
+    def _obs(self):
+        img = np.zeros((32, 32, 3), np.uint8)
+        y, x = np.clip(np.round(self.pos).astype(int), 0, 31)
+        img[max(y - 1, 0):y + 2, max(x - 1, 0):x + 2] = 255
+        return img
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.pos = self.np_random.uniform(0, 31, 2)
+        return self._obs(), {"state": self.pos.astype(np.float32)}
+
+    def step(self, action):
+        self.pos = np.clip(self.pos + 3 * np.asarray(action), 0, 31)
+        d = float(np.hypot(*(self.pos - 15.5)))
+        return self._obs(), -d, d < 2, False, {"state": self.pos.astype(np.float32), "is_success": d < 2}
+
+
+class VectorEnv(DotEnv):
+    """The same dynamics, with vector observations and no render: nothing to record as video."""
+
+    def __init__(self, render_mode=None):
+        super().__init__()
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+        self.render_mode = None
+
+    def _obs(self):
+        return self.pos.astype(np.float32)
+
+
+for name, cls in (("DotEnv", DotEnv), ("VectorEnv", VectorEnv)):
+    if f"thinkjepa-test/{name}-v0" not in gym.registry:
+        gym.register(id=f"thinkjepa-test/{name}-v0", entry_point=cls, max_episode_steps=20)
+
+
+def killer(env, seed):
+    """Uniform random actions from a generator of the seed; SIGKILLs this process at THINKJEPA_TEST_KILL_AT."""
+    rng = np.random.default_rng(seed)
+    at = os.environ.get("THINKJEPA_TEST_KILL_AT")
+    episode, step = (int(x) for x in at.split(",")) if at else (-1, -1)
+    count = {"t": 0}
+
+    def policy(obs, info):
+        if seed == episode and count["t"] == step:
+            os.kill(os.getpid(), signal.SIGKILL)
+        count["t"] += 1
+        return rng.uniform(env.action_space.low, env.action_space.high)
+
+    return policy
