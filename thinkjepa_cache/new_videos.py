@@ -35,23 +35,26 @@ def video_rows(paths: list[Path]) -> tuple[Path, list[dict]]:
     return root, [{**r, "split": "test"} for r in rows]
 
 
-def build_videos_store(header: StoreHeader, paths: list[Path], models: str | None, device: str, out: Path,
-                       decode_workers: int = 0) -> tuple[str, int, dict[int, str]]:
-    """Build `out` from the clips with `header`'s recorded pipeline (its sampling, models section,
-    layers, prompt) and models; returns (store, samples committed, failures)."""
-    import torch
-
-    from .build import Models, pick_dtype, run_build
-    from .devices import pick_device
-    from .encoders.resolve import check_available, resolve_models
-    from .manifest import validate_rows
-
+def videos_pipeline(header: StoreHeader):
+    """The pipeline that built `header`'s store, reading clips with the videos adapter instead."""
     pipe = header.pipeline
     if pipe is None:
         raise UserError("--videos: the run's store records no pipeline (a synthetic store); build one with "
                         "`thinkjepa-cache build` to predict from videos")
-    pipe = replace(pipe, dataset=replace(pipe.dataset, name="videos", adapter="videos", targets=[], unlabelled=True,
+    return replace(pipe, dataset=replace(pipe.dataset, name="videos", adapter="videos", targets=[], unlabelled=True,
                                          simulate_if_missing=False))
+
+
+def recorded_models(header: StoreHeader, models: str | None, device: str):
+    """The frozen encoders that built `header`'s store, loaded once (models paper | tiny | DIR); other
+    weights than the recorded ones are one line."""
+    import torch
+
+    from .build import Models, pick_dtype
+    from .devices import pick_device
+    from .encoders.resolve import check_available, resolve_models
+
+    pipe = videos_pipeline(header)
     choice = resolve_models(pipe, models)
     check_available(choice)
     dev = pick_device(device)
@@ -63,6 +66,19 @@ def build_videos_store(header: StoreHeader, paths: list[Path], models: str | Non
         if now[role] != recorded.get(role):
             raise UserError(f"--videos: the run's store was built with {role} {recorded.get(role)}, --models gives "
                             f"{now[role]}; pass the models that built it (--models paper, tiny or DIR)")
+    return loaded
+
+
+def build_videos_store(header: StoreHeader, paths: list[Path], models, device: str, out: Path,
+                       decode_workers: int = 0) -> tuple[str, int, dict[int, str]]:
+    """Build `out` from the clips with `header`'s recorded pipeline (its sampling, models section,
+    layers, prompt) and models (a name, or Models already loaded by `recorded_models`); returns
+    (store, samples committed, failures)."""
+    from .build import Models, run_build
+    from .manifest import validate_rows
+
+    pipe = videos_pipeline(header)
+    loaded = models if isinstance(models, Models) else recorded_models(header, models, device)
     root, rows = video_rows(paths)
     rows = validate_rows(rows, str(root), root)
     res = run_build(pipe, rows, root, str(out), loaded, decode_workers=decode_workers)

@@ -49,6 +49,28 @@ class Run:
             yield to_device(batch, self.device)
 
 
+    def planner(self, low, high, solver: str = "cem", models: str | None = None, cost: str = "l1", execute: int = 1,
+                seed: int = 0, task: str = "", **solver_options):
+        """A closed-loop planner over this rollout run (docs/planning.md): `act(frames, actions, goal_image)`
+        takes the observations so far ([H, W, 3] uint8 each, the last the current one), the actions executed
+        so far and the goal image, and returns the next `execute` actions [execute, A] within [low, high].
+        solver_options: horizon, samples, iterations, elites (SolverOptions)."""
+        import numpy as np
+
+        from .planning import LatentWorld, Planner, SolverOptions, get_solver
+
+        world = LatentWorld(self, models=models, cost=cost)
+        low, high = np.asarray(low, np.float32).reshape(-1), np.asarray(high, np.float32).reshape(-1)
+        if low.shape != (world.action_dim,) or high.shape != low.shape:
+            from thinkjepa_cache.errors import UserError
+
+            raise UserError(f"action bounds of shape {low.shape}; the run's actions have {world.action_dim} values")
+        world.task_text = task
+        opts = SolverOptions(**solver_options)
+        world.check_horizon(opts.horizon)
+        return Planner(world, get_solver(solver, opts), low, high, execute=execute, seed=seed)
+
+
 def load_run(path: str | Path, checkpoint: str | None = None, store: str | None = None, device: str = "cpu") -> Run:
     """A run folder written by `fit` (or `import-release`): checkpoint best | last (default: its --select)."""
     from thinkjepa_cache.devices import pick_device

@@ -50,7 +50,18 @@ class VectorEnv(DotEnv):
         return self.pos.astype(np.float32)
 
 
-for name, cls in (("DotEnv", DotEnv), ("VectorEnv", VectorEnv)):
+class WideDotEnv(DotEnv):
+    """The dot env with a third action value (ignored): an action size other than the pusher's."""
+
+    def __init__(self, render_mode=None):
+        super().__init__()
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+
+    def step(self, action):
+        return super().step(np.asarray(action)[:2])
+
+
+for name, cls in (("DotEnv", DotEnv), ("VectorEnv", VectorEnv), ("WideDotEnv", WideDotEnv)):
     if f"thinkjepa-test/{name}-v0" not in gym.registry:
         gym.register(id=f"thinkjepa-test/{name}-v0", entry_point=cls, max_episode_steps=20)
 

@@ -11,7 +11,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 
 
 def _register() -> None:
-    from . import evaluate, fit, grid, import_release, predict, render, rollout, slurm, tabulate  # noqa: F401  (commands attach to `app`)
+    from . import evaluate, fit, grid, import_release, plan, predict, render, rollout, slurm, tabulate  # noqa: F401  (commands attach to `app`)
 
 
 _register()

@@ -1,0 +1,125 @@
+"""Planning in closed loop (docs/planning.md): with the env's simulator as the model the MPC loop reaches
+the goal on nearly every seeded episode where random actions do not; a run trained on collected episodes
+plans through the CLI and the Python API with each solver; what cannot be planned is one line, first."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import run_main
+from datautil import small_pipeline
+from thinkjepa_cache.collect import CollectOptions, collect, make_env
+from thinkjepa_train.planning import OracleWorld, SolverOptions, plan_episodes
+
+pytestmark = pytest.mark.integration
+SEEDS = 4
+
+
+def cli(main, *args) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+
+        class Capture:
+            def readouterr(self):
+                return type("R", (), {"out": out.getvalue(), "err": err.getvalue()})()
+
+        return run_main(main, [str(a) for a in args], Capture())
+
+
+def train(*args):
+    from thinkjepa_train.cli import main
+
+    return cli(main, *args)
+
+
+def test_with_the_simulator_as_the_model_mpc_reaches_the_goal_and_random_does_not():
+    env = make_env("thinkjepa/Pusher-v0")
+    opts = SolverOptions(horizon=5, samples=24, iterations=2, elites=4)
+    oracle = plan_episodes(env, OracleWorld(env), "cem", opts, SEEDS, seed=100, max_steps=30, execute=1)
+    rand = plan_episodes(env, None, "cem", opts, SEEDS, seed=100, max_steps=30, execute=1)
+    env.close()
+    won = [e["success"] for e in oracle["episodes"]]
+    assert sum(won) >= SEEDS - 1, oracle["summary"]
+    assert sum(e["success"] for e in rand["episodes"]) <= 1, rand["summary"]
+    assert oracle["summary"]["final_distance"]["mean"] < rand["summary"]["final_distance"]["mean"]
+    for e in oracle["episodes"]:
+        assert e["seconds_per_step"]["search"] > 0 and len(e["true"]) >= 2
+
+
+@pytest.fixture(scope="module")
+def pusher_run(tmp_path_factory, tiny_models):
+    """A rollout run (tiny models, a small predictor) on 8 collected pusher episodes."""
+    from thinkjepa_cache.cli import main as cache_main
+
+    tmp = tmp_path_factory.mktemp("planning")
+    collect(tmp / "data", CollectOptions(episodes=8, max_steps=24, action_repeat=3, seed=0))
+    code, out, err = cli(cache_main, "build", "--dataset", small_pipeline(tmp, "pusher", {"max_enc_tokens = 512": "max_enc_tokens = 256"}),
+                         "--root", tmp / "data", "--store", tmp / "s.zarr", "--no-progress", "--decode-workers", "0")
+    assert code == 0, out + err
+    code, _, err = train("fit", "--store", tmp / "s.zarr", "--out", tmp / "run", "--epochs", 2, "--dim", 32, "--depth", 1,
+                         "--heads", 2, "--no-progress")
+    assert code == 0, err
+    return tmp / "run"
+
+
+@pytest.mark.parametrize("solver", ["cem", "mppi", "gd"])
+def test_a_trained_run_plans_in_closed_loop(pusher_run, tmp_path, solver):
+    out = tmp_path / "plan"
+    code, stdout, err = train("plan", "--run", pusher_run, "--episodes", 1, "--max-steps", 3, "--solver", solver,
+                              "--horizon", 8, "--samples", 8, "--iterations", 2, "--elites", 2, "--models", "tiny",
+                              "--out", out, "--seed", 3)
+    assert code == 0, err
+    res = json.loads((out / "plan.json").read_text())
+    ep = res["episodes"][0]
+    assert res["solver"] == solver and ep["steps"] == 3 and len(ep["latent"]) == 4  # before each step, and at the end
+    assert ep["final_latent_distance"] == ep["latent"][-1] and ep["final_latent_distance"] > 0
+    assert all(ep["seconds_per_step"][k] > 0 for k in ("encode", "search", "predictor", "env"))
+    assert (out / "latent-cost.png").is_file() and (out / "episode-000.mp4").is_file()
+    assert "success 0.00 ± 0.00 over 1 episodes" in stdout or "success 1.00" in stdout
+
+
+def test_the_python_planner_acts_within_the_bounds(pusher_run):
+    from thinkjepa_train.api import load_run
+
+    run = load_run(pusher_run)
+    planner = run.planner(low=[-1, -1], high=[1, 1], models="tiny", horizon=8, samples=8, iterations=1, elites=2,
+                          execute=2, task="push the red box onto the green goal")
+    env = make_env("thinkjepa/Pusher-v0")
+    obs, info = env.reset(seed=0)
+    actions = planner.act([obs], [], info["goal_image"])
+    env.close()
+    assert actions.shape == (2, 2) and np.abs(actions).max() <= 1.0
+    # the VLM and the context see only the observations given: a different history changes the plan's input
+    first = planner.world.context["past"].clone()
+    planner.act([obs, np.zeros_like(obs)], [actions[0]], info["goal_image"])
+    assert not np.array_equal(first.numpy(), planner.world.context["past"].numpy())
+
+
+def test_what_cannot_be_planned_is_one_line_before_any_work(pusher_run, tmp_path):
+    from thinkjepa_train.synthetic import write_synthetic_store
+
+    sys.path.insert(0, str(Path(__file__).parent / "lerobot"))
+    try:
+        for env_id, needle in (("policies:thinkjepa-test/VectorEnv-v0", "neither its observations nor render() are RGB images"),
+                               ("policies:thinkjepa-test/WideDotEnv-v0", "the env's actions are (3,), the run's 2 per frame")):
+            code, _, err = train("plan", "--run", pusher_run, "--env", env_id, "--models", "tiny", "--out", tmp_path / "x",
+                                 "--episodes", 1)
+            assert code == 2 and needle in err and err.strip().count("\n") == 0, err
+            assert not (tmp_path / "x").exists()
+    finally:
+        sys.path.remove(str(Path(__file__).parent / "lerobot"))
+    syn = write_synthetic_store(tmp_path / "syn.zarr")
+    code, _, err = train("fit", "--store", syn, "--out", tmp_path / "contact", "--epochs", 1, "--dim", 32, "--depth", 1,
+                         "--heads", 2, "--no-progress")
+    assert code == 0, err
+    code, _, err = train("plan", "--run", tmp_path / "contact", "--out", tmp_path / "y", "--episodes", 1)
+    assert code == 2 and "planning needs an action-conditioned rollout run" in err, err
+    code, _, err = train("plan", "--run", pusher_run, "--models", "tiny", "--horizon", 6, "--out", tmp_path / "z")
+    assert code == 2 and "--horizon 6: the run predicts blocks of 4 frames" in err, err

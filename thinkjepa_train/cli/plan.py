@@ -1,0 +1,72 @@
+"""`plan`: closed-loop control toward a goal with a trained rollout run (or a baseline), in an environment."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ..planning.solvers import SolverOptions
+from . import app
+
+DEFAULT = SolverOptions()
+
+
+@app.command()
+def plan(
+    out: Path = typer.Option(..., "--out", help="Folder for plan.json, latent-cost.png and one mp4 per episode."),
+    run: Optional[Path] = typer.Option(None, "--run", help="A trained rollout run (fit --task rollout on a LeRobot store)."),
+    baseline: str = typer.Option("", help="Instead of a run: oracle (the env's own simulator as the model) or random."),
+    env: str = typer.Option("thinkjepa/Pusher-v0", help="Gymnasium environment id with image observations and a goal image."),
+    env_kwargs: str = typer.Option("{}", help="JSON object of keyword arguments for gymnasium.make."),
+    episodes: int = typer.Option(4, help="Episodes, seeded seed, seed+1, ..."),
+    seed: int = typer.Option(0, help="Seed of the first episode's reset and of the solver."),
+    max_steps: int = typer.Option(30, help="Environment steps per episode at most."),
+    solver: str = typer.Option("cem", help="cem | mppi | gd."),
+    horizon: int = typer.Option(DEFAULT.horizon, help="Planned steps (a multiple of the run's rollout block)."),
+    samples: int = typer.Option(DEFAULT.samples, help="Candidate sequences per iteration (gd: sequences optimised)."),
+    iterations: int = typer.Option(DEFAULT.iterations, help="Solver iterations per control step."),
+    elites: int = typer.Option(DEFAULT.elites, help="cem: candidates kept to refit the distribution."),
+    execute: int = typer.Option(1, help="Actions executed per plan before replanning."),
+    cost: str = typer.Option("l1", help="Latent cost: l1 (V-JEPA 2-AC's) or l2."),
+    models: Optional[str] = typer.Option(None, help="paper | tiny | DIR: the encoders that built the run's store."),
+    checkpoint: Optional[str] = typer.Option(None, help="best | last (default: the run's --select)."),
+    device: str = typer.Option("auto", help="auto | cpu | cuda[:N] | mps."),
+    no_video: bool = typer.Option(False, "--no-video", help="No mp4 per episode."),
+) -> None:
+    """Model-predictive control: encode the observed block and the goal, search actions with the predictor
+    in latent space, execute, repeat -> plan.json (per episode and mean ± std), latent-cost.png, mp4s."""
+    from thinkjepa_cache.collect import make_env
+    from thinkjepa_cache.errors import UserError
+
+    from ..planning import make_world, plan_episodes
+    from ..planning.solvers import get_solver
+
+    opts = SolverOptions(horizon=horizon, samples=samples, iterations=iterations, elites=elites)
+    get_solver(solver, opts)  # bad solver options: one line, before anything is loaded
+    if execute < 1 or execute > horizon or episodes < 1 or max_steps < 1:
+        raise UserError("--execute must be in 1..--horizon, --episodes and --max-steps >= 1")
+    if run is not None and baseline:
+        raise UserError("give --run or --baseline, not both")
+    try:
+        kwargs = json.loads(env_kwargs)
+    except ValueError as e:
+        raise UserError(f"--env-kwargs: not JSON ({e})") from None
+    opened = None
+    if run is not None:
+        from ..api import load_run
+
+        opened = load_run(run, checkpoint, device=device)
+    environment = make_env(env, kwargs)
+    try:
+        world = make_world(environment, opened, baseline, models, cost)
+        res = plan_episodes(environment, world, solver, opts, episodes, seed, max_steps, execute, out,
+                            video=not no_video, echo=typer.echo)
+    finally:
+        environment.close()
+    s = res["summary"]
+    typer.echo(f"{out}: success {s['success']['mean']:.2f} ± {s['success']['std']:.2f} over {episodes} episodes, "
+               f"final distance {s['final_distance']['mean']:.3f} ± {s['final_distance']['std']:.3f}; "
+               f"seconds per control step: " + ", ".join(f"{k} {v:.3f}" for k, v in s["seconds_per_step"].items() if v))

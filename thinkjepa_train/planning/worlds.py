@@ -1,0 +1,177 @@
+"""What a planner searches with: a trained rollout run in latent space, or the environment's own simulator.
+
+Both take the observation history and the goal (`observe`), then score candidate action sequences
+[N, H, A] (`cost`, lower is better), in chunks so memory stays bounded whatever N is."""
+
+from __future__ import annotations
+
+import copy
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.store import Store
+
+from ..loop import autocast
+
+CHUNK = 256  # candidates per predictor call: memory grows with this, not with --samples
+
+
+def l1_cost(pred: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """V-JEPA 2-AC's cost: mean absolute difference over tokens and dims. [N, P, D], [P, D] -> [N]."""
+    return (pred - goal).abs().mean((1, 2))
+
+
+def l2_cost(pred: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    return (pred - goal).pow(2).mean((1, 2)).sqrt()
+
+
+COSTS = {"l1": l1_cost, "l2": l2_cost}
+
+
+class LatentWorld:
+    """A trained rollout run: the observed block and the goal encoded by stage one's encoders (the run's
+    store's protocol), candidates rolled out by the predictor, scored by latent distance to the goal."""
+
+    def __init__(self, run, models: str | None = None, cost: str = "l1", chunk: int = CHUNK):
+        from thinkjepa_cache.new_videos import recorded_models
+
+        if run.data.task.name != "rollout":
+            raise UserError(f"{run.path}: a {run.data.task.name} run; planning needs an action-conditioned rollout run "
+                            "(fit --task rollout on a store with targets/actions)")
+        if cost not in COSTS:
+            raise UserError(f"--cost must be one of {', '.join(COSTS)}, got {cost!r}")
+        self.run, self.cost_fn, self.chunk = run, COSTS[cost], chunk
+        self.pipe = run.data.header.pipeline
+        if self.pipe is None or self.pipe.dataset.adapter != "lerobot":
+            raise UserError(f"{run.path}: its store was not built from a LeRobot dataset, so live observations cannot "
+                            "be encoded with its protocol; plan with a run trained on collected episodes")
+        lay = run.data.layout
+        self.tp, self.tf, self.f = lay.past_steps, lay.future_steps, lay.frames_per_step
+        self.action_dim = lay.action_dim // self.f  # per frame
+        self.window = self.pipe.sampling.past_frames + self.pipe.sampling.future_frames
+        self.models = recorded_models(run.data.header, models, str(run.device))
+        self.fps = int(round(float(Store.open(run.data.path).read("meta/fps", 0))))  # the dataset's frame rate
+        self.task_text = ""  # the episode's task string for the VLM prompt (the env's, set by check_env)
+        self.context: dict | None = None
+        self.timings: dict[str, float] = {}
+
+    def check_env(self, env) -> None:
+        self.task_text = getattr(env.unwrapped, "task", "")
+        shape = env.action_space.shape
+        if len(shape) != 1 or shape[0] != self.action_dim:
+            raise UserError(f"the env's actions are {tuple(shape)}, the run's {self.action_dim} per frame "
+                            f"({self.run.path}); plan in the env the run's data came from")
+
+    def check_horizon(self, horizon: int) -> None:
+        if horizon % (self.tf * self.f):
+            raise UserError(f"--horizon {horizon}: the run predicts blocks of {self.tf * self.f} frames; "
+                            "give a multiple of it")
+
+    def _encode(self, clips: list[np.ndarray], actions: list[np.ndarray]) -> list[dict]:
+        from thinkjepa_cache.observe import build_clip_store, clip_episode
+
+        from ..data import StoreData
+
+        eps = [clip_episode(c, a, self.pipe.dataset.state_dim, self.task_text) for c, a in zip(clips, actions)]
+        with tempfile.TemporaryDirectory(prefix="thinkjepa-plan-") as tmp:
+            loc = build_clip_store(self.pipe, self.models, eps, self.fps, Path(tmp))
+            cfg = copy.copy(self.run.config)
+            cfg.store = loc
+            data = StoreData(cfg)
+            if data.layout.to_dict() != self.run.data.layout.to_dict():
+                raise AssertionError("the observation store's layout differs from the run's")
+            ds = data.dataset("all")
+            return [ds[k] for k in range(len(ds))]
+
+    def observe(self, frames: list[np.ndarray], actions: list[np.ndarray], goal_image: np.ndarray) -> None:
+        """frames: every observation so far (the last is the current one); actions: those executed so far."""
+        t0 = time.perf_counter()
+        need = self.pipe.sampling.past_frames
+        seen = list(frames[-need:])
+        seen = [seen[0]] * (need - len(seen)) + seen  # the episode's start held still before it began
+        done = [np.asarray(a, np.float32) for a in actions[-(need - 1):]] if need > 1 else []
+        done = [np.zeros(self.action_dim, np.float32)] * (need - 1 - len(done)) + done
+        filler = [seen[-1]] * (self.window - need)  # the future window is never seen: the last frame held
+        clip = np.stack(seen + filler)
+        goal = np.stack([goal_image] * self.window)
+        pad = np.zeros((self.window, self.action_dim), np.float32)
+        obs_item, goal_item = self._encode([clip, goal], [pad, pad])
+        self.context = {k: v.float() if v.is_floating_point() else v  # stored bf16 -> float32, as to_device does
+                        for k, v in obs_item.items() if k not in ("future", "actions", "index")}
+        self.executed = torch.from_numpy(np.stack(done)) if done else torch.zeros(0, self.action_dim)  # [tp*f - 1, A]
+        self.goal = goal_item["past"][-1].float()  # [P, D]: the goal's latent at the last context step
+        self.timings["encode"] = self.timings.get("encode", 0.0) + time.perf_counter() - t0
+
+    def _batch(self, cand: torch.Tensor) -> dict:
+        n = cand.shape[0]
+        pad = cand[:, -1:]  # the action at the last predicted frame: an input the prediction cannot depend on
+        acts = torch.cat([self.executed.to(cand.dtype).expand(n, -1, -1), cand, pad], dim=1)  # [N, tp*f + H, A]
+        acts = acts.reshape(n, -1, self.f * self.action_dim)  # [N, steps, f*A]
+        b = {k: v.expand(n, *v.shape) if torch.is_tensor(v) else v for k, v in self.context.items()}
+        dev = self.run.device
+        return {**{k: v.to(dev) for k, v in b.items()}, "actions": acts.to(dev)}
+
+    def predict(self, cand: torch.Tensor) -> torch.Tensor:
+        """The predicted latents [N, H/f, P, D] of candidate sequences [N, H, A]."""
+        model = self.run.model
+        blocks = cand.shape[1] // (self.tf * self.f)
+        out = []
+        for lo in range(0, cand.shape[0], self.chunk):
+            batch = self._batch(cand[lo:lo + self.chunk])
+            with autocast(self.run.device, self.run.config):
+                out.append(type(model).rollout.__wrapped__(model, batch, blocks)["future_hat"].float())  # grad for gd
+        return torch.cat(out)
+
+    def cost(self, cand: torch.Tensor) -> torch.Tensor:
+        t0 = time.perf_counter()
+        pred = self.predict(cand)  # [N, S, P, D]
+        c = self.cost_fn(pred[:, -1], self.goal.to(pred.device)).cpu()
+        self.timings["predictor"] = self.timings.get("predictor", 0.0) + time.perf_counter() - t0
+        return c
+
+    def distance(self) -> float:
+        """The current observation's latent distance to the goal (the cost at no action)."""
+        return float(self.cost_fn(self.context["past"][-1:].float(), self.goal)[0])
+
+
+class OracleWorld:
+    """The environment's own simulator as the model (snapshots from `get_state` / `set_state`): checks the
+    MPC loop apart from learning. Cost: the box's distance to the goal after the sequence, plus a small
+    pull of the pusher toward the box, so sequences that do not touch it still rank."""
+
+    def __init__(self, env):
+        u = env.unwrapped
+        for need in ("get_state", "set_state", "advance", "goal_distance_now"):
+            if not hasattr(u, need):
+                raise UserError(f"--model oracle needs an env with {need}() (our thinkjepa/Pusher-v0 has it)")
+        self.env, self.timings = u, {}
+
+    def check_env(self, env) -> None:
+        return None
+
+    def check_horizon(self, horizon: int) -> None:
+        return None
+
+    def observe(self, frames, actions, goal_image) -> None:
+        self.snapshot = self.env.get_state()
+
+    def cost(self, cand: torch.Tensor) -> torch.Tensor:
+        t0 = time.perf_counter()
+        out = []
+        for seq in cand.detach().cpu().numpy():
+            self.env.set_state(self.snapshot)
+            for a in seq:
+                self.env.advance(a)
+            s = self.env.state()
+            out.append(self.env.goal_distance_now() + 0.1 * float(np.hypot(*(s[:2] - s[2:4]))))
+        self.env.set_state(self.snapshot)
+        self.timings["predictor"] = self.timings.get("predictor", 0.0) + time.perf_counter() - t0
+        return torch.tensor(out)
+
+    def distance(self) -> float:
+        return self.env.goal_distance_now()
