@@ -24,13 +24,16 @@ def main() -> None:
     from thinkjepa_cache.collect import make_env
     from thinkjepa_train.api import load_run
     from thinkjepa_train.loop import to_device
-    from thinkjepa_train.planning import LatentWorld, SolverOptions, get_solver
+    from thinkjepa_train.planning.options import SolverOptions
+    from thinkjepa_train.planning.solvers import get_solver
+    from thinkjepa_train.planning.worlds import LatentWorld
 
     run = load_run(args.run, device=args.device)
     world = LatentWorld(run, models=args.models)
     env = make_env("thinkjepa/Pusher-v0")
     world.check_env(env)
     obs, info = env.reset(seed=0)
+    world.observe([obs], [], info["goal_image"])  # loads the encoders: not part of a control step
     t0 = time.perf_counter()
     world.observe([obs], [], info["goal_image"])
     encode = time.perf_counter() - t0

@@ -82,6 +82,21 @@ def run_main(main, args: list[str], capsys) -> tuple[int, str, str]:
     return code, out.out, out.err
 
 
+def run_captured(main, args) -> tuple[int, str, str]:
+    """run_main with the output captured by redirection, for module-scoped fixtures (they cannot use capsys)."""
+    import contextlib
+    import io
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+
+        class Capture:  # run_main's capsys: the text written so far
+            def readouterr(self):
+                return type("R", (), {"out": out.getvalue(), "err": err.getvalue()})()
+
+        return run_main(main, [str(a) for a in args], Capture())
+
+
 @pytest.fixture
 def cache_cli(capsys):
     from thinkjepa_cache.cli import main

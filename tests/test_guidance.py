@@ -13,7 +13,7 @@ import json
 import pytest
 import torch
 
-from conftest import run_main
+from conftest import run_captured
 from thinkjepa_train.config import TrainConfig
 from thinkjepa_train.loop import evaluate, fit, load_run
 
@@ -46,19 +46,9 @@ def cue_store(tmp_path_factory, pipe, tiny_models):
 
 def cli(*args) -> tuple[int, str, str]:
     """thinkjepa-train in-process, its output captured (module-scoped fixtures cannot use capsys)."""
-    import contextlib
-    import io
-
     from thinkjepa_train.cli import main
 
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-
-        class Capture:  # run_main's capsys: the text written so far
-            def readouterr(self):
-                return type("R", (), {"out": out.getvalue(), "err": err.getvalue()})()
-
-        return run_main(main, [str(a) for a in args], Capture())
+    return run_captured(main, args)
 
 
 @pytest.fixture(scope="module")

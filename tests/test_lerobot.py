@@ -7,8 +7,6 @@ pins versions that cannot share an environment with ours (docs/dependencies.md).
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import os
 import subprocess
@@ -27,7 +25,7 @@ from thinkjepa_cache.pipeline import load_pipeline_file
 from thinkjepa_cache.store import Store
 from thinkjepa_cache.video import write_mp4
 
-from conftest import run_main
+from conftest import run_captured
 from datautil import small_pipeline
 
 pytestmark = pytest.mark.integration
@@ -52,28 +50,16 @@ def decoded(path: Path) -> tuple[np.ndarray, np.ndarray]:
         return np.stack([f.to_ndarray(format="rgb24") for f in frames]), np.array([float(f.time) for f in frames])
 
 
-def captured(main, args) -> tuple[int, str, str]:
-    """A console script in-process, its output captured by redirection (the fixtures here share no capsys)."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-
-        class Capture:  # run_main's capsys: the text written so far
-            def readouterr(self):
-                return type("R", (), {"out": out.getvalue(), "err": err.getvalue()})()
-
-        return run_main(main, [str(a) for a in args], Capture())
-
-
 def cache(*args):
     from thinkjepa_cache.cli import main
 
-    return captured(main, args)
+    return run_captured(main, args)
 
 
 def train(*args):
     from thinkjepa_train.cli import main
 
-    return captured(main, args)
+    return run_captured(main, args)
 
 
 def pusher_pipeline(tmp: Path, **edits) -> Path:

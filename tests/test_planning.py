@@ -4,8 +4,6 @@ plans through the CLI and the Python API with each solver; what cannot be planne
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import sys
 from pathlib import Path
@@ -13,24 +11,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import run_main
+from conftest import run_captured
 from datautil import small_pipeline
 from thinkjepa_cache.collect import CollectOptions, collect, make_env
-from thinkjepa_train.planning import OracleWorld, SolverOptions, plan_episodes
+from thinkjepa_train.planning.experiment import plan_episodes
+from thinkjepa_train.planning.options import SolverOptions
+from thinkjepa_train.planning.worlds import OracleWorld
 
 pytestmark = pytest.mark.integration
 SEEDS = 4
 
 
 def cli(main, *args) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-
-        class Capture:
-            def readouterr(self):
-                return type("R", (), {"out": out.getvalue(), "err": err.getvalue()})()
-
-        return run_main(main, [str(a) for a in args], Capture())
+    return run_captured(main, args)
 
 
 def train(*args):
@@ -108,7 +101,8 @@ def test_what_cannot_be_planned_is_one_line_before_any_work(pusher_run, tmp_path
     sys.path.insert(0, str(Path(__file__).parent / "lerobot"))
     try:
         for env_id, needle in (("policies:thinkjepa-test/VectorEnv-v0", "neither its observations nor render() are RGB images"),
-                               ("policies:thinkjepa-test/WideDotEnv-v0", "the env's actions are (3,), the run's 2 per frame")):
+                               ("policies:thinkjepa-test/WideDotEnv-v0", "the env's actions are (3,), the run's 2 per frame"),
+                               ("policies:thinkjepa-test/DotEnv-v0", "reset() gives no info['goal_image'] to plan toward")):
             code, _, err = train("plan", "--run", pusher_run, "--env", env_id, "--models", "tiny", "--out", tmp_path / "x",
                                  "--episodes", 1)
             assert code == 2 and needle in err and err.strip().count("\n") == 0, err

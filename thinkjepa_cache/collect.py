@@ -36,6 +36,17 @@ class CollectOptions:
     task: str = ""  # the episodes' task string (LeRobot's language instruction); default: the env's own
 
 
+def parse_env_kwargs(text: str) -> dict:
+    """--env-kwargs: a JSON object for gymnasium.make; anything else is one line."""
+    try:
+        kwargs = json.loads(text)
+    except ValueError as e:
+        raise UserError(f"--env-kwargs: not JSON ({e})") from None
+    if not isinstance(kwargs, dict):
+        raise UserError("--env-kwargs: give a JSON object, e.g. '{\"size\": 64}'")
+    return kwargs
+
+
 def make_env(env_id: str, env_kwargs: dict | None = None):
     """gymnasium.make with our environments registered; an unknown id or bad kwargs is one line."""
     import gymnasium as gym

@@ -57,7 +57,10 @@ class Run:
         solver_options: horizon, samples, iterations, elites (SolverOptions)."""
         import numpy as np
 
-        from .planning import LatentWorld, Planner, SolverOptions, get_solver
+        from .planning.mpc import Planner
+        from .planning.options import SolverOptions
+        from .planning.solvers import get_solver
+        from .planning.worlds import LatentWorld
 
         world = LatentWorld(self, models=models, cost=cost)
         low, high = np.asarray(low, np.float32).reshape(-1), np.asarray(high, np.float32).reshape(-1)

@@ -4,13 +4,11 @@ The defaults are CollectOptions' (thinkjepa_cache/collect.py)."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import typer
 
 from ..collect import CollectOptions
-from ..errors import UserError
 from ..progress import progress_bar
 from . import app
 
@@ -31,13 +29,9 @@ def collect(
     no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
 ) -> None:
     """Record episodes (frames, actions, rewards, success, state) as a LeRobot v3.0 dataset; resumable."""
-    try:
-        kwargs = json.loads(env_kwargs)
-    except ValueError as e:
-        raise UserError(f"--env-kwargs: not JSON ({e})") from None
-    if not isinstance(kwargs, dict):
-        raise UserError("--env-kwargs: give a JSON object, e.g. '{\"size\": 64}'")
-    from ..collect import collect as run  # imports gymnasium and the physics engine
+    from ..collect import collect as run, parse_env_kwargs
+
+    kwargs = parse_env_kwargs(env_kwargs)
 
     opts = CollectOptions(env=env, episodes=episodes, policy=policy, action_repeat=action_repeat, max_steps=max_steps,
                           seed=seed, env_kwargs=kwargs, task=task)

@@ -155,12 +155,13 @@ class LeRobotAdapter(DatasetAdapter):
     name = "lerobot"
     split_by = "group"  # whole episodes; "table" when the dataset names its own splits
     group_name = "episode"
+    meta: LeRobotMeta | None = None
 
     def resolve(self, pipe: Pipeline, root: Path) -> None:
         """Fill the pipeline's dataset section from info.json: the camera (default the first video key) and
         the action and state widths, so the store's target shapes are known before any sample is read."""
         super().resolve(pipe, root)
-        meta = LeRobotMeta(root)
+        meta = self.meta = LeRobotMeta(root)  # walk reads it again only for another folder
         d = pipe.dataset
         info = root / "meta" / "info.json"
         if not meta.video_keys:
@@ -181,7 +182,7 @@ class LeRobotAdapter(DatasetAdapter):
 
     def walk(self, root: Path) -> list[dict]:
         pipe = self.pipeline()
-        meta = LeRobotMeta(root)
+        meta = self.meta if self.meta is not None and self.meta.root == Path(root) else LeRobotMeta(root)
         window = pipe.sampling.past_frames + pipe.sampling.future_frames
         splits = meta.own_splits()
         self.split_by = "table" if splits else "group"

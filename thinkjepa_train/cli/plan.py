@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-from ..planning.solvers import SolverOptions
+from ..planning.options import SolverOptions
 from . import app
 
 DEFAULT = SolverOptions()
@@ -38,10 +37,10 @@ def plan(
 ) -> None:
     """Model-predictive control: encode the observed block and the goal, search actions with the predictor
     in latent space, execute, repeat -> plan.json (per episode and mean ± std), latent-cost.png, mp4s."""
-    from thinkjepa_cache.collect import make_env
+    from thinkjepa_cache.collect import make_env, parse_env_kwargs
     from thinkjepa_cache.errors import UserError
 
-    from ..planning import make_world, plan_episodes
+    from ..planning.experiment import make_world, plan_episodes
     from ..planning.solvers import get_solver
 
     opts = SolverOptions(horizon=horizon, samples=samples, iterations=iterations, elites=elites)
@@ -50,10 +49,7 @@ def plan(
         raise UserError("--execute must be in 1..--horizon, --episodes and --max-steps >= 1")
     if run is not None and baseline:
         raise UserError("give --run or --baseline, not both")
-    try:
-        kwargs = json.loads(env_kwargs)
-    except ValueError as e:
-        raise UserError(f"--env-kwargs: not JSON ({e})") from None
+    kwargs = parse_env_kwargs(env_kwargs)
     opened = None
     if run is not None:
         from ..api import load_run

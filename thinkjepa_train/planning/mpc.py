@@ -66,9 +66,9 @@ def run_episode(env, planner: Planner | None, seed: int, max_steps: int, rng: np
         world.timings = {}
     rng = rng or np.random.default_rng(seed)
     latent, true = [], []
-    env_time, steps, success = 0.0, 0, False
+    env_time, steps, success, ended = 0.0, 0, False, False
     distance = getattr(env.unwrapped, "goal_distance_now", lambda: float("nan"))
-    while steps < max_steps and not success:
+    while not ended:
         if planner is not None:
             chunk = planner.act(frames, actions, goal_image)
             latent.append(world.distance())
@@ -85,10 +85,9 @@ def run_episode(env, planner: Planner | None, seed: int, max_steps: int, rng: np
                 on_frame(frames[-1], goal_image)
             steps += 1
             success = bool(info.get("is_success", False))
-            if success or terminated or truncated or steps >= max_steps:
+            ended = success or terminated or truncated or steps >= max_steps
+            if ended:
                 break
-        if truncated and not success:
-            break
     final_latent = None
     if planner is not None:
         world.observe(frames, actions, goal_image)

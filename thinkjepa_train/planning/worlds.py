@@ -38,9 +38,7 @@ class LatentWorld:
     store's protocol), candidates rolled out by the predictor, scored by latent distance to the goal."""
 
     def __init__(self, run, models: str | None = None, cost: str = "l1", chunk: int = CHUNK):
-        from thinkjepa_cache.new_videos import recorded_models
-
-        if run.data.task.name != "rollout":
+        if not (run.data.task.blockwise and run.data.layout.action_dim):  # predicts latents from actions, block by block
             raise UserError(f"{run.path}: a {run.data.task.name} run; planning needs an action-conditioned rollout run "
                             "(fit --task rollout on a store with targets/actions)")
         if cost not in COSTS:
@@ -54,7 +52,8 @@ class LatentWorld:
         self.tp, self.tf, self.f = lay.past_steps, lay.future_steps, lay.frames_per_step
         self.action_dim = lay.action_dim // self.f  # per frame
         self.window = self.pipe.sampling.past_frames + self.pipe.sampling.future_frames
-        self.models = recorded_models(run.data.header, models, str(run.device))
+        self.model_choice = models  # the encoders are loaded at the first observation, after the env's checks
+        self.models = None
         self.fps = int(round(float(Store.open(run.data.path).read("meta/fps", 0))))  # the dataset's frame rate
         self.task_text = ""  # the episode's task string for the VLM prompt (the env's, set by check_env)
         self.context: dict | None = None
@@ -90,6 +89,10 @@ class LatentWorld:
 
     def observe(self, frames: list[np.ndarray], actions: list[np.ndarray], goal_image: np.ndarray) -> None:
         """frames: every observation so far (the last is the current one); actions: those executed so far."""
+        if self.models is None:  # loaded once, outside the encode timing
+            from thinkjepa_cache.new_videos import recorded_models
+
+            self.models = recorded_models(self.run.data.header, self.model_choice, str(self.run.device))
         t0 = time.perf_counter()
         need = self.pipe.sampling.past_frames
         seen = list(frames[-need:])
