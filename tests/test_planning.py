@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from conftest import run_captured
 from datautil import small_pipeline
@@ -57,7 +58,7 @@ def pusher_run(tmp_path_factory, tiny_models):
                          "--root", tmp / "data", "--store", tmp / "s.zarr", "--no-progress", "--decode-workers", "0")
     assert code == 0, out + err
     code, _, err = train("fit", "--store", tmp / "s.zarr", "--out", tmp / "run", "--epochs", 2, "--dim", 32, "--depth", 1,
-                         "--heads", 2, "--no-progress")
+                         "--heads", 2, "--no-progress", "--tracker", "tensorboard")
     assert code == 0, err
     return tmp / "run"
 
@@ -76,6 +77,25 @@ def test_a_trained_run_plans_in_closed_loop(pusher_run, tmp_path, solver):
     assert all(ep["seconds_per_step"][k] > 0 for k in ("encode", "search", "predictor", "env"))
     assert (out / "latent-cost.png").is_file() and (out / "episode-000.mp4").is_file()
     assert "success 0.00 ± 0.00 over 1 episodes" in stdout or "success 1.00" in stdout
+    # the closed-loop prediction error: each control step's latent (one frame per latent step here) against the
+    # previous plan's first predicted step
+    assert ep["prediction_error"] > 0 and res["summary"]["prediction_error"]["mean"] == ep["prediction_error"]
+    # the video: observation | goal | observed latent | the latent the previous plan predicted for that moment
+    from thinkjepa_cache.video import probe, read_frames
+
+    n, _, h, w = probe(out / "episode-000.mp4")
+    assert (n, h, w) == (3, 64, 4 * 64)
+    video = read_frames(out / "episode-000.mp4", np.arange(n)).astype(int)
+    for panel in (2, 3):  # patch colours, not a blank panel
+        assert video[:, :, panel * 64:(panel + 1) * 64].std((1, 2, 3)).min() > 5
+    assert not np.array_equal(video[:, :, 2 * 64:3 * 64], video[:, :, 3 * 64:])  # predicted is not the observed
+    # the run's tracker (fit --tracker tensorboard) gets plan's summary and media, as eval's
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(pusher_run / "tensorboard"), size_guidance={"scalars": 0})
+    acc.Reload()
+    assert acc.Scalars(f"plan-{solver}/success")[-1].value == ep["success"]
+    assert acc.Scalars(f"plan-{solver}/final_distance")[-1].value == pytest.approx(ep["final_distance"], rel=1e-6)
 
 
 def test_the_python_planner_acts_within_the_bounds(pusher_run):
@@ -93,6 +113,36 @@ def test_the_python_planner_acts_within_the_bounds(pusher_run):
     first = planner.world.context["past"].clone()
     planner.act([obs, np.zeros_like(obs)], [actions[0]], info["goal_image"])
     assert not np.array_equal(first.numpy(), planner.world.context["past"].numpy())
+
+
+def test_the_vlm_sees_the_goal_only_when_asked(pusher_run):
+    """By default the VLM's input is only what has been observed: another goal image leaves its features
+    as they were; with vlm_goal its last temporal patch shows the goal, so they change, and V-JEPA's
+    context stays the observed frames' either way."""
+    from thinkjepa_train.api import load_run
+
+    run = load_run(pusher_run)
+    env = make_env("thinkjepa/Pusher-v0")
+    obs, info = env.reset(seed=0)
+    _, other = env.reset(seed=5)
+    env.close()
+    goals = (info["goal_image"], other["goal_image"])
+    assert not np.array_equal(*goals)
+    contexts = {}
+    for vlm_goal in (False, True):
+        planner = run.planner(low=[-1, -1], high=[1, 1], models="tiny", horizon=4, samples=4, iterations=1, elites=2,
+                              task="push the red box onto the green goal", vlm_goal=vlm_goal)
+        for g, goal in enumerate(goals):
+            planner.act([obs], [], goal)
+            contexts[vlm_goal, g] = {k: v.clone() for k, v in planner.world.context.items() if torch.is_tensor(v)}
+    vlm_keys = [k for k in contexts[False, 0] if k.startswith(("enc", "ar", "vision"))]
+    assert vlm_keys, list(contexts[False, 0])
+    for k in vlm_keys:
+        assert torch.equal(contexts[False, 0][k], contexts[False, 1][k]), k  # the goal does not reach the VLM
+    assert any(not torch.equal(contexts[True, 0][k], contexts[True, 1][k]) for k in vlm_keys)  # it does when asked
+    assert any(not torch.equal(contexts[True, 0][k], contexts[False, 0][k]) for k in vlm_keys)
+    for key in contexts:
+        assert torch.equal(contexts[key]["past"], contexts[False, 0]["past"])  # V-JEPA: the observed frames only
 
 
 def test_what_cannot_be_planned_is_one_line_before_any_work(pusher_run, tmp_path):
@@ -117,3 +167,5 @@ def test_what_cannot_be_planned_is_one_line_before_any_work(pusher_run, tmp_path
     assert code == 2 and "planning needs an action-conditioned rollout run" in err, err
     code, _, err = train("plan", "--run", pusher_run, "--models", "tiny", "--horizon", 6, "--out", tmp_path / "z")
     assert code == 2 and "--horizon 6: the run predicts blocks of 4 frames" in err, err
+    code, _, err = train("plan", "--baseline", "random", "--vlm-goal", "--out", tmp_path / "v")
+    assert code == 2 and "--vlm-goal is an input of a run's VLM; give --run" in err, err

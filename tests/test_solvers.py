@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -40,3 +41,21 @@ def test_bad_solver_options_are_one_line():
         get_solver("adam", SolverOptions())
     with pytest.raises(UserError, match=r"--elites \(9\) must be <= --samples \(4\)"):
         get_solver("cem", SolverOptions(samples=4, elites=9))
+
+
+def test_each_observed_latent_is_matched_to_the_plan_that_predicted_it():
+    from thinkjepa_train.planning.mpc import prediction_error, predicted_for
+
+    # one action per control step, two frames per latent step: the latent seen at control 2 was plan 0's step 0
+    assert predicted_for(2, execute=1, frames_per_step=2, steps=3) == (0, 0)
+    assert predicted_for(1, execute=1, frames_per_step=2, steps=3) is None  # one frame on: no latent step ends there
+    assert predicted_for(1, execute=4, frames_per_step=2, steps=3) == (0, 1)  # four frames on: plan 0's second step
+    assert predicted_for(2, execute=3, frames_per_step=2, steps=3) == (0, 2)  # six frames on, 3 from plan 1 do not fit
+    assert predicted_for(2, execute=3, frames_per_step=2, steps=2) is None  # beyond what plan 0 predicted
+    observed = [np.full((2, 3), float(c)) for c in range(4)]
+    trace = [{"observed": o, "predicted": np.stack([o + 1, o + 2])} for o in observed]  # each predicts +1 per step
+    # execute 2, f 2: control c's plan step 0 is control c+1's latent, off by exactly 0; a plan one step late: off by 1
+    assert prediction_error(trace, execute=2, frames_per_step=2) == 0.0
+    late = [{"observed": o, "predicted": np.stack([o, o + 1])} for o in observed]
+    assert prediction_error(late, execute=2, frames_per_step=2) == 1.0
+    assert prediction_error([{"observed": observed[0]}], execute=1, frames_per_step=2) is None

@@ -50,11 +50,11 @@ class Run:
 
 
     def planner(self, low, high, solver: str = "cem", models: str | None = None, cost: str = "l1", execute: int = 1,
-                seed: int = 0, task: str = "", **solver_options):
+                seed: int = 0, task: str = "", vlm_goal: bool = False, **solver_options):
         """A closed-loop planner over this rollout run (docs/planning.md): `act(frames, actions, goal_image)`
         takes the observations so far ([H, W, 3] uint8 each, the last the current one), the actions executed
         so far and the goal image, and returns the next `execute` actions [execute, A] within [low, high].
-        solver_options: horizon, samples, iterations, elites (SolverOptions)."""
+        vlm_goal: the VLM also sees the goal image (plan --vlm-goal). solver_options: horizon, samples, iterations, elites (SolverOptions)."""
         import numpy as np
 
         from .planning.mpc import Planner
@@ -62,7 +62,7 @@ class Run:
         from .planning.solvers import get_solver
         from .planning.worlds import LatentWorld
 
-        world = LatentWorld(self, models=models, cost=cost)
+        world = LatentWorld(self, models=models, cost=cost, vlm_goal=vlm_goal)
         low, high = np.asarray(low, np.float32).reshape(-1), np.asarray(high, np.float32).reshape(-1)
         if low.shape != (world.action_dim,) or high.shape != low.shape:
             from thinkjepa_cache.errors import UserError

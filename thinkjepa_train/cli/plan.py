@@ -9,6 +9,7 @@ import typer
 
 from ..planning.options import SolverOptions
 from . import app
+from .run_options import Trackers
 
 DEFAULT = SolverOptions()
 
@@ -34,13 +35,16 @@ def plan(
     checkpoint: Optional[str] = typer.Option(None, help="best | last (default: the run's --select)."),
     device: str = typer.Option("auto", help="auto | cpu | cuda[:N] | mps."),
     no_video: bool = typer.Option(False, "--no-video", help="No mp4 per episode."),
+    vlm_goal: bool = typer.Option(False, "--vlm-goal", help="The VLM also sees the goal image (as its last two "
+                                  "sampled frames); by default it sees only what has been observed."),
+    trackers: Trackers = True,
 ) -> None:
     """Model-predictive control: encode the observed block and the goal, search actions with the predictor
     in latent space, execute, repeat -> plan.json (per episode and mean ± std), latent-cost.png, mp4s."""
     from thinkjepa_cache.collect import make_env, parse_env_kwargs
     from thinkjepa_cache.errors import UserError
 
-    from ..planning.experiment import make_world, plan_episodes
+    from ..planning.experiment import make_world, mirror, plan_episodes
     from ..planning.solvers import get_solver
 
     opts = SolverOptions(horizon=horizon, samples=samples, iterations=iterations, elites=elites)
@@ -49,6 +53,8 @@ def plan(
         raise UserError("--execute must be in 1..--horizon, --episodes and --max-steps >= 1")
     if run is not None and baseline:
         raise UserError("give --run or --baseline, not both")
+    if vlm_goal and run is None:
+        raise UserError("--vlm-goal is an input of a run's VLM; give --run")
     kwargs = parse_env_kwargs(env_kwargs)
     opened = None
     if run is not None:
@@ -57,11 +63,13 @@ def plan(
         opened = load_run(run, checkpoint, device=device)
     environment = make_env(env, kwargs)
     try:
-        world = make_world(environment, opened, baseline, models, cost)
+        world = make_world(environment, opened, baseline, models, cost, vlm_goal)
         res = plan_episodes(environment, world, solver, opts, episodes, seed, max_steps, execute, out,
                             video=not no_video, echo=typer.echo)
     finally:
         environment.close()
+    if run is not None:
+        mirror(run, res, out, trackers)
     s = res["summary"]
     typer.echo(f"{out}: success {s['success']['mean']:.2f} ± {s['success']['std']:.2f} over {episodes} episodes, "
                f"final distance {s['final_distance']['mean']:.3f} ± {s['final_distance']['std']:.3f}; "

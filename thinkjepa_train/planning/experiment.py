@@ -11,7 +11,7 @@ import numpy as np
 
 from thinkjepa_cache.errors import UserError
 
-from .mpc import EpisodeRecord, Planner, run_episode, summary
+from .mpc import EpisodeRecord, Planner, predicted_for, run_episode, summary
 from .options import SolverOptions
 from .solvers import get_solver
 from .worlds import LatentWorld, OracleWorld
@@ -19,7 +19,7 @@ from .worlds import LatentWorld, OracleWorld
 BASELINES = ("oracle", "random")
 
 
-def make_world(env, run=None, baseline: str = "", models: str | None = None, cost: str = "l1"):
+def make_world(env, run=None, baseline: str = "", models: str | None = None, cost: str = "l1", vlm_goal: bool = False):
     """The world to search with: the run's predictor, the env's simulator (oracle), or none (random)."""
     if baseline and baseline not in BASELINES:
         raise UserError(f"--baseline must be one of {', '.join(BASELINES)}, got {baseline!r}")
@@ -29,13 +29,14 @@ def make_world(env, run=None, baseline: str = "", models: str | None = None, cos
         return OracleWorld(env)
     if run is None:
         raise UserError("plan needs --run RUN (a trained rollout run) or --baseline oracle|random")
-    return LatentWorld(run, models=models, cost=cost)
+    return LatentWorld(run, models=models, cost=cost, vlm_goal=vlm_goal)
 
 
 def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: int, seed: int, max_steps: int,
                   execute: int, out: Path | None = None, video: bool = True, echo=lambda *a: None) -> dict:
     """Seeded episodes (seed, seed+1, ...) in closed loop; writes plan.json, latent-cost.png and one mp4
-    per episode (the observation beside the goal) under `out` when given."""
+    per episode (the observation beside the goal, and the observed latent beside the predicted one) under
+    `out` when given."""
     from thinkjepa_cache.collect import image_of
 
     obs, info = env.reset(seed=seed)
@@ -48,10 +49,12 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
                           execute=execute, seed=seed)
     if "goal_image" not in info:
         raise UserError(f"{env.spec.id if env.spec else env}: reset() gives no info['goal_image'] to plan toward")
+    if getattr(world, "latent", False):
+        world.record = True  # the latent trace: the closed-loop prediction error and the videos' latent panels
     records: list[EpisodeRecord] = []
     for k in range(episodes):
-        frames: list[np.ndarray] = []
-        rec = run_episode(env, planner, seed + k, max_steps, on_frame=(lambda f, g: frames.append(np.concatenate([f, g], 1)))
+        frames: list[tuple[np.ndarray, np.ndarray]] = []  # (observation, goal) after each env step
+        rec = run_episode(env, planner, seed + k, max_steps, on_frame=(lambda f, g: frames.append((f, g)))
                           if video and out is not None else None)
         records.append(rec)
         echo(f"episode {k} (seed {seed + k}): {'success' if rec.success else 'no success'} in {rec.steps} steps, "
@@ -59,8 +62,9 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
         if frames and out is not None:
             from thinkjepa_cache.video import write_mp4
 
+            drawn = episode_frames(frames, getattr(world, "trace", []), execute, world)
             out.mkdir(parents=True, exist_ok=True)
-            write_mp4(out / f"episode-{k:03d}.mp4", np.stack(frames), int(env.metadata.get("render_fps") or 10))
+            write_mp4(out / f"episode-{k:03d}.mp4", drawn, int(env.metadata.get("render_fps") or 10))
     result = {"solver": solver_name if world is not None else None, "options": asdict(opts), "execute": execute,
               "max_steps": max_steps, "seed": seed, "summary": summary(records),
               "episodes": [r.to_dict() for r in records]}
@@ -73,6 +77,52 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
     return result
 
 
+def episode_frames(frames: list[tuple[np.ndarray, np.ndarray]], trace: list[dict], execute: int, world) -> np.ndarray:
+    """The episode's video [T, H, W', 3]: after each env step the observation and the goal; with a latent
+    world also the latent observed at the latest control step and the one a plan predicted for that moment
+    (black where none did), in render's PCA-to-RGB view fitted on the episode's observed latents."""
+    drawn = []
+    if trace:
+        from ..render import pca_rgb
+
+        observed = np.stack([t["observed"] for t in trace])  # [C, P, D]
+        steps = len(trace[0].get("predicted", ()))
+        hits = [predicted_for(c, execute, world.f, steps) for c in range(len(trace))]
+        missing = np.array([not (h and "predicted" in trace[h[0]]) for h in hits])
+        predicted = np.stack([observed[c] if missing[c] else trace[h[0]]["predicted"][h[1]] for c, h in enumerate(hits)])
+        obs_rgb, pred_rgb = pca_rgb(observed, predicted, world.run.data.layout.grid)
+        pred_rgb[missing] = 0.0
+    for t, (frame, goal) in enumerate(frames, start=1):
+        panels = [frame, goal]
+        if trace:
+            c = min(t // execute, len(trace) - 1)  # the latest control step at or before env step t
+            panels += [upscale(obs_rgb[c], frame.shape[:2]), upscale(pred_rgb[c], frame.shape[:2])]
+        drawn.append(np.concatenate(panels, 1))
+    return np.stack(drawn)
+
+
+def upscale(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """[rows, cols, 3] in [0, 1] -> [H, W, 3] uint8, each patch a block (nearest)."""
+    rows = (np.arange(hw[0]) * rgb.shape[0]) // hw[0]
+    cols = (np.arange(hw[1]) * rgb.shape[1]) // hw[1]
+    return (rgb[rows][:, cols] * 255).round().astype(np.uint8)
+
+
+def mirror(run_path: Path, result: dict, out: Path, enabled: bool = True) -> None:
+    """plan's summary, picture and videos into the trackers the run's `fit` started (keys plan-<solver>/...)."""
+    from .. import tracking
+
+    prefix = f"plan-{result['solver']}"
+    s = result["summary"]
+    values = {f"{prefix}/{k}": v["mean"] for k, v in s.items() if isinstance(v, dict) and "mean" in v and v["mean"] is not None}
+    if s.get("latent_true_r") is not None:
+        values[f"{prefix}/latent_true_r"] = s["latent_true_r"]
+    with tracking.follow(run_path, enabled) as trackers:
+        step = tracking.last_step(run_path)
+        trackers.log(values, step)
+        trackers.media([out / "latent-cost.png", *sorted(out.glob("episode-*.mp4"))], prefix, step)
+
+
 def cost_plot(records: list[EpisodeRecord], path: Path) -> None:
     """The world's distance to the goal (and the env's true one) against control steps, per episode."""
     from ..plots import pyplot, save_figure
@@ -83,7 +133,7 @@ def cost_plot(records: list[EpisodeRecord], path: Path) -> None:
         if r.latent:
             a.plot(r.latent, alpha=0.7)
         b.plot(r.true, alpha=0.7)
-    a.set(title="the planner's distance to the goal\n(latent for a run; the true one for the oracle)", xlabel="control step")
+    a.set(title="latent distance to the goal", xlabel="control step")
     b.set(title="true distance to the goal (m)", xlabel="control step")
     fig.tight_layout()
     save_figure(fig, path)

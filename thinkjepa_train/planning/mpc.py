@@ -18,13 +18,39 @@ class EpisodeRecord:
     success: bool
     steps: int
     final_distance: float  # the env's true distance to the goal (the pusher: the box's, in m)
-    final_latent_distance: float | None  # the world's cost at the final observation (None: random)
+    final_latent_distance: float | None  # the latent distance at the final observation (None: random, oracle)
     seconds_per_step: dict[str, float]  # encode, search, env
-    latent: list[float] = field(default_factory=list)  # the world's distance to the goal at each control step
+    prediction_error: float | None = None  # mean L1 between the latents plans predicted and those then observed
+    latent: list[float] = field(default_factory=list)  # the latent distance to the goal at each control step, and at the end
     true: list[float] = field(default_factory=list)  # the env's distance at each control step
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def predicted_for(control: int, execute: int, frames_per_step: int, steps: int) -> tuple[int, int] | None:
+    """Which plan predicted the latent observed at control step `control` (control steps `execute` env steps
+    apart; a latent step covers `frames_per_step` frames, a plan predicts `steps` of them): the latest
+    earlier control step c and the plan's step k with c*execute + (k+1)*frames_per_step = control*execute."""
+    for c in range(control - 1, -1, -1):
+        gap = (control - c) * execute
+        if gap > steps * frames_per_step:
+            return None
+        if gap % frames_per_step == 0:
+            return c, gap // frames_per_step - 1
+    return None
+
+
+def prediction_error(trace: list[dict], execute: int, frames_per_step: int) -> float | None:
+    """Mean absolute difference between each observed latent and the one a plan predicted for it."""
+    errors = []
+    for c, step in enumerate(trace):
+        if "predicted" not in trace[0]:
+            return None
+        hit = predicted_for(c, execute, frames_per_step, len(trace[0]["predicted"]))
+        if hit is not None and "predicted" in trace[hit[0]]:
+            errors.append(float(np.abs(trace[hit[0]]["predicted"][hit[1]] - step["observed"]).mean()))
+    return float(np.mean(errors)) if errors else None
 
 
 class Planner:
@@ -49,6 +75,7 @@ class Planner:
             init = torch.cat([rest, rest[-1:].expand(self.execute, -1)])
         self.plan = self.solver.minimise(self.world.cost, self.low, self.high, self.generator, init)
         self.world.timings["search"] = self.world.timings.get("search", 0.0) + time.perf_counter() - t0
+        self.world.chose(self.plan)
         return self.plan[:self.execute].detach().cpu().numpy()
 
 
@@ -63,15 +90,18 @@ def run_episode(env, planner: Planner | None, seed: int, max_steps: int, rng: np
     world = planner.world if planner is not None else None
     if planner is not None:
         planner.reset(seed)
-        world.timings = {}
+        world.begin()
     rng = rng or np.random.default_rng(seed)
     latent, true = [], []
-    env_time, steps, success, ended = 0.0, 0, False, False
+    env_time, steps, controls, success, ended = 0.0, 0, 0, False, False
+    in_latent = planner is not None and world.latent  # the oracle's distance is the true one: not recorded as latent
     distance = getattr(env.unwrapped, "goal_distance_now", lambda: float("nan"))
     while not ended:
         if planner is not None:
             chunk = planner.act(frames, actions, goal_image)
-            latent.append(world.distance())
+            controls += 1
+            if in_latent:
+                latent.append(world.distance())
         else:
             chunk = rng.uniform(env.action_space.low, env.action_space.high)[None]
         true.append(distance())
@@ -89,22 +119,26 @@ def run_episode(env, planner: Planner | None, seed: int, max_steps: int, rng: np
             if ended:
                 break
     final_latent = None
-    if planner is not None:
+    if in_latent:
         world.observe(frames, actions, goal_image)
         final_latent = world.distance()
         latent.append(final_latent)
     true.append(distance())
     timings = dict(world.timings) if world is not None else {}
-    controls = max(1, len(latent) - 1) if planner is not None else max(1, steps)
+    controls = max(1, controls if planner is not None else steps)
     per_step = {k: timings.get(k, 0.0) / controls for k in ("encode", "search")}
     per_step["predictor"] = timings.get("predictor", 0.0) / controls
     per_step["env"] = env_time / max(1, steps)
-    return EpisodeRecord(seed=seed, success=success, steps=steps, final_distance=true[-1],
-                         final_latent_distance=final_latent, seconds_per_step=per_step, latent=latent, true=true)
+    trace = getattr(world, "trace", None)
+    error = prediction_error(trace, planner.execute, world.f) if trace else None
+    return EpisodeRecord(seed=seed, success=success, steps=steps, final_distance=true[-1], final_latent_distance=final_latent,
+                         seconds_per_step=per_step, prediction_error=error, latent=latent, true=true)
 
 
 def summary(records: list[EpisodeRecord]) -> dict:
-    """Mean ± std over episodes of success, steps and the final distances."""
+    """Mean ± std over episodes of success, steps, the final distances and the closed-loop prediction error;
+    `latent_true_r`: Pearson's r of the world's distance to the goal against the true one over every
+    control step (how well the cost it minimises tracks the task; None without a latent world)."""
     def ms(values):
         v = np.asarray([x for x in values if x is not None], np.float64)
         return {"mean": float(v.mean()) if v.size else None, "std": float(v.std()) if v.size else None}
@@ -112,5 +146,13 @@ def summary(records: list[EpisodeRecord]) -> dict:
     return {"episodes": len(records), "success": ms([r.success for r in records]), "steps": ms([r.steps for r in records]),
             "final_distance": ms([r.final_distance for r in records]),
             "final_latent_distance": ms([r.final_latent_distance for r in records]),
+            "prediction_error": ms([r.prediction_error for r in records]), "latent_true_r": latent_true_r(records),
             "seconds_per_step": {k: ms([r.seconds_per_step.get(k) for r in records])["mean"]
                                  for k in ("encode", "search", "predictor", "env")}}
+
+
+def latent_true_r(records: list[EpisodeRecord]) -> float | None:
+    pairs = np.asarray([(a, b) for r in records if r.latent for a, b in zip(r.latent, r.true)], np.float64)
+    if len(pairs) < 3 or pairs.std(0).min() == 0:
+        return None
+    return float(np.corrcoef(pairs.T)[0, 1])

@@ -14,11 +14,14 @@ import numpy as np
 import torch
 
 from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.sampling import sample_clip
 from thinkjepa_cache.store import Store
 
+from ..data import uses_vlm
 from ..loop import autocast
 
 CHUNK = 256  # candidates per predictor call: memory grows with this, not with --samples
+GOAL_PROMPT = " The last two frames show the goal."  # --vlm-goal: what the VLM is told about them
 
 
 def l1_cost(pred: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
@@ -37,13 +40,17 @@ class LatentWorld:
     """A trained rollout run: the observed block and the goal encoded by stage one's encoders (the run's
     store's protocol), candidates rolled out by the predictor, scored by latent distance to the goal."""
 
-    def __init__(self, run, models: str | None = None, cost: str = "l1", chunk: int = CHUNK):
+    latent = True
+
+    def __init__(self, run, models: str | None = None, cost: str = "l1", chunk: int = CHUNK, vlm_goal: bool = False):
         if not (run.data.task.blockwise and run.data.layout.action_dim):  # predicts latents from actions, block by block
             raise UserError(f"{run.path}: a {run.data.task.name} run; planning needs an action-conditioned rollout run "
                             "(fit --task rollout on a store with targets/actions)")
         if cost not in COSTS:
             raise UserError(f"--cost must be one of {', '.join(COSTS)}, got {cost!r}")
-        self.run, self.cost_fn, self.chunk = run, COSTS[cost], chunk
+        if vlm_goal and not uses_vlm(run.config):
+            raise UserError(f"--vlm-goal: {run.path} is a conditioning {run.config.conditioning!r} run, which reads no VLM features")
+        self.run, self.cost_fn, self.chunk, self.vlm_goal = run, COSTS[cost], chunk, vlm_goal
         self.pipe = run.data.header.pipeline
         if self.pipe is None or self.pipe.dataset.adapter != "lerobot":
             raise UserError(f"{run.path}: its store was not built from a LeRobot dataset, so live observations cannot "
@@ -58,6 +65,12 @@ class LatentWorld:
         self.task_text = ""  # the episode's task string for the VLM prompt (the env's, set by check_env)
         self.context: dict | None = None
         self.timings: dict[str, float] = {}
+        self.record = False  # keep `trace` (plan's episodes do; a user's endless loop does not)
+        self.trace: list[dict] = []  # per control step: the observed latent and the chosen plan's predicted ones
+
+    def begin(self) -> None:
+        """A new episode: timings and the latent trace start empty."""
+        self.timings, self.trace = {}, []
 
     def check_env(self, env) -> None:
         self.task_text = getattr(env.unwrapped, "task", "")
@@ -71,12 +84,14 @@ class LatentWorld:
             raise UserError(f"--horizon {horizon}: the run predicts blocks of {self.tf * self.f} frames; "
                             "give a multiple of it")
 
-    def _encode(self, clips: list[np.ndarray], actions: list[np.ndarray]) -> list[dict]:
+    def _encode(self, clips: list[np.ndarray], actions: list[np.ndarray], vlm_from: list[int] | None = None) -> list[dict]:
+        """Items of clips encoded as one store; `vlm_from[k]`: the clip whose VLM features item k reads."""
         from thinkjepa_cache.observe import build_clip_store, clip_episode
 
-        from ..data import StoreData
+        from ..data import SampleDataset, StoreData
 
-        eps = [clip_episode(c, a, self.pipe.dataset.state_dim, self.task_text) for c, a in zip(clips, actions)]
+        task = self.task_text + (GOAL_PROMPT if self.vlm_goal else "")
+        eps = [clip_episode(c, a, self.pipe.dataset.state_dim, task) for c, a in zip(clips, actions)]
         with tempfile.TemporaryDirectory(prefix="thinkjepa-plan-") as tmp:
             loc = build_clip_store(self.pipe, self.models, eps, self.fps, Path(tmp))
             cfg = copy.copy(self.run.config)
@@ -84,8 +99,9 @@ class LatentWorld:
             data = StoreData(cfg)
             if data.layout.to_dict() != self.run.data.layout.to_dict():
                 raise AssertionError("the observation store's layout differs from the run's")
-            ds = data.dataset("all")
-            return [ds[k] for k in range(len(ds))]
+            idx = data.indices("all")
+            ds = SampleDataset(data, idx, vlm_from=None if vlm_from is None else idx[np.asarray(vlm_from)])
+            return [ds[k] for k in range(len(vlm_from or clips))]
 
     def observe(self, frames: list[np.ndarray], actions: list[np.ndarray], goal_image: np.ndarray) -> None:
         """frames: every observation so far (the last is the current one); actions: those executed so far."""
@@ -103,11 +119,18 @@ class LatentWorld:
         clip = np.stack(seen + filler)
         goal = np.stack([goal_image] * self.window)
         pad = np.zeros((self.window, self.action_dim), np.float32)
-        obs_item, goal_item = self._encode([clip, goal], [pad, pad])
+        if self.vlm_goal:  # the VLM's last temporal patch (its last two sampled frames) shows the goal; V-JEPA's clip does not
+            shown = clip.copy()
+            shown[sample_clip(self.window, self.pipe.sampling).vlm[-2:]] = goal_image
+            obs_item, goal_item = self._encode([clip, goal, shown], [pad, pad, pad], vlm_from=[2, 1])
+        else:
+            obs_item, goal_item = self._encode([clip, goal], [pad, pad])
         self.context = {k: v.float() if v.is_floating_point() else v  # stored bf16 -> float32, as to_device does
                         for k, v in obs_item.items() if k not in ("future", "actions", "index")}
         self.executed = torch.from_numpy(np.stack(done)) if done else torch.zeros(0, self.action_dim)  # [tp*f - 1, A]
         self.goal = goal_item["past"][-1].float()  # [P, D]: the goal's latent at the last context step
+        if self.record:
+            self.trace.append({"observed": self.context["past"][-1].numpy()})  # [P, D]
         self.timings["encode"] = self.timings.get("encode", 0.0) + time.perf_counter() - t0
 
     def _batch(self, cand: torch.Tensor) -> dict:
@@ -137,6 +160,13 @@ class LatentWorld:
         self.timings["predictor"] = self.timings.get("predictor", 0.0) + time.perf_counter() - t0
         return c
 
+    def chose(self, plan: torch.Tensor) -> None:
+        """Record the chosen plan's predicted latents [S, P, D] beside this control step's observed one."""
+        if not self.record:
+            return
+        with torch.no_grad():
+            self.trace[-1]["predicted"] = self.predict(plan[None].detach())[0].cpu().numpy()
+
     def distance(self) -> float:
         """The current observation's latent distance to the goal (the cost at no action)."""
         return float(self.cost_fn(self.context["past"][-1:].float(), self.goal)[0])
@@ -147,12 +177,20 @@ class OracleWorld:
     MPC loop apart from learning. Cost: the box's distance to the goal after the sequence, plus a small
     pull of the pusher toward the box, so sequences that do not touch it still rank."""
 
+    latent = False
+
     def __init__(self, env):
         u = env.unwrapped
         for need in ("get_state", "set_state", "advance", "goal_distance_now"):
             if not hasattr(u, need):
                 raise UserError(f"--model oracle needs an env with {need}() (our thinkjepa/Pusher-v0 has it)")
-        self.env, self.timings = u, {}
+        self.env, self.timings, self.trace = u, {}, []
+
+    def begin(self) -> None:
+        self.timings = {}
+
+    def chose(self, plan: torch.Tensor) -> None:
+        return None
 
     def check_env(self, env) -> None:
         return None
