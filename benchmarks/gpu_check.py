@@ -1,7 +1,9 @@
 """GPU check for a lent CUDA machine (under 10 minutes): a short build and training on the GPU, and
 the same ratios as on CPU: build / models alone (bf16), store-fed / in-memory training, paper-config
 train steps/s; the training step per attention path (FlexAttention's block mask, key prefixes, the
-dense mask, full) and precision, and --compile against eager; then the `-m gpu` tests.
+dense mask, full) and precision, and --compile against eager; planning on the GPU (a small pusher run:
+search time against candidates x horizon, batched rollout against the training step); then the `-m gpu`
+tests.
 Run: .venv/bin/python benchmarks/gpu_check.py
 """
 
@@ -9,6 +11,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -21,6 +24,7 @@ def main() -> None:
     if not torch.cuda.is_available():
         sys.exit("no CUDA device: this script is for a GPU machine")
     import build_throughput
+    import planning
     import train_throughput
 
     t0 = time.perf_counter()
@@ -41,6 +45,10 @@ def main() -> None:
     c = train_throughput.compile_step_times(batch=4, rounds=5, device="cuda")
     print(f"--compile (causal, --precision auto = bf16 on CUDA, batch 4): eager {c['eager'] * 1e3:.1f} ms, compiled "
           f"{c['compiled'] * 1e3:.1f} ms = {c['eager'] / c['compiled']:.2f}x; first compiled step {c['first_compiled_step']:.0f} s")
+    with tempfile.TemporaryDirectory(prefix="thinkjepa-gpu-plan-") as tmp:
+        p = planning.measure(planning.make_demo_run(Path(tmp), "cuda"), "tiny", "cuda")
+    print(f"planning on cuda: encode {p['encode_s']:.3f} s per control step, batched rollout / training step rate "
+          f"{p['rollout_over_train']:.2f}")
     rc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-m", "gpu", "tests/test_gpu.py"]).returncode
     print(f"gpu tests: exit {rc}; total {time.perf_counter() - t0:.0f} s")
     sys.exit(rc)

@@ -1,26 +1,42 @@
 """Planning time per control step against candidates x horizon, the predictor's share of it, and the
 batched rollout's rate (predicted latent steps per second) against the training step's.
 
-usage: python benchmarks/planning.py RUN [--models tiny] [--device cpu]
-RUN is a rollout run trained on a LeRobot store (e.g. the README's pusher demo). One observation of
-the pusher env is encoded once; then each (samples, horizon) cell times one CEM search of 2 iterations.
+usage: python benchmarks/planning.py [RUN] [--models tiny] [--device cpu]
+RUN is a rollout run trained on a LeRobot store; without it a small demo run is made first (8 collected
+pusher episodes, the tiny encoders, 2 epochs) in a temporary folder. One observation of the pusher env
+is encoded (timed: the encode part of a control step); then each (samples, horizon) cell times one CEM
+search of 2 iterations.
 """
 
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("run")
-    ap.add_argument("--models", default=None)
-    ap.add_argument("--device", default="cpu")
-    args = ap.parse_args()
+def make_demo_run(folder: Path, device: str = "cpu") -> Path:
+    """collect -> build (tiny encoders) -> fit: the README's pusher demo, smaller."""
+    folder = Path(folder)
+    bin_dir = Path(sys.executable).parent
+    steps = [[bin_dir / "thinkjepa-cache", "collect", "--env", "thinkjepa/Pusher-v0", "--episodes", "8", "--max-steps", "24",
+              "--action-repeat", "3", "--out", folder / "data"],
+             [bin_dir / "thinkjepa-cache", "build", "--dataset", "pusher", "--root", folder / "data", "--models", "tiny",
+              "--store", folder / "pusher.zarr", "--device", device, "--no-progress"],
+             [bin_dir / "thinkjepa-train", "fit", "--store", folder / "pusher.zarr", "--out", folder / "run", "--epochs", "2",
+              "--dim", "32", "--depth", "1", "--heads", "2", "--device", device, "--no-progress"]]
+    for cmd in steps:
+        subprocess.run([str(c) for c in cmd], check=True, stdout=subprocess.DEVNULL)
+    return folder / "run"
+
+
+def measure(run_dir: Path, models: str | None, device: str, echo=print) -> dict:
     from thinkjepa_cache.collect import make_env
     from thinkjepa_train.api import load_run
     from thinkjepa_train.loop import to_device
@@ -28,8 +44,8 @@ def main() -> None:
     from thinkjepa_train.planning.solvers import get_solver
     from thinkjepa_train.planning.worlds import LatentWorld
 
-    run = load_run(args.run, device=args.device)
-    world = LatentWorld(run, models=args.models)
+    run = load_run(run_dir, device=device)
+    world = LatentWorld(run, models=models)
     env = make_env("thinkjepa/Pusher-v0")
     world.check_env(env)
     obs, info = env.reset(seed=0)
@@ -39,10 +55,10 @@ def main() -> None:
     encode = time.perf_counter() - t0
     block = world.tf * world.f
     low, high = torch.as_tensor(env.action_space.low), torch.as_tensor(env.action_space.high)
-    print(f"encode (observation + goal through stage one): {encode:.3f} s per control step")
-    print(f"{'samples':>8} {'horizon':>8} {'search s':>9} {'predictor s':>12} {'share':>6} {'latent steps/s':>15}")
-    rates = []
-    for samples in (16, 64, 256):
+    echo(f"device {run.device}; encode (observation + goal through stage one): {encode:.3f} s per control step")
+    echo(f"{'samples':>8} {'horizon':>8} {'search s':>9} {'predictor s':>12} {'share':>6} {'latent steps/s':>15}")
+    rates, cells = [], []
+    for samples in (16, 64, 256, 1024):
         for horizon in (block, 2 * block, 4 * block):
             solver = get_solver("cem", SolverOptions(horizon=horizon, samples=samples, iterations=2, elites=4))
             world.timings = {}
@@ -52,7 +68,8 @@ def main() -> None:
             pred = world.timings["predictor"]
             rate = 2 * samples * horizon / world.f / pred
             rates.append(rate)
-            print(f"{samples:>8} {horizon:>8} {search:>9.3f} {pred:>12.3f} {pred / search:>6.0%} {rate:>15.0f}")
+            cells.append({"samples": samples, "horizon": horizon, "search_s": search, "predictor_s": pred})
+            echo(f"{samples:>8} {horizon:>8} {search:>9.3f} {pred:>12.3f} {pred / search:>6.0%} {rate:>15.0f}")
     ds = run.data.dataset("train")
     batch = to_device(torch.utils.data.default_collate([ds[k % len(ds)] for k in range(16)]), run.device)
     model = run.model.train()
@@ -62,12 +79,29 @@ def main() -> None:
         out = model(batch)
         out["future_hat"].float().pow(2).mean().backward()
         opt.zero_grad()
+    if run.device.type == "cuda":
+        torch.cuda.synchronize()
     step = (time.perf_counter() - t0) / reps
     model.eval()
-    steps_per_batch = batch["future"].shape[0] * batch["future"].shape[1]
-    print(f"training step: {steps_per_batch / step:.0f} latent steps/s (16 windows, forward + backward)")
-    print(f"batched rollout / training step rate: {np.median(rates) / (steps_per_batch / step):.2f} (median over the cells)")
     env.close()
+    train_rate = batch["future"].shape[0] * batch["future"].shape[1] / step
+    ratio = float(np.median(rates)) / train_rate
+    echo(f"training step: {train_rate:.0f} latent steps/s (16 windows, forward + backward)")
+    echo(f"batched rollout / training step rate: {ratio:.2f} (median over the cells)")
+    return {"encode_s": encode, "cells": cells, "train_rate": train_rate, "rollout_over_train": ratio}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("run", nargs="?")
+    ap.add_argument("--models", default=None)
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args()
+    if args.run:
+        measure(Path(args.run), args.models, args.device)
+        return
+    with tempfile.TemporaryDirectory(prefix="thinkjepa-bench-plan-") as tmp:
+        measure(make_demo_run(Path(tmp), args.device), "tiny", args.device)
 
 
 if __name__ == "__main__":

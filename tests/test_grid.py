@@ -207,7 +207,7 @@ def test_shipped_grids_validate_and_name_the_paper_table():
     assert len(files) >= 9
     for f in files:
         g = load_grid(f)
-        assert g.rows and (g.paper_table or g.dataset == "physion-sim"), f
+        assert g.rows and (g.paper_table or g.dataset == "physion-sim" or g.plan), f
         if g.paper_table:
             assert any(r.paper for r in g.rows), f  # the paper's numbers kept beside the rows
     for name in available_datasets():  # the dataset folder holds pipelines only

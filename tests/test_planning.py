@@ -169,3 +169,63 @@ def test_what_cannot_be_planned_is_one_line_before_any_work(pusher_run, tmp_path
     assert code == 2 and "--horizon 6: the run predicts blocks of 4 frames" in err, err
     code, _, err = train("plan", "--baseline", "random", "--vlm-goal", "--out", tmp_path / "v")
     assert code == 2 and "--vlm-goal is an input of a run's VLM; give --run" in err, err
+
+
+PLAN_GRID = """
+[grid]
+title = "planning test grid"
+seeds = [0]
+metrics = ["success@cem", "final_distance@cem", "final_distance@random", "prediction_error@cem"]
+
+[base]
+epochs = 1
+dim = 32
+depth = 1
+heads = 2
+
+[plan]
+solvers = ["cem", "random"]
+episodes = 1
+max_steps = 2
+horizon = 4
+samples = 4
+iterations = 1
+elites = 2
+models = "tiny"
+
+[rows.none]
+conditioning = "none"
+
+[rows.film]
+label = "film"
+"""
+
+
+def test_a_planning_grid_runs_fit_then_plan_per_cell_and_tables_it(pusher_run, tmp_path):
+    """solver x conditioning x seeds: `grid run` fits each row and plans with each solver on the same seeded
+    episodes; `grid table` reads <metric>@<solver> like the paper's tables; an edited [plan] is refused."""
+    grid = tmp_path / "plan.toml"
+    grid.write_text(PLAN_GRID)
+    store = pusher_run.parent / "s.zarr"
+    code, out, err = train("grid", "run", grid, "--store", store, "--out", tmp_path / "g")
+    assert code == 0, out + err
+    records = {r: json.loads((tmp_path / "g" / "runs" / r / "seed0" / "result.json").read_text()) for r in ("none", "film")}
+    for row, rec in records.items():
+        plan = json.loads((tmp_path / "g" / "runs" / row / "seed0" / "plan-cem" / "plan.json").read_text())
+        assert rec["metrics"]["final_distance@cem"] == plan["summary"]["final_distance"]["mean"]
+        assert rec["metrics"]["prediction_error@cem"] > 0 and rec["plan"]["solvers"] == ["cem", "random"]
+    # the random baseline acts on the same seeded episodes for every row: the same distance
+    assert records["none"]["metrics"]["final_distance@random"] == records["film"]["metrics"]["final_distance@random"]
+    code, out, err = train("grid", "table", tmp_path / "g")
+    assert code == 0, err
+    table = (tmp_path / "g" / "table.md").read_text()
+    assert "success@cem ↑" in table and "final_distance@cem ↓" in table and "film" in table
+    grid.write_text(PLAN_GRID.replace("episodes = 1", "episodes = 2"))
+    code, _, err = train("grid", "run", grid, "--store", store, "--out", tmp_path / "g")
+    assert code == 2 and "was planned with another [plan] than the grid's now" in err, err
+    syn_grid = tmp_path / "syn.toml"
+    syn_grid.write_text(PLAN_GRID)
+    from thinkjepa_train.synthetic import write_synthetic_store
+
+    code, _, err = train("grid", "run", syn_grid, "--store", write_synthetic_store(tmp_path / "syn.zarr"), "--out", tmp_path / "h")
+    assert code == 2 and "[plan] needs an action-conditioned rollout store built from a LeRobot dataset" in err, err

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -59,3 +62,25 @@ def test_each_observed_latent_is_matched_to_the_plan_that_predicted_it():
     late = [{"observed": o, "predicted": np.stack([o, o + 1])} for o in observed]
     assert prediction_error(late, execute=2, frames_per_step=2) == 1.0
     assert prediction_error([{"observed": observed[0]}], execute=1, frames_per_step=2) is None
+
+
+def test_a_planning_grid_checks_its_plan_table_before_anything_runs(tmp_path):
+    from thinkjepa_train.grid import load_grid, lower_is_better
+
+    def grid(plan: str, metrics: str = '["success@cem"]') -> Path:
+        f = tmp_path / "g.toml"
+        f.write_text(f'[grid]\nmetrics = {metrics}\n[base]\n[plan]\n{plan}\n[rows.none]\nconditioning = "none"\n')
+        return f
+
+    g = load_grid(grid('solvers = ["cem", "random"]\nepisodes = 2', '["success@cem", "final_distance@random"]'))
+    assert g.plan["solvers"] == ["cem", "random"] and g.plan["episodes"] == 2 and g.plan["max_steps"] == 30
+    assert not lower_is_better("success@cem") and lower_is_better("final_distance@random")
+    for plan, metrics, needle in (
+            ('solvers = ["adam"]', '["success@cem"]', "'plan.solvers' must be distinct names of cem, mppi, gd, oracle, random"),
+            ('solvers = ["cem", "cem"]', '["success@cem"]', "'plan.solvers' must be distinct"),
+            ('episodes = "4"', '["success@cem"]', "'plan.episodes' must be int"),
+            ('horizn = 4', '["success@cem"]', "unknown key 'plan.horizn'"),
+            ('solvers = ["cem"]', '["success@mppi"]', "metric 'success@mppi': a planning grid reports <m>@<solver>"),
+            ('solvers = ["cem"]', '["auc"]', "metric 'auc': a planning grid reports")):
+        with pytest.raises(UserError, match=re.escape(needle)):
+            load_grid(grid(plan, metrics))

@@ -25,6 +25,7 @@ from thinkjepa_cache.errors import RuntimeFailure, UserError
 from thinkjepa_cache.toml_check import check_sections, check_table, read_toml
 
 from .config import TrainConfig, check_values
+from .planning.options import BASELINES, PLAN_METRICS, PlanSpec
 from .tracking import check_names as check_tracker_names
 
 GRID_KEYS = {"title": str, "paper_table": str, "dataset": str, "seeds": list[int], "metrics": list[str], "split": str,
@@ -35,6 +36,9 @@ LOWER_IS_BETTER = ("ade", "fde", "latent_", "fd", "sl1", "cd", "A@", "F@", "loss
 
 
 def lower_is_better(metric: str) -> bool:
+    name, at, _ = metric.partition("@")
+    if at and name in PLAN_METRICS:
+        return PLAN_METRICS[name]
     return metric.startswith(LOWER_IS_BETTER) and not metric.startswith("Acc")
 
 
@@ -60,6 +64,7 @@ class Grid:
     rows: list[Row]
     by: str = ""  # also every metric per value of this per-sample column (eval --by), in the table
     trackers: list[str] = field(default_factory=list)  # each cell mirrored into these, named grid/row/seed<k>
+    plan: dict | None = None  # [plan] (PlanSpec's fields): each cell's run also planned in closed loop
 
     def config(self, row: Row, seed: int, store: str, device: str) -> TrainConfig:
         return TrainConfig(**{**self.base, **row.options, "seed": seed, "store": store, "device": device})
@@ -72,17 +77,18 @@ def load_grid(path) -> Grid:
     """Parse and validate a grid file; any bad key or value is a UserError naming the row and key."""
     path = Path(path)
     raw = read_toml(path, "grid file")
-    check_sections(raw, ["grid", "base", "rows"], str(path))
+    check_sections(raw, ["grid", "base", "rows", "plan"], str(path))
     g = check_table(raw.get("grid", {}), GRID_KEYS, str(path), "grid")
     seeds, metrics, rollout = g.get("seeds", [0]), g.get("metrics", []), g.get("rollout", [])
     if not seeds or not metrics:
         raise UserError(f"{path}: [grid] needs at least one seed and one metric")
+    plan = _plan(raw["plan"], str(path), metrics, rollout) if "plan" in raw else None
     # what evaluation reports: the tasks' metrics, latent distances, the loss, and `gain` (the guidance
     # gain: the selection metric with own minus permuted VLM features, guided rows only); rollout grids <m>@H
     from .tasks import horizon_metrics, reported_metrics
 
     reported, per_horizon = reported_metrics(), horizon_metrics()
-    for m in metrics:
+    for m in metrics if plan is None else ():
         name, _, h = m.partition("@")
         ok = (name in per_horizon and h.isdigit() and int(h) in rollout) if rollout else m in reported
         if not ok:
@@ -119,7 +125,28 @@ def load_grid(path) -> Grid:
     except UserError as e:
         raise UserError(f"{path}: [grid] trackers: {e}") from None
     return Grid(str(path), str(g.get("title", path.stem)), str(g.get("paper_table", "")), str(g.get("dataset", "")),
-                seeds, metrics, str(g.get("split", "test")), rollout, base, rows, str(g.get("by", "")), trackers)
+                seeds, metrics, str(g.get("split", "test")), rollout, base, rows, str(g.get("by", "")), trackers, plan)
+
+
+def _plan(table, where: str, metrics: list[str], rollout: list[int]) -> dict:
+    """[plan], checked: PlanSpec's keys, known solvers and baselines, and metrics `<m>@<solver>` over them."""
+    from thinkjepa_cache.toml_check import field_types
+
+    from .planning.solvers import SOLVERS
+
+    spec = PlanSpec(**check_table(table, field_types(PlanSpec), where, "plan"))
+    known = (*SOLVERS, *BASELINES)
+    bad = [s for s in spec.solvers if s not in known]
+    if bad or not spec.solvers or len(set(spec.solvers)) != len(spec.solvers):
+        raise UserError(f"{where}: 'plan.solvers' must be distinct names of {', '.join(known)}, got {spec.solvers}")
+    if rollout:
+        raise UserError(f"{where}: a grid has [grid] rollout or [plan], not both")
+    for m in metrics:
+        name, _, solver = m.partition("@")
+        if name not in PLAN_METRICS or solver not in spec.solvers:
+            raise UserError(f"{where}: [grid] metric {m!r}: a planning grid reports <m>@<solver> with m in "
+                            f"{', '.join(PLAN_METRICS)} and a solver of plan.solvers ({', '.join(spec.solvers)})")
+    return dataclasses.asdict(spec)
 
 
 def _options(values: dict, where: str, section: str) -> dict:
@@ -195,7 +222,11 @@ def _run_cell(grid: Grid, row: Row, seed: int, store: str, out_p: Path, device: 
 
         dev = pick_device(device)
         model, data, run_cfg = load_run(d, None, dev, data=data)
-        if grid.rollout:
+        if grid.plan is not None:
+            from .planning.experiment import plan_cell
+
+            metrics = plan_cell(PlanSpec(**grid.plan), d, str(dev))
+        elif grid.rollout:
             res = rollout_eval(model, data, grid.split, grid.rollout, dev, run_cfg)
             metrics = {f"{k}@{h}": v for h, m in res["horizons"].items() for k, v in m.items() if isinstance(v, float)}
         else:
@@ -204,7 +235,7 @@ def _run_cell(grid: Grid, row: Row, seed: int, store: str, out_p: Path, device: 
             gain = guidance_gain(model, data, grid.split, dev, run_cfg, metrics) if "gain" in grid.metrics else None
             if gain is not None:
                 metrics["gain"] = gain["gain"]
-        record = {"row": row.name, "seed": seed, "config": cfg.to_dict(), "split": grid.split, "metrics": metrics,
+        record = {"row": row.name, "seed": seed, "config": cfg.to_dict(), "plan": grid.plan, "split": grid.split, "metrics": metrics,
                   "wall_s": round(time.time() - t0, 2), "torch_threads": torch.get_num_threads()}
         if grid.by:
             by = evaluate_by(model, data, grid.split, dev, run_cfg, grid.by)
@@ -275,6 +306,9 @@ def check_out(grid: Grid, out: Path, store: str) -> None:
                 done = record["config"]
                 now = grid.config(row, seed, store, done.get("device", "auto")).to_dict()
                 diff = [k for k in now if k != "device" and now[k] != done.get(k)]
+                if grid.plan is not None and record.get("plan") != grid.plan:
+                    raise UserError(f"{out}: row {row.name!r} seed {seed} was planned with another [plan] than the grid's "
+                                    f"now; remove {d} or use another --out")
                 if diff:
                     raise UserError(f"{out}: row {row.name!r} seed {seed} finished with {diff[0]} = {done.get(diff[0])!r}, "
                                     f"the grid now says {now[diff[0]]!r}; remove {d} or use another --out")
@@ -294,6 +328,14 @@ def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | N
     from .loop import write_json
 
     Store.open(store)  # a missing or foreign store stops the grid here, not once per cell
+    if grid.plan is not None:  # and so does a store a planner cannot observe with, or a run that cannot plan
+        from .data import StoreData
+
+        data = StoreData(grid.config(grid.rows[0], grid.seeds[0], store, device))
+        pipe = data.header.pipeline
+        if pipe is None or pipe.dataset.adapter != "lerobot" or not (data.task.blockwise and data.layout.action_dim):
+            raise UserError(f"{grid.file}: [plan] needs an action-conditioned rollout store built from a LeRobot dataset "
+                            f"(e.g. `collect` then `build --dataset pusher`); {store} is not one")
     if grid.by:  # and so does a column the store does not have
         from .data import StoreData
 

@@ -12,11 +12,9 @@ import numpy as np
 from thinkjepa_cache.errors import UserError
 
 from .mpc import EpisodeRecord, Planner, predicted_for, run_episode, summary
-from .options import SolverOptions
+from .options import BASELINES, PLAN_METRICS, PlanSpec, SolverOptions
 from .solvers import get_solver
 from .worlds import LatentWorld, OracleWorld
-
-BASELINES = ("oracle", "random")
 
 
 def make_world(env, run=None, baseline: str = "", models: str | None = None, cost: str = "l1", vlm_goal: bool = False):
@@ -106,6 +104,31 @@ def upscale(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     rows = (np.arange(hw[0]) * rgb.shape[0]) // hw[0]
     cols = (np.arange(hw[1]) * rgb.shape[1]) // hw[1]
     return (rgb[rows][:, cols] * 255).round().astype(np.uint8)
+
+
+def plan_cell(spec: PlanSpec, run_dir: Path, device: str) -> dict[str, float]:
+    """A planning grid's cell after its fit: the run planned with each of the spec's solvers (plan.json
+    under RUN/plan-<solver>, no videos) -> {"<metric>@<solver>": mean over the episodes}."""
+    from thinkjepa_cache.collect import make_env, parse_env_kwargs
+
+    from ..api import load_run
+    from ..data import uses_vlm
+
+    run = load_run(run_dir, device=device)
+    metrics: dict[str, float] = {}
+    for solver in spec.solvers:
+        baseline = solver if solver in BASELINES else ""
+        env = make_env(spec.env, parse_env_kwargs(spec.env_kwargs))
+        try:
+            world = make_world(env, None if baseline else run, baseline, spec.models or None, spec.cost,
+                               spec.vlm_goal and not baseline and uses_vlm(run.config))
+            res = plan_episodes(env, world, "cem" if baseline else solver, spec.solver_options(), spec.episodes, spec.seed,
+                                spec.max_steps, spec.execute, run_dir / f"plan-{solver}", video=False)
+        finally:
+            env.close()
+        metrics.update({f"{m}@{solver}": res["summary"][m]["mean"] for m in PLAN_METRICS
+                        if res["summary"][m]["mean"] is not None})
+    return metrics
 
 
 def mirror(run_path: Path, result: dict, out: Path, enabled: bool = True) -> None:

@@ -3,7 +3,7 @@ CLI can read them at start-up."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 
 @dataclass
@@ -15,3 +15,32 @@ class SolverOptions:
     temperature: float = 0.05  # mppi: the softmax's temperature over costs
     lr: float = 0.1  # gd: Adam's step size
     momentum: float = 0.25  # cem / mppi: share of the old mean (and std) kept at each refit
+
+
+# What a planning grid may report, `<metric>@<solver>` (docs/planning.md#a-planning-grid): lower is better?
+PLAN_METRICS = {"success": False, "final_distance": True, "steps": True, "final_latent_distance": True,
+                "prediction_error": True}
+BASELINES = ("oracle", "random")  # plan's --baseline: a "solver" of a grid's [plan] without the run's predictor
+
+
+@dataclass
+class PlanSpec:
+    """A grid's [plan] table: each cell's run planned in closed loop with every solver on the same seeded
+    episodes, after its fit; `models` "" is the encoders the store recorded."""
+    solvers: list[str] = field(default_factory=lambda: ["cem", "random"])
+    env: str = "thinkjepa/Pusher-v0"
+    env_kwargs: str = "{}"  # a JSON object, as plan --env-kwargs
+    episodes: int = 4
+    seed: int = 100  # the first episode's seed: the same episodes for every row and training seed
+    max_steps: int = 30
+    horizon: int = 8
+    samples: int = 64
+    iterations: int = 4
+    elites: int = 8
+    execute: int = 1
+    cost: str = "l1"
+    models: str = ""
+    vlm_goal: bool = False  # for the rows whose runs read VLM features
+
+    def solver_options(self) -> SolverOptions:
+        return SolverOptions(horizon=self.horizon, samples=self.samples, iterations=self.iterations, elites=self.elites)
