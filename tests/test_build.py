@@ -209,7 +209,7 @@ def test_two_builds_are_identical(sim_root, sim_store, pipe, tiny_models, tmp_pa
 
 
 @pytest.mark.parametrize("kill_after", [0, 8, 16], ids=["before-any-commit", "after-shard-1", "after-shard-2"])
-def test_sigkill_then_resume_equals_clean_build(sim_root, sim_store, tmp_path, kill_after):
+def test_sigkill_then_resume_equals_clean_build(sim_root, sim_store, tmp_path, kill_after, cache_cli):
     store = tmp_path / "killed.zarr"
     cmd = [sys.executable, "-m", "thinkjepa_cache", "build", "--dataset", "physion-sim", "--root", str(sim_root),
            "--store", str(store), "--models", "tiny", "--no-progress", "--decode-workers", "0"]
@@ -230,9 +230,9 @@ def test_sigkill_then_resume_equals_clean_build(sim_root, sim_store, tmp_path, k
     assert killed_mid, "the build finished before it could be killed"
     partial = zarr.open_group(str(store), mode="r")["done"][:]
     assert kill_after <= partial.sum() < 24
-    res = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
-    assert res.returncode == 0, res.stderr
-    assert f"{int(partial.sum())} already done" in res.stdout
+    code, out, err = cache_cli(*cmd[3:])  # the rerun, in-process: the same command line
+    assert code == 0, err
+    assert f"{int(partial.sum())} already done" in out
     _assert_same_arrays(_arrays(sim_store), _arrays(store))
 
 

@@ -1,5 +1,5 @@
-"""Scale-out: a local dask cluster of two workers builds the same arrays as one process; two-process
-gloo DDP trains and its checkpoint loads."""
+"""Scale-out: a dask shard task's work in-process; two-process gloo DDP trains and its checkpoint loads.
+(Two dask workers building what one process builds, resuming across both: tests/test_ecosystem.py, on S3.)"""
 
 from __future__ import annotations
 
@@ -20,24 +20,6 @@ pytestmark = pytest.mark.integration
 
 def assert_same_arrays(a, b):
     assert_same(contents(a), contents(b))
-
-
-def test_two_dask_workers_build_what_one_process_builds(sim_root, sim_store, tmp_path, cache_cli):
-    store = tmp_path / "dist.zarr"
-    # first a partial build (one shard), then the rest on the cluster: resume works across both paths
-    code, out, err = cache_cli("build", "--dataset", "physion-sim", "--root", sim_root, "--store", store, "--limit", "8",
-                               "--workers", "2", "--no-progress")
-    assert code == 0, err
-    assert "8 samples written" in out
-    code, out, err = cache_cli("build", "--dataset", "physion-sim", "--root", sim_root, "--store", store, "--workers", "2",
-                               "--no-progress")
-    assert code == 0, err
-    assert "16 samples written, 8 already done" in out  # nothing lost, nothing built twice
-    assert_same_arrays(store, sim_store)
-    assert Store.open(store).done_mask().all()
-    code, out, err = cache_cli("build", "--dataset", "physion-sim", "--root", sim_root, "--store", store, "--workers", "2",
-                               "--no-progress")
-    assert code == 0 and "0 samples written, 24 already done" in out  # a repeated run changes nothing
 
 
 def test_a_shard_task_trusts_the_check_made_once_and_reads_only_its_shard(sim_root, sim_store, pipe, tiny_models,

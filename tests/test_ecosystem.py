@@ -75,22 +75,30 @@ def _build_cmd(sim_root, url, *extra):
             "--store", url, "--models", "tiny", "--no-progress", *extra]
 
 
-def test_sigkill_mid_build_to_s3_then_resume_equals_a_local_build(s3, sim_root, sim_store):
+def test_sigkill_mid_build_to_s3_then_resume_equals_a_local_build(s3, sim_root, sim_store, cache_cli):
     url = s3()
     cmd = _build_cmd(sim_root, url, "--decode-workers", "0")
     sigkill_mid_build(cmd, url)
     partial = int(Store.open(url).done_mask().sum())
-    res = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
-    assert res.returncode == 0, res.stderr
-    assert f"{partial} already done" in res.stdout
+    code, out, err = cache_cli(*cmd[3:])  # the rerun, in-process: the same command line
+    assert code == 0, err
+    assert f"{partial} already done" in out
     assert_same(contents(url), contents(sim_store))
 
 
-def test_two_dask_workers_build_to_s3(s3, sim_root, sim_store):
+def test_two_dask_workers_build_to_s3_what_one_process_builds_and_resume_across_both(s3, sim_root, sim_store, cache_cli):
+    """A one-shard build in this process, the rest on a local dask cluster of two workers, then a rerun:
+    nothing lost, nothing built twice, the arrays of one uninterrupted local build."""
     url = s3()
-    res = subprocess.run(_build_cmd(sim_root, url, "--workers", "2"), capture_output=True, text=True, env=os.environ.copy())
-    assert res.returncode == 0, res.stderr
+    code, out, err = cache_cli(*_build_cmd(sim_root, url, "--limit", "8")[3:])
+    assert code == 0 and "8 samples written" in out, err
+    code, out, err = cache_cli(*_build_cmd(sim_root, url, "--workers", "2")[3:])
+    assert code == 0, err
+    assert "16 samples written, 8 already done" in out
     assert_same(contents(url), contents(sim_store))
+    assert Store.open(url).done_mask().all()
+    code, out, err = cache_cli(*_build_cmd(sim_root, url)[3:])
+    assert code == 0 and "0 samples written, 24 already done" in out  # a repeated run changes nothing
 
 
 def test_verify_info_inspect_and_fit_read_from_s3_and_verify_catches_a_missing_shard(s3, sim_store, tmp_path, cache_cli):

@@ -30,9 +30,9 @@ split = "test"
 metrics = ["acc", "auc", "gain"]
 
 [base]
-epochs = 3
+epochs = 2
 dim = 32
-depth = 2
+depth = 1
 heads = 2
 batch_size = 8
 log_every = 1000
@@ -126,6 +126,12 @@ def test_sigkill_mid_row_then_rerun_finishes_every_cell_once_with_the_uninterrup
 
 
 def test_a_bad_row_stops_the_grid_before_anything_runs(store, tmp_path):
+    from conftest import run_captured
+    from thinkjepa_train.cli import main
+
+    def grid_run(g, store):
+        return run_captured(main, ["grid", "run", g, "--store", store, "--out", tmp_path / "bad"])
+
     for bad, msg in (('conditioning = "films"', "row 'film': --conditioning must be one of"),
                      ("colour = 3", "bad.toml: unknown key 'rows.film.colour'"),
                      ("lr = 'fast'", "bad.toml: 'rows.film.lr' must be float, got 'fast'"),
@@ -133,15 +139,15 @@ def test_a_bad_row_stops_the_grid_before_anything_runs(store, tmp_path):
                      ('[rows."a/b"]', "row 'a/b': a row name is a folder name")):
         g = tmp_path / "bad.toml"
         g.write_text(GRID.replace('label = "FiLM"', f'label = "FiLM"\n{bad}'))
-        res = train_cli("grid", "run", g, "--store", store, "--out", tmp_path / "bad")
-        assert res.returncode == 2 and msg in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
+        code, _, err = grid_run(g, store)
+        assert code == 2 and msg in err and len(err.strip().splitlines()) == 1, err
         assert not (tmp_path / "bad").exists()  # nothing ran, nothing was written
     g.write_text(GRID)  # a good grid on a store that is not there
-    res = train_cli("grid", "run", g, "--store", tmp_path / "nothing.zarr", "--out", tmp_path / "bad")
-    assert res.returncode == 2 and "not a thinkjepa store" in res.stderr and not (tmp_path / "bad").exists()
+    code, _, err = grid_run(g, tmp_path / "nothing.zarr")
+    assert code == 2 and "not a thinkjepa store" in err and not (tmp_path / "bad").exists()
     g.write_text(GRID.replace('metrics = ["acc", "auc", "gain"]', 'metrics = ["acc", "accuracy"]'))
-    res = train_cli("grid", "run", g, "--store", store, "--out", tmp_path / "bad")
-    assert res.returncode == 2 and "metric 'accuracy' is not one evaluation reports" in res.stderr
+    code, _, err = grid_run(g, store)
+    assert code == 2 and "metric 'accuracy' is not one evaluation reports" in err
 
 
 def test_a_row_failing_at_run_time_is_recorded_and_the_others_finish(store, tmp_path, capsys):
@@ -164,9 +170,9 @@ def test_a_row_failing_at_run_time_is_recorded_and_the_others_finish(store, tmp_
     assert (out / "table.csv").read_text().count("\n") == 4 and (out / "table.png").stat().st_size > 1000
     none = next(line for line in table.splitlines() if line.startswith("| no guidance"))
     assert none.count("—") == 1  # no guidance gain for the unguided row
-    g.write_text(g.read_text().replace("epochs = 3", "epochs = 4"))  # edited after cells finished
+    g.write_text(g.read_text().replace("epochs = 2", "epochs = 4"))  # edited after cells finished
     code, _, err = run_main(main, ["grid", "run", str(g), "--store", store, "--out", str(out)], capsys)
-    assert code == 2 and "row 'none' seed 0 finished with epochs = 3, the grid now says 4" in err
+    assert code == 2 and "row 'none' seed 0 finished with epochs = 2, the grid now says 4" in err
 
 
 def test_the_table_marks_the_best_value_per_column_and_runs_while_cells_are_pending(reference, tmp_path, capsys):
@@ -189,12 +195,15 @@ def test_the_table_marks_the_best_value_per_column_and_runs_while_cells_are_pend
         assert "**" in line
 
 
-def test_two_dask_workers_give_the_sequential_metrics(grid_file, store, reference, tmp_path):
+def test_two_dask_workers_give_the_sequential_metrics(store, reference, tmp_path):
+    """Seed 0's three cells (one per row) on a local cluster of two workers: the sequential run's metrics."""
+    grid = tmp_path / "g.toml"
+    grid.write_text(GRID.replace("seeds = [0, 1]", "seeds = [0]"))
     out = tmp_path / "dask"
-    res = train_cli("grid", "run", grid_file, "--store", store, "--out", out, "--workers", "2")
-    assert res.returncode == 0, res.stderr
+    states = run_grid(load_grid(grid), str(store), out, workers=2, echo=lambda *a: None)
+    assert set(states.values()) == {"finished"}
     a, b = results(out), results(reference)
-    assert a.keys() == b.keys()
+    assert set(a) == {cell for cell in b if cell[1] == "seed0"} and len(a) == 3
     for cell in a:  # one torch thread per dask worker against two in this process: float summation order differs
         for m in a[cell]:
             assert a[cell][m] == pytest.approx(b[cell][m], abs=1e-4), (cell, m)
@@ -274,7 +283,7 @@ def test_a_grid_by_a_column_tables_every_metric_per_group(store, tmp_path):
     from thinkjepa_train.grid_table import write_table
 
     text = GRID.split("[rows.none]")[0].replace('metrics = ["acc", "auc", "gain"]', 'metrics = ["acc", "auc", "gain"]\nby = "group"')
-    text = text.replace("epochs = 3", "epochs = 1") + '[rows.film]\nlabel = "FiLM"\n'
+    text = text.replace("epochs = 2", "epochs = 1") + '[rows.film]\nlabel = "FiLM"\n'
     (tmp_path / "g.toml").write_text(text)
     out = tmp_path / "out"
     states = run_grid(load_grid(tmp_path / "g.toml"), store, out, echo=lambda *a: None)

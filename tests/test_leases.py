@@ -175,21 +175,23 @@ def _one_writer(results) -> None:
 
 
 @pytest.mark.parametrize("where", ["local", "s3"])
-def test_two_builds_started_together_on_one_new_store_leave_one_complete_store(where, sim_root, sim_store, tmp_path, request):
+def test_two_builds_started_together_on_one_new_store_leave_one_complete_store(where, sim_root, sim_store, tmp_path, request,
+                                                                               cache_cli):
     store = tmp_path / "s.zarr" if where == "local" else request.getfixturevalue("s3")()
     _one_writer(_together([_build(sim_root, store), _build(sim_root, store)]))
-    again = subprocess.run(_build(sim_root, store), capture_output=True, text=True, env=os.environ.copy())
-    assert again.returncode == 0 and "0 samples written, 24 already done" in again.stdout, again.stderr
+    code, out, err = cache_cli(*_build(sim_root, store)[3:])  # a rerun, in-process, changes nothing
+    assert code == 0 and "0 samples written, 24 already done" in out, err
     assert_same(contents(str(store)), contents(sim_store))
 
 
-def test_a_build_killed_with_sigkill_leaves_a_stale_lease_that_the_rerun_takes_over(sim_root, sim_store, tmp_path):
+def test_a_build_killed_with_sigkill_leaves_a_stale_lease_that_the_rerun_takes_over(sim_root, sim_store, tmp_path,
+                                                                                      cache_cli):
     store = tmp_path / "s.zarr"
     pid = sigkill_mid_build(_build(sim_root, store), store)
     held = records(tmp_path / "s.zarr.lease")[-1]
     assert held["pid"] == pid and not held.get("released")  # SIGKILL gave nothing back
-    rerun = subprocess.run(_build(sim_root, store), capture_output=True, text=True, env=os.environ.copy())
-    assert rerun.returncode == 0, rerun.stderr
+    code, _, err = cache_cli(*_build(sim_root, store)[3:])  # the rerun, in-process
+    assert code == 0, err
     assert records(tmp_path / "s.zarr.lease")[-1]["took_over"] == held["owner"]
     assert_same(contents(str(store)), contents(sim_store))
 

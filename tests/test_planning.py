@@ -63,9 +63,19 @@ def pusher_run(tmp_path_factory, tiny_models):
     return tmp / "run"
 
 
-@pytest.mark.parametrize("solver", ["cem", "mppi", "gd"])
-def test_a_trained_run_plans_in_closed_loop(pusher_run, tmp_path, solver):
+@pytest.mark.parametrize("solver", ["mppi", "gd"])
+def test_each_solver_plans_a_step_through_the_cli(pusher_run, tmp_path, solver):
+    """The solvers' search is checked in the unit tier; here each runs through plan (one control step)."""
     out = tmp_path / "plan"
+    code, _, err = train("plan", "--run", pusher_run, "--episodes", 1, "--max-steps", 1, "--solver", solver, "--horizon", 8,
+                         "--samples", 8, "--iterations", 2, "--elites", 2, "--models", "tiny", "--out", out, "--no-video")
+    assert code == 0, err
+    res = json.loads((out / "plan.json").read_text())
+    assert res["solver"] == solver and res["episodes"][0]["steps"] == 1 and not list(out.glob("*.mp4"))
+
+
+def test_a_trained_run_plans_in_closed_loop(pusher_run, tmp_path):
+    out, solver = tmp_path / "plan", "cem"
     code, stdout, err = train("plan", "--run", pusher_run, "--episodes", 1, "--max-steps", 3, "--solver", solver,
                               "--horizon", 8, "--samples", 8, "--iterations", 2, "--elites", 2, "--models", "tiny",
                               "--out", out, "--seed", 3)
