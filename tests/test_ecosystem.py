@@ -4,8 +4,6 @@ and stores on object storage through a real S3 API server (moto's server mode on
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 import warnings
 
@@ -112,11 +110,13 @@ def test_verify_info_inspect_and_fit_read_from_s3_and_verify_catches_a_missing_s
     for cmd in ("info", "inspect"):
         code, out, err = cache_cli(cmd, url)
         assert code == 0 and url in out, err
-    fit = subprocess.run([sys.executable, "-m", "thinkjepa_train", "fit", "--store", url, "--out", str(tmp_path / "run"),
-                          "--epochs", "1", "--dim", "32", "--depth", "2", "--heads", "2"],
-                         capture_output=True, text=True, env=os.environ.copy())
-    assert fit.returncode == 0, fit.stderr
-    assert "reads vjepa/past, vjepa/future" in fit.stdout and "vlm/enc_mean" in fit.stdout
+    from conftest import run_captured
+    from thinkjepa_train.cli import main as train_main
+
+    code, out, err = run_captured(train_main, ["fit", "--store", url, "--out", tmp_path / "run", "--epochs", "1", "--dim", "32",
+                                               "--depth", "2", "--heads", "2", "--no-progress"])
+    assert code == 0, err
+    assert "reads vjepa/past, vjepa/future" in out and "vlm/enc_mean" in out
     shard = sorted(fs.find(url.removeprefix("s3://") + "/vjepa/past/c"))[1]
     fs.rm(shard)
     code, out, _ = cache_cli("verify", url)

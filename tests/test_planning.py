@@ -90,6 +90,7 @@ def test_a_trained_run_plans_in_closed_loop(pusher_run, tmp_path):
     # the closed-loop prediction error: each control step's latent (one frame per latent step here) against the
     # previous plan's first predicted step
     assert ep["prediction_error"] > 0 and res["summary"]["prediction_error"]["mean"] == ep["prediction_error"]
+    assert ep["persistence_error"] > 0  # the pusher moved between control steps
     # the video: observation | goal | observed latent | the latent the previous plan predicted for that moment
     from thinkjepa_cache.video import probe, read_frames
 

@@ -58,9 +58,10 @@ def test_each_observed_latent_is_matched_to_the_plan_that_predicted_it():
     observed = [np.full((2, 3), float(c)) for c in range(4)]
     trace = [{"observed": o, "predicted": np.stack([o + 1, o + 2])} for o in observed]  # each predicts +1 per step
     # execute 2, f 2: control c's plan step 0 is control c+1's latent, off by exactly 0; a plan one step late: off by 1
-    assert prediction_error(trace, execute=2, frames_per_step=2) == 0.0
+    # persistence (the latent seen when the plan was made) is off by 1 each control step
+    assert prediction_error(trace, execute=2, frames_per_step=2) == (0.0, 1.0)
     late = [{"observed": o, "predicted": np.stack([o, o + 1])} for o in observed]
-    assert prediction_error(late, execute=2, frames_per_step=2) == 1.0
+    assert prediction_error(late, execute=2, frames_per_step=2) == (1.0, 1.0)
     assert prediction_error([{"observed": observed[0]}], execute=1, frames_per_step=2) is None
 
 

@@ -21,6 +21,7 @@ class EpisodeRecord:
     final_latent_distance: float | None  # the latent distance at the final observation (None: random, oracle)
     seconds_per_step: dict[str, float]  # encode, search, env
     prediction_error: float | None = None  # mean L1 between the latents plans predicted and those then observed
+    persistence_error: float | None = None  # the same for "nothing changes": the baseline prediction_error must beat
     latent: list[float] = field(default_factory=list)  # the latent distance to the goal at each control step, and at the end
     true: list[float] = field(default_factory=list)  # the env's distance at each control step
 
@@ -41,16 +42,19 @@ def predicted_for(control: int, execute: int, frames_per_step: int, steps: int) 
     return None
 
 
-def prediction_error(trace: list[dict], execute: int, frames_per_step: int) -> float | None:
-    """Mean absolute difference between each observed latent and the one a plan predicted for it."""
-    errors = []
+def prediction_error(trace: list[dict], execute: int, frames_per_step: int) -> tuple[float, float] | None:
+    """Mean absolute difference between each observed latent and the one a plan predicted for it, and the
+    same for persistence (the latent observed when that plan was made): a predictor whose error is not
+    below persistence's has learned nothing the planner can use about what its actions do."""
+    if not trace or "predicted" not in trace[0]:
+        return None
+    errors, still = [], []
     for c, step in enumerate(trace):
-        if "predicted" not in trace[0]:
-            return None
         hit = predicted_for(c, execute, frames_per_step, len(trace[0]["predicted"]))
         if hit is not None and "predicted" in trace[hit[0]]:
             errors.append(float(np.abs(trace[hit[0]]["predicted"][hit[1]] - step["observed"]).mean()))
-    return float(np.mean(errors)) if errors else None
+            still.append(float(np.abs(trace[hit[0]]["observed"] - step["observed"]).mean()))
+    return (float(np.mean(errors)), float(np.mean(still))) if errors else None
 
 
 class Planner:
@@ -130,9 +134,10 @@ def run_episode(env, planner: Planner | None, seed: int, max_steps: int, rng: np
     per_step["predictor"] = timings.get("predictor", 0.0) / controls
     per_step["env"] = env_time / max(1, steps)
     trace = getattr(world, "trace", None)
-    error = prediction_error(trace, planner.execute, world.f) if trace else None
+    errors = prediction_error(trace, planner.execute, world.f) if trace else None
     return EpisodeRecord(seed=seed, success=success, steps=steps, final_distance=true[-1], final_latent_distance=final_latent,
-                         seconds_per_step=per_step, prediction_error=error, latent=latent, true=true)
+                         seconds_per_step=per_step, prediction_error=errors and errors[0], persistence_error=errors and errors[1],
+                         latent=latent, true=true)
 
 
 def summary(records: list[EpisodeRecord]) -> dict:
@@ -146,7 +151,8 @@ def summary(records: list[EpisodeRecord]) -> dict:
     return {"episodes": len(records), "success": ms([r.success for r in records]), "steps": ms([r.steps for r in records]),
             "final_distance": ms([r.final_distance for r in records]),
             "final_latent_distance": ms([r.final_latent_distance for r in records]),
-            "prediction_error": ms([r.prediction_error for r in records]), "latent_true_r": latent_true_r(records),
+            "prediction_error": ms([r.prediction_error for r in records]),
+            "persistence_error": ms([r.persistence_error for r in records]), "latent_true_r": latent_true_r(records),
             "seconds_per_step": {k: ms([r.seconds_per_step.get(k) for r in records])["mean"]
                                  for k in ("encode", "search", "predictor", "env")}}
 
