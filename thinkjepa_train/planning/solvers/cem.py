@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from . import Solver
+from .base import Solver
 
 
 class CEM(Solver):
