@@ -88,10 +88,38 @@ def test_tanh_gate_is_one_flag_away_and_guidance_diagnostics_show_its_gate(cue_s
     assert 0 < metrics["guidance"][0]["gate"] < 0.01  # after 16 steps at lr 1e-4 the gate is still nearly shut
 
 
-def test_v1s_batch_averaged_guidance_cannot_carry_a_per_sample_cue(film_run, cue_store, tmp_path):
+def test_v1s_batch_averaged_guidance_cannot_carry_a_per_sample_cue(film_run):
     """The release v1 bug the v1 profile reproduces (docs/release.md): with the VLM features averaged
-    over the batch, every sample of a batch gets the same FiLM, so the cue only the VLM sees is lost.
-    The per-sample run is the default one (guidance_batch_mean = false)."""
+    over the batch (guidance_batch_mean), every sample of a batch gets the same FiLM, so what the VLM saw
+    of one sample cannot reach its own prediction. On the trained cue run's weights and a batch of the
+    cue store's test split: permuting the VLM features within the batch leaves every output as it was
+    (to float summation order) under the batch mean, and moves them under the per-sample default. What
+    that costs a trained v1 model in accuracy on the cue: the slow test below."""
+    import dataclasses
+
+    from thinkjepa_train.data import StoreData
+
+    model, _, cfg = load_run(film_run[0], None, torch.device("cpu"))
+    moved = {}
+    for batch_mean in (False, True):
+        c = dataclasses.replace(cfg, guidance_batch_mean=batch_mean)
+        ds = StoreData(c).dataset("test")
+        batch = torch.utils.data.default_collate([ds[k] for k in range(8)])
+        batch = {k: v.float() if v.is_floating_point() else v for k, v in batch.items()}
+        perm = torch.roll(torch.arange(8), 1)  # every sample gets another's VLM features
+        vlm = [k for k in batch if k.split("_")[0] in c.sources]
+        assert vlm, sorted(batch)
+        permuted = {k: v[perm] if k in vlm else v for k, v in batch.items()}
+        model.cfg = c
+        with torch.no_grad():
+            a, b = model(batch), model(permuted)
+        moved[batch_mean] = max(float((a[k] - b[k]).abs().max()) for k in a if torch.is_tensor(a[k]) and a[k].is_floating_point())
+    assert moved[True] < 1e-5 and moved[False] > 1e-3, moved
+
+
+@pytest.mark.slow
+def test_v1s_batch_averaged_guidance_loses_the_cue_in_training(film_run, cue_store, tmp_path):
+    """Trained with the batch mean at the default settings, the cue's accuracy is lost."""
     per_sample = json.loads((film_run[0] / "eval-test.json").read_text())["acc"]
     batch_mean = default_run_accuracy(cue_store, tmp_path / "batch-mean", guidance_batch_mean=True)
     assert per_sample >= batch_mean + 0.2, (per_sample, batch_mean)
