@@ -193,3 +193,21 @@ def test_release_v2_split_deals_a_subset_and_keeps_task_groups_whole():
     assert out == release_split(rows, "release-v2", 0.9, 42, subset=40)  # deterministic
 
 
+
+
+def test_predict_change_starts_from_persistence():
+    """--predict-change: each predicted step is the last context latent plus the predictor's output, so a
+    predictor that outputs nothing predicts persistence; without it, it predicts zeros."""
+    lay = layout()
+    batch = batch_for(lay, b=2)
+    for change in (False, True):
+        m = WorldModel(TrainConfig(dim=32, depth=1, heads=2, conditioning="none", predict_change=change).validate(),
+                       lay, "contact").eval()
+        m.predictor.forward = lambda past, steps, guidance, actions=None: torch.zeros(
+            past.shape[0], steps, *past.shape[2:])
+        with torch.no_grad():
+            hat = m(batch)["future_hat"]  # [B, tf, P, D]
+        want = batch["past"][:, -1:].expand_as(hat) if change else torch.zeros_like(hat)
+        torch.testing.assert_close(hat, want.to(hat.dtype))
+    with pytest.raises(Exception, match="--predict-change needs --model jepa"):
+        TrainConfig(model="persistence", predict_change=True).validate()

@@ -63,6 +63,9 @@ class TrainConfig:
     drop_path: float = opt(0.0, "Stochastic depth of the last predictor block, linspace from 0 (the release: 0.1).")
     init: str = opt("torch", "Predictor init: torch (PyTorch's defaults) | release (trunc-normal 0.02, residual "
                              "projections scaled by 1/sqrt(2(i+1)), zero mask token).")
+    predict_change: bool = opt(False, "Predict the change from the last context latent: each predicted step is that latent "
+                                      "plus the predictor's output, so copying it (persistence) is where training starts "
+                                      "(not the paper's; docs/planning.md).")
     cond_hidden: int = opt(0, "Hidden width of the per-block FiLM/adaLN MLP (0 = auto: 512 at dim 384, else 2 dim).")
     guidance_init: str = opt("zero", "zero (zero-initialised output layers) | tanh-gate (the release's tanh(g), g = 0).")
     adapters: str = opt("shared", "VLM projections: shared (one for both streams) | separate (one per stream, the release's).")
@@ -113,6 +116,8 @@ class TrainConfig:
 
         need(not self.task or self.task in task_names(), f"--task must be one of {', '.join(task_names())}, got {self.task!r}")
         need(self.model in MODELS, f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
+        need(not self.predict_change or self.model == "jepa", f"--predict-change needs --model jepa (a latent predictor "
+             f"over the V-JEPA latents), got {self.model!r}")
         need(not (self.model == "vlm-only" and self.conditioning == "none"),
              "--model vlm-only reads the VLM only through guidance: pick --conditioning film, adaln or xattn")
         need(self.conditioning in CONDITIONING, f"--conditioning must be one of {', '.join(CONDITIONING)}, got {self.conditioning!r}")

@@ -128,7 +128,8 @@ class WorldModel(nn.Module):
             if self.task.blockwise and past.shape[1] >= steps:
                 return past[:, -steps:]  # BAIR's persistence: copy the last observed block
             return past[:, -1:].expand(-1, steps, -1, -1)  # copy the last observed step
-        return self.predictor(past, steps, guidance, actions)
+        out = self.predictor(past, steps, guidance, actions)  # [B, steps, P, D]
+        return out + past[:, -1:] if self.cfg.predict_change else out
 
     def guidance(self, batch: dict):
         if self.conditioner is None:
