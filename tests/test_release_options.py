@@ -209,5 +209,9 @@ def test_predict_change_starts_from_persistence():
             hat = m(batch)["future_hat"]  # [B, tf, P, D]
         want = batch["past"][:, -1:].expand_as(hat) if change else torch.zeros_like(hat)
         torch.testing.assert_close(hat, want.to(hat.dtype))
+    untrained = WorldModel(TrainConfig(dim=32, depth=1, heads=2, conditioning="none", predict_change=True).validate(), lay,
+                           "contact").eval()
+    with torch.no_grad():  # the change's output layer starts at zero: the untrained model is persistence
+        torch.testing.assert_close(untrained(batch)["future_hat"], batch["past"][:, -1:].expand_as(hat).to(hat.dtype))
     with pytest.raises(Exception, match="--predict-change needs --model jepa"):
         TrainConfig(model="persistence", predict_change=True).validate()

@@ -64,8 +64,8 @@ class TrainConfig:
     init: str = opt("torch", "Predictor init: torch (PyTorch's defaults) | release (trunc-normal 0.02, residual "
                              "projections scaled by 1/sqrt(2(i+1)), zero mask token).")
     predict_change: bool = opt(False, "Predict the change from the last context latent: each predicted step is that latent "
-                                      "plus the predictor's output, so copying it (persistence) is where training starts "
-                                      "(not the paper's; docs/planning.md).")
+                                      "plus the predictor's output, whose last layer starts at zero, so the untrained model "
+                                      "is persistence (not the paper's; docs/planning.md).")
     cond_hidden: int = opt(0, "Hidden width of the per-block FiLM/adaLN MLP (0 = auto: 512 at dim 384, else 2 dim).")
     guidance_init: str = opt("zero", "zero (zero-initialised output layers) | tanh-gate (the release's tanh(g), g = 0).")
     adapters: str = opt("shared", "VLM projections: shared (one for both streams) | separate (one per stream, the release's).")

@@ -80,6 +80,9 @@ class WorldModel(nn.Module):
                                        xattn_zero=cfg.guidance_init == "zero", attention=cfg.attention, rope=cfg.rope,
                                        rope_positions=cfg.rope_positions, norm_eps=cfg.norm_eps, drop_path=cfg.drop_path,
                                        init=cfg.init)
+            if cfg.predict_change:  # the change starts at zero: the untrained model is persistence
+                nn.init.zeros_(self.predictor.out_proj.weight)
+                nn.init.zeros_(self.predictor.out_proj.bias)
         self.conditioner = None
         if self.predictor is not None and cfg.conditioning != "none":
             self.conditioner = make_conditioner(cfg, layout.vlm_dim, dims["dim"], dims["depth"], dims["cond_hidden"], levels)
