@@ -38,7 +38,7 @@ def measure(per_scenario: int = 2, keep: Path | None = None, rounds: int = 2, de
     from thinkjepa_cache.manifest import load_rows
     from thinkjepa_cache.decode import prepare_sample
     from thinkjepa_cache.encoders.resolve import ModelChoice
-    from thinkjepa_cache.pipeline import resolve_pipeline
+    from thinkjepa_cache.datasets import resolve_pipeline
     from thinkjepa_cache.simulate.dataset import SimOptions, simulate_dataset
 
     with tempfile.TemporaryDirectory() as tmp:

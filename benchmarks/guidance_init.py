@@ -35,7 +35,7 @@ def build_cue_store(tmp: Path, trials: int) -> Path:
     from thinkjepa_cache.build import Models, run_build
     from thinkjepa_cache.manifest import load_rows
     from thinkjepa_cache.encoders.resolve import resolve_models
-    from thinkjepa_cache.pipeline import resolve_pipeline
+    from thinkjepa_cache.datasets import resolve_pipeline
     from thinkjepa_cache.simulate.cue import write_cue_dataset
 
     pipe = resolve_pipeline("physion-sim")

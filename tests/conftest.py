@@ -117,7 +117,7 @@ def sim_root(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def pipe():
-    from thinkjepa_cache.pipeline import resolve_pipeline
+    from thinkjepa_cache.datasets import resolve_pipeline
 
     return resolve_pipeline("physion-sim")
 

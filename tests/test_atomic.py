@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from thinkjepa_cache.jsonio import atomic_path
+from thinkjepa_cache.infra.jsonio import atomic_path
 
 pytestmark = pytest.mark.unit
 

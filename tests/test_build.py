@@ -357,7 +357,7 @@ def test_vision_tokens_and_deepstack_features_when_kept(sim_root, sim_store, pip
     levels = [f[0] if isinstance(f, (list, tuple)) or f.dim() == 3 else f for f in out.deepstack_features]
     np.testing.assert_array_equal(st.read("vlm/deepstack", 0), bf16(torch.stack(levels)))
     # direct visual conditioning trains from those tokens (film over their mean, xattn over the tokens)
-    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.infra.errors import UserError
     from thinkjepa_train.config import TrainConfig
     from thinkjepa_train.data import StoreData
     from thinkjepa_train.loop import fit

@@ -163,7 +163,7 @@ def test_a_tokenizer_without_a_video_chat_template_is_a_user_error(tmp_path, pip
 
     from thinkjepa_cache.encoders.qwen import QwenThinker
     from thinkjepa_cache.encoders.resolve import resolve_models
-    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.infra.errors import UserError
 
     folder = tmp_path / "vlm"
     shutil.copytree(resolve_models(pipe, "tiny").vlm, folder)

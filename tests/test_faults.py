@@ -307,7 +307,7 @@ def test_bad_manifest_paths_are_refused_before_any_work(name, change, fragment, 
     from conftest import sim_rows
     from thinkjepa_cache.cli import main
     from thinkjepa_cache.manifest import validate_rows, write_manifest
-    from thinkjepa_cache.pipeline import resolve_pipeline
+    from thinkjepa_cache.datasets import resolve_pipeline
 
     rows = [dict(r) for r in sim_rows(sim_root, resolve_pipeline("physion-sim"))]
     rows[2].update(change)
@@ -320,7 +320,7 @@ def test_bad_manifest_paths_are_refused_before_any_work(name, change, fragment, 
 
 
 def test_an_extra_root_allows_paths_outside_the_dataset_root(sim_root, tmp_path):
-    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.infra.errors import UserError
     from thinkjepa_cache.manifest import validate_rows
 
     elsewhere = tmp_path / "other"
@@ -349,7 +349,7 @@ def test_a_shard_is_only_as_big_as_the_dataset(pipe, tiny_models):
     import dataclasses
 
     from thinkjepa_cache.build import check_shard_memory
-    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.infra.errors import UserError
 
     big = dataclasses.replace(pipe, store=dataclasses.replace(pipe.store, shard_samples=10**7))
     check_shard_memory(big, tiny_models, 24)
@@ -446,7 +446,7 @@ def test_any_damaged_file_is_found_by_verify_and_repaired_by_uncommit_and_a_rebu
 def test_the_boundary_maps_each_kind_of_failure_to_its_exit_code_and_one_line():
     import errno
 
-    from thinkjepa_cache.errors import RuntimeFailure, UserError, describe
+    from thinkjepa_cache.infra.errors import RuntimeFailure, UserError, describe
 
     assert describe(UserError("bad manifest")) == (2, "bad manifest")
     assert describe(RuntimeFailure("corrupt")) == (1, "corrupt")

@@ -179,7 +179,7 @@ def test_think_span_removal_hard_zeroes_the_span_for_xattn(syn):
 
 
 def test_trajectory_targets_default_to_each_frames_camera_frame(tmp_path):
-    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.infra.errors import UserError
     from thinkjepa_cache.store import Store
     from thinkjepa_train.loop import evaluate, fit, load_run
 

@@ -210,7 +210,7 @@ def test_two_dask_workers_give_the_sequential_metrics(store, reference, tmp_path
 
 
 def test_shipped_grids_validate_and_name_the_paper_table():
-    from thinkjepa_cache.pipeline import available_datasets
+    from thinkjepa_cache.datasets import available_datasets
 
     files = sorted((REPO / "pipelines" / "grids").glob("*.toml"))
     assert len(files) >= 9

@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.store import Store, StoreHeader
 from thinkjepa_cache.store.header import dims_from_schema
 from thinkjepa_train.config import TrainConfig

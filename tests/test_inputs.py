@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from thinkjepa_cache.datasets.videos import as_label
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.manifest import validate_rows
 
 pytestmark = pytest.mark.unit

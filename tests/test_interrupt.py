@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import typer
 
-from thinkjepa_cache.errors import run_cli
+from thinkjepa_cache.infra.errors import run_cli
 
 pytestmark = pytest.mark.unit
 
@@ -29,7 +29,7 @@ def test_an_interrupt_is_aborted_and_exit_1(capsys, monkeypatch):
 
 
 def test_a_failed_allocation_is_the_out_of_memory_line_whichever_library_raised_it():
-    from thinkjepa_cache.errors import describe
+    from thinkjepa_cache.infra.errors import describe
 
     torch_cpu = RuntimeError("[enforce fail at alloc_cpu.cpp:117] data. DefaultCPUAllocator: can't allocate memory: "
                              "you tried to allocate 91000000000 bytes. Error code 12 (Cannot allocate memory)")

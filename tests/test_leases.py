@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from storeutil import assert_same, contents, sigkill_mid_build
-from thinkjepa_cache.lease import Busy, Lease, run_lease, store_lease
+from thinkjepa_cache.infra.lease import Busy, Lease, run_lease, store_lease
 
 pytestmark = pytest.mark.integration
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from thinkjepa_cache.errors import UserError, describe, plain
+from thinkjepa_cache.infra.errors import UserError, describe, plain
 from thinkjepa_cache.store import StoreDims, StoreHeader
 from thinkjepa_train.models.predictor import token_positions
 from thinkjepa_train.release_args import DEFAULTS, FIXED, NO_EFFECT, SETS, options_from_args

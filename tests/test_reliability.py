@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import zarr
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.store import FORMAT_VERSION, Store
 from thinkjepa_train.config import TrainConfig
 from thinkjepa_train.data import StoreData

@@ -112,7 +112,7 @@ def test_the_cue_dataset_marks_only_vlm_frames_and_reruns(cache_cli, tmp_path):
     only the VLM samples; a rerun with the same options keeps it, other files in --out are refused."""
     import csv
 
-    from thinkjepa_cache.pipeline import resolve_pipeline
+    from thinkjepa_cache.datasets import resolve_pipeline
     from thinkjepa_cache.simulate.cue import cue_frames
     from thinkjepa_cache.video import read_frames
 

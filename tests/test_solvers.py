@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_train.planning.solvers import SOLVERS, SolverOptions, get_solver
 
 pytestmark = pytest.mark.unit

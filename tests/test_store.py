@@ -13,10 +13,10 @@ import zarr
 from conftest import sim_rows
 from storeutil import contents, to_v1
 from thinkjepa_cache.build import array_specs, run_build
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.inspection import verify_store
 from thinkjepa_cache.store import Store
-from thinkjepa_cache.store.upgrade import upgrade_store
+from thinkjepa_cache.upgrade import upgrade_store
 from thinkjepa_train.config import TrainConfig
 from thinkjepa_train.data import StoreData
 from thinkjepa_train.synthetic import write_synthetic_store

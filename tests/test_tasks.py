@@ -166,7 +166,7 @@ def test_a_task_name_is_taken_once():
 
     with pytest.raises(ValueError, match="already registered"):
         register(Other())
-    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.infra.errors import UserError
 
     with pytest.raises(UserError, match="unknown task 'nope'.*docs/tasks.md"):
         get_task("nope")

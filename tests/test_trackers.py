@@ -206,7 +206,7 @@ def test_a_grid_names_each_cells_tracker_run_by_grid_row_and_seed(store, tmp_pat
         result = json.loads((cell / "result.json").read_text())["metrics"]
         assert acc.Scalars("grid-test/auc")[-1].value == pytest.approx(result["auc"], rel=1e-6)
     (tmp_path / "bad.toml").write_text(text.replace('["tensorboard"]', '["tensorbord"]'))
-    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.infra.errors import UserError
 
     with pytest.raises(UserError, match=r"\[grid\] trackers: --tracker 'tensorbord'"):
         load_grid(tmp_path / "bad.toml")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_train.config import TrainConfig
 from thinkjepa_train.data import ShardShuffleSampler, StoreData
 from thinkjepa_train.loop import evaluate, fit, load_run

@@ -3,7 +3,7 @@
 The Python API (docs/python.md): `build_store`, `open_store`, and the store's readers `open_xarray` and
 `dask_array`, imported on first use."""
 
-__version__ = "0.1.0"
+from .infra.version import __version__
 
 __all__ = ["__version__", "build_store", "dask_array", "open_store", "open_xarray"]
 

@@ -15,10 +15,10 @@ def build_store(dataset: str, store: str, root: str | Path | None = None, manife
     """Build (or resume) `store` for `dataset` (a shipped or plug-in pipeline name, or a .toml) from
     `root` (walked with the pipeline's splits) or `manifest`; models paper | tiny | DIR."""
     from .build import Models, pick_dtype, run_build
-    from .devices import pick_device
+    from .infra.devices import pick_device
     from .encoders.resolve import check_available, resolve_models
     from .manifest import load_rows
-    from .pipeline import resolve_pipeline
+    from .datasets import resolve_pipeline
 
     pipe = resolve_pipeline(str(dataset))
     choice = resolve_models(pipe, models)

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SampleError, UserError
+from .infra.errors import SampleError, UserError
 from .source_frames import SourceFrames
 from .store import Store
-from .jsonio import atomic_path
+from .infra.jsonio import atomic_path
 
 PAST, FUTURE, VLM, BOUNDARY = "tab:blue", "tab:orange", "tab:green", "tab:red"
 

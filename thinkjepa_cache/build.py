@@ -23,9 +23,9 @@ from .decode import PreparedSample, prepare_sample
 from .encoders.qwen import QwenThinker
 from .encoders.resolve import ModelChoice
 from .encoders.vjepa import VJEPAEncoder
-from .errors import CorruptData, SampleError, UserError
+from .infra.errors import CorruptData, SampleError, UserError
 from .inspection import schema_problems
-from .lease import store_lease
+from .infra.lease import store_lease
 from .pipeline import Pipeline
 from .store import (ArraySpec, Store, StoreDims, StoreHeader, config_difference, delete, encode, exists, fingerprint, location,
                     store_schema, stream_means, tables)

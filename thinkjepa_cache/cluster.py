@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 
-from .errors import UserError
+from .infra.errors import UserError
 
 
 def check_cluster_options(workers: int | None, scheduler: str | None, cluster: str = "local",

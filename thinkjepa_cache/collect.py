@@ -16,8 +16,8 @@ from typing import Callable
 
 import numpy as np
 
-from .errors import UserError
-from .jsonio import atomic_write
+from .infra.errors import UserError
+from .infra.jsonio import atomic_write
 from .lerobot_writer import Episode, write_dataset
 
 OPTIONS_FILE = "collect.json"

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .datasets import get_adapter
-from .errors import SampleError
+from .infra.errors import SampleError
 from .pipeline import Pipeline
 from .sampling import SampledClip, sample_clip
 

@@ -17,7 +17,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .jsonio import atomic_path, atomic_write
+from .infra.jsonio import atomic_path, atomic_write
 from .video import write_mp4
 
 EPISODES_PER_FILE = 100

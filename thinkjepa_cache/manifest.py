@@ -18,7 +18,7 @@ import pyarrow.csv as pacsv
 import pyarrow.json as pajson
 import pyarrow.parquet as pq
 
-from .errors import UserError
+from .infra.errors import UserError
 
 SPLITS = ("train", "val", "test")
 REQUIRED = ("sample_id", "split", "video")

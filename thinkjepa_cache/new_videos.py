@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-from .errors import UserError
+from .infra.errors import UserError
 from .store import StoreHeader
 
 
@@ -51,7 +51,7 @@ def recorded_models(header: StoreHeader, models: str | None, device: str):
     import torch
 
     from .build import Models, pick_dtype
-    from .devices import pick_device
+    from .infra.devices import pick_device
     from .encoders.resolve import check_available, resolve_models
 
     pipe = videos_pipeline(header)

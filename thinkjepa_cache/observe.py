@@ -13,7 +13,7 @@ import numpy as np
 
 from .build import Models, run_build
 from .datasets import get_adapter
-from .errors import UserError
+from .infra.errors import UserError
 from .lerobot_writer import Episode, write_dataset
 from .manifest import validate_rows
 from .pipeline import Pipeline

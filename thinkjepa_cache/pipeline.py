@@ -14,8 +14,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .errors import UserError
-from .toml_check import check_sections, check_table, field_types, read_toml
+from .infra.errors import UserError
+from .infra.toml_check import check_sections, check_table, field_types, read_toml
 from .simulate.options import SimOptions as SimulateSection  # [simulate]: the simulator's own options
 
 PAPER_VJEPA = "facebook/vjepa2-vitl-fpc64-256"
@@ -244,29 +244,3 @@ def pipeline_dir():
         return resources.files("thinkjepa_cache.pipelines")
     except ModuleNotFoundError:
         return Path(__file__).resolve().parent.parent / "pipelines"
-
-
-def available_datasets() -> list[str]:
-    """The shipped pipelines (stage two's experiment grids live in their own folder, pipelines/grids/),
-    then the dataset plug-ins' (docs/datasets.md)."""
-    from .datasets import plugins
-
-    shipped = sorted(p.name[:-5] for p in pipeline_dir().iterdir() if p.name.endswith(".toml"))
-    return shipped + sorted(n for n in plugins() if n not in shipped)
-
-
-def resolve_pipeline(dataset: str) -> Pipeline:
-    """`--dataset NAME` -> the shipped pipelines/NAME.toml, or a dataset plug-in's pipeline; a path to a
-    .toml file also works."""
-    if dataset.endswith(".toml"):
-        return load_pipeline_file(Path(dataset))
-    entry = pipeline_dir() / f"{dataset}.toml"
-    if not entry.is_file():
-        from .datasets import plugins
-
-        plug = plugins().get(dataset)
-        if plug is not None:
-            return load_pipeline_file(plug.pipeline)
-        raise UserError(f"unknown dataset '{dataset}' (known: {', '.join(available_datasets())}; or pass a pipeline .toml)")
-    with resources.as_file(entry) as path:
-        return load_pipeline_file(path)

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SampleError, UserError
-from .lease import store_lease
+from .infra.errors import SampleError, UserError
+from .infra.lease import store_lease
 from .sampling import SampledClip
 from .store import Store, StoreDims, StoreHeader, encode, fingerprint, stream_means
 
@@ -139,7 +139,7 @@ def first_payload_dims(bundle: Bundle) -> dict:
 def release_pipeline():
     """The EgoDex pipeline at the release's protocol (32 + 32 dense frames, 32 VLM frames): what the
     EgoDex adapter's target specs and supervision join are computed for."""
-    from .pipeline import resolve_pipeline
+    from .datasets import resolve_pipeline
 
     pipe = resolve_pipeline("egodex")
     return replace(pipe, sampling=replace(pipe.sampling, past_frames=32, future_frames=32, vlm_frames=32))

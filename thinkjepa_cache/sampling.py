@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import SampleError
+from .infra.errors import SampleError
 from .pipeline import SamplingSection
 
 

@@ -15,8 +15,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import UserError
-from .toml_check import check_table, field_types, read_toml
+from .infra.errors import UserError
+from .infra.toml_check import check_table, field_types, read_toml
 
 
 @dataclass

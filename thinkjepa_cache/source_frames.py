@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .datasets import get_adapter
-from .errors import UserError
+from .infra.errors import UserError
 from .manifest import load_rows
 from .store import Store
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import av
 import numpy as np
 
-from .errors import SampleError
+from .infra.errors import SampleError
 
 
 @contextmanager

@@ -3,7 +3,7 @@
 The Python API (docs/python.md): `train`, `load_run` -> `Run` (evaluate, predict, batches), `TrainConfig`,
 imported on first use (the CLI imports this package and must not pay for torch before it parses)."""
 
-from thinkjepa_cache import __version__
+from thinkjepa_cache.infra.version import __version__
 
 __all__ = ["FitResult", "Run", "TrainConfig", "__version__", "load_run", "train"]
 

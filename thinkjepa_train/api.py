@@ -65,7 +65,7 @@ class Run:
         world = LatentWorld(self, models=models, cost=cost, vlm_goal=vlm_goal)
         low, high = np.asarray(low, np.float32).reshape(-1), np.asarray(high, np.float32).reshape(-1)
         if low.shape != (world.action_dim,) or high.shape != low.shape:
-            from thinkjepa_cache.errors import UserError
+            from thinkjepa_cache.infra.errors import UserError
 
             raise UserError(f"action bounds of shape {low.shape}; the run's actions have {world.action_dim} values")
         world.task_text = task
@@ -76,7 +76,7 @@ class Run:
 
 def load_run(path: str | Path, checkpoint: str | None = None, store: str | None = None, device: str = "cpu") -> Run:
     """A run folder written by `fit` (or `import-release`): checkpoint best | last (default: its --select)."""
-    from thinkjepa_cache.devices import pick_device
+    from thinkjepa_cache.infra.devices import pick_device
 
     dev = pick_device(device)
     model, data, cfg = _load_run(Path(path), checkpoint, dev, store)

@@ -12,8 +12,8 @@ import torch
 from safetensors.torch import load_file
 from safetensors.torch import save as serialize
 
-from thinkjepa_cache.errors import RuntimeFailure, UserError
-from thinkjepa_cache.jsonio import atomic_write, json_safe
+from thinkjepa_cache.infra.errors import RuntimeFailure, UserError
+from thinkjepa_cache.infra.jsonio import atomic_write, json_safe
 
 FORMAT = "thinkjepa-checkpoint"
 VERSION = 1

@@ -8,7 +8,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 
 CONDITIONING = ("film", "xattn", "adaln", "none")
 MODELS = ("jepa", "vlm-only", "vlm-mlp", "persistence")
@@ -177,7 +177,7 @@ class TrainConfig:
         """The settings in a TOML file of TrainConfig keys, a run folder's config.json (its "config"
         object), or a shipped profile by name (release-v1 = pipelines/profiles/release-v1.toml); an
         unknown key or a value of the wrong type is a UserError naming both."""
-        from thinkjepa_cache.toml_check import read_toml
+        from thinkjepa_cache.infra.toml_check import read_toml
 
         path = resolve_profile(path)
         if path.suffix != ".json":
@@ -225,7 +225,7 @@ def resolve_profile(config) -> Path:
 def check_values(values: dict, where: str, section: str = "") -> dict:
     """values, checked against TrainConfig's fields and types by the one TOML validator (ints pass as
     floats; a list field also takes a comma string, as a flag gives it)."""
-    from thinkjepa_cache.toml_check import check_table, field_types
+    from thinkjepa_cache.infra.toml_check import check_table, field_types
 
     types = field_types(TrainConfig)
     values = {k: [x.strip() for x in v.split(",") if x.strip()] if isinstance(v, str) and typing.get_origin(types.get(k)) is list

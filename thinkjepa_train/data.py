@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from thinkjepa_cache.errors import RuntimeFailure, UserError
+from thinkjepa_cache.infra.errors import RuntimeFailure, UserError
 from thinkjepa_cache.store import Store, fingerprint, location, thinking_span
 
 from .config import PREDICTOR_MODELS, TrainConfig

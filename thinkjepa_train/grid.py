@@ -21,8 +21,8 @@ import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from thinkjepa_cache.errors import RuntimeFailure, UserError
-from thinkjepa_cache.toml_check import check_sections, check_table, read_toml
+from thinkjepa_cache.infra.errors import RuntimeFailure, UserError
+from thinkjepa_cache.infra.toml_check import check_sections, check_table, read_toml
 
 from .config import TrainConfig, check_values
 from .planning.options import BASELINES, PLAN_METRICS, PlanSpec
@@ -130,7 +130,7 @@ def load_grid(path) -> Grid:
 
 def _plan(table, where: str, metrics: list[str], rollout: list[int]) -> dict:
     """[plan], checked: PlanSpec's keys, known solvers and baselines, and metrics `<m>@<solver>` over them."""
-    from thinkjepa_cache.toml_check import field_types
+    from thinkjepa_cache.infra.toml_check import field_types
 
     from .planning.solvers import SOLVERS
 
@@ -187,7 +187,7 @@ def run_cell(grid: Grid, row: Row, seed: int, store: str, out: str, device: str)
     raised. A finished cell (result.json) is never run again: its record is returned as it is, so a
     task that dask reruns (the worker holding its result died) does no work twice. A cell another
     process is running is left to it ({"busy": ...}). Returns the record."""
-    from thinkjepa_cache.lease import Busy, run_lease
+    from thinkjepa_cache.infra.lease import Busy, run_lease
 
     d = cell_dir(Path(out), row.name, seed)
     d.mkdir(parents=True, exist_ok=True)
@@ -218,7 +218,7 @@ def _run_cell(grid: Grid, row: Row, seed: int, store: str, out_p: Path, device: 
             tracker_label=f"{Path(grid.file).stem}/{row.name}/seed{seed}")
         import torch
 
-        from thinkjepa_cache.devices import pick_device
+        from thinkjepa_cache.infra.devices import pick_device
 
         dev = pick_device(device)
         model, data, run_cfg = load_run(d, None, dev, data=data)
@@ -268,7 +268,7 @@ def record_failure(out: Path, row: str, seed: int, error: str, trace: str = "") 
 def worker_died(out: Path, row: Row, seed: int, e: BaseException) -> dict:
     """A cell whose worker died every time it ran it (dask's KilledWorker after its allowed retries):
     recorded as failed, under the cell's lease (its dead holder's lease is taken over)."""
-    from thinkjepa_cache.lease import Busy, run_lease
+    from thinkjepa_cache.infra.lease import Busy, run_lease
 
     d = cell_dir(out, row.name, seed)
     done = finished_record(d)
@@ -288,7 +288,7 @@ def _dask_cell(grid: Grid, row: Row, seed: int, store: str, out: str, device: st
     import torch
     from distributed import get_worker
 
-    from thinkjepa_cache.devices import pick_device
+    from thinkjepa_cache.infra.devices import pick_device
 
     worker = get_worker()
     torch.set_num_threads(max(1, int(worker.state.nthreads)))

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 
-from thinkjepa_cache.jsonio import atomic_path, atomic_write
+from thinkjepa_cache.infra.jsonio import atomic_path, atomic_write
 
 from .grid import cell_dir, finished_record, lower_is_better
 from .plots import pyplot, save_figure

@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from thinkjepa_cache.devices import pick_device
-from thinkjepa_cache.errors import RuntimeFailure, UserError
-from thinkjepa_cache.jsonio import atomic_write, json_safe
-from thinkjepa_cache.lease import Lease, run_lease
-from thinkjepa_cache.progress import progress_bar
+from thinkjepa_cache.infra.devices import pick_device
+from thinkjepa_cache.infra.errors import RuntimeFailure, UserError
+from thinkjepa_cache.infra.jsonio import atomic_write, json_safe
+from thinkjepa_cache.infra.lease import Lease, run_lease
+from thinkjepa_cache.infra.progress import progress_bar
 
 from . import checkpoint
 from .config import TrainConfig

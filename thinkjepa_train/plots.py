@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from thinkjepa_cache.jsonio import atomic_path
+from thinkjepa_cache.infra.jsonio import atomic_path
 
 
 def pyplot():

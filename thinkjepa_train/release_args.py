@@ -10,7 +10,7 @@ computes (paths, loaders, logging). An argument in none of them is refused too: 
 
 from __future__ import annotations
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.store.header import StoreHeader
 
 # The release parser's defaults for what a checkpoint's args may leave out (older checkpoints).

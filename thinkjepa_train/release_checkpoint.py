@@ -13,8 +13,8 @@ from pathlib import Path
 
 import torch
 
-from thinkjepa_cache.errors import UserError, plain
-from thinkjepa_cache.jsonio import atomic_write, json_safe
+from thinkjepa_cache.infra.errors import UserError, plain
+from thinkjepa_cache.infra.jsonio import atomic_write, json_safe
 
 from . import checkpoint
 from .checkpoint import sha256_file

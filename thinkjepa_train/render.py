@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from thinkjepa_cache.errors import SampleError, UserError
+from thinkjepa_cache.infra.errors import SampleError, UserError
 
 TRUE_COLOUR = (0.0, 1.0, 0.0)  # the true skeleton, drawn last (on top)
 PRED_COLOUR = (1.0, 0.0, 1.0)  # the predicted skeleton

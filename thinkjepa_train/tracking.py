@@ -15,8 +15,8 @@ import sys
 import time
 from pathlib import Path
 
-from thinkjepa_cache.errors import UserError
-from thinkjepa_cache.jsonio import atomic_write
+from thinkjepa_cache.infra.errors import UserError
+from thinkjepa_cache.infra.jsonio import atomic_write
 
 STATE_FILE = "trackers.json"
 PACKAGES = {"tensorboard": ("tensorboard", "tensorboard"), "wandb": ("wandb", "wandb"), "mlflow": ("mlflow", "mlflow")}

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from thinkjepa_cache.datasets.base import DatasetAdapter
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.store.schema import TargetSpec
 
 

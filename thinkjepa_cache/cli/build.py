@@ -5,11 +5,11 @@ from __future__ import annotations
 import typer
 
 from ..cluster import check_cluster_options
-from .cluster_options import Cluster, SlurmConfig, SlurmPairs
-from ..errors import UserError
+from ..infra.cluster_options import Cluster, SlurmConfig, SlurmPairs
+from ..infra.errors import UserError
 from ..manifest import load_rows
-from ..progress import progress_bar
-from . import app
+from ..infra.progress import progress_bar
+from .app import app
 from .data_options import Dataset, ExtraRoots, Manifest, Models, Root
 
 
@@ -36,7 +36,7 @@ def build(
     no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
 ) -> None:
     """Cache V-JEPA 2 latents and Qwen3-VL hidden states. Exit 0: all done; 3: some samples failed."""
-    from ..pipeline import resolve_pipeline
+    from ..datasets import resolve_pipeline
 
     if limit is not None and limit < 1:  # options first: nothing is simulated or read for a bad one
         raise UserError("--limit must be >= 1")
@@ -45,7 +45,7 @@ def build(
         raise UserError("--decode-workers is for a single-process build: dask workers decode inline (a worker process "
                         "may not start processes of its own); scale with --workers instead")
     from ..build import Models, pick_dtype, run_build
-    from ..devices import pick_device
+    from ..infra.devices import pick_device
     from ..encoders.resolve import check_available, resolve_models
 
     pipe = resolve_pipeline(dataset)

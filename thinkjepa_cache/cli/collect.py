@@ -9,8 +9,8 @@ from pathlib import Path
 import typer
 
 from ..collect import CollectOptions
-from ..progress import progress_bar
-from . import app
+from ..infra.progress import progress_bar
+from .app import app
 
 DEFAULT = CollectOptions()
 

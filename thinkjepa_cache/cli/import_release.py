@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from . import app
+from .app import app
 
 
 @app.command("import-release")
@@ -21,7 +21,7 @@ def import_release(
     progress: bool = typer.Option(True),
 ) -> None:
     """Import the bundle after the release's own checks. Exit 0: all imported; 3: some files failed (recorded)."""
-    from ..progress import progress_bar
+    from ..infra.progress import progress_bar
     from ..release_cache import import_release_cache, read_lines, MANIFESTS
 
     n = sum(len(read_lines(bundle / MANIFESTS / f)) for f in ("train_cache.txt", "test_cache.txt")) if bundle.is_dir() else 0

@@ -9,10 +9,11 @@ from typing import Optional
 import typer
 
 from ..datasets import ADAPTERS, get_adapter, plugins
-from ..errors import UserError
+from ..infra.errors import UserError
 from ..manifest import pipeline_splits, write_manifest
-from ..pipeline import check_split_ratios, resolve_pipeline
-from . import app
+from ..datasets import resolve_pipeline
+from ..pipeline import check_split_ratios
+from .app import app
 from .data_options import Root
 
 

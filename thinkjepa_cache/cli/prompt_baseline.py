@@ -7,9 +7,9 @@ from pathlib import Path
 
 import typer
 
-from ..errors import SampleError, UserError
-from ..progress import progress_bar
-from . import app
+from ..infra.errors import SampleError, UserError
+from ..infra.progress import progress_bar
+from .app import app
 from .data_options import Dataset, ExtraRoots, Manifest, Models, Root
 
 
@@ -41,10 +41,10 @@ def prompt_baseline(
 
     from ..build import pick_dtype
     from ..decode import prepare_sample
-    from ..devices import pick_device
+    from ..infra.devices import pick_device
     from ..encoders.qwen import QwenThinker
     from ..encoders.resolve import check_available, resolve_models
-    from ..pipeline import resolve_pipeline
+    from ..datasets import resolve_pipeline
     from ..prompt_baseline import PROMPT, parse_waypoints, score
     from ..manifest import load_rows
 
@@ -85,7 +85,7 @@ def prompt_baseline(
     result = {"dataset": pipe.dataset.name, "split": split, "prompt": prompt, "waypoints": waypoints,
               "max_new_tokens": max_new_tokens, "vlm": thinker.identity, "target": "trajectory_camera",
               **score(answers, targets, valid), "failed": failures, "answers": records}
-    from ..jsonio import atomic_write, json_safe
+    from ..infra.jsonio import atomic_write, json_safe
 
     atomic_write(out, json.dumps(json_safe(result), indent=1) + "\n")
     m = {k: result[k] for k in ("samples", "parsed", "parse_rate", "ade", "fde", "acc")}

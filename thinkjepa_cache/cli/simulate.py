@@ -9,9 +9,9 @@ from pathlib import Path
 
 import typer
 
-from ..progress import progress_bar
+from ..infra.progress import progress_bar
 from ..simulate.options import SimOptions
-from . import app
+from .app import app
 
 DEFAULT = SimOptions()
 
@@ -49,9 +49,9 @@ def simulate(
 def write_cue(out: Path, trials: int, frames: int, size: int, fps: int, seed: int) -> None:
     """The cue dataset in the Physion layout, with physion-sim's sampling (so `build --dataset physion-sim
     --root OUT` caches it)."""
-    from ..errors import UserError
-    from ..jsonio import atomic_write
-    from ..pipeline import resolve_pipeline
+    from ..infra.errors import UserError
+    from ..infra.jsonio import atomic_write
+    from ..datasets import resolve_pipeline
     from ..simulate.cue import write_cue_dataset
 
     if trials < 2:

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from . import app
+from .app import app
 
 
 @app.command()
@@ -46,7 +46,7 @@ def inspect(store: str = typer.Argument(..., help="A thinkjepa Zarr store: a pat
             manifest: Optional[Path] = typer.Option(None, help="With --sample: the manifest it was built from.")) -> None:
     """The store's arrays as Dask arrays, and the lines of Python that open them; with --sample K --out
     audit.png, that sample's frames on its timeline: the V-JEPA past and future, the VLM's frames, the boundary."""
-    from ..errors import UserError
+    from ..infra.errors import UserError
 
     if sample is None:
         if out is not None:
@@ -69,9 +69,9 @@ def upgrade(store: str = typer.Argument(..., help="A format v1 thinkjepa store (
             no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar.")) -> None:
     """Upgrade a v1 store to v2 in place: add the cached guidance means (from the stored tokens), move
     per-sample strings to Parquet tables, label dimensions. Resumable: rerun after an interruption."""
-    from ..progress import progress_bar
+    from ..infra.progress import progress_bar
     from ..store import Store
-    from ..store.upgrade import upgrade_store
+    from ..upgrade import upgrade_store
 
     with progress_bar("upgrade", Store.open(store).num_shards, not no_progress) as advance:
         done = upgrade_store(store, progress=advance)

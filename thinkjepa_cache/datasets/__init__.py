@@ -1,4 +1,5 @@
-"""Dataset adapters by name (the pipeline's dataset.adapter): the built-in ones, and plug-ins.
+"""Dataset adapters by name (the pipeline's dataset.adapter): the built-in ones, and plug-ins; and which
+datasets `--dataset NAME` knows (the shipped pipelines, then the plug-ins').
 
 A plug-in is a package that names its adapter class under the `thinkjepa.datasets` entry-point group
 (`mine = my_package.adapter:MineAdapter`); the class's `pipeline_file` is its pipeline TOML, so
@@ -8,9 +9,11 @@ A plug-in is a package that names its adapter class under the `thinkjepa.dataset
 from __future__ import annotations
 
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 
-from ..errors import UserError
+from ..infra.errors import UserError
+from ..pipeline import Pipeline, load_pipeline_file, pipeline_dir
 from .bair import BAIRAdapter
 from .base import DatasetAdapter
 from .egodex import EgoDexAdapter
@@ -77,3 +80,25 @@ def get_adapter(name: str) -> DatasetAdapter:
     if plug is None:
         raise UserError(f"unknown dataset adapter '{name}' (known: {', '.join(adapter_names())})")
     return plug.cls()
+
+
+def available_datasets() -> list[str]:
+    """The shipped pipelines (stage two's experiment grids live in their own folder, pipelines/grids/),
+    then the dataset plug-ins' (docs/datasets.md)."""
+    shipped = sorted(p.name[:-5] for p in pipeline_dir().iterdir() if p.name.endswith(".toml"))
+    return shipped + sorted(n for n in plugins() if n not in shipped)
+
+
+def resolve_pipeline(dataset: str) -> Pipeline:
+    """`--dataset NAME` -> the shipped pipelines/NAME.toml, or a dataset plug-in's pipeline; a path to a
+    .toml file also works."""
+    if dataset.endswith(".toml"):
+        return load_pipeline_file(Path(dataset))
+    entry = pipeline_dir() / f"{dataset}.toml"
+    if not entry.is_file():
+        plug = plugins().get(dataset)
+        if plug is not None:
+            return load_pipeline_file(plug.pipeline)
+        raise UserError(f"unknown dataset '{dataset}' (known: {', '.join(available_datasets())}; or pass a pipeline .toml)")
+    with resources.as_file(entry) as path:
+        return load_pipeline_file(path)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import SampleError, UserError
+from ..infra.errors import SampleError, UserError
 from ..pipeline import Pipeline
 from ..sampling import SampledClip
 from ..store.schema import TargetSpec

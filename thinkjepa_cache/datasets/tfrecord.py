@@ -14,7 +14,7 @@ from pathlib import Path
 import google_crc32c
 import numpy as np
 
-from ..errors import SampleError
+from ..infra.errors import SampleError
 
 
 def masked_crc(data: bytes) -> int:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import SampleError, UserError
+from ..infra.errors import SampleError, UserError
 from ..store.schema import TargetSpec
 from .base import DatasetAdapter
 

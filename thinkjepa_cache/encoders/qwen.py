@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..errors import SampleError, UserError
+from ..infra.errors import SampleError, UserError
 from ..pipeline import VLMSection
 from ..preprocess import qwen_pixels
 from .resolve import weights_identity

@@ -10,7 +10,7 @@ import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..errors import UserError
+from ..infra.errors import UserError
 from ..pipeline import Pipeline
 
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import UserError
+from ..infra.errors import UserError
 from ..video import write_mp4
 from .engine import run_trial
 from .options import SimOptions

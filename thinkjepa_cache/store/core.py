@@ -22,10 +22,11 @@ from zarr.codecs import BloscCodec, Crc32cCodec
 from zarr.core.buffer import default_buffer_prototype
 from zarr.core.sync import sync
 
-from ..errors import CorruptData, RuntimeFailure, UserError, storage_problem
+from ..infra.errors import CorruptData, RuntimeFailure, UserError, storage_problem
 from . import tables
 from .codec import decode, to_tensor
 from .header import StoreHeader
+from .v1 import v1_header
 from .schema import FORMAT, FORMAT_VERSION, SAMPLE_COLUMNS, SMALL_BYTES, STRING_ARRAYS_V1, ArraySpec
 
 CREATING = "thinkjepa_creating"
@@ -249,8 +250,6 @@ class Store:
             if "schema" in self.root.attrs:
                 self._header = StoreHeader.from_attrs(self.attrs, self.location)
             else:
-                from .upgrade import v1_header
-
                 self._header = v1_header(self)
         return self._header
 

@@ -5,7 +5,7 @@ a UserError that says what to do, never a default. Shapes come from `dims` (the 
 
 Headers written before `dims` existed (store v2 from thinkjepa <= 0.4) carry the schema only: `dims`
 is recovered from it exactly (`dims_from_schema`), and `upgrade` writes it. v1 stores record neither;
-their dims come from the arrays' shapes (upgrade.v1_dims), the one place shapes are read that way.
+their dims come from the arrays' shapes (store/v1.py), the one place shapes are read that way.
 """
 
 from __future__ import annotations
@@ -15,8 +15,9 @@ import datetime as _dt
 import json
 from dataclasses import dataclass, field
 
-from .. import __version__
-from ..errors import UserError
+from ..infra.version import __version__
+from ..infra.errors import UserError
+from ..pipeline import pipeline_from_dict
 from .schema import FORMAT, FORMAT_VERSION, ArraySpec, StoreDims, TargetSpec, schema_from_json, schema_to_json, store_schema
 
 # documentation written into every header (read by people, not code)
@@ -57,8 +58,6 @@ class StoreHeader:
         raw = self.build.get("pipeline")
         if raw is None:
             return None
-        from ..pipeline import pipeline_from_dict
-
         return pipeline_from_dict(raw, "the store's recorded pipeline")
 
     @property

@@ -46,7 +46,7 @@ def encode_table(columns: dict) -> bytes:
 def decode_table(raw: bytes, where: str = "table") -> dict[str, np.ndarray]:
     """The table's columns; a file that does not parse or fails a page checksum is CorruptData naming it
     (tables written before page checksums read as before)."""
-    from ..errors import CorruptData
+    from ..infra.errors import CorruptData
 
     try:
         t = pq.read_table(pa.BufferReader(raw), page_checksum_verification=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from . import app
+from .app import app
 from .run_options import Checkpoint, Device, Run, Split, Store, Trackers, open_run
 
 

@@ -15,7 +15,7 @@ from typing import Optional
 import typer
 
 from ..config import TrainConfig
-from . import app
+from .app import app
 
 
 def _config_option(f: dataclasses.Field) -> inspect.Parameter:

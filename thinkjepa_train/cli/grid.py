@@ -6,11 +6,11 @@ from pathlib import Path
 
 import typer
 
-from thinkjepa_cache.cli.cluster_options import Cluster, SlurmConfig, SlurmPairs
+from thinkjepa_cache.infra.cluster_options import Cluster, SlurmConfig, SlurmPairs
 from thinkjepa_cache.cluster import check_cluster_options
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 
-from . import app
+from .app import app
 
 grid_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, help="Experiment grids: rows of fit options x seeds over one store.")
 app.add_typer(grid_app, name="grid")

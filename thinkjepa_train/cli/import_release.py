@@ -10,12 +10,12 @@ from typing import Optional
 
 import typer
 
-from . import app
+from .app import app
 
 
 def parse_set(items: list[str]) -> dict:
     """--set KEY=VALUE pairs; a value is read as a TOML value (480, true, "last", [...]) or else taken as text."""
-    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.infra.errors import UserError
 
     out = {}
     for item in items:
@@ -45,7 +45,7 @@ def import_release(
 ) -> None:
     """Map the release's `predictor` and `cls_model` weights to ours; sizes from the weight shapes, every
     option the checkpoint's own training args determine from them (docs/release.md)."""
-    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.infra.errors import UserError
 
     from ..release_checkpoint import import_checkpoint, import_config, mapped_state, read_release_checkpoint
 

@@ -8,7 +8,7 @@ from typing import Optional
 import typer
 
 from ..planning.options import SolverOptions
-from . import app
+from .app import app
 from .run_options import Trackers
 
 DEFAULT = SolverOptions()
@@ -42,7 +42,7 @@ def plan(
     """Model-predictive control: encode the observed block and the goal, search actions with the predictor
     in latent space, execute, repeat -> plan.json (per episode and mean ± std), latent-cost.png, mp4s."""
     from thinkjepa_cache.collect import make_env, parse_env_kwargs
-    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.infra.errors import UserError
 
     from ..planning.experiment import make_world, mirror, plan_episodes
     from ..planning.solvers import get_solver

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from . import app
+from .app import app
 from .run_options import Checkpoint, Device, Run, Split, Store, open_run
 
 
@@ -33,14 +33,14 @@ def predict_videos(run: Path, videos: list[Path], models: str | None, out: Path 
     """Stage one on the clips into a temporary store (thinkjepa_cache.new_videos), then the run on it."""
     import tempfile
 
-    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.infra.errors import UserError
     from thinkjepa_cache.new_videos import build_videos_store
 
     from ..loop import load_run
 
     if checkpoint not in (None, "best", "last"):
         raise UserError(f"--checkpoint must be best or last, got {checkpoint!r}")
-    from thinkjepa_cache.devices import pick_device
+    from thinkjepa_cache.infra.devices import pick_device
 
     dev = pick_device(device)
     _, data, cfg = load_run(run, checkpoint, dev)
@@ -74,7 +74,7 @@ def videos_target_names(header) -> list[str]:
 def write_predictions(model, data, cfg, dev, split: str, path: Path) -> None:
     import pyarrow.parquet as pq
 
-    from thinkjepa_cache.jsonio import atomic_path
+    from thinkjepa_cache.infra.jsonio import atomic_path
 
     from ..loop import predictions
 

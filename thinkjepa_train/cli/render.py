@@ -7,12 +7,12 @@ from typing import Optional
 
 import typer
 
-from . import app
+from .app import app
 from .run_options import Checkpoint, Device, Run, Split, Store, Trackers
 
 
 def sample_list(spec: str) -> list[int]:
-    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.infra.errors import UserError
 
     try:
         return [int(k) for k in spec.split(",") if k.strip()]
@@ -38,7 +38,7 @@ def render(
     """Per sample: the observed and future frames with, for trajectories, the true (green) and predicted
     (magenta) joints projected in each frame's camera; for contact, label, probability and VLM text;
     for rollout, the true and predicted latents as PCA-to-RGB images (docs/train.md#seeing-predictions)."""
-    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.infra.errors import UserError
 
     from ..render import render_run
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from . import app
+from .app import app
 from .run_options import Checkpoint, Device, Run, Split, Store, Trackers, open_run
 
 
@@ -18,7 +18,7 @@ def rollout(
 ) -> None:
     """A@H, F@H, Acc@H (trajectory tasks) and latent FD/SL1/CD@H, the per-step and stability curves
     -> rollout-<split>.json and rollout-<split>.png."""
-    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.infra.errors import UserError
 
     from ..loop import rollout_eval, write_json
     from .. import tracking

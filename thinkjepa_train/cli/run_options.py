@@ -17,8 +17,8 @@ Trackers = Annotated[bool, typer.Option(help="Also log into the trackers the run
 
 def open_run(run: Path, checkpoint: str | None, store: str | None, device: str):
     """(model, data, config, device) of a trained run, on the chosen device and store."""
-    from thinkjepa_cache.devices import pick_device
-    from thinkjepa_cache.errors import UserError
+    from thinkjepa_cache.infra.devices import pick_device
+    from thinkjepa_cache.infra.errors import UserError
 
     from ..loop import load_run
 

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import typer
 
-from thinkjepa_cache.cli.cluster_options import SlurmConfig, SlurmPairs
-from thinkjepa_cache.errors import UserError
-from thinkjepa_cache.jsonio import atomic_write
+from thinkjepa_cache.infra.cluster_options import SlurmConfig, SlurmPairs
+from thinkjepa_cache.infra.errors import UserError
+from thinkjepa_cache.infra.jsonio import atomic_write
 
-from . import app
+from .app import app
 
 slurm_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None,
                         help="Submit a fit or a grid to Slurm as a batch job (docs/distributed.md, Slurm).")

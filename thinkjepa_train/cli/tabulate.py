@@ -7,9 +7,9 @@ from pathlib import Path
 
 import typer
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 
-from . import app
+from .app import app
 
 
 def cell(v) -> str:
@@ -55,7 +55,7 @@ def tabulate(
     """Print a markdown table of the runs' metrics on one split."""
     text = table(runs, split)
     if out:
-        from thinkjepa_cache.jsonio import atomic_write
+        from thinkjepa_cache.infra.jsonio import atomic_write
 
         atomic_write(out, text + "\n")
     typer.echo(text)

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 
 from .conditioning import zero_linear
 

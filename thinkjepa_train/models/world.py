@@ -12,7 +12,7 @@ from dataclasses import replace
 import torch
 from torch import nn
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 
 from ..config import PREDICTOR_MODELS, TrainConfig
 from ..layout import Layout

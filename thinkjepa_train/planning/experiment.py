@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 
 from .mpc import EpisodeRecord, Planner, predicted_for, run_episode, summary
 from .options import BASELINES, PLAN_METRICS, PlanSpec, SolverOptions
@@ -67,7 +67,7 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
               "max_steps": max_steps, "seed": seed, "summary": summary(records),
               "episodes": [r.to_dict() for r in records]}
     if out is not None:
-        from thinkjepa_cache.jsonio import atomic_write
+        from thinkjepa_cache.infra.jsonio import atomic_write
 
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(out / "plan.json", json.dumps(result, indent=1))

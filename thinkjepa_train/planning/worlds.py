@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.sampling import sample_clip
 from thinkjepa_cache.store import Store
 

@@ -7,7 +7,7 @@ also name that module under the `thinkjepa.tasks` entry-point group, and the CLI
 
 from __future__ import annotations
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 
 from .base import Accumulator, Task, Window
 from .contact import Contact

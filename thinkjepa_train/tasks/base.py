@@ -112,7 +112,7 @@ class Task:
     def check_config(self, cfg: "TrainConfig") -> None:
         """Refuse options this task's head does not have (a UserError): by default the trajectory head's
         --head, --head-input and --head-detach."""
-        from thinkjepa_cache.errors import UserError
+        from thinkjepa_cache.infra.errors import UserError
 
         if (cfg.head, cfg.head_input, cfg.head_detach) != ("ours", "all", False):
             raise UserError(f"--head, --head-input and --head-detach choose the trajectory head; the {self.name} task "
@@ -127,7 +127,7 @@ class Task:
 
     def vlm_head_shape(self, layout: "Layout") -> tuple[int, ...]:
         """Output shape per sample of the vlm-mlp baseline's head."""
-        from thinkjepa_cache.errors import UserError
+        from thinkjepa_cache.infra.errors import UserError
 
         raise UserError(f"--model vlm-mlp has no output for the {self.name} task; use --model vlm-only")
 
@@ -162,7 +162,7 @@ class Task:
     def sample_errors(self, arrays: dict[str, np.ndarray]) -> tuple[str, np.ndarray]:
         """(name, one error per sample, higher is worse) from evaluate's kept arrays: what `render --worst`
         and `--best` rank by. By default the sample's latent FD."""
-        from thinkjepa_cache.errors import UserError
+        from thinkjepa_cache.infra.errors import UserError
 
         if "latent_fd" not in arrays:
             raise UserError(f"the {self.name} task has no per-sample error to rank by; pass --samples")

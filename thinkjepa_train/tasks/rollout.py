@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 
 from .base import Task, Window
 

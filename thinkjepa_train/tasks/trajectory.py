@@ -161,7 +161,7 @@ class Trajectory(Task):
         trajectory_plot(run, split, arrays["traj_hat"], arrays["traj"])
 
     def render_arrays(self, store, cfg):
-        from thinkjepa_cache.errors import UserError
+        from thinkjepa_cache.infra.errors import UserError
 
         if cfg.traj_frame != "camera":
             raise UserError("render projects camera-frame trajectories; this run predicts world-frame ones "

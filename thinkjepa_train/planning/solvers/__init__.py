@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from thinkjepa_cache.errors import UserError
+from thinkjepa_cache.infra.errors import UserError
 
 from ..options import SolverOptions
 from .base import Cost, Solver

@@ -18,59 +18,26 @@ import numpy as np
 import zarr
 from zarr.core.sync import sync
 
-from .. import __version__
-from ..errors import UserError
-from . import tables
-from ..lease import store_lease
-from .core import Store, chunk_codecs, get_bytes, kv_store, location, put_bytes
-from .header import StoreHeader
-from .schema import FORMAT_VERSION, STRING_ARRAYS_V1, StoreDims, TargetSpec
-from .tokens import stream_means
+from .infra.version import __version__
+from .infra.errors import UserError
+from .store import tables
+from .infra.lease import store_lease
+from .store.core import Store, chunk_codecs, get_bytes, kv_store, location, put_bytes
+from .datasets import get_adapter
+from .pipeline import pipeline_from_dict
+from .store.schema import FORMAT_VERSION, STRING_ARRAYS_V1, TargetSpec
+from .store.tokens import stream_means
+from .store.v1 import v1_header
 
 
-def _targets(st: Store) -> dict[str, TargetSpec]:
-    """The v1 store's targets with the adapter's dimension names when its recorded pipeline gives the same
-    shapes, else names made from the array's own name (unique, so xarray never sees a size clash)."""
-    names = [n for n in st.array_names() if n.startswith("targets/")]
-    specs = {}
+def adapter_targets(st: Store) -> dict[str, TargetSpec]:
+    """The target specs (with dimension names) the store's recorded pipeline's adapter gives, or none: a
+    store without a recorded pipeline (synthetic) or of a retired adapter names them from the arrays."""
     try:
-        from ..datasets import get_adapter
-        from ..pipeline import pipeline_from_dict
-
         pipe = pipeline_from_dict(st.attrs["build"]["pipeline"])
-        specs = get_adapter(pipe.dataset.adapter).target_specs(pipe)
-    except Exception:  # a store without a recorded pipeline (synthetic) or of a retired adapter
-        specs = {}
-    out = {}
-    for n in names:
-        key, shape, dtype = n.split("/", 1)[1], st.shape(n)[1:], st.on_disk(n)[0]
-        t = specs.get(key)
-        out[key] = t if t is not None and tuple(t.shape) == shape and t.dtype == dtype else \
-            TargetSpec(shape, dtype, tuple(f"{key}_{k}" for k in range(1, len(shape) + 1)))
-    return out
-
-
-def v1_dims(st: Store) -> StoreDims:
-    """The dims of a v1 store, which recorded no schema: from its arrays' shapes (it always kept the tokens)."""
-    past, fut, enc, ar = (st.shape(n) for n in ("vjepa/past", "vjepa/future", "vlm/enc", "vlm/ar"))
-    vision = (st.shape("vlm/vision")[1], st.shape("vlm/deepstack")[1]) if st.has("vlm/vision") else None
-    think = (st.attrs.get("special_ids") or {}).get("think", [])
-    return StoreDims(past[1], fut[1], past[2], past[3], enc[1], enc[3], enc[2], ar[2],
-                     st.shape("frames/past")[1], st.shape("frames/future")[1], st.shape("frames/vlm")[1],
-                     logical_dtype=st.on_disk("vjepa/past")[1] or st.on_disk("vjepa/past")[0],
-                     keep_tokens=True, span_means=len(think) == 2, vision=vision, targets=_targets(st))
-
-
-def v1_header(st: Store) -> StoreHeader:
-    """A v1 store's header: its recorded keys, dims from its arrays (v1_dims)."""
-    a = st.attrs
-    try:
-        return StoreHeader(a["dataset"], a["task"], v1_dims(st), int(a["num_samples"]), int(a["shard_samples"]),
-                           tuple(int(x) for x in a["layers"]), a["prompt"], a["models"], a["special_ids"], a["build"],
-                           format_version=int(a["format_version"]),
-                           thinkjepa_version=a.get("thinkjepa_version") or a["package_version"], created=a["created"])
-    except KeyError as e:
-        raise UserError(f"{st.location}: the v1 store header lacks {e.args[0]!r}; rebuild the store") from None
+        return get_adapter(pipe.dataset.adapter).target_specs(pipe)
+    except Exception:
+        return {}
 
 
 def _means(st: Store, lo: int, hi: int, think: list[int]) -> dict[str, np.ndarray]:
@@ -98,7 +65,7 @@ def _upgrade(loc: str, progress) -> int:
     st = Store(loc, zarr.open_group(store=kv_store(loc, read_only=False), mode="r+", zarr_format=3, use_consolidated=False))
     if not st.has("vlm/enc"):
         raise UserError(f"{loc}: a v1 store without vlm/enc cannot be upgraded; rebuild it")
-    header = v1_header(st)
+    header = v1_header(st, adapter_targets(st))
     specs = header.schema()
     attrs = st.attrs
     state = attrs.get("upgrading") or {"from": int(attrs["format_version"]), "shards_done": 0}
