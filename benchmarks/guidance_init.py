@@ -49,11 +49,14 @@ def run_variant(store: Path, out: Path, seed: int, **options) -> dict:
     import torch
 
     from thinkjepa_train.config import TrainConfig
-    from thinkjepa_train.loop import evaluate, fit, guidance_gain, load_run
+    from thinkjepa_train.evaluation import evaluate, guidance_gain
+    from thinkjepa_train.training import fit
+    from thinkjepa_train.run import Run
 
     cfg = TrainConfig(store=str(store), seed=seed, select="last", **options)
     fit(cfg, out, progress=False, echo=lambda *a: None)
-    model, data, c = load_run(out, "last", torch.device("cpu"))
+    r = Run.open(out, "last")
+    model, data, c = r.model, r.data, r.config
     m = evaluate(model, data, "test", torch.device("cpu"), c).row()
     gain = guidance_gain(model, data, "test", torch.device("cpu"), c, m)
     return {"acc": m["acc"], "auc": m["auc"], "permuted_auc": gain["permuted"] if gain else float("nan"),

@@ -16,7 +16,7 @@ frames > tokens per frame) it
      control row imports one with `--set layers=all`, what the importer did before it read the args;
   3. runs the release's forward (its cache loader on .npz files written from the store, its guidance
      selection, its predictor and head, as its trainer's loop calls them; its eval-time attention
-     dropout, a v1 bug, set to 0) and ours through `load_run`,
+     dropout, a v1 bug, set to 0) and ours through `Run.open`,
      one sample at a time and batched, and prints the max abs difference of the predicted latents and
      trajectories. docs/release.md has the last run's figures.
 """
@@ -201,9 +201,11 @@ def ours(run: Path, rows: np.ndarray, fps: int):
     """Our imported run's predicted latents (in the release's frames view) and camera-frame joints, read
     through the trainer's own data path."""
     from thinkjepa_train.data import make_loader
-    from thinkjepa_train.loop import load_run, to_device
+    from thinkjepa_train.compute import to_device
+    from thinkjepa_train.run import Run
 
-    model, data, cfg = load_run(run, None, torch.device("cpu"))
+    r = Run.open(run)
+    model, data, cfg = r.model, r.data, r.config
     loader, _ = make_loader(data.dataset("test", indices=rows), cfg, shuffle=False, batch_size=len(rows),
                             device=torch.device("cpu"))
     (batch,) = list(loader)

@@ -19,9 +19,9 @@ import torch
 
 
 def train_steps(model, opt, batches, cfg, device=torch.device("cpu")) -> float:
-    """Samples/s of one pass of the trainer's own optimiser step (thinkjepa_train.loop.train_step:
+    """Samples/s of one pass of the trainer's own optimiser step (thinkjepa_train.training.train_step:
     forward, loss, finiteness check, backward, clipping, step) over `batches`."""
-    from thinkjepa_train.loop import train_step
+    from thinkjepa_train.training import train_step
 
     t0 = time.perf_counter()
     n = 0
@@ -34,11 +34,11 @@ def train_steps(model, opt, batches, cfg, device=torch.device("cpu")) -> float:
 
 
 def measure(samples: int = 48, workers: int = 1, rounds: int = 3, paper_steps: int = 1, device: str = "cpu") -> dict:
-    from thinkjepa_train.loop import to_device
+    from thinkjepa_train.compute import to_device
 
     from thinkjepa_train.config import TrainConfig
     from thinkjepa_train.data import StoreData, make_loader
-    from thinkjepa_train.loop import build_model, make_optimizer
+    from thinkjepa_train.training import build_model, make_optimizer
     from thinkjepa_train.synthetic import write_synthetic_store
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -92,7 +92,7 @@ def attention_step_times(batch: int, rounds: int = 5, device: str = "cpu", forms
     issue 24 (the dense mask, float32): the baseline of every ratio."""
     from thinkjepa_train.config import TrainConfig
     from thinkjepa_train.layout import Layout
-    from thinkjepa_train.loop import make_optimizer, train_step
+    from thinkjepa_train.training import make_optimizer, train_step
     from thinkjepa_train.models.world import WorldModel
 
     dev = torch.device(device)
@@ -125,7 +125,7 @@ def compile_step_times(batch: int = 1, rounds: int = 3, device: str = "cpu") -> 
     predictor), causal attention, float32, and the first compiled step (compilation included)."""
     from thinkjepa_train.config import TrainConfig
     from thinkjepa_train.layout import Layout
-    from thinkjepa_train.loop import build_model, make_optimizer, train_step
+    from thinkjepa_train.training import build_model, make_optimizer, train_step
 
     dev = torch.device(device)
     lay = Layout(8, 8, 8, 256, (16, 16), 1024, 2, (0, 4, 8, 12, 16, 20, 24, 27), 2048, 1536, 16)
@@ -170,7 +170,7 @@ def main() -> None:
     print(f"paper predictor config (384/12/6, film, 8192 tokens, batch 1): {m['paper_steps_per_s']:.3f} train steps/s "
           f"on {m['threads']} CPU threads ({m['paper_params'] / 1e6:.1f}M parameters)")
     from thinkjepa_train.config import TrainConfig
-    from thinkjepa_train.loop import precision
+    from thinkjepa_train.compute import precision
 
     default = "causal/" + precision(TrainConfig(), torch.device("cpu"), width=384)
     for batch in [int(x) for x in a.attention_batches.split(",") if x]:

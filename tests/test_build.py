@@ -360,7 +360,7 @@ def test_vision_tokens_and_deepstack_features_when_kept(sim_root, sim_store, pip
     from thinkjepa_cache.infra.errors import UserError
     from thinkjepa_train.config import TrainConfig
     from thinkjepa_train.data import StoreData
-    from thinkjepa_train.loop import fit
+    from thinkjepa_train.training import fit
 
     for cond in ("film", "xattn"):
         cfg = TrainConfig(store=str(store), sources=["vision"], conditioning=cond, epochs=1, eval_split="all",

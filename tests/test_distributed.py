@@ -67,9 +67,10 @@ def test_two_process_gloo_ddp_trains_and_its_checkpoint_loads(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     meta = json.loads((run / "last.json").read_text())
     assert meta["world_size"] == 2 and meta["step"] == 2 * 3  # 38 train samples: 19 per rank, 3 batches of 8
-    from thinkjepa_train.loop import evaluate, load_run
+    from thinkjepa_train.evaluation import evaluate
+    from trainutil import opened
 
-    model, data, cfg = load_run(run, "last", torch.device("cpu"))
+    model, data, cfg = opened(run, "last")
     again = evaluate(model, data, cfg.eval_split, torch.device("cpu"), cfg).row()  # the checkpoint is the model rank 0 scored
     for k in ("loss", "latent_fd", "acc", "auc"):
         assert again[k] == pytest.approx(meta["metrics"][k], rel=1e-5), k

@@ -117,11 +117,13 @@ def test_evaluation_does_not_depend_on_how_the_split_is_batched(syn, tmp_path):
     are the metrics of the concatenated outputs; only one float per sample is kept."""
     import dataclasses
 
-    from thinkjepa_train.loop import evaluate, fit, load_run
+    from thinkjepa_train.evaluation import evaluate
+    from thinkjepa_train.training import fit
+    from trainutil import opened
 
     small = dict(dim=32, depth=2, heads=2, log_every=1000, batch_size=3)  # batches that split the shards unevenly
     fit(TrainConfig(store=str(syn), epochs=1, **small), tmp_path / "r", progress=False, echo=lambda *a: None)
-    model, data, cfg = load_run(tmp_path / "r", "last", torch.device("cpu"))
+    model, data, cfg = opened(tmp_path / "r", "last")
     streamed = evaluate(model, data, "all", torch.device("cpu"), cfg, keep=True)
     whole = evaluate(model, data, "all", torch.device("cpu"), dataclasses.replace(cfg, batch_size=streamed.samples), keep=True)
     assert set(streamed.arrays) == {"index", "prob", "label", "latent_fd"}  # no latents held
@@ -181,7 +183,9 @@ def test_think_span_removal_hard_zeroes_the_span_for_xattn(syn):
 def test_trajectory_targets_default_to_each_frames_camera_frame(tmp_path):
     from thinkjepa_cache.infra.errors import UserError
     from thinkjepa_cache.store import Store
-    from thinkjepa_train.loop import evaluate, fit, load_run
+    from thinkjepa_train.evaluation import evaluate
+    from thinkjepa_train.training import fit
+    from trainutil import opened
 
     store = write_synthetic_store(tmp_path / "traj.zarr", task="trajectory")
     st = Store.open(store)
@@ -196,7 +200,7 @@ def test_trajectory_targets_default_to_each_frames_camera_frame(tmp_path):
     ade = {}
     for frame in ("camera", "world"):
         fit(TrainConfig(store=str(store), traj_frame=frame, **small), tmp_path / frame, progress=False, echo=lambda *a: None)
-        model, d, cfg = load_run(tmp_path / frame, "last", torch.device("cpu"))
+        model, d, cfg = opened(tmp_path / frame, "last")
         ade[frame] = evaluate(model, d, "test", torch.device("cpu"), cfg).metrics["ade"]
     assert ade["camera"] != pytest.approx(ade["world"], rel=1e-3)  # different quantities on moving cameras
     world_only = write_synthetic_store(tmp_path / "old.zarr", task="trajectory", world_only=True)
@@ -207,12 +211,14 @@ def test_trajectory_targets_default_to_each_frames_camera_frame(tmp_path):
 def test_short_window_rollout_recipe_reports_every_horizon(tmp_path):
     """The paper's long-horizon setting in small: train on 1+1-step windows of a 2+2-step store, roll
     out recursively, and report A/F/Acc and the latent distances at each horizon."""
-    from thinkjepa_train.loop import fit, load_run, rollout_eval
+    from thinkjepa_train.evaluation import rollout_eval
+    from thinkjepa_train.training import fit
+    from trainutil import opened
 
     store = write_synthetic_store(tmp_path / "traj.zarr", task="trajectory")
     cfg = TrainConfig(store=str(store), past_steps=1, future_steps=1, epochs=1, dim=32, depth=2, heads=2, log_every=1000)
     fit(cfg, tmp_path / "r", progress=False, echo=lambda *a: None)
-    model, data, c = load_run(tmp_path / "r", None, torch.device("cpu"))
+    model, data, c = opened(tmp_path / "r", None)
     res = rollout_eval(model, data, "test", [2, 4, 8], torch.device("cpu"), c)
     assert res["block_frames"] == 2
     for h in ("2", "4"):

@@ -28,13 +28,15 @@ def test_build_on_cuda_matches_cpu(sim_root, sim_store, pipe, tmp_path):
 
 def test_fit_on_cuda_with_bf16_autocast_and_load_on_cpu(tmp_path):
     from thinkjepa_train.config import TrainConfig
-    from thinkjepa_train.loop import evaluate, fit, load_run
+    from thinkjepa_train.evaluation import evaluate
+    from thinkjepa_train.training import fit
+    from trainutil import opened
     from thinkjepa_train.synthetic import write_synthetic_store
 
     store = write_synthetic_store(tmp_path / "s.zarr")
     cfg = TrainConfig(store=str(store), epochs=2, dim=32, depth=2, heads=2, device="cuda", workers=2)
     fit(cfg, tmp_path / "run", progress=False, echo=lambda *a: None)
-    model, data, c = load_run(tmp_path / "run", "last", torch.device("cpu"))
+    model, data, c = opened(tmp_path / "run", "last")
     meta = json.loads((tmp_path / "run" / "last.json").read_text())  # scored on CUDA under bf16 autocast
     again = evaluate(model, data, c.eval_split, torch.device("cpu"), c).row()  # the same weights on CPU in float32
     assert again["latent_fd"] == pytest.approx(meta["metrics"]["latent_fd"], rel=0.02)
@@ -44,7 +46,7 @@ def test_fit_on_cuda_with_bf16_autocast_and_load_on_cpu(tmp_path):
 def test_loader_pins_batches_for_cuda_and_latents_arrive_as_float32(tmp_path):
     from thinkjepa_train.config import TrainConfig
     from thinkjepa_train.data import StoreData, make_loader
-    from thinkjepa_train.loop import to_device
+    from thinkjepa_train.compute import to_device
     from thinkjepa_train.synthetic import write_synthetic_store
 
     syn = write_synthetic_store(tmp_path / "syn.zarr", n=16)
@@ -76,7 +78,7 @@ def test_flex_attention_equals_the_masked_reference_on_cuda_outputs_and_gradient
 @pytest.mark.parametrize("precision", ["bf16", "fp16", "fp32"])
 def test_precisions_and_compile_train_on_cuda(tmp_path, precision):
     from thinkjepa_train.config import TrainConfig
-    from thinkjepa_train.loop import fit
+    from thinkjepa_train.training import fit
     from thinkjepa_train.synthetic import write_synthetic_store
 
     store = write_synthetic_store(tmp_path / "s.zarr", task="trajectory")

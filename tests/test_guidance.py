@@ -15,7 +15,9 @@ import torch
 
 from conftest import run_captured
 from thinkjepa_train.config import TrainConfig
-from thinkjepa_train.loop import evaluate, fit, load_run
+from thinkjepa_train.evaluation import evaluate
+from thinkjepa_train.training import fit
+from trainutil import opened
 
 from trainutil import QUIET
 
@@ -99,7 +101,7 @@ def test_v1s_batch_averaged_guidance_cannot_carry_a_per_sample_cue(film_run):
 
     from thinkjepa_train.data import StoreData
 
-    model, _, cfg = load_run(film_run[0], None, torch.device("cpu"))
+    model, _, cfg = opened(film_run[0], None)
     moved = {}
     for batch_mean in (False, True):
         c = dataclasses.replace(cfg, guidance_batch_mean=batch_mean)
@@ -137,5 +139,5 @@ def test_film_is_close_to_the_vlm_only_model(film_run, cue_store, tmp_path):
 def default_run_accuracy(store, out, **options) -> float:
     """Test-split accuracy of a default-length run with these options."""
     fit(TrainConfig(store=str(store), **options), out, **QUIET)
-    model, data, c = load_run(out, None, torch.device("cpu"))
+    model, data, c = opened(out, None)
     return evaluate(model, data, "test", torch.device("cpu"), c).metrics["acc"]

@@ -53,7 +53,7 @@ def test_release_gates_starve_the_film_mlp_at_step_zero():
 
 
 def test_guidance_lr_is_its_own_optimizer_group():
-    from thinkjepa_train.loop import make_optimizer
+    from thinkjepa_train.training import make_optimizer
 
     lay = layout()
     m = WorldModel(TrainConfig(conditioning="xattn", **SMALL), lay, "contact")

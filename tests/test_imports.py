@@ -1,11 +1,13 @@
-"""Import circles may not grow (docs/testing.md, "Import circles"): the import graph of both packages, read from
-their files (every import, at the top of a file or inside a function), has no strongly connected
-component that is not inside one of the circles listed here, which are the ones still to be taken
-apart (issue 33). A new circle, or a module drawn into an old one, fails this test."""
+"""The layers (docs/architecture.md), read from the files: every module of both packages sits in exactly one
+layer; each import (at the top of a file or inside a function) points to a module of the same layer or one
+below; the import graph has no circle; and an import inside a function of a module below the commands says
+why it is there (`# lazy: ...`: an optional or heavy dependency), since a lazy import must never be what
+hides a circle. A type named only for annotations (`if TYPE_CHECKING:`) is not an import."""
 
 from __future__ import annotations
 
 import ast
+from fnmatch import fnmatch
 from pathlib import Path
 
 import pytest
@@ -13,50 +15,82 @@ import pytest
 pytestmark = pytest.mark.unit
 
 ROOT = Path(__file__).resolve().parents[1]
-KNOWN = [  # the circles on record, to shrink to nothing; never to add to
-    {"thinkjepa_cache.datasets", "thinkjepa_cache.datasets.bair", "thinkjepa_cache.datasets.base",
-     "thinkjepa_cache.datasets.egodex", "thinkjepa_cache.datasets.egoexo4d", "thinkjepa_cache.datasets.lerobot",
-     "thinkjepa_cache.datasets.physion", "thinkjepa_cache.datasets.videos", "thinkjepa_cache.pipeline",
-     "thinkjepa_cache.sampling"},
-    {"thinkjepa_cache", "thinkjepa_cache.api", "thinkjepa_cache.build", "thinkjepa_cache.encoders.qwen",
-     "thinkjepa_cache.encoders.resolve", "thinkjepa_cache.encoders.tiny", "thinkjepa_cache.encoders.vjepa",
-     "thinkjepa_cache.inspection", "thinkjepa_cache.store", "thinkjepa_cache.store.core", "thinkjepa_cache.store.header",
-     "thinkjepa_cache.store.upgrade", "thinkjepa_cache.store.views"},
-    {"thinkjepa_cache.cli", "thinkjepa_cache.cli.build", "thinkjepa_cache.cli.collect", "thinkjepa_cache.cli.import_release",
-     "thinkjepa_cache.cli.manifest", "thinkjepa_cache.cli.prompt_baseline", "thinkjepa_cache.cli.simulate",
-     "thinkjepa_cache.cli.store_tools"},
-    {"thinkjepa_train.cli.run_options", "thinkjepa_train.config", "thinkjepa_train.data", "thinkjepa_train.loop",
-     "thinkjepa_train.losses", "thinkjepa_train.models.world", "thinkjepa_train.render", "thinkjepa_train.tasks",
-     "thinkjepa_train.tasks.base", "thinkjepa_train.tasks.contact", "thinkjepa_train.tasks.rollout",
-     "thinkjepa_train.tasks.trajectory"},
-    {"thinkjepa_train.cli", "thinkjepa_train.cli.evaluate", "thinkjepa_train.cli.fit", "thinkjepa_train.cli.grid",
-     "thinkjepa_train.cli.import_release", "thinkjepa_train.cli.plan", "thinkjepa_train.cli.predict",
-     "thinkjepa_train.cli.render", "thinkjepa_train.cli.rollout", "thinkjepa_train.cli.slurm", "thinkjepa_train.cli.tabulate"},
+C, T = "thinkjepa_cache", "thinkjepa_train"
+LAYERS = [  # bottom first: a module may import its own layer and those above it in this list, never below
+    ("infrastructure", [f"{C}.infra", f"{C}.infra.*"]),
+    ("formats", [f"{C}.pipeline", f"{C}.simulate", f"{C}.simulate.options", f"{C}.simulate.scenarios",
+                 f"{C}.simulate.engine", f"{C}.envs", f"{C}.envs.*", f"{C}.video", f"{C}.preprocess", f"{C}.slurm",
+                 f"{C}.prompt_baseline", f"{C}.store.schema", f"{C}.store.codec", f"{C}.store.tokens",
+                 f"{C}.store.tables", f"{C}.datasets.tfrecord"]),
+    ("store, sampling, encoders", [f"{C}.store", f"{C}.store.*", f"{C}.sampling", f"{C}.lerobot_writer",
+                                   f"{C}.simulate.*", f"{C}.encoders", f"{C}.encoders.*"]),
+    ("dataset adapters", [f"{C}.datasets", f"{C}.datasets.*"]),
+    ("stage one's services", [f"{C}.manifest", f"{C}.decode", f"{C}.inspection", f"{C}.source_frames",
+                              f"{C}.release_cache", f"{C}.upgrade", f"{C}.audit", f"{C}.collect", f"{C}.cluster"]),
+    ("the build", [f"{C}.build"]),
+    ("stage one's front", [f"{C}.distributed", f"{C}.new_videos", f"{C}.observe", f"{C}.api"]),
+    ("stage two's parts", [f"{T}.config", f"{T}.layout", f"{T}.metrics", f"{T}.drawing", f"{T}.plots",
+                           f"{T}.checkpoint", f"{T}.tracking", f"{T}.synthetic", f"{T}.release_args", f"{T}.models",
+                           f"{T}.models.conditioning", f"{T}.models.heads", f"{T}.models.predictor",
+                           f"{T}.planning", f"{T}.planning.options", f"{T}.planning.solvers", f"{T}.planning.solvers.*"]),
+    ("tasks", [f"{T}.tasks", f"{T}.tasks.*"]),
+    ("data and the world model", [f"{T}.data", f"{T}.losses", f"{T}.models.world", f"{T}.compute"]),
+    ("training, evaluation, rendering, planning", [f"{T}.training", f"{T}.evaluation", f"{T}.render",
+                                                   f"{T}.planning.mpc", f"{T}.planning.worlds"]),
+    ("the run", [f"{T}.run", f"{T}.release_checkpoint"]),
+    ("experiments and the Python API", [f"{T}.grid", f"{T}.grid_table", f"{T}.planning.experiment", f"{T}.api"]),
+    ("commands", [f"{C}.cli", f"{C}.cli.*", f"{T}.cli", f"{T}.cli.*"]),
+    ("entry points", [C, T, f"{C}.__main__", f"{T}.__main__"]),
 ]
+COMMANDS = ("commands", "entry points")  # they import what is below them inside each command: parsing stays light
 
 
 def modules() -> dict[str, Path]:
     out = {}
-    for pkg in ("thinkjepa_cache", "thinkjepa_train"):
+    for pkg in (C, T):
         for f in (ROOT / pkg).rglob("*.py"):
             parts = f.relative_to(ROOT).with_suffix("").parts
             out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = f
     return out
 
 
-def imports(name: str, path: Path, known: dict[str, Path]) -> set[str]:
-    """The project modules `name` imports anywhere in its file (a name imported from a package counts as
-    its submodule when there is one)."""
+def layer_of(name: str) -> int:
+    """The most specific layer whose patterns match `name` (an exact name beats a wildcard)."""
+    exact = [k for k, (_, pats) in enumerate(LAYERS) if name in pats]
+    if exact:
+        return exact[0]
+    wild = [k for k, (_, pats) in enumerate(LAYERS) if any(fnmatch(name, p) for p in pats if "*" in p)]
+    if not wild:
+        raise KeyError(name)
+    return wild[-1] if len(wild) == 1 else max(wild, key=lambda k: max(len(p) for p in LAYERS[k][1] if fnmatch(name, p)))
+
+
+def imports(name: str, path: Path, known) -> list[tuple[str, int, bool, str]]:
+    """(module, line, inside a function, the line's text) for each project module `name` imports; a name
+    imported from a package counts as its submodule when there is one; TYPE_CHECKING blocks are skipped."""
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
-    found = set()
-    for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.Import):
-            found.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            base = package.split(".")[: len(package.split(".")) - node.level + 1] if node.level else []
-            prefix = ".".join([*base, *([node.module] if node.module else [])])
-            found.update(f"{prefix}.{a.name}" if f"{prefix}.{a.name}" in known else prefix for a in node.names)
-    return {m for m in found if m in known and m != name}
+    text = path.read_text()
+    lines = text.splitlines()
+    found = []
+
+    def visit(node, in_function: bool) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.If) and getattr(child.test, "id", getattr(child.test, "attr", "")) == "TYPE_CHECKING":
+                continue
+            if isinstance(child, ast.Import):
+                targets = [a.name for a in child.names]
+            elif isinstance(child, ast.ImportFrom):
+                base = package.split(".")[: len(package.split(".")) - child.level + 1] if child.level else []
+                prefix = ".".join([*base, *([child.module] if child.module else [])])
+                targets = [f"{prefix}.{a.name}" if f"{prefix}.{a.name}" in known else prefix for a in child.names]
+            else:
+                visit(child, in_function or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)))
+                continue
+            found.extend((t, child.lineno, in_function, lines[child.lineno - 1]) for t in targets
+                         if t in known and t != name)
+
+    visit(ast.parse(text), False)
+    return found
 
 
 def circles(graph: dict[str, set[str]]) -> list[set[str]]:
@@ -98,13 +132,46 @@ def circles(graph: dict[str, set[str]]) -> list[set[str]]:
     return out
 
 
-def test_no_import_circle_beyond_the_known_ones():
+@pytest.fixture(scope="module")
+def graph():
     known = modules()
-    graph = {m: imports(m, p, known) for m, p in known.items()}
-    bad = [sorted(c) for c in circles(graph) if not any(c <= k for k in KNOWN)]
-    assert not bad, f"a new import circle (or a module drawn into a known one): {bad}"
+    return {m: imports(m, p, known) for m, p in known.items()}
 
 
-def test_the_circle_finder_finds_a_circle_and_only_circles():
+def test_every_module_has_a_layer(graph):
+    missing = [m for m in graph if not _has_layer(m)]
+    assert not missing, f"modules in no layer of tests/test_imports.py (and docs/architecture.md): {missing}"
+
+
+def _has_layer(m: str) -> bool:
+    try:
+        layer_of(m)
+        return True
+    except KeyError:
+        return False
+
+
+def test_imports_point_down_only(graph):
+    up = [f"{m}:{line} ({LAYERS[layer_of(m)][0]}) imports {t} ({LAYERS[layer_of(t)][0]})"
+          for m, found in graph.items() for t, line, _, _ in found if layer_of(t) > layer_of(m)]
+    assert not up, "imports that point up a layer:\n" + "\n".join(up)
+
+
+def test_no_import_circle(graph):
+    found = circles({m: {t for t, *_ in f} for m, f in graph.items()})
+    assert not found, f"import circles: {[sorted(c) for c in found]}"
+
+
+def test_an_import_inside_a_function_says_why(graph):
+    """Below the commands, a project import inside a function is for an optional or heavy dependency and
+    says which (`# lazy: ...`); anything else belongs at the top of the file."""
+    silent = [f"{m}:{line}: {text.strip()}" for m, found in graph.items() if LAYERS[layer_of(m)][0] not in COMMANDS
+              for t, line, inside, text in found if inside and "# lazy:" not in text and "lazy:" not in text]
+    assert not silent, "imports inside functions without a `# lazy:` reason:\n" + "\n".join(silent)
+
+
+def test_the_checks_find_a_circle_and_an_upward_import():
     assert circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [{"a", "b", "c"}]
     assert circles({"a": {"b"}, "b": set()}) == []
+    assert layer_of(f"{C}.store.core") < layer_of(f"{C}.datasets.physion") < layer_of(f"{T}.tasks.contact")
+    assert layer_of(f"{T}.tasks.base") < layer_of(f"{T}.data") < layer_of(f"{T}.run") < layer_of(f"{T}.cli.fit")

@@ -151,9 +151,9 @@ def test_import_release_checkpoint_loads_every_parameter_and_evaluates(traj_stor
     code, out, err = train_cli(capsys, "import-release", src, "--out", run, "--store", traj_store,
                                "--profile", "release-v2", "--heads", 2)
     assert code == 0, err
-    from thinkjepa_train.loop import load_run
+    from trainutil import opened
 
-    model, data, cfg = load_run(run, None, torch.device("cpu"))
+    model, data, cfg = opened(run, None)
     assert (cfg.dim, cfg.depth, cfg.cond_hidden) == (32, 2, 16)
     fresh = WorldModel(cfg, data.layout, data.task)
     for name, p in model.named_parameters():  # every parameter loaded: none keeps its initial value
@@ -197,9 +197,9 @@ def test_import_release_takes_its_options_from_the_checkpoints_args(traj_store, 
     assert code == 0 and (json.loads(out)["layers"], json.loads(out)["epochs"]) == ("all", 3), err
     code, _, err = train_cli(capsys, *base, "--out", tmp_path / "run")
     assert code == 0, err
-    from thinkjepa_train.loop import load_run
+    from trainutil import opened
 
-    model, data, c = load_run(tmp_path / "run", None, torch.device("cpu"))
+    model, data, c = opened(tmp_path / "run", None)
     assert data.layout.vlm_layers == (4,) and c.head_input == "all"
     code, _, err = train_cli(capsys, *base, "--print-config", "--set", "no_such=1")
     assert code == 2 and "no_such" in err, err

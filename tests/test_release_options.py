@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from thinkjepa_train.config import TrainConfig
-from thinkjepa_train.loop import lr_factor
+from thinkjepa_train.training import lr_factor
 from thinkjepa_train.models.conditioning import Signature, block_level
 from thinkjepa_train.models.heads import ReleaseTrajectoryHead
 from thinkjepa_train.models.predictor import Predictor, apply_rope, rope_tables

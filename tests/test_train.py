@@ -12,7 +12,9 @@ import torch
 from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_train.config import TrainConfig
 from thinkjepa_train.data import ShardShuffleSampler, StoreData
-from thinkjepa_train.loop import evaluate, fit, load_run
+from thinkjepa_train.evaluation import evaluate
+from thinkjepa_train.training import fit
+from trainutil import opened
 from thinkjepa_train.models.conditioning import pyramid_level
 from thinkjepa_train.models.predictor import Predictor, frame_causal_mask
 from thinkjepa_train.models.world import WorldModel
@@ -158,10 +160,10 @@ def test_film_beats_none_and_permuted_vlm_features_remove_the_gain(syn, tmp_path
     for cond in ("film", "none"):
         cfg = TrainConfig(store=str(syn), conditioning=cond, epochs=12, lr=1e-3, **SMALL)
         fit(cfg, tmp_path / cond, **QUIET)
-        model, data, c = load_run(tmp_path / cond, "last", torch.device("cpu"))
+        model, data, c = opened(tmp_path / cond, "last")
         acc[cond] = evaluate(model, data, "all", torch.device("cpu"), c).metrics["acc"]
         if cond == "film":
-            model, data, c = load_run(tmp_path / cond, "last", torch.device("cpu"), str(permuted))
+            model, data, c = opened(tmp_path / cond, "last", str(permuted))
             acc["film-permuted"] = evaluate(model, data, "all", torch.device("cpu"), c).metrics["acc"]
     assert acc["film"] > 0.85, acc
     assert acc["none"] < 0.7, acc
@@ -277,13 +279,13 @@ def test_store_checks_name_what_is_missing(syn, tmp_path):
 
 
 def test_trajectory_and_rollout_tasks_train_and_roll_out(syn, tmp_path):
-    from thinkjepa_train.loop import rollout_eval
+    from thinkjepa_train.evaluation import rollout_eval
 
     m = fit(TrainConfig(store=str(syn), task="trajectory", epochs=1, **SMALL), tmp_path / "traj", **QUIET).metrics
     assert {"ade", "fde", "acc", "latent_fd"} <= set(m)
     m = fit(TrainConfig(store=str(syn), task="rollout", past_steps=1, epochs=20, lr=3e-3, **SMALL), tmp_path / "roll", **QUIET).metrics
     assert {"fd", "sl1", "cd"} <= set(m)
-    model, data, cfg = load_run(tmp_path / "roll", "best", torch.device("cpu"))
+    model, data, cfg = opened(tmp_path / "roll", "best")
     assert data.layout.future_steps == 1 and data.layout.action_dim == 8  # 2 frames x 4 per step
     res = rollout_eval(model, data, "test", [2, 4, 8], torch.device("cpu"), cfg)
     assert set(res["horizons"]["4"]) == {"latent_fd", "latent_sl1", "latent_cd"}

@@ -57,3 +57,11 @@ def batch_for(lay: Layout, b: int = 3, seed: int = 0) -> dict:
     if lay.action_dim:
         out["actions"] = torch.randn(b, lay.past_steps + lay.stored_future_steps, lay.action_dim, generator=g)
     return out
+
+
+def opened(run, which=None, store=None):
+    """(model, data, config) of a run folder opened on the CPU (thinkjepa_train.run.Run.open)."""
+    from thinkjepa_train.run import Run
+
+    r = Run.open(run, which, store, "cpu")
+    return r.model, r.data, r.config

@@ -12,7 +12,7 @@ def __getattr__(name: str):
     """The API's names, imported when first used (the CLIs and workers import this package for its
     version only, and must not pay for torch and transformers)."""
     if name in ("build_store", "dask_array", "open_store", "open_xarray"):
-        from . import api
+        from . import api  # lazy: brings av, pyarrow, torch, zarr
 
         return getattr(api, name)
     raise AttributeError(f"module 'thinkjepa_cache' has no attribute {name!r}")

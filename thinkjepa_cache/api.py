@@ -5,7 +5,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .build import BuildResult
+from .build import BuildResult, Models, pick_dtype, run_build
+from .datasets import resolve_pipeline
+from .encoders.resolve import check_available, resolve_models
+from .infra.devices import pick_device
+from .manifest import load_rows
 from .store import Store, dask_array, open_xarray
 
 
@@ -14,12 +18,6 @@ def build_store(dataset: str, store: str, root: str | Path | None = None, manife
                 decode_workers: int = 0) -> BuildResult:
     """Build (or resume) `store` for `dataset` (a shipped or plug-in pipeline name, or a .toml) from
     `root` (walked with the pipeline's splits) or `manifest`; models paper | tiny | DIR."""
-    from .build import Models, pick_dtype, run_build
-    from .infra.devices import pick_device
-    from .encoders.resolve import check_available, resolve_models
-    from .manifest import load_rows
-    from .datasets import resolve_pipeline
-
     pipe = resolve_pipeline(str(dataset))
     choice = resolve_models(pipe, models)
     check_available(choice)

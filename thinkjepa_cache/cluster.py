@@ -7,6 +7,7 @@ from __future__ import annotations
 from contextlib import contextmanager
 
 from .infra.errors import UserError
+from .slurm import SlurmSpec, check_slurm, job_ids, slurm_dask_cluster
 
 
 def check_cluster_options(workers: int | None, scheduler: str | None, cluster: str = "local",
@@ -26,7 +27,6 @@ def check_cluster_options(workers: int | None, scheduler: str | None, cluster: s
         return None
     if scheduler:
         raise UserError("--cluster slurm starts its own scheduler; leave out --scheduler")
-    from .slurm import SlurmSpec, check_slurm
 
     spec = SlurmSpec.from_options(slurm_config, slurm)
     check_slurm(spec)
@@ -41,8 +41,6 @@ def dask_client(workers: int | None, scheduler: str | None, slurm=None, log_dir=
 
     if slurm is not None:
         from pathlib import Path
-
-        from .slurm import job_ids, slurm_dask_cluster
 
         with slurm_dask_cluster(slurm, workers, Path(log_dir or "slurm-logs"), echo) as cluster:
             client = Client(cluster)

@@ -51,7 +51,7 @@ def make_env(env_id: str, env_kwargs: dict | None = None):
     """gymnasium.make with our environments registered; an unknown id or bad kwargs is one line."""
     import gymnasium as gym
 
-    from . import envs  # noqa: F401  (registers thinkjepa/*)
+    from . import envs  # noqa: F401  (registers thinkjepa/*; lazy: brings gymnasium)
 
     kwargs = dict(env_kwargs or {})
     kwargs.setdefault("render_mode", "rgb_array")

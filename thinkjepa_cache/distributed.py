@@ -19,6 +19,7 @@ from distributed import WorkerPlugin, get_worker
 from .build import BuildResult, Models, build_shards, check_shard_memory, open_or_create, pending_shards, pick_dtype
 from .cluster import dask_client
 from .encoders.resolve import ModelChoice
+from .infra.devices import pick_device
 from .infra.lease import fence, store_lease, store_lease_folder
 from .pipeline import Pipeline
 from .store import Store, fingerprint, location
@@ -37,8 +38,6 @@ class ModelsPlugin(WorkerPlugin):
 
     def setup(self, worker) -> None:
         import torch
-
-        from .infra.devices import pick_device
 
         torch.set_num_threads(max(1, int(worker.state.nthreads)))
         dev = pick_device(self.device, worker.name if isinstance(worker.name, int) else 0)  # GPU k mod count

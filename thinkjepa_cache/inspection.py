@@ -9,6 +9,7 @@ import json
 import numpy as np
 
 from .infra.errors import CorruptData
+from .infra.lease import store_lease
 from .store import Store, dask_array, tables
 from .store.schema import STRING_ARRAYS_V1
 
@@ -164,8 +165,6 @@ def inspect_text(loc) -> str:
 def uncommit(loc, samples: set[int]) -> list[int]:
     """Clear the commit markers of the whole shards holding `samples` (damaged ones, from verify), under
     the store's lease, so the next build rebuilds exactly those shards; returns the shards."""
-    from .infra.lease import store_lease
-
     with store_lease(str(Store.open(loc).location)):
         st = Store.open(loc, mode="r+")
         shards = sorted({int(i) // st.shard_samples for i in samples})

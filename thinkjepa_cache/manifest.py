@@ -222,12 +222,12 @@ def load_rows(pipe, root: Path | None, manifest: Path | None, simulate_ok: bool 
     """The dataset root and validated manifest rows for a build or a baseline: the given manifest, else
     <root>/manifest.parquet, else a walk of the root with the pipeline's splits; makes physion-sim's
     data on first use."""
-    from .datasets import get_adapter
+    from .datasets import get_adapter  # lazy: brings av, zarr
 
     root = Path(root) if root else pipe.default_root()
     if not root.is_dir():
         if pipe.dataset.simulate_if_missing and simulate_ok and manifest is None:
-            from .simulate.dataset import simulate_dataset
+            from .simulate.dataset import simulate_dataset  # lazy: brings av, pybullet
 
             print(f"no data at {root}: simulating the default {pipe.dataset.name} dataset there", file=sys.stderr)
             simulate_dataset(root, pipe.simulate, workers=2)  # pipe.simulate is a SimOptions

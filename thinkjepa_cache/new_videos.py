@@ -7,14 +7,16 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
+from .encoders.resolve import check_available, resolve_models
 from .infra.errors import UserError
+from .manifest import validate_rows
 from .store import StoreHeader
 
 
 def video_rows(paths: list[Path]) -> tuple[Path, list[dict]]:
     """(root, manifest rows) for a folder (every clip under it, its labels table if any) or a list of
     clip files (their common folder is the root)."""
-    from .datasets.videos import VIDEO_SUFFIXES, VideosAdapter
+    from .datasets.videos import VIDEO_SUFFIXES, VideosAdapter  # lazy: brings av
 
     paths = [Path(p).resolve() for p in paths]
     missing = [str(p) for p in paths if not p.exists()]
@@ -50,9 +52,8 @@ def recorded_models(header: StoreHeader, models: str | None, device: str):
     weights than the recorded ones are one line."""
     import torch
 
-    from .build import Models, pick_dtype
-    from .infra.devices import pick_device
-    from .encoders.resolve import check_available, resolve_models
+    from .build import Models, pick_dtype  # lazy: brings av, torch
+    from .infra.devices import pick_device  # lazy: brings torch
 
     pipe = videos_pipeline(header)
     choice = resolve_models(pipe, models)
@@ -74,8 +75,7 @@ def build_videos_store(header: StoreHeader, paths: list[Path], models, device: s
     """Build `out` from the clips with `header`'s recorded pipeline (its sampling, models section,
     layers, prompt) and models (a name, or Models already loaded by `recorded_models`); returns
     (store, samples committed, failures)."""
-    from .build import Models, run_build
-    from .manifest import validate_rows
+    from .build import Models, run_build  # lazy: brings av, torch
 
     pipe = videos_pipeline(header)
     loaded = models if isinstance(models, Models) else recorded_models(header, models, device)

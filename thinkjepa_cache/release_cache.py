@@ -22,7 +22,7 @@ import numpy as np
 from .infra.errors import SampleError, UserError
 from .infra.lease import store_lease
 from .sampling import SampledClip
-from .store import Store, StoreDims, StoreHeader, encode, fingerprint, stream_means
+from .store import Store, StoreDims, StoreHeader, encode, exists, fingerprint, location, stream_means
 
 MANIFESTS = Path("manifests/portable_v1")
 VJEPA_KEYS = ("vjepa_input_feats", "vjepa_target_feats")
@@ -139,14 +139,14 @@ def first_payload_dims(bundle: Bundle) -> dict:
 def release_pipeline():
     """The EgoDex pipeline at the release's protocol (32 + 32 dense frames, 32 VLM frames): what the
     EgoDex adapter's target specs and supervision join are computed for."""
-    from .datasets import resolve_pipeline
+    from .datasets import resolve_pipeline  # lazy: brings av
 
     pipe = resolve_pipeline("egodex")
     return replace(pipe, sampling=replace(pipe.sampling, past_frames=32, future_frames=32, vlm_frames=32))
 
 
 def header_for(bundle: Bundle, enc_tokens: int, ar_tokens: int, layers: tuple[int, ...], shard_samples: int) -> StoreHeader:
-    from .datasets import get_adapter
+    from .datasets import get_adapter  # lazy: brings av
 
     dims = first_payload_dims(bundle)
     steps, patches, dim = dims["vjepa"]
@@ -164,7 +164,7 @@ def header_for(bundle: Bundle, enc_tokens: int, ar_tokens: int, layers: tuple[in
 
 def read_sample(bundle: Bundle, rel: str, header: StoreHeader, pipe) -> dict[str, np.ndarray]:
     """One sample's arrays, or a SampleError (recorded). Non-finite features are a bundle error."""
-    from .datasets import get_adapter
+    from .datasets import get_adapter  # lazy: brings av
 
     d = header.dims
     path = bundle.root / "cache" / rel
@@ -242,8 +242,6 @@ def import_release_cache(root: Path, store_loc: str, enc_tokens: int = 1280, ar_
                          layers: tuple[int, ...] = (0, 4, 8, 12, 16, 20, 24, 27), shard_samples: int = 8,
                          clevel: int = 3, progress=lambda n=1: None) -> tuple[int, int, dict[int, str]]:
     """Import (or resume importing) a bundle; returns (committed now, already done, failures)."""
-    from .store import exists, location
-
     bundle = read_bundle(Path(root))
     loc = location(store_loc)
     with store_lease(loc) as lease:

@@ -10,7 +10,7 @@ __all__ = ["FitResult", "Run", "TrainConfig", "__version__", "load_run", "train"
 
 def __getattr__(name: str):
     if name in __all__:
-        from . import api
+        from . import api  # lazy: brings av, pyarrow, rich, torch, zarr
 
         return getattr(api, name)
     raise AttributeError(f"module 'thinkjepa_train' has no attribute {name!r}")

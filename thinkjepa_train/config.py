@@ -9,6 +9,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from thinkjepa_cache.infra.errors import UserError
+from thinkjepa_cache.infra.toml_check import check_table, field_types, read_toml
+from thinkjepa_cache.pipeline import pipeline_dir
 
 CONDITIONING = ("film", "xattn", "adaln", "none")
 MODELS = ("jepa", "vlm-only", "vlm-mlp", "persistence")
@@ -108,13 +110,12 @@ class TrainConfig:
     log_every: int = opt(10, "Log a training row every N steps.")
 
     def validate(self) -> "TrainConfig":
+        """Refuse a value no run can have (a UserError naming the flag). The task's name is the tasks
+        registry's to check (tasks.check_task), since tasks of your own register there."""
         def need(ok: bool, msg: str):
             if not ok:
                 raise UserError(msg)
 
-        from .tasks import task_names  # tasks of your own register there (docs/tasks.md)
-
-        need(not self.task or self.task in task_names(), f"--task must be one of {', '.join(task_names())}, got {self.task!r}")
         need(self.model in MODELS, f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
         need(not self.predict_change or self.model == "jepa", f"--predict-change needs --model jepa (a latent predictor "
              f"over the V-JEPA latents), got {self.model!r}")
@@ -177,8 +178,6 @@ class TrainConfig:
         """The settings in a TOML file of TrainConfig keys, a run folder's config.json (its "config"
         object), or a shipped profile by name (release-v1 = pipelines/profiles/release-v1.toml); an
         unknown key or a value of the wrong type is a UserError naming both."""
-        from thinkjepa_cache.infra.toml_check import read_toml
-
         path = resolve_profile(path)
         if path.suffix != ".json":
             return check_values(read_toml(path, "--config file"), str(path))
@@ -205,8 +204,6 @@ class TrainConfig:
 
 def profile_dir() -> Path:
     """The shipped run profiles (pipelines/profiles/, packaged with the pipelines)."""
-    from thinkjepa_cache.pipeline import pipeline_dir
-
     return Path(str(pipeline_dir())) / "profiles"
 
 
@@ -225,8 +222,6 @@ def resolve_profile(config) -> Path:
 def check_values(values: dict, where: str, section: str = "") -> dict:
     """values, checked against TrainConfig's fields and types by the one TOML validator (ints pass as
     floats; a list field also takes a comma string, as a flag gives it)."""
-    from thinkjepa_cache.infra.toml_check import check_table, field_types
-
     types = field_types(TrainConfig)
     values = {k: [x.strip() for x in v.split(",") if x.strip()] if isinstance(v, str) and typing.get_origin(types.get(k)) is list
               else v for k, v in values.items()}

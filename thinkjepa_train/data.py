@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
+from thinkjepa_cache.datasets import get_adapter
 from thinkjepa_cache.infra.errors import RuntimeFailure, UserError
 from thinkjepa_cache.store import Store, fingerprint, location, thinking_span
 
@@ -217,8 +218,6 @@ class StoreData:
         alias = None
         pipe = self.header.pipeline
         if pipe is not None and name not in self.sample_columns:
-            from thinkjepa_cache.datasets import get_adapter
-
             alias = get_adapter(pipe.dataset.adapter).group_name
         if name in self.sample_columns:
             key = name

@@ -21,12 +21,23 @@ import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from thinkjepa_cache.cluster import dask_client
+from thinkjepa_cache.infra.devices import pick_device
 from thinkjepa_cache.infra.errors import RuntimeFailure, UserError
-from thinkjepa_cache.infra.toml_check import check_sections, check_table, read_toml
+from thinkjepa_cache.infra.jsonio import write_json
+from thinkjepa_cache.infra.lease import Busy, run_lease
+from thinkjepa_cache.infra.toml_check import check_sections, check_table, field_types, read_toml
+from thinkjepa_cache.store import Store
 
 from .config import TrainConfig, check_values
+from .data import StoreData
+from .planning.experiment import plan_cell
 from .planning.options import BASELINES, PLAN_METRICS, PlanSpec
-from .tracking import check_names as check_tracker_names
+from .planning.solvers import SOLVERS
+from .run import Run
+from .tasks import check_task, horizon_metrics, reported_metrics
+from .tracking import check_names as check_tracker_names, follow, last_step
+from .training import fit
 
 GRID_KEYS = {"title": str, "paper_table": str, "dataset": str, "seeds": list[int], "metrics": list[str], "split": str,
              "rollout": list[int], "by": str, "trackers": list[str]}  # [grid]: its keys and their types
@@ -85,7 +96,6 @@ def load_grid(path) -> Grid:
     plan = _plan(raw["plan"], str(path), metrics, rollout) if "plan" in raw else None
     # what evaluation reports: the tasks' metrics, latent distances, the loss, and `gain` (the guidance
     # gain: the selection metric with own minus permuted VLM features, guided rows only); rollout grids <m>@H
-    from .tasks import horizon_metrics, reported_metrics
 
     reported, per_horizon = reported_metrics(), horizon_metrics()
     for m in metrics if plan is None else ():
@@ -112,7 +122,7 @@ def load_grid(path) -> Grid:
         options = _options({k: v for k, v in spec.items() if k not in ROW_KEYS}, str(path), f"rows.{name}")
         row = Row(name, str(spec.get("label", name)), options, {k: float(v) for k, v in paper.items()})
         try:
-            TrainConfig(**{**base, **row.options}).validate()
+            check_task(TrainConfig(**{**base, **row.options}).validate())
         except UserError as e:
             raise UserError(f"{where}: {e}") from None
         rows.append(row)
@@ -130,10 +140,6 @@ def load_grid(path) -> Grid:
 
 def _plan(table, where: str, metrics: list[str], rollout: list[int]) -> dict:
     """[plan], checked: PlanSpec's keys, known solvers and baselines, and metrics `<m>@<solver>` over them."""
-    from thinkjepa_cache.infra.toml_check import field_types
-
-    from .planning.solvers import SOLVERS
-
     spec = PlanSpec(**check_table(table, field_types(PlanSpec), where, "plan"))
     known = (*SOLVERS, *BASELINES)
     bad = [s for s in spec.solvers if s not in known]
@@ -187,8 +193,6 @@ def run_cell(grid: Grid, row: Row, seed: int, store: str, out: str, device: str)
     raised. A finished cell (result.json) is never run again: its record is returned as it is, so a
     task that dask reruns (the worker holding its result died) does no work twice. A cell another
     process is running is left to it ({"busy": ...}). Returns the record."""
-    from thinkjepa_cache.infra.lease import Busy, run_lease
-
     d = cell_dir(Path(out), row.name, seed)
     d.mkdir(parents=True, exist_ok=True)
     try:
@@ -204,9 +208,6 @@ def run_cell(grid: Grid, row: Row, seed: int, store: str, out: str, device: str)
 
 
 def _run_cell(grid: Grid, row: Row, seed: int, store: str, out_p: Path, device: str, lease) -> dict:
-    from .data import StoreData
-    from .loop import evaluate, evaluate_by, fit, guidance_gain, load_run, rollout_eval, write_json
-
     d = cell_dir(out_p, row.name, seed)
     (d / "failed.json").unlink(missing_ok=True)
     log_event(out_p, event="start", row=row.name, seed=seed, pid=os.getpid())
@@ -218,30 +219,24 @@ def _run_cell(grid: Grid, row: Row, seed: int, store: str, out_p: Path, device: 
             tracker_label=f"{Path(grid.file).stem}/{row.name}/seed{seed}")
         import torch
 
-        from thinkjepa_cache.infra.devices import pick_device
-
         dev = pick_device(device)
-        model, data, run_cfg = load_run(d, None, dev, data=data)
+        run = Run.open(d, device=dev, data=data)
         if grid.plan is not None:
-            from .planning.experiment import plan_cell
-
             metrics = plan_cell(PlanSpec(**grid.plan), d, str(dev))
         elif grid.rollout:
-            res = rollout_eval(model, data, grid.split, grid.rollout, dev, run_cfg)
+            res = run.rollout(grid.split, grid.rollout)
             metrics = {f"{k}@{h}": v for h, m in res["horizons"].items() for k, v in m.items() if isinstance(v, float)}
         else:
-            metrics = {k: v for k, v in evaluate(model, data, grid.split, dev, run_cfg).row().items()
-                       if isinstance(v, float)}
-            gain = guidance_gain(model, data, grid.split, dev, run_cfg, metrics) if "gain" in grid.metrics else None
-            if gain is not None:
-                metrics["gain"] = gain["gain"]
+            scores, _ = run.scores(grid.split, gain="gain" in grid.metrics)
+            metrics = {k: v for k, v in scores.items() if isinstance(v, float)}
+            if "guidance_gain" in scores:
+                metrics["gain"] = scores["guidance_gain"]["gain"]
         record = {"row": row.name, "seed": seed, "config": cfg.to_dict(), "plan": grid.plan, "split": grid.split, "metrics": metrics,
                   "wall_s": round(time.time() - t0, 2), "torch_threads": torch.get_num_threads()}
         if grid.by:
-            by = evaluate_by(model, data, grid.split, dev, run_cfg, grid.by)
+            by = run.evaluate_by(grid.split, grid.by)
             record["by"] = {"column": by["column"], "groups": {g: {k: v for k, v in m.items() if isinstance(v, float)}
                                                                 for g, m in by["groups"].items()}, "mean": by["mean"]}
-        from .tracking import follow, last_step
 
         with follow(d, bool(grid.trackers)) as mirror:
             mirror.log({f"grid-{grid.split}/{k}": v for k, v in metrics.items()}, last_step(d))
@@ -257,8 +252,6 @@ def _run_cell(grid: Grid, row: Row, seed: int, store: str, out_p: Path, device: 
 
 def record_failure(out: Path, row: str, seed: int, error: str, trace: str = "") -> dict:
     """failed.json for a cell (the caller holds its lease, or its holder is dead) and a log line."""
-    from .loop import write_json
-
     record = {"row": row, "seed": seed, "error": error, "traceback": trace}
     write_json(cell_dir(out, row, seed) / "failed.json", record)
     log_event(out, event="fail", row=row, seed=seed, error=error)
@@ -268,8 +261,6 @@ def record_failure(out: Path, row: str, seed: int, error: str, trace: str = "") 
 def worker_died(out: Path, row: Row, seed: int, e: BaseException) -> dict:
     """A cell whose worker died every time it ran it (dask's KilledWorker after its allowed retries):
     recorded as failed, under the cell's lease (its dead holder's lease is taken over)."""
-    from thinkjepa_cache.infra.lease import Busy, run_lease
-
     d = cell_dir(out, row.name, seed)
     done = finished_record(d)
     if done is not None:  # it finished before the last death
@@ -287,8 +278,6 @@ def _dask_cell(grid: Grid, row: Row, seed: int, store: str, out: str, device: st
     """A cell as a dask task: the worker's one thread for torch, worker k on GPU k mod count."""
     import torch
     from distributed import get_worker
-
-    from thinkjepa_cache.infra.devices import pick_device
 
     worker = get_worker()
     torch.set_num_threads(max(1, int(worker.state.nthreads)))
@@ -323,13 +312,8 @@ def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | N
              scheduler: str | None = None, echo=print, slurm=None, cell: int | None = None) -> dict[tuple[str, int], str]:
     """Run every cell that is not finished (or only cell number `cell`); returns each cell's state
     afterwards. `slurm` (a SlurmSpec): on dask workers that are Slurm jobs, their logs in OUT/slurm-logs."""
-    from thinkjepa_cache.store import Store
-
-    from .loop import write_json
-
     Store.open(store)  # a missing or foreign store stops the grid here, not once per cell
     if grid.plan is not None:  # and so does a store a planner cannot observe with, or a run that cannot plan
-        from .data import StoreData
 
         data = StoreData(grid.config(grid.rows[0], grid.seeds[0], store, device))
         pipe = data.header.pipeline
@@ -337,7 +321,6 @@ def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | N
             raise UserError(f"{grid.file}: [plan] needs an action-conditioned rollout store built from a LeRobot dataset "
                             f"(e.g. `collect` then `build --dataset pusher`); {store} is not one")
     if grid.by:  # and so does a column the store does not have
-        from .data import StoreData
 
         StoreData(grid.config(grid.rows[0], grid.seeds[0], store, device)).column(grid.by)
     out = Path(out)
@@ -359,8 +342,6 @@ def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | N
         echo(f"  {rec['row']} seed {rec['seed']}: {status}")
 
     if workers or scheduler or slurm is not None:
-        from thinkjepa_cache.cluster import dask_client
-
         logs = Path(slurm.log_dir) if slurm is not None and slurm.log_dir else out / "slurm-logs"
         with dask_client(workers, scheduler, slurm, logs, echo) as client:
             from distributed import as_completed

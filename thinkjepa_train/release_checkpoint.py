@@ -15,10 +15,16 @@ import torch
 
 from thinkjepa_cache.infra.errors import UserError, plain
 from thinkjepa_cache.infra.jsonio import atomic_write, json_safe
+from thinkjepa_cache.store import Store
 
 from . import checkpoint
 from .checkpoint import sha256_file
 from .config import TrainConfig, check_values
+from .data import StoreData
+from .models.world import WorldModel
+from .release_args import options_from_args
+from .tasks import check_task
+from .training import Progress
 
 PROFILES = ("release-v1", "release-v2")
 
@@ -128,10 +134,6 @@ def import_config(doc: dict, state: dict, profile: str, store: str, heads: int =
                   ignore_args: set[str] = frozenset()) -> TrainConfig:
     """The run config of an imported checkpoint: the profile, then the sizes its weight shapes give, then
     every option its own `args` determine (release_args), then `overrides` (the --set flags)."""
-    from thinkjepa_cache.store import Store
-
-    from .release_args import options_from_args
-
     check_profile(profile)
     values = TrainConfig.from_file(profile)
     values.update(sizes_from_weights(state))
@@ -141,15 +143,14 @@ def import_config(doc: dict, state: dict, profile: str, store: str, heads: int =
         values.update(check_values(options_from_args(args, profile, Store.open(store).header, ignore_args),
                                    "the checkpoint's args"))
     values.update(check_values(overrides or {}, "import-release --set"))
-    return TrainConfig(**values).validate()
+    cfg = TrainConfig(**values).validate()
+    check_task(cfg)
+    return cfg
 
 
 def import_checkpoint(source: Path, out: Path, profile: str, store: str, heads: int = 6, overrides: dict | None = None,
                       ignore_args: set[str] = frozenset(), echo=print) -> Path:
     """Write run folder `out` from release checkpoint `source` for a model of `profile` over `store`."""
-    from .data import StoreData
-    from .loop import Progress
-    from .models.world import WorldModel
 
     check_profile(profile)  # before the file is read: a wrong flag is named first
     if (out / "last.json").exists() or (out / "config.json").exists():

@@ -33,7 +33,7 @@ from ..infra.errors import SampleError, UserError
 from ..pipeline import Pipeline
 from ..sampling import SampledClip
 from ..store.schema import TargetSpec
-from ..video import read_frames
+from ..video import probe, read_frames
 from .base import DatasetAdapter, to_camera_frame
 from .egodex import JOINTS
 
@@ -137,8 +137,6 @@ class EgoExo4DAdapter(DatasetAdapter):
         return _annotation(str(root / row["annotation"]))
 
     def num_frames(self, row: dict, root: Path) -> tuple[int, float]:
-        from ..video import probe
-
         frames, _, _ = self._ann(row, root)
         n_video, fps, _, _ = probe(self.video_path(row, root))
         if frames[-1] >= n_video:

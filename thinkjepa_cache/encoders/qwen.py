@@ -27,7 +27,7 @@ import torch
 
 from ..infra.errors import SampleError, UserError
 from ..pipeline import VLMSection
-from ..preprocess import qwen_pixels
+from ..preprocess import qwen_pixels, smart_resize
 from .resolve import weights_identity
 
 
@@ -113,7 +113,6 @@ class QwenThinker:
     def grid(self, num_frames: int) -> tuple[int, int, int]:
         """(gt, gh, gw) for a clip of num_frames VLM frames; frames are resized to a fixed square first."""
         c = self.cfg
-        from ..preprocess import smart_resize
 
         rh, rw = smart_resize(num_frames, c.frame_size, c.frame_size, self.temporal, self.patch * self.merge,
                               c.min_pixels, c.max_pixels)

@@ -26,7 +26,7 @@ def resolve_models(pipe: Pipeline, models: str | None, vjepa: str | None = None,
     if models == "paper":
         choice = ModelChoice(pipe.vjepa.model, pipe.vlm.model, "paper")
     elif models == "tiny":
-        from .tiny import make_tiny_models
+        from .tiny import make_tiny_models  # lazy: brings torch
 
         vj, qw = make_tiny_models()
         choice = ModelChoice(str(vj), str(qw), "tiny")

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import math
+import os
+import uuid
 
 
 def json_safe(obj):
@@ -31,13 +34,16 @@ def atomic_write(path, data: bytes | str) -> None:
         raise
 
 
+def write_json(path, obj) -> None:
+    """obj as strict, indented JSON (json_safe), written atomically: what a run folder's records are."""
+    atomic_write(path, json.dumps(json_safe(obj), indent=1, allow_nan=False) + "\n")
+
+
 @contextlib.contextmanager
 def atomic_path(path):
     """A temporary path beside `path` for a writer that wants a file name (matplotlib, pyarrow, csv);
     renamed onto `path` when the block ends without error, removed otherwise: a reader sees the old
     file or the new one, never half of one."""
-    import os
-    import uuid
     from pathlib import Path
 
     path = Path(path)

@@ -14,6 +14,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..infra.errors import CorruptData
+
 NODE = "tables"
 SAMPLES = "tables/samples.parquet"
 NODE_ATTRS = {"contents": "per-sample strings as Parquet under this prefix: samples.parquet (sample, sample_id, "
@@ -46,8 +48,6 @@ def encode_table(columns: dict) -> bytes:
 def decode_table(raw: bytes, where: str = "table") -> dict[str, np.ndarray]:
     """The table's columns; a file that does not parse or fails a page checksum is CorruptData naming it
     (tables written before page checksums read as before)."""
-    from ..infra.errors import CorruptData
-
     try:
         t = pq.read_table(pa.BufferReader(raw), page_checksum_verification=True)
         return {name: np.asarray(t.column(name).to_pylist(), dtype=np.int64 if name == "sample" else object)

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import typer
 
+from .. import tracking
+from ..plots import per_frame_plot
 from .app import app
-from .run_options import Checkpoint, Device, Run, Split, Store, Trackers, open_run
+from .run_options import Checkpoint, Device, RunDir, Split, Store, Trackers
 
 
 def metrics_table(metrics: dict) -> str:
@@ -34,30 +36,23 @@ def by_table(by: dict, columns: tuple[str, ...]) -> str:
 
 @app.command("eval")
 def evaluate_cmd(
-    run: Run, split: Split = "test", checkpoint: Checkpoint = None, store: Store = None, device: Device = "auto",
+    run: RunDir, split: Split = "test", checkpoint: Checkpoint = None, store: Store = None, device: Device = "auto",
     by: str = typer.Option(None, help="Also every metric per value of this per-sample column (scenario, task, group, "
                                       "label), and their mean over the groups."),
     trackers: Trackers = True,
 ) -> None:
     """Evaluate with the paper's metrics (docs/metrics.md) and the guidance gain; the per-frame curves; the
     task's plots (ROC, trajectories, per-frame-<split>.png)."""
-    from ..loop import evaluate, evaluate_by, guidance_gain, write_json
-    from .. import tracking
-    from ..plots import per_frame_plot
+    from ..run import Run
 
-    model, data, cfg, dev = open_run(run, checkpoint, store, device)
-    result = evaluate(model, data, split, dev, cfg, keep=True)
-    metrics, arrays = result.row(), result.arrays
-    gain = guidance_gain(model, data, split, dev, cfg, metrics)
-    metrics.update({"run": str(run), "checkpoint": checkpoint or cfg.select, "store": cfg.store, "task": data.task.name,
-                    "model": cfg.model, "conditioning": cfg.conditioning})
-    if gain is not None:
-        metrics["guidance_gain"] = gain
-    if by:
-        metrics["by"] = evaluate_by(model, data, split, dev, cfg, by)
-    metrics["curves"] = result.curves
-    write_json(run / f"eval-{split}.json", metrics)
-    data.task.plots(run, split, arrays, metrics)
+    opened = Run.open(run, checkpoint, store, device)
+    cfg = opened.config
+    metrics, result = opened.scores(split, by=by, keep=True)
+    gain = metrics.get("guidance_gain")
+    metrics.update({"run": str(run), "checkpoint": checkpoint or cfg.select, "store": cfg.store, "task": opened.task.name,
+                    "model": cfg.model, "conditioning": cfg.conditioning, "curves": result.curves})
+    opened.record(f"eval-{split}.json", metrics)
+    opened.task.plots(run, split, result.arrays, metrics)
     curves_png = per_frame_plot(run, split, result.curves)
     with tracking.follow(run, trackers) as mirror:
         step = tracking.last_step(run)
@@ -69,5 +64,5 @@ def evaluate_cmd(
     if gain is not None:
         typer.echo(gain_line(gain))
     if by:
-        typer.echo(by_table(metrics["by"], data.task.columns))
+        typer.echo(by_table(metrics["by"], opened.task.columns))
     typer.echo(f"wrote {run / f'eval-{split}.json'}")

@@ -32,8 +32,8 @@ def _fit(config: Optional[Path], out: Optional[Path], resume: bool, progress: bo
     """Train; evaluates on the val split each epoch and keeps the best checkpoint by the task's metric."""
     import os
 
-    from ..loop import fit as run_fit
     from ..tracking import check_names
+    from ..training import fit as run_fit
 
     if resume and config is None and out is not None and (out / "config.json").is_file():
         config = out / "config.json"  # `fit --out RUN --resume`: the run's own config; flags still checked against it
@@ -57,10 +57,13 @@ def _fit(config: Optional[Path], out: Optional[Path], resume: bool, progress: bo
 def resolve_config(config: Optional[Path], flags: dict) -> TrainConfig:
     """TrainConfig's defaults, then the --config file, then the flags given; validated."""
     from ..config import check_values
+    from ..tasks import check_task
 
     values = TrainConfig.from_file(config) if config is not None else {}
     values.update(check_values({k: v for k, v in flags.items() if v is not None}, "fit"))
-    return TrainConfig(**values).validate()
+    cfg = TrainConfig(**values).validate()
+    check_task(cfg)
+    return cfg
 
 
 def default_out(cfg: TrainConfig) -> Path:

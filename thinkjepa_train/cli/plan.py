@@ -58,9 +58,9 @@ def plan(
     kwargs = parse_env_kwargs(env_kwargs)
     opened = None
     if run is not None:
-        from ..api import load_run
+        from ..run import Run
 
-        opened = load_run(run, checkpoint, device=device)
+        opened = Run.open(run, checkpoint, device=device)
     environment = make_env(env, kwargs)
     try:
         world = make_world(environment, opened, baseline, models, cost, vlm_goal)

@@ -8,12 +8,12 @@ from typing import Optional
 import typer
 
 from .app import app
-from .run_options import Checkpoint, Device, Run, Split, Store, open_run
+from .run_options import Checkpoint, Device, RunDir, Split, Store
 
 
 @app.command()
 def predict(
-    run: Run, split: Split = "test",
+    run: RunDir, split: Split = "test",
     out: Path = typer.Option(None, help="Parquet file (default RUN/predictions-<split>.parquet)."),
     checkpoint: Checkpoint = None, store: Store = None, device: Device = "auto",
     videos: Optional[list[Path]] = typer.Option(None, help="New clips (one folder, or files; repeatable): stage one "
@@ -25,8 +25,9 @@ def predict(
     trajectories (flattened; the shape in the schema metadata), per-sample latent FD (rollout)."""
     if videos:
         return predict_videos(run, videos, models, out, checkpoint, device)
-    model, data, cfg, dev = open_run(run, checkpoint, store, device)
-    write_predictions(model, data, cfg, dev, split, out or run / f"predictions-{split}.parquet")
+    from ..run import Run
+
+    write_predictions(Run.open(run, checkpoint, store, device), split, out or run / f"predictions-{split}.parquet")
 
 
 def predict_videos(run: Path, videos: list[Path], models: str | None, out: Path | None, checkpoint, device: str) -> None:
@@ -36,14 +37,10 @@ def predict_videos(run: Path, videos: list[Path], models: str | None, out: Path 
     from thinkjepa_cache.infra.errors import UserError
     from thinkjepa_cache.new_videos import build_videos_store
 
-    from ..loop import load_run
+    from ..run import Run
 
-    if checkpoint not in (None, "best", "last"):
-        raise UserError(f"--checkpoint must be best or last, got {checkpoint!r}")
-    from thinkjepa_cache.infra.devices import pick_device
-
-    dev = pick_device(device)
-    _, data, cfg = load_run(run, checkpoint, dev)
+    opened = Run.open(run, checkpoint, device=device)
+    data, cfg = opened.data, opened.config
     need = [a for a in data.task.arrays(cfg) + data.task.small_arrays(cfg) if a.startswith("targets/")]
     have = {f"targets/{name}" for name in videos_target_names(data.header)}
     if set(need) - have:
@@ -55,8 +52,8 @@ def predict_videos(run: Path, videos: list[Path], models: str | None, out: Path 
             typer.echo(f"  failed clip {i}: {why}", err=True)
         if n == 0:
             raise UserError("predict --videos: no clip could be read (reasons above)")
-        model, data, cfg = load_run(run, checkpoint, dev, loc)
-        write_predictions(model, data, cfg, dev, "all", out or run / "predictions-videos.parquet")
+        on_clips = Run.open(run, checkpoint, loc, opened.device)
+        write_predictions(on_clips, "all", out or run / "predictions-videos.parquet")
 
 
 def videos_target_names(header) -> list[str]:
@@ -71,14 +68,12 @@ def videos_target_names(header) -> list[str]:
     return list(get_adapter("videos").target_specs(replace(pipe, dataset=replace(pipe.dataset, targets=[]))))
 
 
-def write_predictions(model, data, cfg, dev, split: str, path: Path) -> None:
+def write_predictions(run, split: str, path: Path) -> None:
     import pyarrow.parquet as pq
 
     from thinkjepa_cache.infra.jsonio import atomic_path
 
-    from ..loop import predictions
-
-    table = predictions(model, data, cfg, dev, split)
+    table = run.predictions(split)
     with atomic_path(path) as tmp:  # a reader sees the old table or the new one, never half of one
         pq.write_table(table, tmp)
     typer.echo(f"wrote {table.num_rows} predictions to {path}")

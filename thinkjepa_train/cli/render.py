@@ -8,7 +8,7 @@ from typing import Optional
 import typer
 
 from .app import app
-from .run_options import Checkpoint, Device, Run, Split, Store, Trackers
+from .run_options import Checkpoint, Device, RunDir, Split, Store, Trackers
 
 
 def sample_list(spec: str) -> list[int]:
@@ -22,7 +22,7 @@ def sample_list(spec: str) -> list[int]:
 
 @app.command()
 def render(
-    run: Run, split: Split = "test",
+    run: RunDir, split: Split = "test",
     out: Path = typer.Option(..., help="Folder for the mp4s, GIFs and render.json (the index of what was drawn)."),
     samples: Optional[str] = typer.Option(None, help="Store indices, comma separated (as `inspect --sample` and predict's `index`)."),
     worst: Optional[int] = typer.Option(None, help="The split's N samples with the largest error by the task's metric (default 3)."),
@@ -40,7 +40,7 @@ def render(
     for rollout, the true and predicted latents as PCA-to-RGB images (docs/train.md#seeing-predictions)."""
     from thinkjepa_cache.infra.errors import UserError
 
-    from ..render import render_run
+    from ..run import Run
 
     if sum(x is not None for x in (samples, worst, best)) > 1:
         raise UserError("pass one of --samples, --worst and --best")
@@ -54,8 +54,8 @@ def render(
         worst = 3
     from .. import tracking
 
-    written = render_run(run, split, chosen, worst, best, out, root, manifest, width, fps, gif, camera, checkpoint, store,
-                         device, echo=typer.echo)
+    written = Run.open(run, checkpoint, store, device).render(split, out, chosen, worst, best, root, manifest, width, fps,
+                                                               gif, camera, echo=typer.echo)
     with tracking.follow(run, trackers) as mirror:
         mirror.media([out / (w.get("gif") or w["mp4"]) for w in written], f"render-{split}", tracking.last_step(run))
     typer.echo(f"wrote {out / 'render.json'}")

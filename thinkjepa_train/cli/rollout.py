@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import typer
 
+from thinkjepa_cache.infra.errors import UserError
+
+from .. import tracking
+from ..plots import rollout_plot
 from .app import app
-from .run_options import Checkpoint, Device, Run, Split, Store, Trackers, open_run
+from .run_options import Checkpoint, Device, RunDir, Split, Store, Trackers
 
 
 @app.command()
 def rollout(
-    run: Run, split: Split = "test",
+    run: RunDir, split: Split = "test",
     horizons: str = typer.Option("4,8,16,32", help="Horizons in dense frames."),
     start: str = typer.Option("boundary", help="boundary: the context is the last observed steps | clip: the clip's "
                                                "first steps, everything after them predicted (release v1's rollout)."),
@@ -18,11 +22,7 @@ def rollout(
 ) -> None:
     """A@H, F@H, Acc@H (trajectory tasks) and latent FD/SL1/CD@H, the per-step and stability curves
     -> rollout-<split>.json and rollout-<split>.png."""
-    from thinkjepa_cache.infra.errors import UserError
-
-    from ..loop import rollout_eval, write_json
-    from .. import tracking
-    from ..plots import rollout_plot
+    from ..run import Run
 
     try:
         hs = sorted({int(h) for h in horizons.split(",")})
@@ -30,12 +30,10 @@ def rollout(
         raise UserError(f"--horizons must be a comma list of frame counts, got {horizons!r}") from None
     if start not in ("boundary", "clip"):
         raise UserError(f"--start must be boundary or clip, got {start!r}")
-    model, data, cfg, dev = open_run(run, checkpoint, store, device)
-    if model.vlm_head is not None:
-        raise UserError("rollout needs a latent predictor; this run is the vlm-mlp baseline")
-    result = rollout_eval(model, data, split, hs, dev, cfg, start)
+    opened = Run.open(run, checkpoint, store, device)
+    result = opened.rollout(split, hs, start)
     name = f"rollout-{split}.json" if start == "boundary" else f"rollout-{split}-{start}.json"
-    write_json(run / name, result)
+    opened.record(name, result)
     png = rollout_plot(run, split, result["curves"], name.removesuffix(".json"))
     with tracking.follow(run, trackers) as mirror:
         step = tracking.last_step(run)

@@ -9,8 +9,16 @@ from pathlib import Path
 
 import numpy as np
 
+from thinkjepa_cache.collect import image_of, make_env, parse_env_kwargs
 from thinkjepa_cache.infra.errors import UserError
+from thinkjepa_cache.infra.jsonio import atomic_write
+from thinkjepa_cache.video import write_mp4
 
+from .. import tracking
+from ..data import uses_vlm
+from ..drawing import pca_rgb
+from ..plots import pyplot, save_figure
+from ..run import Run
 from .mpc import EpisodeRecord, Planner, predicted_for, run_episode, summary
 from .options import BASELINES, PLAN_METRICS, PlanSpec, SolverOptions
 from .solvers import get_solver
@@ -35,8 +43,6 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
     """Seeded episodes (seed, seed+1, ...) in closed loop; writes plan.json, latent-cost.png and one mp4
     per episode (the observation beside the goal, and the observed latent beside the predicted one) under
     `out` when given."""
-    from thinkjepa_cache.collect import image_of
-
     obs, info = env.reset(seed=seed)
     image_of(obs, env)  # an env without pixels: one line, before any work
     planner = None
@@ -58,8 +64,6 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
         echo(f"episode {k} (seed {seed + k}): {'success' if rec.success else 'no success'} in {rec.steps} steps, "
              f"final distance {rec.final_distance:.3f}")
         if frames and out is not None:
-            from thinkjepa_cache.video import write_mp4
-
             drawn = episode_frames(frames, getattr(world, "trace", []), execute, world)
             out.mkdir(parents=True, exist_ok=True)
             write_mp4(out / f"episode-{k:03d}.mp4", drawn, int(env.metadata.get("render_fps") or 10))
@@ -67,8 +71,6 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
               "max_steps": max_steps, "seed": seed, "summary": summary(records),
               "episodes": [r.to_dict() for r in records]}
     if out is not None:
-        from thinkjepa_cache.infra.jsonio import atomic_write
-
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(out / "plan.json", json.dumps(result, indent=1))
         cost_plot(records, out / "latent-cost.png")
@@ -81,8 +83,6 @@ def episode_frames(frames: list[tuple[np.ndarray, np.ndarray]], trace: list[dict
     (black where none did), in render's PCA-to-RGB view fitted on the episode's observed latents."""
     drawn = []
     if trace:
-        from ..render import pca_rgb
-
         observed = np.stack([t["observed"] for t in trace])  # [C, P, D]
         steps = len(trace[0].get("predicted", ()))
         hits = [predicted_for(c, execute, world.f, steps) for c in range(len(trace))]
@@ -109,12 +109,7 @@ def upscale(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
 def plan_cell(spec: PlanSpec, run_dir: Path, device: str) -> dict[str, float]:
     """A planning grid's cell after its fit: the run planned with each of the spec's solvers (plan.json
     under RUN/plan-<solver>, no videos) -> {"<metric>@<solver>": mean over the episodes}."""
-    from thinkjepa_cache.collect import make_env, parse_env_kwargs
-
-    from ..api import load_run
-    from ..data import uses_vlm
-
-    run = load_run(run_dir, device=device)
+    run = Run.open(run_dir, device=device)
     metrics: dict[str, float] = {}
     for solver in spec.solvers:
         baseline = solver if solver in BASELINES else ""
@@ -133,8 +128,6 @@ def plan_cell(spec: PlanSpec, run_dir: Path, device: str) -> dict[str, float]:
 
 def mirror(run_path: Path, result: dict, out: Path, enabled: bool = True) -> None:
     """plan's summary, picture and videos into the trackers the run's `fit` started (keys plan-<solver>/...)."""
-    from .. import tracking
-
     prefix = f"plan-{result['solver']}"
     s = result["summary"]
     values = {f"{prefix}/{k}": v["mean"] for k, v in s.items() if isinstance(v, dict) and "mean" in v and v["mean"] is not None}
@@ -148,8 +141,6 @@ def mirror(run_path: Path, result: dict, out: Path, enabled: bool = True) -> Non
 
 def cost_plot(records: list[EpisodeRecord], path: Path) -> None:
     """The world's distance to the goal (and the env's true one) against control steps, per episode."""
-    from ..plots import pyplot, save_figure
-
     plt = pyplot()
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.2))
     for r in records:

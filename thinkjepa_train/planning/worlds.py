@@ -14,11 +14,13 @@ import numpy as np
 import torch
 
 from thinkjepa_cache.infra.errors import UserError
+from thinkjepa_cache.new_videos import recorded_models
+from thinkjepa_cache.observe import build_clip_store, clip_episode
 from thinkjepa_cache.sampling import sample_clip
 from thinkjepa_cache.store import Store
 
-from ..data import uses_vlm
-from ..loop import autocast
+from ..compute import autocast
+from ..data import SampleDataset, StoreData, uses_vlm
 
 CHUNK = 256  # candidates per predictor call: memory grows with this, not with --samples
 GOAL_PROMPT = " The last two frames show the goal."  # --vlm-goal: what the VLM is told about them
@@ -86,10 +88,6 @@ class LatentWorld:
 
     def _encode(self, clips: list[np.ndarray], actions: list[np.ndarray], vlm_from: list[int] | None = None) -> list[dict]:
         """Items of clips encoded as one store; `vlm_from[k]`: the clip whose VLM features item k reads."""
-        from thinkjepa_cache.observe import build_clip_store, clip_episode
-
-        from ..data import SampleDataset, StoreData
-
         task = self.task_text + (GOAL_PROMPT if self.vlm_goal else "")
         eps = [clip_episode(c, a, self.pipe.dataset.state_dim, task) for c, a in zip(clips, actions)]
         with tempfile.TemporaryDirectory(prefix="thinkjepa-plan-") as tmp:
@@ -106,7 +104,6 @@ class LatentWorld:
     def observe(self, frames: list[np.ndarray], actions: list[np.ndarray], goal_image: np.ndarray) -> None:
         """frames: every observation so far (the last is the current one); actions: those executed so far."""
         if self.models is None:  # loaded once, outside the encode timing
-            from thinkjepa_cache.new_videos import recorded_models
 
             self.models = recorded_models(self.run.data.header, self.model_choice, str(self.run.device))
         t0 = time.perf_counter()

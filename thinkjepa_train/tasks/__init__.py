@@ -39,6 +39,12 @@ def get_task(name: str) -> Task:
                         "registered first (docs/tasks.md)") from None
 
 
+def check_task(cfg) -> None:
+    """Refuse a config whose --task no registered task has (empty: the store's task)."""
+    if cfg.task and cfg.task not in task_names():
+        raise UserError(f"--task must be one of {', '.join(task_names())}, got {cfg.task!r}")
+
+
 def task_names() -> list[str]:
     _load_plugins()
     return list(_TASKS)
@@ -77,5 +83,5 @@ def _load_plugins() -> None:
 for _t in (Contact(), Trajectory(), Rollout()):
     register(_t)
 
-__all__ = ["Accumulator", "Task", "Window", "get_task", "register", "task_names", "reported_metrics",
+__all__ = ["Accumulator", "Task", "Window", "check_task", "get_task", "register", "task_names", "reported_metrics",
            "horizon_metrics", "trajectory_array"]

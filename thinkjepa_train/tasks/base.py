@@ -15,13 +15,18 @@ import numpy as np
 import torch
 from torch import nn
 
+from thinkjepa_cache.infra.errors import UserError
+
+from ..drawing import plain_frames
+
 if TYPE_CHECKING:
+    from thinkjepa_cache.store import Store, StoreHeader
+
     from ..config import TrainConfig
     from ..data import SampleDataset
+    from ..drawing import RenderSample
     from ..layout import Layout
     from ..models.world import WorldModel
-    from ..render import RenderSample
-    from thinkjepa_cache.store import Store, StoreHeader
 
 
 @dataclass(frozen=True)
@@ -112,8 +117,6 @@ class Task:
     def check_config(self, cfg: "TrainConfig") -> None:
         """Refuse options this task's head does not have (a UserError): by default the trajectory head's
         --head, --head-input and --head-detach."""
-        from thinkjepa_cache.infra.errors import UserError
-
         if (cfg.head, cfg.head_input, cfg.head_detach) != ("ours", "all", False):
             raise UserError(f"--head, --head-input and --head-detach choose the trajectory head; the {self.name} task "
                             "has its own (leave them at ours / all / false)")
@@ -127,8 +130,6 @@ class Task:
 
     def vlm_head_shape(self, layout: "Layout") -> tuple[int, ...]:
         """Output shape per sample of the vlm-mlp baseline's head."""
-        from thinkjepa_cache.infra.errors import UserError
-
         raise UserError(f"--model vlm-mlp has no output for the {self.name} task; use --model vlm-only")
 
     def vlm_outputs(self, y: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -162,8 +163,6 @@ class Task:
     def sample_errors(self, arrays: dict[str, np.ndarray]) -> tuple[str, np.ndarray]:
         """(name, one error per sample, higher is worse) from evaluate's kept arrays: what `render --worst`
         and `--best` rank by. By default the sample's latent FD."""
-        from thinkjepa_cache.infra.errors import UserError
-
         if "latent_fd" not in arrays:
             raise UserError(f"the {self.name} task has no per-sample error to rank by; pass --samples")
         return "latent_fd", arrays["latent_fd"]
@@ -191,10 +190,8 @@ class Task:
         return []
 
     def render(self, sample: "RenderSample", width: int) -> list[np.ndarray]:
-        """`render`'s frames [H, W, 3] uint8 of one sample (thinkjepa_train.render has the helpers): by
+        """`render`'s frames [H, W, 3] uint8 of one sample (thinkjepa_train.drawing has the helpers): by
         default each frame with its role and the latent FD of its step."""
-        from ..render import plain_frames
-
         return plain_frames(sample, width)
 
     def __repr__(self) -> str:

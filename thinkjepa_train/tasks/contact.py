@@ -7,7 +7,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..metrics import contact_metrics
+from ..drawing import Canvas, error_line, frame_label, wrap
+from ..metrics import contact_metrics, roc_curve
+from ..models.heads import ContactHead
+from ..plots import roc_plot
 from .base import Accumulator, Task, Window
 
 
@@ -42,8 +45,6 @@ class Contact(Task):
         return cfg.contact_head != "observed"  # observed: the head reads the observed latents only
 
     def head(self, cfg, layout, predicts: bool):
-        from ..models.heads import ContactHead
-
         steps = layout.past_steps + (layout.future_steps if predicts else 0)
         return ContactHead(layout.dim, steps, layout.patches)
 
@@ -71,16 +72,12 @@ class Contact(Task):
 
     def plots(self, run, split, arrays, metrics) -> None:
         if len(set(arrays["label"].tolist())) == 2:  # a ROC curve needs both classes
-            from ..metrics import roc_curve
-            from ..plots import roc_plot
 
             fpr, tpr = roc_curve(arrays["label"], arrays["prob"])
             roc_plot(run, split, fpr, tpr, metrics["auc"])
 
     def render(self, sample, width):
         """Each frame with the label, the predicted probability and the VLM's generated text."""
-        from ..render import Canvas, error_line, frame_label, wrap
-
         p = 1 / (1 + np.exp(-float(sample.out["logit"])))
         label = int(sample.batch["contact"])
         verdict = "right" if (p >= 0.5) == bool(label) else "wrong"

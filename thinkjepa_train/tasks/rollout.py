@@ -9,6 +9,7 @@ import torch
 
 from thinkjepa_cache.infra.errors import UserError
 
+from ..drawing import Canvas, error_line, frame_label, pca_rgb
 from .base import Task, Window
 
 
@@ -48,8 +49,6 @@ class Rollout(Task):
     def render(self, sample, width):
         """The true frame beside the true and the predicted latents of its step, as PCA-to-RGB images
         (one PCA fitted on this sample's true latents); observed steps have no prediction (grey)."""
-        from ..render import Canvas, error_line, frame_label, pca_rgb
-
         past, future, hat = sample.batch["past"], sample.batch["future"], sample.out["future_hat"]  # [S, P, D]
         true_rgb, pred_rgb = pca_rgb(np.concatenate([past, future]), hat, sample.grid)
         tp, f = len(past), sample.frames_per_step

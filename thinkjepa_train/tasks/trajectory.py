@@ -6,7 +6,14 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from thinkjepa_cache.datasets.egodex import FINGERS, JOINTS
+from thinkjepa_cache.infra.errors import UserError
+
+from ..config import PREDICTOR_MODELS
+from ..drawing import PRED_COLOUR, TRUE_COLOUR, Canvas, error_line, frame_label, project
 from ..metrics import TrajectorySums
+from ..models.heads import ReleaseTrajectoryHead, TrajectoryHead
+from ..plots import trajectory_plot
 from .base import Accumulator, Task, Window
 
 
@@ -97,9 +104,6 @@ class Trajectory(Task):
         """Every head option applies here."""
 
     def head(self, cfg, layout, predicts: bool):
-        from ..config import PREDICTOR_MODELS
-        from ..models.heads import ReleaseTrajectoryHead, TrajectoryHead
-
         if cfg.model not in PREDICTOR_MODELS:  # persistence copies the last observed position
             return None
         frames = layout.future_steps * layout.frames_per_step
@@ -156,13 +160,9 @@ class Trajectory(Task):
         return cols, {b"trajectory_shape": f"{t},{j},3".encode()}
 
     def plots(self, run, split, arrays, metrics) -> None:
-        from ..plots import trajectory_plot
-
         trajectory_plot(run, split, arrays["traj_hat"], arrays["traj"])
 
     def render_arrays(self, store, cfg):
-        from thinkjepa_cache.infra.errors import UserError
-
         if cfg.traj_frame != "camera":
             raise UserError("render projects camera-frame trajectories; this run predicts world-frame ones "
                             "(--traj-frame world): its paths are in trajectories-<split>.png")
@@ -174,10 +174,6 @@ class Trajectory(Task):
     def render(self, sample, width):
         """Every frame with the true joints (green) projected with the stored intrinsics in that frame's
         camera frame; future frames also with the predicted joints (magenta) and their mean error."""
-        from thinkjepa_cache.datasets.egodex import JOINTS
-
-        from ..render import PRED_COLOUR, TRUE_COLOUR, Canvas, error_line, frame_label, hand_edges, project
-
         k = sample.targets["targets/intrinsics"]
         true = np.concatenate([sample.batch["traj_past"], sample.batch["traj"]])  # [T, J, 3], camera frame
         valid = np.concatenate([np.isfinite(sample.batch["traj_past"]).all(-1), sample.batch["traj_valid"].astype(bool)])
@@ -201,3 +197,20 @@ class Trajectory(Task):
             frames.append(canvas.draw([img], [frame_label(sample, t), line, "green true, magenta predicted",
                                               error_line(sample)], skeletons=bones))
         return frames
+
+
+def hand_edges(names: list[str]) -> list[tuple[int, int]]:
+    """Bones between named hand joints (EgoDex's names): each finger's chain, the hand to each finger's
+    first joint, the forearm to the hand."""
+    at = {n: k for k, n in enumerate(names)}
+    edges = []
+    for side in ("right", "left"):
+        hand, fore = at.get(f"{side}Hand"), at.get(f"{side}Forearm")
+        if hand is not None and fore is not None:
+            edges.append((fore, hand))
+        for finger in (*FINGERS, "Thumb"):
+            chain = [at[n] for n in names if n.startswith(f"{side}{finger}")]
+            edges += list(zip(chain, chain[1:]))
+            if chain and hand is not None:
+                edges.append((hand, chain[0]))
+    return edges

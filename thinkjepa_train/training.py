@@ -1,4 +1,4 @@
-"""fit / evaluate / rollout / predict: one readable training loop over a stage-one store.
+"""fit: one readable training loop over a stage-one store.
 
 A run folder holds `config.json`, `metrics.jsonl` (one JSON object per log line), checkpoints
 `last.*` and `best.*` (see checkpoint.py), `eval-<split>.json`, `rollout-<split>.json` and PNG plots.
@@ -8,18 +8,14 @@ of (seed, epoch), a resumed run ends with the same weights as an uninterrupted o
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 import os
-import random
 import shutil
 import time
-from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from thinkjepa_cache.infra.devices import pick_device
@@ -29,28 +25,23 @@ from thinkjepa_cache.infra.lease import Lease, run_lease
 from thinkjepa_cache.infra.progress import progress_bar
 
 from . import checkpoint
+from .compute import autocast, precision, seed_everything, to_device
 from .config import TrainConfig
-from .data import SampleDataset, StoreData, make_loader, uses_vlm
+from .data import StoreData, make_loader
+from .evaluation import evaluate
 from .layout import Layout
 from .losses import total_loss
-from .metrics import LatentSums
-from .models.predictor import GuidanceProbe
 from .models.world import WorldModel
-from .tasks import Task
+from .plots import learning_curves
+from .tasks import Task, check_task
 from .tracking import Trackers, recorded as recorded_trackers, start as start_trackers
 
-
 SMALL_EVAL_SPLIT = 30  # below this many val samples, `best` selection gets a warning
+
 
 # Settings a resumed run may change: they do not change what is computed (epochs extends the schedule).
 RESUME_MAY_CHANGE = {"epochs", "device", "workers", "prefetch", "in_memory", "log_every", "checkpoint_every", "select",
                      "compile"}
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
 
 
 def lr_factor(step: int, total: int, cfg: TrainConfig, epoch: int = 0, head: bool = False) -> float:
@@ -67,48 +58,6 @@ def lr_factor(step: int, total: int, cfg: TrainConfig, epoch: int = 0, head: boo
         every = cfg.step_every or max(1, total // 3)
         return 0.1 ** ((step - warm) // every)
     return 1.0
-
-
-def to_device(batch: dict, device: torch.device) -> dict:
-    """Copy a (pinned, on CUDA) batch to the device; bf16 (and fp16: an imported release cache) latents
-    become float32 there, not on the host."""
-    moved = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-    return {k: v.float() if v.dtype in (torch.bfloat16, torch.float16) else v for k, v in moved.items()}
-
-
-BF16_MIN_WIDTH = 256  # on CPU, bf16 autocast pays from this predictor width (docs/benchmarks.md)
-
-
-@functools.lru_cache(maxsize=1)
-def cpu_has_bf16() -> bool:
-    """Whether this CPU computes bf16 natively (AMX or AVX512-BF16; Linux's /proc/cpuinfo flags)."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return " amx_bf16" in flags or " avx512_bf16" in flags
-
-
-def precision(cfg: TrainConfig, device: torch.device, width: int | None = None) -> str:
-    """The run's precision. auto: bf16 autocast on CUDA; on CPU bf16 for predictors at least
-    BF16_MIN_WIDTH wide on a CPU with native bf16 (measured 1.45x at width 256 and 1.52x at the paper's
-    384, but 0.96-1.15x at 128 and 0.47x at the tiny stores' 64), float32 otherwise. fp16 needs CUDA."""
-    p = cfg.precision
-    if p == "auto":
-        wide = width is not None and width >= BF16_MIN_WIDTH
-        p = "bf16" if device.type == "cuda" or (wide and cpu_has_bf16()) else "fp32"
-    if p == "fp16" and device.type != "cuda":
-        raise UserError("--precision fp16 needs a CUDA device (use bf16 or fp32 on CPU)")
-    return p
-
-
-def autocast(device: torch.device, cfg: TrainConfig | None = None):
-    """The forward's autocast context for the run's precision (a fit resolves auto before training; no
-    config: the device's default)."""
-    p = precision(cfg, device) if cfg is not None else ("bf16" if device.type == "cuda" else "fp32")
-    if p == "fp32":
-        return nullcontext()
-    return torch.autocast(device.type, dtype=torch.bfloat16 if p == "bf16" else torch.float16)
 
 
 def build_model(cfg: TrainConfig, layout: Layout, task: Task | str, device: torch.device) -> WorldModel:
@@ -141,25 +90,6 @@ class Log:
             self.mirror(row)
 
 
-@dataclass(frozen=True)
-class EvalResult:
-    """One split's evaluation: the paper's metrics (task metrics and latent distances), the mean loss,
-    per-block guidance statistics of a guided model, and with keep=True the per-sample outputs."""
-
-    split: str
-    samples: int
-    loss: float
-    metrics: dict[str, float]
-    guidance: list[dict] | None = None
-    arrays: dict[str, np.ndarray] | None = None
-    curves: dict[str, list] = field(default_factory=dict)  # per future step / frame (eval's JSON, not metrics.jsonl)
-
-    def row(self) -> dict:
-        """What metrics.jsonl, the checkpoints and eval-<split>.json hold."""
-        out = {"split": self.split, "samples": self.samples, "loss": self.loss, **self.metrics}
-        return {**out, "guidance": self.guidance} if self.guidance else out
-
-
 @dataclass
 class Progress:
     """Where a run stands, saved in every checkpoint and restored by --resume: optimiser steps taken, the
@@ -190,87 +120,6 @@ class FitResult:
     steps: int
     metrics: dict
     finished: bool
-
-
-@torch.no_grad()
-def eval_batches(model: WorldModel, ds: SampleDataset, cfg: TrainConfig, device: torch.device,
-                 blocks: int | None = None):
-    """(batch on the device, outputs) over a dataset in store order, in eval mode: one window per
-    batch, or with `blocks` that many recursive rollout blocks. The one evaluation loop."""
-    was_training = model.training
-    model.eval()
-    loader, _ = make_loader(ds, cfg, shuffle=False, device=device)
-    try:
-        for batch in loader:
-            batch = to_device(batch, device)
-            with autocast(device, cfg):
-                out = model.rollout(batch, blocks) if blocks else model(batch)
-            yield batch, out
-    finally:
-        model.train(was_training)
-
-
-def evaluate(model: WorldModel, data: StoreData, split: str, device: torch.device, cfg: TrainConfig,
-             keep: bool = False, permute_vlm: int | None = None, indices: np.ndarray | None = None) -> EvalResult:
-    """Metrics for one split (or the committed store indices `indices`; REFERENCE section 2), the mean
-    loss and, for a guided model, per-block guidance statistics; with keep=True also the per-sample
-    outputs. `permute_vlm` (a seed) feeds every sample the VLM features of another sample of the split:
-    the control for the guidance gain. Latents and the task's metrics are reduced per batch, so memory
-    does not grow with the split."""
-    task = data.task
-    ds = data.dataset(split, full_future=task.blockwise, permute_vlm=permute_vlm, indices=indices)
-    blocks = data.layout.stored_future_steps // data.layout.future_steps if task.blockwise else None
-    guided = model.predictor is not None and model.conditioner is not None
-    if guided:
-        model.predictor.probe = GuidanceProbe()
-    latents, scores = LatentSums(), task.metrics(keep)
-    index, loss_sum = [], 0.0
-    for batch, out in eval_batches(model, ds, cfg, device, blocks):
-        loss_sum += float(total_loss(out, batch, cfg, task, evaluating=True)[0]) * len(batch["index"])
-        index.append(batch["index"].cpu().numpy())
-        if "future_hat" in out:
-            latents.add(out["future_hat"].float().cpu().numpy(), batch["future"].float().cpu().numpy())
-        scores.add(batch, out)
-    arrays = {"index": np.concatenate(index), **scores.arrays()}
-    metrics: dict[str, float] = {}
-    guidance = None
-    if guided:
-        guidance = model.predictor.probe.summary()
-        model.predictor.probe = None
-    if latents.tokens:
-        arrays["latent_fd"] = np.concatenate(latents.per_sample_fd)
-        metrics.update({f"{task.latent_prefix}{k}": v for k, v in latents.result().items()})
-    metrics.update(scores.result())
-    curves = {**({f"{task.latent_prefix}fd_per_step": latents.fd_per_step()} if latents.tokens else {}), **scores.curves()}
-    n = int(len(arrays["index"]))
-    return EvalResult(split, n, loss_sum / n, metrics, guidance, arrays if keep else None, curves)
-
-
-def evaluate_by(model: WorldModel, data: StoreData, split: str, device: torch.device, cfg: TrainConfig,
-                column: str) -> dict:
-    """Every metric per value of a per-sample column (`eval --by scenario`), and their mean over the
-    groups (each group weighs the same: the per-scenario mean the Physion literature reports)."""
-    values, idx = data.column(column), data.indices(split)
-    groups = {}
-    for g in sorted(set(values[idx].tolist())):
-        groups[g] = evaluate(model, data, split, device, cfg, indices=idx[values[idx] == g]).row()
-    keys = [k for k, v in next(iter(groups.values())).items() if isinstance(v, float)]
-    mean = {k: float(np.nanmean([groups[g][k] for g in groups])) if any(groups[g][k] == groups[g][k] for g in groups)
-            else float("nan") for k in keys}
-    return {"column": column, "groups": groups, "mean": mean}
-
-
-def guidance_gain(model: WorldModel, data: StoreData, split: str, device: torch.device, cfg: TrainConfig,
-                  own: dict, seed: int = 0) -> dict | None:
-    """The task metric with each sample's own VLM features and with another sample's (permuted across
-    the split); None for a model that reads no VLM features."""
-    if not uses_vlm(cfg) or cfg.model == "persistence":
-        return None
-    permuted = evaluate(model, data, split, device, cfg, permute_vlm=seed).row()
-    key, higher = data.task.selection
-    gain = own[key] - permuted[key] if higher else permuted[key] - own[key]
-    return {"metric": key, "higher_is_better": higher, "own": own[key], "permuted": permuted[key], "gain": gain,
-            "permuted_metrics": {k: v for k, v in permuted.items() if isinstance(v, float)}}
 
 
 def wrap_ddp(model: WorldModel, device: torch.device, world: int) -> torch.nn.Module:
@@ -450,7 +299,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     mirror the log under the name `tracker_label`; None: a resumed run's own, a new run none. When
     `stop_file` appears (a Slurm job near its limit: cluster.md), every rank stops after the current
     step, `last` is saved there, and fit returns unfinished: `--resume` continues bit for bit."""
-    cfg.validate()
+    check_task(cfg.validate())
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: is a file, not a run folder; choose another --out")
@@ -559,8 +408,6 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
         if world > 1:
             torch.distributed.barrier()  # rank 0 evaluates and saves last; the others wait for it
         if rank == 0:
-            from .plots import learning_curves
-
             learning_curves(out)
             mirror.media([out / "curves.png", out / "guidance.png"], "plots", state.step)
             echo(f"done: {state.step} steps; {cfg.eval_split} " + ", ".join(f"{k} {v:.4g}" for k, v in state.metrics.items()
@@ -568,93 +415,3 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
         return FitResult(out, state.step, state.metrics, True)
     finally:
         mirror.close()
-
-
-def load_run(run: Path, which: str | None, device: torch.device, store: str | None = None,
-             data: StoreData | None = None):
-    """Model, data and config of a trained run (optionally over another store of the same layout, or
-    over `data`, that store already opened); `which` None or "" is the checkpoint the run selected
-    (its config's `select`)."""
-    if not which:
-        which = checkpoint.load_meta(run, "last")["config"].get("select", "best")
-    doc = checkpoint.load_meta(run, which)
-    cfg = TrainConfig.from_dict(doc["config"])
-    if store:
-        cfg.store = store
-    cfg.device = str(device)
-    data = data if data is not None else StoreData(cfg)
-    trained_on = doc.get("store")
-    if not store and isinstance(trained_on, dict) and "build" in trained_on:  # the run's own store, by identity
-        now = data.fingerprint
-        if (trained_on["build"], trained_on.get("created")) != (now["build"], now["created"]):
-            raise UserError(f"{cfg.store} is not the store {run} was trained on (that one was created "
-                            f"{trained_on.get('created')}, this one {now['created']}{'' if trained_on['build'] == now['build'] else ' with another build config'}); "
-                            f"to use it anyway, name it: --store {cfg.store}")
-    if data.layout.to_dict() != doc["layout"]:
-        raise UserError(f"{cfg.store}: its layout differs from the one {run} was trained on")
-    model = WorldModel(cfg, data.layout, data.task).to(device)
-    checkpoint.load(run, which, model)
-    model.eval()
-    return model, data, cfg
-
-
-def predictions(model, data, cfg, dev, split: str, indices=None):
-    """The predictions table (pyarrow): sample_id, index and the task's columns, one row per sample of
-    the split (or of the store indices `indices`). The Python API's Run.predict returns it too."""
-    import pyarrow as pa
-
-    arrays = evaluate(model, data, split, dev, cfg, keep=True, indices=indices).arrays
-    idx = arrays["index"]
-    own, metadata = data.task.prediction_columns(arrays)
-    table = pa.table({"sample_id": data.sample_id[idx].tolist(), "index": idx.tolist(), **own})
-    return table.replace_schema_metadata(metadata) if metadata else table
-
-
-def rollout_eval(model: WorldModel, data: StoreData, split: str, horizons: list[int], device: torch.device,
-                 cfg: TrainConfig, start: str = "boundary") -> dict:
-    """Recursive rollout at each horizon H (in dense frames): latent FD/SL1/CD@H and the task's own
-    (A@H, F@H, Acc@H for trajectories), streamed per horizon: bounded memory on a full test split.
-    start "boundary": from the last observed steps; "clip": from the clip's first steps (release v1)."""
-    lay = data.layout
-    block_frames = lay.future_steps * lay.frames_per_step
-    ds = data.dataset(split, full_future=True, start=start)
-    avail = ds.future_steps * lay.frames_per_step
-    blocks = -(-max(min(h, avail) for h in horizons) // block_frames)
-    inside = [h for h in horizons if h <= avail]
-    lat = {h: LatentSums() for h in inside}
-    whole = LatentSums()  # every rolled-out step: the stability curve
-    own = data.task.horizon_metrics(inside)
-    n = 0
-    for batch, out in eval_batches(model, ds, cfg, device, blocks):
-        pred, true = out["future_hat"].float().cpu().numpy(), batch["future"].float().cpu().numpy()  # [B, steps, P, D]
-        n += len(pred)
-        for h in inside:
-            steps = -(-h // lay.frames_per_step)
-            lat[h].add(pred[:, :steps], true[:, :steps])
-        whole.add(pred, true)
-        if own is not None:
-            own.add(batch, out)
-    result: dict = {"split": split, "samples": n, "block_frames": block_frames, "start": start, "horizons": {}}
-    for h in horizons:
-        if h > avail:
-            result["horizons"][str(h)] = {"skipped": f"the store holds {avail} future frames"}
-            continue
-        row = {f"latent_{k}": v for k, v in lat[h].result().items()}
-        result["horizons"][str(h)] = {**row, **(own.result(h) if own is not None else {})}
-    result["curves"] = rollout_curves(whole.fd_per_step(), lay.future_steps, own)
-    return result
-
-
-def rollout_curves(fd_per_step: list[float], block_steps: int, own) -> dict[str, list]:
-    """The rollout's curves: latent FD per rolled-out step and per block, the stability curve (each
-    block's FD over the first block's: 1 flat, rising where errors compound) and the task's per frame."""
-    per_block = [float(np.mean(fd_per_step[k:k + block_steps])) for k in range(0, len(fd_per_step), block_steps)]
-    curves = {"latent_fd_per_step": fd_per_step, "latent_fd_per_block": per_block,
-              "stability": [b / per_block[0] if per_block[0] > 0 else float("nan") for b in per_block]}
-    if own is not None and hasattr(own, "curves"):
-        curves.update(own.curves())
-    return curves
-
-
-def write_json(path: Path, obj: dict) -> None:
-    atomic_write(path, json.dumps(json_safe(obj), indent=1, allow_nan=False) + "\n")
