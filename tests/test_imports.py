@@ -31,7 +31,7 @@ LAYERS = [  # bottom first: a module may import its own layer and those above it
     ("stage one's front", [f"{C}.distributed", f"{C}.new_videos", f"{C}.observe", f"{C}.api"]),
     ("stage two's parts", [f"{T}.config", f"{T}.layout", f"{T}.metrics", f"{T}.drawing", f"{T}.plots",
                            f"{T}.checkpoint", f"{T}.tracking", f"{T}.synthetic", f"{T}.release_args", f"{T}.models",
-                           f"{T}.models.conditioning", f"{T}.models.heads", f"{T}.models.predictor",
+                           f"{T}.models.guidance", f"{T}.models.guidance.*", f"{T}.models.heads", f"{T}.models.predictor",
                            f"{T}.planning", f"{T}.planning.options", f"{T}.planning.solvers", f"{T}.planning.solvers.*"]),
     ("tasks", [f"{T}.tasks", f"{T}.tasks.*"]),
     ("data and the world model", [f"{T}.data", f"{T}.losses", f"{T}.models.world", f"{T}.compute"]),

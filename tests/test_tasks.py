@@ -54,6 +54,7 @@ class Score(Task):
     selection = ("mae", False)
     columns = ("mae",)
     metric_names = ("mae",)
+    lower_is_better = ("mae",)
 
     def small_arrays(self, cfg) -> list[str]:
         return ["targets/score"]
@@ -170,6 +171,13 @@ def test_a_task_name_is_taken_once():
 
     with pytest.raises(UserError, match="unknown task 'nope'.*docs/tasks.md"):
         get_task("nope")
+
+
+def test_a_tasks_errors_are_lower_is_better_in_grid_tables():
+    from thinkjepa_train.grid import lower_is_better
+
+    assert lower_is_better("mae") and lower_is_better("latent_fd") and not lower_is_better("auc")  # Score declares mae
+    assert lower_is_better("A@8") and not lower_is_better("Acc@8")  # the trajectory task's per-horizon metrics
 
 
 def test_no_task_is_known_by_name_outside_the_task_modules():

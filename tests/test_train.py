@@ -15,7 +15,7 @@ from thinkjepa_train.data import ShardShuffleSampler, StoreData
 from thinkjepa_train.evaluation import evaluate
 from thinkjepa_train.training import fit
 from trainutil import opened
-from thinkjepa_train.models.conditioning import pyramid_level
+from thinkjepa_train.models.guidance import pyramid_level
 from thinkjepa_train.models.predictor import Predictor, frame_causal_mask
 from thinkjepa_train.models.world import WorldModel
 from thinkjepa_train.synthetic import THINK_IDS, write_synthetic_store

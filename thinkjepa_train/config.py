@@ -1,4 +1,9 @@
-"""The training config: one flat dataclass you can print, saved inside every checkpoint."""
+"""The training config: one dataclass you can print, saved inside every checkpoint, its fields grouped in
+sections (data, model, guidance, head, optimisation, schedule, runtime).
+
+In memory and in a run's records (config.json, checkpoints) a config is flat, `cfg.lr`, one name per
+setting, as the CLI's flags are; a --config file (TOML, or JSON) may give the settings flat or in their
+sections (`[guidance] conditioning = "film"`), and the printed config is sectioned (docs/train.md)."""
 
 from __future__ import annotations
 
@@ -12,12 +17,28 @@ from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.infra.toml_check import check_table, field_types, read_toml
 from thinkjepa_cache.pipeline import pipeline_dir
 
-CONDITIONING = ("film", "xattn", "adaln", "none")
 MODELS = ("jepa", "vlm-only", "vlm-mlp", "persistence")
 PREDICTOR_MODELS = ("jepa", "vlm-only")  # the models with a latent predictor (and guidance)
 SOURCES = ("enc", "ar", "vision")  # vision: the stored vision-tower tokens (direct visual conditioning)
 GUIDANCE_INITS = ("zero", "tanh-gate")
 SELECT = ("best", "last")
+
+
+SECTIONS = {  # every TrainConfig field in exactly one section (tests/test_release_options.py checks it)
+    "data": ("store", "task", "sources", "layers", "enc_tokens", "drop_tokens", "traj_frame", "past_steps",
+             "future_steps", "latent_view"),
+    "model": ("model", "dim", "depth", "heads", "mlp_ratio", "attention", "rope", "rope_positions", "norm_eps",
+              "drop_path", "dropout", "init", "predict_change"),
+    "guidance": ("conditioning", "cond_hidden", "guidance_init", "adapters", "signature", "layer_map", "shared_gate",
+                 "guidance_batch_mean"),
+    "head": ("contact_head", "head", "head_input", "head_detach"),
+    "optimisation": ("latent_loss", "latent_weight", "task_weight", "lr", "guidance_lr", "head_lr", "weight_decay",
+                     "clip", "batch_size", "grad_accum"),
+    "schedule": ("epochs", "schedule", "warmup_steps", "step_every", "seed", "eval_split", "select",
+                 "checkpoint_every", "log_every"),
+    "runtime": ("device", "precision", "compile", "workers", "prefetch", "in_memory"),
+}
+SECTION_OF = {name: section for section, names in SECTIONS.items() for name in names}
 
 
 def opt(default, help: str):
@@ -110,8 +131,8 @@ class TrainConfig:
     log_every: int = opt(10, "Log a training row every N steps.")
 
     def validate(self) -> "TrainConfig":
-        """Refuse a value no run can have (a UserError naming the flag). The task's name is the tasks
-        registry's to check (tasks.check_task), since tasks of your own register there."""
+        """Refuse a value no run can have (a UserError naming the flag). The names registries own are
+        theirs to check (models.world.check_registered: --task, --conditioning), since your own register there."""
         def need(ok: bool, msg: str):
             if not ok:
                 raise UserError(msg)
@@ -121,7 +142,6 @@ class TrainConfig:
              f"over the V-JEPA latents), got {self.model!r}")
         need(not (self.model == "vlm-only" and self.conditioning == "none"),
              "--model vlm-only reads the VLM only through guidance: pick --conditioning film, adaln or xattn")
-        need(self.conditioning in CONDITIONING, f"--conditioning must be one of {', '.join(CONDITIONING)}, got {self.conditioning!r}")
         need(bool(self.sources) and all(s in SOURCES for s in self.sources) and len(set(self.sources)) == len(self.sources)
              and ("vision" not in self.sources or self.sources == ["vision"]),
              f"--sources must be enc, ar, enc,ar or vision (alone), got {','.join(self.sources)!r}")
@@ -139,8 +159,6 @@ class TrainConfig:
             need(value in allowed, f"--{name.replace('_', '-')} must be {' or '.join(allowed)}, got {value!r}")
         need(not (self.adapters == "separate" and "vision" in self.sources),
              "--adapters separate projects the enc and ar streams; --sources vision needs --adapters shared")
-        need(not (self.guidance_batch_mean and self.conditioning == "xattn"),
-             "--guidance-batch-mean averages per-layer means (film, adaln); it does not apply to --conditioning xattn")
         need(0.0 <= self.drop_path < 1.0 and 0.0 <= self.dropout < 1.0, "--dropout and --drop-path must be in [0, 1)")
         need(self.norm_eps > 0, f"--norm-eps must be > 0, got {self.norm_eps}")
         need(self.enc_tokens >= 0, f"--enc-tokens must be >= 0 (0 = all), got {self.enc_tokens}")
@@ -169,6 +187,14 @@ class TrainConfig:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def section(self, name: str) -> dict:
+        """One section's settings, e.g. cfg.section("guidance")."""
+        return {k: getattr(self, k) for k in SECTIONS[name]}
+
+    def to_sections(self) -> dict[str, dict]:
+        """The settings by section: what `str(cfg)` prints and a sectioned --config file holds."""
+        return {name: self.section(name) for name in SECTIONS}
+
     @classmethod
     def defaults(cls) -> dict:
         return cls().to_dict()
@@ -180,12 +206,12 @@ class TrainConfig:
         unknown key or a value of the wrong type is a UserError naming both."""
         path = resolve_profile(path)
         if path.suffix != ".json":
-            return check_values(read_toml(path, "--config file"), str(path))
+            return check_values(flatten(read_toml(path, "--config file"), str(path)), str(path))
         try:
             raw = json.loads(path.read_text())
         except (OSError, ValueError) as e:
             raise UserError(f"--config {path}: cannot read it ({type(e).__name__}: {e})") from None
-        return check_values(raw.get("config", raw), str(path))
+        return check_values(flatten(raw.get("config", raw), str(path)), str(path))
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
@@ -199,7 +225,7 @@ class TrainConfig:
         return cls(**d)
 
     def __str__(self) -> str:
-        return json.dumps(self.to_dict(), indent=1)
+        return json.dumps(self.to_sections(), indent=1)
 
 
 def profile_dir() -> Path:
@@ -217,6 +243,22 @@ def resolve_profile(config) -> Path:
         return shipped
     names = ", ".join(sorted(p.stem for p in profile_dir().glob("*.toml")))
     raise UserError(f"--config {config}: no such file, and not a shipped profile ({names})")
+
+
+def flatten(values: dict, where: str) -> dict:
+    """Settings given flat, in their sections ({"guidance": {"conditioning": ...}}), or both, as one flat
+    dict; a setting in a section it does not belong to is a UserError naming its own."""
+    flat = {k: v for k, v in values.items() if not (k in SECTIONS and isinstance(v, dict))}
+    for section, table in values.items():
+        if section not in SECTIONS or not isinstance(table, dict):
+            continue
+        for k, v in table.items():
+            if SECTION_OF.get(k, section) != section:
+                raise UserError(f"{where}: [{section}] has no setting '{k}' (it belongs in [{SECTION_OF[k]}])")
+            if k in flat:
+                raise UserError(f"{where}: '{k}' is given twice (flat and in [{section}])")
+            flat[k] = v
+    return flat
 
 
 def check_values(values: dict, where: str, section: str = "") -> dict:

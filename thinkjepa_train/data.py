@@ -20,6 +20,7 @@ from thinkjepa_cache.store import Store, fingerprint, location, thinking_span
 
 from .config import PREDICTOR_MODELS, TrainConfig
 from .layout import Layout
+from .models.guidance import reads_tokens
 from .tasks import Task, Window, get_task, task_names
 
 
@@ -45,7 +46,7 @@ def guidance_plan(cfg: TrainConfig, store: Store) -> dict[str, str]:
     if not uses_vlm(cfg):
         return {}
     plan = {}
-    xattn = cfg.conditioning == "xattn" and cfg.model in PREDICTOR_MODELS
+    tokens = reads_tokens(cfg) and cfg.model in PREDICTOR_MODELS
     cached = store.version >= 2  # a v1 store mid-upgrade has means for some shards only
     for s in cfg.sources:
         if s == "vision":
@@ -55,7 +56,7 @@ def guidance_plan(cfg: TrainConfig, store: Store) -> dict[str, str]:
         mean = f"vlm/{s}{suffix}" if suffix else None
         cut = s == "enc" and cfg.enc_tokens > 0
         counted = cfg.guidance_batch_mean  # the v1 batch mean weighs each sample by its token count
-        plan[s] = mean if mean and cached and not xattn and not cut and not counted and store.has(mean) else f"vlm/{s}"
+        plan[s] = mean if mean and cached and not tokens and not cut and not counted and store.has(mean) else f"vlm/{s}"
     return plan
 
 
@@ -134,7 +135,7 @@ class StoreData:
         UserError that says how to get what is missing."""
         cfg, missing = self.cfg, [a for a in self.reads if not store.has(a)]
         if any(a in ("vlm/enc", "vlm/ar") for a in missing) and store.has("vlm/enc_mean"):
-            why = "--conditioning xattn" if cfg.conditioning == "xattn" else f"--drop-tokens {cfg.drop_tokens!r} / --enc-tokens"
+            why = f"--conditioning {cfg.conditioning}" if reads_tokens(cfg) else f"--drop-tokens {cfg.drop_tokens!r} / --enc-tokens"
             raise UserError(f"{self.path}: the store was built without VLM tokens (means only), which {why} needs; "
                             "use --conditioning film or adaln, or rebuild with --tokens")
         if "vlm/vision" in missing:
@@ -385,7 +386,7 @@ class SampleDataset(Dataset):
         """Tokens and mask for xattn (tokens left out are hard-zeroed, not only masked), else the masked
         mean per level [L, Dc]."""
         w = mask.to(states.dtype)
-        if self.data.cfg.conditioning == "xattn" and self.data.cfg.model in PREDICTOR_MODELS:
+        if reads_tokens(self.data.cfg) and self.data.cfg.model in PREDICTOR_MODELS:
             return {f"{stream}_tok": states * w[None, :, None], f"{stream}_mask": mask}
         mean = (states * w[None, :, None]).sum(1) / w.sum().clamp(min=1.0)  # [L, Dc]
         if self.data.cfg.guidance_batch_mean:

@@ -31,11 +31,12 @@ from thinkjepa_cache.store import Store
 
 from .config import TrainConfig, check_values
 from .data import StoreData
+from .models.world import check_registered
 from .planning.experiment import plan_cell
 from .planning.options import BASELINES, PLAN_METRICS, PlanSpec
 from .planning.solvers import SOLVERS
 from .run import Run
-from .tasks import check_task, horizon_metrics, reported_metrics
+from .tasks import horizon_metrics, lower_is_better as task_lower_is_better, reported_metrics
 from .tracking import check_names as check_tracker_names, follow, last_step
 from .training import fit
 
@@ -43,14 +44,14 @@ GRID_KEYS = {"title": str, "paper_table": str, "dataset": str, "seeds": list[int
              "rollout": list[int], "by": str, "trackers": list[str]}  # [grid]: its keys and their types
 ROW_KEYS = {"label", "paper"}
 NOT_PER_ROW = {"store": "the grid's store is `grid run --store`", "seed": "seeds are [grid] seeds"}
-LOWER_IS_BETTER = ("ade", "fde", "latent_", "fd", "sl1", "cd", "A@", "F@", "loss")
 
 
 def lower_is_better(metric: str) -> bool:
+    """A grid metric's direction: a planning metric's from planning/options.py, the rest the tasks declare."""
     name, at, _ = metric.partition("@")
     if at and name in PLAN_METRICS:
         return PLAN_METRICS[name]
-    return metric.startswith(LOWER_IS_BETTER) and not metric.startswith("Acc")
+    return task_lower_is_better(metric)
 
 
 @dataclass
@@ -122,7 +123,7 @@ def load_grid(path) -> Grid:
         options = _options({k: v for k, v in spec.items() if k not in ROW_KEYS}, str(path), f"rows.{name}")
         row = Row(name, str(spec.get("label", name)), options, {k: float(v) for k, v in paper.items()})
         try:
-            check_task(TrainConfig(**{**base, **row.options}).validate())
+            check_registered(TrainConfig(**{**base, **row.options}).validate())
         except UserError as e:
             raise UserError(f"{where}: {e}") from None
         rows.append(row)

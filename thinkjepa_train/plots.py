@@ -1,11 +1,10 @@
-"""PNG plots of a run: learning curves, ROC for contact, predicted vs true trajectories (matplotlib, Agg)."""
+"""PNG plots of a run that know no task: learning curves, guidance, per-frame and rollout curves (matplotlib,
+Agg); `pyplot` and `save_figure` for the tasks' own figures (a contact ROC, trajectories)."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
-
-import numpy as np
 
 from thinkjepa_cache.infra.jsonio import atomic_path
 
@@ -77,37 +76,6 @@ def guidance_plot(run: Path, evals: list[dict]) -> Path:
     axes[0, 0].legend(fontsize="small")
     fig.tight_layout()
     path = run / "guidance.png"
-    save_figure(fig, path)
-    return path
-
-
-def roc_plot(run: Path, split: str, fpr: np.ndarray, tpr: np.ndarray, auc: float) -> Path:
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(4, 4))
-    ax.plot(fpr, tpr, label=f"AUC {auc:.3f}")
-    ax.plot([0, 1], [0, 1], "--", color="grey")
-    ax.set_xlabel("false positive rate"), ax.set_ylabel("true positive rate"), ax.legend(loc="lower right")
-    ax.set_title(f"contact ROC ({split})")
-    fig.tight_layout()
-    path = run / f"roc-{split}.png"
-    save_figure(fig, path)
-    return path
-
-
-def trajectory_plot(run: Path, split: str, pred: np.ndarray, gt: np.ndarray, joints=(25, 51)) -> Path:
-    """x-z paths of a few joints of the first samples: true solid, predicted dashed."""
-    plt = pyplot()
-    n = min(3, len(pred))
-    fig, axes = plt.subplots(1, n, figsize=(4 * n, 3.5), squeeze=False)
-    for s in range(n):
-        ax = axes[0, s]
-        for j in [j for j in joints if j < gt.shape[2]] or [0]:
-            line, = ax.plot(gt[s, :, j, 0], gt[s, :, j, 2], label=f"joint {j}")
-            ax.plot(pred[s, :, j, 0], pred[s, :, j, 2], "--", color=line.get_color())
-        ax.set_xlabel("x (m)"), ax.set_ylabel("z (m)"), ax.set_title(f"sample {s}")
-    axes[0, 0].legend()
-    fig.tight_layout()
-    path = run / f"trajectories-{split}.png"
     save_figure(fig, path)
     return path
 

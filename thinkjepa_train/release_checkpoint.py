@@ -21,9 +21,8 @@ from . import checkpoint
 from .checkpoint import sha256_file
 from .config import TrainConfig, check_values
 from .data import StoreData
-from .models.world import WorldModel
+from .models.world import WorldModel, check_registered
 from .release_args import options_from_args
-from .tasks import check_task
 from .training import Progress
 
 PROFILES = ("release-v1", "release-v2")
@@ -143,9 +142,7 @@ def import_config(doc: dict, state: dict, profile: str, store: str, heads: int =
         values.update(check_values(options_from_args(args, profile, Store.open(store).header, ignore_args),
                                    "the checkpoint's args"))
     values.update(check_values(overrides or {}, "import-release --set"))
-    cfg = TrainConfig(**values).validate()
-    check_task(cfg)
-    return cfg
+    return check_registered(TrainConfig(**values).validate())
 
 
 def import_checkpoint(source: Path, out: Path, profile: str, store: str, heads: int = 6, overrides: dict | None = None,

@@ -31,9 +31,9 @@ from .data import StoreData, make_loader
 from .evaluation import evaluate
 from .layout import Layout
 from .losses import total_loss
-from .models.world import WorldModel
+from .models.world import WorldModel, check_registered
 from .plots import learning_curves
-from .tasks import Task, check_task
+from .tasks import Task
 from .tracking import Trackers, recorded as recorded_trackers, start as start_trackers
 
 SMALL_EVAL_SPLIT = 30  # below this many val samples, `best` selection gets a warning
@@ -299,7 +299,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     mirror the log under the name `tracker_label`; None: a resumed run's own, a new run none. When
     `stop_file` appears (a Slurm job near its limit: cluster.md), every rank stops after the current
     step, `last` is saved there, and fit returns unfinished: `--resume` continues bit for bit."""
-    check_task(cfg.validate())
+    check_registered(cfg.validate())
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: is a file, not a run folder; choose another --out")

@@ -57,13 +57,11 @@ def _fit(config: Optional[Path], out: Optional[Path], resume: bool, progress: bo
 def resolve_config(config: Optional[Path], flags: dict) -> TrainConfig:
     """TrainConfig's defaults, then the --config file, then the flags given; validated."""
     from ..config import check_values
-    from ..tasks import check_task
+    from ..models.world import check_registered
 
     values = TrainConfig.from_file(config) if config is not None else {}
     values.update(check_values({k: v for k, v in flags.items() if v is not None}, "fit"))
-    cfg = TrainConfig(**values).validate()
-    check_task(cfg)
-    return cfg
+    return check_registered(TrainConfig(**values).validate())
 
 
 def default_out(cfg: TrainConfig) -> Path:

@@ -20,7 +20,7 @@ from torch import nn
 
 from thinkjepa_cache.infra.errors import UserError
 
-from .conditioning import zero_linear
+from .guidance import zero_linear
 
 
 ROPE_LAYOUTS = ("axial", "vjepa2")

@@ -16,10 +16,18 @@ from thinkjepa_cache.infra.errors import UserError
 
 from ..config import PREDICTOR_MODELS, TrainConfig
 from ..layout import Layout
-from ..tasks import Task, get_task
-from .conditioning import Signature, make_conditioner
+from ..tasks import Task, check_task, get_task
+from .guidance import Signature, check_conditioning, guidance_form, make_conditioner
 from .heads import VLMOnlyHead
 from .predictor import Predictor
+
+
+def check_registered(cfg: TrainConfig) -> TrainConfig:
+    """Check the names a config gives that registries own (--task: tasks, --conditioning: models.guidance),
+    after cfg.validate(); returns cfg."""
+    check_task(cfg)
+    check_conditioning(cfg)
+    return cfg
 
 
 def resolve_dims(cfg: TrainConfig, layout: Layout) -> dict:
@@ -76,7 +84,7 @@ class WorldModel(nn.Module):
         self.predictor = None
         if cfg.model in PREDICTOR_MODELS and task.needs_predictor(cfg):
             self.predictor = Predictor(d, dims["dim"], dims["depth"], dims["heads"], layout.grid, cfg.mlp_ratio,
-                                       cfg.dropout, xattn=cfg.conditioning == "xattn", action_dim=layout.action_dim,
+                                       cfg.dropout, xattn=getattr(guidance_form(cfg), "cross_attention", False), action_dim=layout.action_dim,
                                        xattn_zero=cfg.guidance_init == "zero", attention=cfg.attention, rope=cfg.rope,
                                        rope_positions=cfg.rope_positions, norm_eps=cfg.norm_eps, drop_path=cfg.drop_path,
                                        init=cfg.init)
@@ -84,7 +92,7 @@ class WorldModel(nn.Module):
                 nn.init.zeros_(self.predictor.out_proj.weight)
                 nn.init.zeros_(self.predictor.out_proj.bias)
         self.conditioner = None
-        if self.predictor is not None and cfg.conditioning != "none":
+        if self.predictor is not None:
             self.conditioner = make_conditioner(cfg, layout.vlm_dim, dims["dim"], dims["depth"], dims["cond_hidden"], levels)
         self.head = self.vlm_head = None
         if cfg.model == "vlm-mlp":

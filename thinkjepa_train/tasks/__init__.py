@@ -17,6 +17,7 @@ from .trajectory import Trajectory, trajectory_array
 _TASKS: dict[str, Task] = {}
 GENERIC_METRICS = ("latent_fd", "latent_sl1", "latent_cd", "loss", "gain")  # what any evaluation reports (gain: guided rows)
 GENERIC_HORIZON_METRICS = ("latent_fd", "latent_sl1", "latent_cd")
+GENERIC_LOWER = ("latent_fd", "latent_sl1", "latent_cd", "loss")
 
 
 def register(task: Task) -> Task:
@@ -56,6 +57,13 @@ def reported_metrics() -> set[str]:
     return set(GENERIC_METRICS).union(*(t.metric_names for t in _TASKS.values()))
 
 
+def lower_is_better(metric: str) -> bool:
+    """Whether a reported metric (or `<metric>@<horizon>`) is an error, lower better, by what the tasks declare."""
+    _load_plugins()
+    name = metric.partition("@")[0]
+    return name in GENERIC_LOWER or any(name in t.lower_is_better for t in _TASKS.values())
+
+
 def horizon_metrics() -> set[str]:
     """Every metric `rollout` reports per horizon."""
     _load_plugins()
@@ -84,4 +92,4 @@ for _t in (Contact(), Trajectory(), Rollout()):
     register(_t)
 
 __all__ = ["Accumulator", "Task", "Window", "check_task", "get_task", "register", "task_names", "reported_metrics",
-           "horizon_metrics", "trajectory_array"]
+           "horizon_metrics", "lower_is_better", "trajectory_array"]

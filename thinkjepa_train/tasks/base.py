@@ -76,6 +76,7 @@ class Task:
     columns: tuple[str, ...] = ()  # `tabulate` columns
     metric_names: tuple[str, ...] = ()  # what its evaluation reports beyond latent_* and loss (grid files check it)
     horizon_metric_names: tuple[str, ...] = ()  # what `rollout` reports per horizon beyond latent_*
+    lower_is_better: tuple[str, ...] = ()  # which of those are errors (tables, grids and plots mark the best)
     latent_prefix: str = "latent_"  # latent distances are reported as latent_fd, ... ('' : they are the task metrics)
     blockwise: bool = False  # trained teacher-forced block by block; evaluated by rollout over every stored step
     finite_arrays: tuple[str, ...] = ()  # target arrays the model reads as inputs: checked finite when read

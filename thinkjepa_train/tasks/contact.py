@@ -3,6 +3,8 @@ the observed and predicted latents; accuracy, balanced accuracy and ROC-AUC (doc
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -10,7 +12,7 @@ import torch.nn.functional as F
 from ..drawing import Canvas, error_line, frame_label, wrap
 from ..metrics import contact_metrics, roc_curve
 from ..models.heads import ContactHead
-from ..plots import roc_plot
+from ..plots import pyplot, save_figure
 from .base import Accumulator, Task, Window
 
 
@@ -86,3 +88,16 @@ class Contact(Task):
         text = wrap(f"VLM: {sample.text}", canvas.chars, 2)
         return [canvas.draw([img], [frame_label(sample, t), head, error_line(sample), *text])
                 for t, img in enumerate(sample.frames)]
+
+
+def roc_plot(run: Path, split: str, fpr: np.ndarray, tpr: np.ndarray, auc: float) -> Path:
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(4, 4))
+    ax.plot(fpr, tpr, label=f"AUC {auc:.3f}")
+    ax.plot([0, 1], [0, 1], "--", color="grey")
+    ax.set_xlabel("false positive rate"), ax.set_ylabel("true positive rate"), ax.legend(loc="lower right")
+    ax.set_title(f"contact ROC ({split})")
+    fig.tight_layout()
+    path = run / f"roc-{split}.png"
+    save_figure(fig, path)
+    return path

@@ -19,6 +19,7 @@ class Rollout(Task):
     selection = ("fd", False)
     columns = ("fd", "sl1", "cd")
     metric_names = ("fd", "sl1", "cd")
+    lower_is_better = ("fd", "sl1", "cd")
     latent_prefix = ""
     blockwise = True
     finite_arrays = ("targets/actions",)  # the predictor reads them

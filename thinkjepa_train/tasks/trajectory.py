@@ -3,6 +3,8 @@ latents; ADE, FDE and Acc in metres (docs/metrics.md), and A/F/Acc at each rollo
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 
@@ -13,7 +15,7 @@ from ..config import PREDICTOR_MODELS
 from ..drawing import PRED_COLOUR, TRUE_COLOUR, Canvas, error_line, frame_label, project
 from ..metrics import TrajectorySums
 from ..models.heads import ReleaseTrajectoryHead, TrajectoryHead
-from ..plots import trajectory_plot
+from ..plots import pyplot, save_figure
 from .base import Accumulator, Task, Window
 
 
@@ -79,6 +81,7 @@ class Trajectory(Task):
     columns = ("ade", "fde", "acc")
     metric_names = ("ade", "fde", "acc")
     horizon_metric_names = ("A", "F", "Acc")
+    lower_is_better = ("ade", "fde", "A", "F")
 
     def arrays(self, cfg) -> list[str]:
         return [trajectory_array(cfg)]
@@ -214,3 +217,21 @@ def hand_edges(names: list[str]) -> list[tuple[int, int]]:
             if chain and hand is not None:
                 edges.append((hand, chain[0]))
     return edges
+
+
+def trajectory_plot(run: Path, split: str, pred: np.ndarray, gt: np.ndarray, joints=(25, 51)) -> Path:
+    """x-z paths of a few joints of the first samples: true solid, predicted dashed."""
+    plt = pyplot()
+    n = min(3, len(pred))
+    fig, axes = plt.subplots(1, n, figsize=(4 * n, 3.5), squeeze=False)
+    for s in range(n):
+        ax = axes[0, s]
+        for j in [j for j in joints if j < gt.shape[2]] or [0]:
+            line, = ax.plot(gt[s, :, j, 0], gt[s, :, j, 2], label=f"joint {j}")
+            ax.plot(pred[s, :, j, 0], pred[s, :, j, 2], "--", color=line.get_color())
+        ax.set_xlabel("x (m)"), ax.set_ylabel("z (m)"), ax.set_title(f"sample {s}")
+    axes[0, 0].legend()
+    fig.tight_layout()
+    path = run / f"trajectories-{split}.png"
+    save_figure(fig, path)
+    return path
