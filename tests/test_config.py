@@ -48,7 +48,7 @@ def test_a_run_config_json_loads_flat_or_sectioned(tmp_path):
     for name, body in (("flat", cfg.to_dict()), ("sectioned", cfg.to_sections())):
         (tmp_path / f"{name}.json").write_text(json.dumps({"config": body}))
         assert TrainConfig(**TrainConfig.from_file(tmp_path / f"{name}.json")) == cfg
-    assert json.loads(str(cfg))["guidance"]["conditioning"] == "xattn"  # what fit prints
+    assert json.loads(str(cfg))["guidance"]["conditioning"] == "xattn"  # print(cfg): by section
 
 
 def test_the_shipped_profiles_are_sectioned():

@@ -14,6 +14,17 @@ import json
 import re
 
 import numpy as np
+import torch
+
+from .build import pick_dtype
+from .datasets import resolve_pipeline
+from .decode import prepare_sample
+from .encoders.qwen import QwenThinker
+from .encoders.resolve import check_available, resolve_models
+from .infra.devices import pick_device
+from .infra.errors import SampleError, UserError
+from .infra.progress import progress_bar
+from .manifest import load_rows
 
 HANDS = ("right", "left")  # joints 0-25 are the right hand, 26-51 the left (datasets/egodex.JOINTS)
 ACC_THRESHOLD_M = 0.05
@@ -78,3 +89,46 @@ def score(answers: list[np.ndarray | None], targets: list[np.ndarray], valid: li
     return {"samples": len(answers), "parsed": parsed, "parse_rate": parsed / len(answers) if answers else nan,
             "ade": float(np.mean(errs)) if errs else nan, "fde": float(np.mean(fde)) if fde else nan,
             "acc": hits / count if count else nan}
+
+
+def run_prompt_baseline(dataset: str, root, manifest, models, extra_roots: tuple, vlm: str | None, split: str,
+                        limit: int | None, waypoints: int, max_new_tokens: int, device: str, progress: bool = True) -> dict:
+    """Ask the VLM for each sample of a manifest split (its first `limit`); the result: the scores, the parse
+    rate, every answer, and the samples that failed to decode (with why)."""
+    pipe = resolve_pipeline(dataset)
+    if pipe.dataset.task != "trajectory":
+        raise UserError(f"--dataset {pipe.dataset.name}: the prompt-only baseline predicts hand trajectories "
+                        f"(egodex, egoexo4d), not {pipe.dataset.task}")
+    choice = resolve_models(pipe, models, None, vlm)
+    check_available(choice, ("vlm",))
+    root, rows = load_rows(pipe, root, manifest, extra_roots=extra_roots)
+    picked = [(i, r) for i, r in enumerate(rows) if split == "all" or r["split"] == split][:limit]
+    if not picked:
+        raise UserError(f"no manifest rows in split {split!r}")
+    dev = pick_device(device)
+    thinker = QwenThinker(choice.vlm, pipe.vlm, dev, pick_dtype("auto", dev))
+    prompt = PROMPT.format(frames=pipe.sampling.future_frames, waypoints=waypoints)
+    answers, targets, valid, records, failures = [], [], [], [], {}
+    with progress_bar("prompt-baseline", len(picked), progress) as advance:
+        for i, row in picked:
+            prep = prepare_sample(i, row, str(root), pipe)
+            advance()
+            if isinstance(prep, tuple):
+                failures[row["sample_id"]] = prep[1]
+                continue
+            try:
+                (text,) = thinker.generate_text(torch.from_numpy(prep.vlm[None]), [prep.clip.vlm], [prep.fps], prompt,
+                                                max_new_tokens)
+            except SampleError as e:  # e.g. a prompt over vlm.max_enc_tokens: recorded, the others go on
+                failures[row["sample_id"]] = f"{row['sample_id']}: {e}"
+                continue
+            way = parse_waypoints(text, waypoints)
+            tf = len(prep.clip.past)
+            answers.append(way)
+            targets.append(prep.targets["trajectory_camera"][tf:].astype(np.float64))
+            v = prep.targets.get("trajectory_valid")
+            valid.append(None if v is None else v[tf:])
+            records.append({"sample_id": row["sample_id"], "parsed": way is not None, "answer": text})
+    return {"dataset": pipe.dataset.name, "split": split, "prompt": prompt, "waypoints": waypoints,
+            "max_new_tokens": max_new_tokens, "vlm": thinker.identity, "target": "trajectory_camera",
+            **score(answers, targets, valid), "failed": failures, "answers": records}

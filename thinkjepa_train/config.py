@@ -3,7 +3,7 @@ sections (data, model, guidance, head, optimisation, schedule, runtime).
 
 In memory and in a run's records (config.json, checkpoints) a config is flat, `cfg.lr`, one name per
 setting, as the CLI's flags are; a --config file (TOML, or JSON) may give the settings flat or in their
-sections (`[guidance] conditioning = "film"`), and the printed config is sectioned (docs/train.md)."""
+sections (`[guidance] conditioning = "film"`), and `str(cfg)` is sectioned (docs/train.md)."""
 
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ def opt(default, help: str):
 
 @dataclass
 class TrainConfig:
-    """Every setting of a run. Printed at the start, saved as config.json in the run folder and inside
+    """Every setting of a run, saved as config.json in the run folder and inside
     every checkpoint; `fit --config` reads it back (or a TOML file of the same keys)."""
 
     store: str = opt("cache.zarr", "Stage-one store: a path or an fsspec URL (s3://, gs://, memory://).")

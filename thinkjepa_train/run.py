@@ -8,7 +8,7 @@ roll out, render, plan, and record a result in its folder. `eval`, `predict`, `r
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -80,6 +80,15 @@ class Run:
     @property
     def task(self) -> Task:
         return self.data.task
+
+    def on_store(self, store: str) -> "Run":
+        """The same trained model over another store of the same layout (e.g. one stage one just built from new
+        clips), without reading the checkpoint again."""
+        cfg = replace(self.config, store=store)
+        data = StoreData(cfg)
+        if data.layout.to_dict() != self.data.layout.to_dict():
+            raise UserError(f"{store}: its layout differs from the one {self.path} was trained on")
+        return Run(self.path, cfg, self.model, data, self.device, self.checkpoint)
 
     # ---- evaluating ------------------------------------------------------------------------
     def evaluation(self, split: str = "test", keep: bool = False, indices=None, permute_vlm: int | None = None

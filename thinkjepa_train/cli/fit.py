@@ -65,10 +65,13 @@ def resolve_config(config: Optional[Path], flags: dict) -> TrainConfig:
 
 
 def default_out(cfg: TrainConfig) -> Path:
-    """runs/<task>-<conditioning or model>."""
-    from ..data import StoreData
+    """runs/<task>-<conditioning or model>: the task from --task or the store's header (fit opens the store)."""
+    from thinkjepa_cache.store import Store
 
-    return Path("runs") / f"{StoreData(cfg).task.name}-{cfg.conditioning if cfg.model == 'jepa' else cfg.model}"
+    from ..data import resolve_task
+
+    task = cfg.task or resolve_task(cfg, Store.open(cfg.store)).name
+    return Path("runs") / f"{task}-{cfg.conditioning if cfg.model == 'jepa' else cfg.model}"
 
 
 def fit(**kwargs) -> None:

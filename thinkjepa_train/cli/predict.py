@@ -52,7 +52,7 @@ def predict_videos(run: Path, videos: list[Path], models: str | None, out: Path 
             typer.echo(f"  failed clip {i}: {why}", err=True)
         if n == 0:
             raise UserError("predict --videos: no clip could be read (reasons above)")
-        on_clips = Run.open(run, checkpoint, loc, opened.device)
+        on_clips = opened.on_store(loc)
         write_predictions(on_clips, "all", out or run / "predictions-videos.parquet")
 
 
