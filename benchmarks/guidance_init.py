@@ -33,9 +33,9 @@ def build_cue_store(tmp: Path, trials: int) -> Path:
     import torch
 
     from thinkjepa_cache.build import Models, run_build
-    from thinkjepa_cache.manifest import load_rows
-    from thinkjepa_cache.encoders.resolve import resolve_models
     from thinkjepa_cache.datasets import resolve_pipeline
+    from thinkjepa_cache.encoders.resolve import resolve_models
+    from thinkjepa_cache.manifest import load_rows
     from thinkjepa_cache.simulate.cue import write_cue_dataset
 
     pipe = resolve_pipeline("physion-sim")
@@ -50,8 +50,8 @@ def run_variant(store: Path, out: Path, seed: int, **options) -> dict:
 
     from thinkjepa_train.config import TrainConfig
     from thinkjepa_train.evaluation import evaluate, guidance_gain
-    from thinkjepa_train.training import fit
     from thinkjepa_train.run import Run
+    from thinkjepa_train.training import fit
 
     cfg = TrainConfig(store=str(store), seed=seed, select="last", **options)
     fit(cfg, out, progress=False, echo=lambda *a: None)

@@ -200,8 +200,8 @@ def release_forward(rt, args, predictor, head, store, rows, folder: Path, fps: i
 def ours(run: Path, rows: np.ndarray, fps: int):
     """Our imported run's predicted latents (in the release's frames view) and camera-frame joints, read
     through the trainer's own data path."""
-    from thinkjepa_train.data import make_loader
     from thinkjepa_train.compute import to_device
+    from thinkjepa_train.data import make_loader
     from thinkjepa_train.run import Run
 
     r = Run.open(run)

@@ -38,8 +38,8 @@ def measure(samples: int = 48, workers: int = 1, rounds: int = 3, paper_steps: i
 
     from thinkjepa_train.config import TrainConfig
     from thinkjepa_train.data import StoreData, make_loader
-    from thinkjepa_train.training import build_model, make_optimizer
     from thinkjepa_train.synthetic import write_synthetic_store
+    from thinkjepa_train.training import build_model, make_optimizer
 
     with tempfile.TemporaryDirectory() as tmp:
         store = write_synthetic_store(Path(tmp) / "bench.zarr", n=samples, past_steps=4, future_steps=4, grid=8,
@@ -92,8 +92,8 @@ def attention_step_times(batch: int, rounds: int = 5, device: str = "cpu", forms
     issue 24 (the dense mask, float32): the baseline of every ratio."""
     from thinkjepa_train.config import TrainConfig
     from thinkjepa_train.layout import Layout
-    from thinkjepa_train.training import make_optimizer, train_step
     from thinkjepa_train.models.world import WorldModel
+    from thinkjepa_train.training import make_optimizer, train_step
 
     dev = torch.device(device)
     cfg = TrainConfig(dim=384, depth=12, heads=6)
@@ -169,8 +169,8 @@ def main() -> None:
     print(f"store-fed / in-memory = {m['ratio']:.3f}  (goal >= 0.9)")
     print(f"paper predictor config (384/12/6, film, 8192 tokens, batch 1): {m['paper_steps_per_s']:.3f} train steps/s "
           f"on {m['threads']} CPU threads ({m['paper_params'] / 1e6:.1f}M parameters)")
-    from thinkjepa_train.config import TrainConfig
     from thinkjepa_train.compute import precision
+    from thinkjepa_train.config import TrainConfig
 
     default = "causal/" + precision(TrainConfig(), torch.device("cpu"), width=384)
     for batch in [int(x) for x in a.attention_batches.split(",") if x]:

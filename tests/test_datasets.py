@@ -263,8 +263,8 @@ def test_bair_frames_actions_and_broken_records(tmp_path, cache_cli):
 
 def test_bair_frames_reach_the_encoder_as_stored(tmp_path):
     """The decoded image_aux1 frames are the raw bytes of the record, each fed twice to V-JEPA."""
-    from thinkjepa_cache.decode import prepare_sample
     from thinkjepa_cache.datasets import resolve_pipeline
+    from thinkjepa_cache.decode import prepare_sample
 
     base = tmp_path / "softmotion30_44k" / "train"
     base.mkdir(parents=True)
@@ -286,9 +286,9 @@ def test_bair_rollout_blocks_never_see_later_blocks(tmp_path):
     import torch
 
     from thinkjepa_cache.build import Models, encode_batch
+    from thinkjepa_cache.datasets import resolve_pipeline
     from thinkjepa_cache.decode import prepare_sample
     from thinkjepa_cache.encoders.resolve import resolve_models
-    from thinkjepa_cache.datasets import resolve_pipeline
 
     _, imgs, _, _ = bair_trajectory(5)
     later = imgs.copy()

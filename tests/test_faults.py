@@ -306,8 +306,8 @@ BEFORE_WORK = [  # refused before any store is created
 def test_bad_manifest_paths_are_refused_before_any_work(name, change, fragment, sim_root, tmp_path, capsys):
     from conftest import sim_rows
     from thinkjepa_cache.cli import main
-    from thinkjepa_cache.manifest import validate_rows, write_manifest
     from thinkjepa_cache.datasets import resolve_pipeline
+    from thinkjepa_cache.manifest import validate_rows, write_manifest
 
     rows = [dict(r) for r in sim_rows(sim_root, resolve_pipeline("physion-sim"))]
     rows[2].update(change)

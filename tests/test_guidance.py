@@ -17,9 +17,8 @@ from conftest import run_captured
 from thinkjepa_train.config import TrainConfig
 from thinkjepa_train.evaluation import evaluate
 from thinkjepa_train.training import fit
-from trainutil import opened
 
-from trainutil import QUIET
+from trainutil import QUIET, opened
 
 pytestmark = pytest.mark.integration
 

@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from thinkjepa_train.config import TrainConfig
-from thinkjepa_train.training import lr_factor
 from thinkjepa_train.models.guidance import Signature, block_level
 from thinkjepa_train.models.heads import ReleaseTrajectoryHead
 from thinkjepa_train.models.predictor import Predictor, apply_rope, rope_tables
 from thinkjepa_train.models.world import WorldModel, batch_mean_guidance
+from thinkjepa_train.training import lr_factor
 
 from trainutil import batch_for, layout
 

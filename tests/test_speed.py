@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from thinkjepa_train.config import TrainConfig
-from thinkjepa_train.training import accumulation_plan, build_model, fit, make_optimizer, train_step
 from thinkjepa_train.models.predictor import flex_causal_attention, frame_causal_attention, frame_causal_mask
 from thinkjepa_train.synthetic import write_synthetic_store
+from thinkjepa_train.training import accumulation_plan, build_model, fit, make_optimizer, train_step
 
 from conftest import run_main
 from trainutil import QUIET, SMALL, batch_for, layout

@@ -13,14 +13,13 @@ from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_train.config import TrainConfig
 from thinkjepa_train.data import ShardShuffleSampler, StoreData
 from thinkjepa_train.evaluation import evaluate
-from thinkjepa_train.training import fit
-from trainutil import opened
 from thinkjepa_train.models.guidance import pyramid_level
 from thinkjepa_train.models.predictor import Predictor, frame_causal_mask
-from thinkjepa_train.models.world import WorldModel
+from thinkjepa_train.models.world import WorldModel, check_registered
 from thinkjepa_train.synthetic import THINK_IDS, write_synthetic_store
+from thinkjepa_train.training import fit
 
-from trainutil import QUIET, SMALL, batch_for, layout
+from trainutil import QUIET, SMALL, batch_for, layout, opened
 
 pytestmark = pytest.mark.integration
 
@@ -273,7 +272,7 @@ def test_store_checks_name_what_is_missing(syn, tmp_path):
     with pytest.raises(UserError, match="not a thinkjepa store"):
         StoreData(TrainConfig(store=str(bad)))
     with pytest.raises(UserError, match="--task"):
-        TrainConfig(task="segmentation").validate()
+        check_registered(TrainConfig(task="segmentation").validate())
     with pytest.raises(UserError, match="holds 2 past"):
         StoreData(TrainConfig(store=str(syn), past_steps=3))
 

@@ -141,8 +141,8 @@ def test_own_videos_build_fit_eval_and_predict_from_new_clips(clips, tmp_path, c
 def test_numeric_targets_from_the_table(tmp_path):
     from dataclasses import replace
 
-    from thinkjepa_cache.infra.errors import SampleError
     from thinkjepa_cache.datasets import resolve_pipeline
+    from thinkjepa_cache.infra.errors import SampleError
 
     root = tmp_path / "v"
     clip(root / "a.mp4", 40, (32, 32), 30, 0)

@@ -118,10 +118,11 @@ def guidance_gain(model: WorldModel, data: StoreData, split: str, device: torch.
             "permuted_metrics": {k: v for k, v in permuted.items() if isinstance(v, float)}}
 
 
-def predictions(model, data, cfg, dev, split: str, indices=None):
-    """The predictions table (pyarrow): sample_id, index and the task's columns, one row per sample of
-    the split (or of the store indices `indices`). The Python API's Run.predict returns it too."""
-    arrays = evaluate(model, data, split, dev, cfg, keep=True, indices=indices).arrays
+def predictions(model: WorldModel, data: StoreData, split: str, device: torch.device, cfg: TrainConfig,
+                indices: np.ndarray | None = None) -> pa.Table:
+    """The predictions table: sample_id, index and the task's columns, one row per sample of the split (or
+    of the store indices `indices`): what `predict` writes and Run.predict returns."""
+    arrays = evaluate(model, data, split, device, cfg, keep=True, indices=indices).arrays
     idx = arrays["index"]
     own, metadata = data.task.prediction_columns(arrays)
     table = pa.table({"sample_id": data.sample_id[idx].tolist(), "index": idx.tolist(), **own})

@@ -127,7 +127,7 @@ class Run:
     # ---- predicting ------------------------------------------------------------------------
     def predictions(self, split: str = "test", indices=None) -> pa.Table:
         """One row per sample (sample_id, index and the task's columns): what `predict` writes."""
-        return predictions(self.model, self.data, self.config, self.device, split, indices)
+        return predictions(self.model, self.data, split, self.device, self.config, indices)
 
     def predict(self, split: str = "test", samples=None):
         """The predictions as a pandas DataFrame."""
