@@ -149,6 +149,26 @@ def sim_store(sim_root, pipe, tiny_models, tmp_path_factory):
     return path
 
 
+def atomic_conditional_puts():
+    """Make moto's object PUTs one at a time, as S3 makes a conditional put (If-None-Match: *) atomic: moto
+    checks the condition and then writes, two steps that concurrent requests interleave, so two writers could
+    both create one lease record (a flake this suite hit under load). Returns the undo."""
+    import threading
+
+    from moto.s3.responses import S3Response
+
+    lock, original = threading.Lock(), S3Response._key_response
+
+    def one_put_at_a_time(self, request, full_url):
+        if request.method != "PUT":
+            return original(self, request, full_url)
+        with lock:
+            return original(self, request, full_url)
+
+    S3Response._key_response = one_put_at_a_time
+    return lambda: setattr(S3Response, "_key_response", original)
+
+
 @pytest.fixture(scope="session")
 def s3(tmp_path_factory):
     """A moto S3 server on 127.0.0.1 and the environment a user would set for it (AWS_ENDPOINT_URL and keys);
@@ -161,6 +181,7 @@ def s3(tmp_path_factory):
     port = sock.getsockname()[1]
     sock.close()
     server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    unpatch = atomic_conditional_puts()
     server.start()
     env = {"AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEFAULT_REGION": "us-east-1",
            "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}"}
@@ -177,6 +198,7 @@ def s3(tmp_path_factory):
 
     yield bucket
     server.stop()
+    unpatch()
     for k, v in saved.items():
         if v is None:
             os.environ.pop(k, None)

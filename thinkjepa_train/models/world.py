@@ -82,9 +82,10 @@ class WorldModel(nn.Module):
         self.dims = dims
         d, levels = layout.dim, max(1, len(layout.vlm_layers))
         self.predictor = None
+        form = guidance_form(cfg)  # None: no guidance
         if cfg.model in PREDICTOR_MODELS and task.needs_predictor(cfg):
             self.predictor = Predictor(d, dims["dim"], dims["depth"], dims["heads"], layout.grid, cfg.mlp_ratio,
-                                       cfg.dropout, xattn=getattr(guidance_form(cfg), "cross_attention", False), action_dim=layout.action_dim,
+                                       cfg.dropout, xattn=form is not None and form.cross_attention, action_dim=layout.action_dim,
                                        xattn_zero=cfg.guidance_init == "zero", attention=cfg.attention, rope=cfg.rope,
                                        rope_positions=cfg.rope_positions, norm_eps=cfg.norm_eps, drop_path=cfg.drop_path,
                                        init=cfg.init)
