@@ -209,6 +209,9 @@ def test_fault_is_one_line_with_its_exit_code_and_nothing_committed_changes(name
         monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:1")
         monkeypatch.setenv("AWS_ACCESS_KEY_ID", "test")
         monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "test")
+        # one attempt: the retries a user's command makes only delay the same line (12.7 s -> 2.1 s a command)
+        monkeypatch.setenv("AWS_MAX_ATTEMPTS", "1")
+        monkeypatch.setenv("AWS_RETRY_MODE", "standard")
         s3fs.S3FileSystem.clear_instance_cache()  # fsspec reuses filesystems made for the test S3 server
         request.addfinalizer(s3fs.S3FileSystem.clear_instance_cache)
     args = [a.format(**names) for a in argv]
@@ -366,7 +369,8 @@ def test_object_storage_faults_are_the_same_line_from_every_command(s3, tmp_path
             "build": ["thinkjepa-cache", "build", "--dataset", "physion-sim", "--root", str(sim_root), "--store", "{u}",
                       "--models", "tiny", "--no-progress"]}
     nocred = {k: v for k, v in os.environ.items() if not k.startswith(("AWS_ACCESS_KEY", "AWS_SECRET", "AWS_SESSION"))}
-    nocred.update(AWS_SHARED_CREDENTIALS_FILE=str(tmp_path / "none"), AWS_CONFIG_FILE=str(tmp_path / "none"))
+    nocred.update(AWS_SHARED_CREDENTIALS_FILE=str(tmp_path / "none"), AWS_CONFIG_FILE=str(tmp_path / "none"),
+                  AWS_EC2_METADATA_DISABLED="true")  # off EC2 at once: botocore's metadata probe only delays the line
     for label, env, target, fragment in (("no bucket", os.environ.copy(), missing, "the bucket does not exist"),
                                          ("no credentials", nocred, url, "no credentials found")):
         lines = set()
