@@ -277,6 +277,19 @@ def test_store_checks_name_what_is_missing(syn, tmp_path):
         StoreData(TrainConfig(store=str(syn), past_steps=3))
 
 
+def test_a_run_refuses_a_store_of_another_layout_opened_or_swapped_in(syn, tmp_path):
+    from thinkjepa_train.run import Run
+
+    fit(TrainConfig(store=str(syn), epochs=1, **SMALL), tmp_path / "r", **QUIET)
+    wider = write_synthetic_store(tmp_path / "wider.zarr", grid=3)  # 9 patches a step, not 4
+    with pytest.raises(UserError, match="wider.zarr: its layout differs from the one .* was trained on"):
+        Run.open(tmp_path / "r", store=str(wider))
+    run = Run.open(tmp_path / "r")
+    with pytest.raises(UserError, match="wider.zarr: its layout differs from the one .* was trained on"):
+        run.on_store(str(wider))
+    assert run.on_store(str(syn)).model is run.model  # the same layout: the same model, not read again
+
+
 def test_trajectory_and_rollout_tasks_train_and_roll_out(syn, tmp_path):
     from thinkjepa_train.evaluation import rollout_eval
 

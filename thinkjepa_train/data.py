@@ -39,6 +39,11 @@ def uses_vlm(cfg: TrainConfig) -> bool:
     return cfg.model == "vlm-mlp" or (cfg.model in PREDICTOR_MODELS and cfg.conditioning != "none")
 
 
+def guided_by_tokens(cfg: TrainConfig) -> bool:
+    """Whether a predictor's guidance reads the VLM's tokens (xattn) rather than their per-layer means."""
+    return reads_tokens(cfg) and cfg.model in PREDICTOR_MODELS
+
+
 def guidance_plan(cfg: TrainConfig, store: Store) -> dict[str, str]:
     """Per VLM stream the cheapest array that serves the options: the cached mean (all valid tokens, or
     with the thinking span left out) for FiLM/adaLN/vlm-mlp, the tokens for cross-attention and for
@@ -46,7 +51,7 @@ def guidance_plan(cfg: TrainConfig, store: Store) -> dict[str, str]:
     if not uses_vlm(cfg):
         return {}
     plan = {}
-    tokens = reads_tokens(cfg) and cfg.model in PREDICTOR_MODELS
+    tokens = guided_by_tokens(cfg)
     cached = store.version >= 2  # a v1 store mid-upgrade has means for some shards only
     for s in cfg.sources:
         if s == "vision":
@@ -386,7 +391,7 @@ class SampleDataset(Dataset):
         """Tokens and mask for xattn (tokens left out are hard-zeroed, not only masked), else the masked
         mean per level [L, Dc]."""
         w = mask.to(states.dtype)
-        if reads_tokens(self.data.cfg) and self.data.cfg.model in PREDICTOR_MODELS:
+        if guided_by_tokens(self.data.cfg):
             return {f"{stream}_tok": states * w[None, :, None], f"{stream}_mask": mask}
         mean = (states * w[None, :, None]).sum(1) / w.sum().clamp(min=1.0)  # [L, Dc]
         if self.data.cfg.guidance_batch_mean:

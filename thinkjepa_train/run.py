@@ -33,6 +33,12 @@ from .render import render_run
 from .tasks import Task
 
 
+def check_layout(data: StoreData, trained: dict, store: str, run: Path) -> None:
+    """Refuse a store whose layout is not the one the run was trained on (its checkpoint's record)."""
+    if data.layout.to_dict() != trained:
+        raise UserError(f"{store}: its layout differs from the one {run} was trained on")
+
+
 @dataclass
 class Run:
     """A trained run opened for use: its folder, config, model (eval mode), store and device, and the
@@ -70,8 +76,7 @@ class Run:
                 raise UserError(f"{cfg.store} is not the store {path} was trained on (that one was created "
                                 f"{trained_on.get('created')}, this one {now['created']}{other}); "
                                 f"to use it anyway, name it: --store {cfg.store}")
-        if data.layout.to_dict() != doc["layout"]:
-            raise UserError(f"{cfg.store}: its layout differs from the one {path} was trained on")
+        check_layout(data, doc["layout"], cfg.store, path)
         model = WorldModel(cfg, data.layout, data.task).to(dev)
         ckpt.load(path, which, model)
         model.eval()
@@ -86,8 +91,7 @@ class Run:
         clips), without reading the checkpoint again."""
         cfg = replace(self.config, store=store)
         data = StoreData(cfg)
-        if data.layout.to_dict() != self.data.layout.to_dict():
-            raise UserError(f"{store}: its layout differs from the one {self.path} was trained on")
+        check_layout(data, self.data.layout.to_dict(), store, self.path)
         return Run(self.path, cfg, self.model, data, self.device, self.checkpoint)
 
     # ---- evaluating ------------------------------------------------------------------------

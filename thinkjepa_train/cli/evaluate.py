@@ -49,7 +49,7 @@ def evaluate_cmd(
     cfg = opened.config
     metrics, result = opened.scores(split, by=by, keep=True)
     gain = metrics.get("guidance_gain")
-    metrics.update({"run": str(run), "checkpoint": checkpoint or cfg.select, "store": cfg.store, "task": opened.task.name,
+    metrics.update({"run": str(run), "checkpoint": opened.checkpoint, "store": cfg.store, "task": opened.task.name,
                     "model": cfg.model, "conditioning": cfg.conditioning, "curves": result.curves})
     opened.record(f"eval-{split}.json", metrics)
     opened.task.plots(run, split, result.arrays, metrics)
