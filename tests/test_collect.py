@@ -76,7 +76,7 @@ def test_a_killed_collection_resumes_to_the_same_dataset(tmp_path):
 def test_the_collected_dataset_holds_the_episodes(tmp_path):
     out = tmp_path / "pusher"
     res = collect(out, CollectOptions(episodes=3, max_steps=10, action_repeat=2, seed=1))
-    assert res == {"episodes": 3, "resumed": 0, "frames": 30, "successes": 0}
+    assert res == {"episodes": 3, "resumed": 0, "frames": 30, "successes": 0, "clipped": 0}
     meta = LeRobotMeta(out)
     assert meta.version == "v3.0" and meta.fps == 10 and meta.video_keys == ["observation.image"]
     assert [int(e["length"]) for e in meta.episodes] == [10, 10, 10]

@@ -37,9 +37,11 @@ class Episode:
     success: np.ndarray  # [T] bool: info["is_success"] after action t
     done: np.ndarray  # [T] bool: the episode ended after action t
     task: str
+    clipped: int = 0  # actions the policy gave outside the action space, clipped (collect --clip-actions)
 
     def save(self, path: Path) -> None:
         arrays = {k: getattr(self, k) for k in ("frames", "action", "reward", "success", "done")}
+        arrays["clipped"] = np.int64(self.clipped)
         if self.state is not None:
             arrays["state"] = self.state
         with atomic_path(path) as tmp:
@@ -50,7 +52,8 @@ class Episode:
     def load(cls, path: Path) -> "Episode":
         with np.load(path) as z:
             return cls(frames=z["frames"], action=z["action"], state=z["state"] if "state" in z else None,
-                       reward=z["reward"], success=z["success"], done=z["done"], task=str(z["task"]))
+                       reward=z["reward"], success=z["success"], done=z["done"], task=str(z["task"]),
+                       clipped=int(z["clipped"]) if "clipped" in z else 0)
 
 
 def _features(ep: Episode, camera: str, fps: int) -> dict:

@@ -240,9 +240,25 @@ def load_rows(pipe, root: Path | None, manifest: Path | None, simulate_ok: bool 
         return root, read_manifest(Path(manifest), root, extra_roots)
     default = root / "manifest.parquet"
     if default.is_file():
-        return root, read_manifest(default, root, extra_roots)
+        rows = read_manifest(default, root, extra_roots)
+        if adapter.walk_is_cheap:  # metadata only: a manifest older than the dataset (collect extended it) is refused
+            check_current(rows, adapter.walk(root), default)
+        return root, rows
     rows = pipeline_splits(pipe, adapter, adapter.walk(root))
     return root, validate_rows(rows, str(root), root, extra_roots)
+
+
+def check_current(rows: list[dict], walked: list[dict], path: Path) -> None:
+    """A manifest found in the dataset's folder must list what the dataset holds now: a sample the walk
+    finds that it does not list (or one it lists that is gone) means it was written before the data
+    changed, and using it would leave samples out silently."""
+    have, now = {r["sample_id"] for r in rows}, {r["sample_id"] for r in walked}
+    new, gone = sorted(now - have), sorted(have - now)
+    if new or gone:
+        what = (f"{len(new)} samples it does not list (e.g. {new[0]})" if new else "") + \
+               (" and " if new and gone else "") + (f"{len(gone)} listed samples are gone (e.g. {gone[0]})" if gone else "")
+        raise UserError(f"{path}: out of date: the dataset now has {what}; rewrite it with `thinkjepa-cache manifest "
+                        f"--out {path}` (or delete it to split the dataset afresh)")
 
 
 def pipeline_splits(pipe, adapter, rows: list[dict], ratios: dict[str, float] | None = None, seed: int | None = None

@@ -171,6 +171,8 @@ class TrainConfig:
         need(self.epochs >= 1 and self.batch_size >= 1, "--epochs and --batch-size must be at least 1")
         need(self.precision in ("auto", "fp32", "bf16", "fp16"), f"--precision must be auto, fp32, bf16 or fp16, got {self.precision!r}")
         need(self.grad_accum >= 1, f"--grad-accum must be at least 1, got {self.grad_accum}")
+        need(min(self.dim, self.depth, self.heads) >= 0,
+             f"--dim, --depth and --heads must be >= 0 (0 = auto), got {self.dim}, {self.depth}, {self.heads}")
         need(self.past_steps >= 0 and self.future_steps >= 0, "--past-steps and --future-steps must be >= 0")
         if self.layers not in ("all", "last", "mid"):
             try:

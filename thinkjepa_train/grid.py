@@ -27,12 +27,12 @@ from thinkjepa_cache.infra.errors import RuntimeFailure, UserError
 from thinkjepa_cache.infra.jsonio import write_json
 from thinkjepa_cache.infra.lease import Busy, run_lease
 from thinkjepa_cache.infra.toml_check import check_sections, check_table, field_types, read_toml
-from thinkjepa_cache.store import Store
+from thinkjepa_cache.store import Store, absolute
 
 from .config import TrainConfig, check_values
 from .data import StoreData
 from .models.world import check_registered
-from .planning.experiment import plan_cell
+from .planning.experiment import check_plan_env, check_plan_options, plan_cell
 from .planning.options import BASELINES, PLAN_METRICS, PlanSpec
 from .planning.solvers import SOLVERS
 from .run import Run
@@ -148,6 +148,7 @@ def _plan(table, where: str, metrics: list[str], rollout: list[int]) -> dict:
         raise UserError(f"{where}: 'plan.solvers' must be distinct names of {', '.join(known)}, got {spec.solvers}")
     if rollout:
         raise UserError(f"{where}: a grid has [grid] rollout or [plan], not both")
+    check_plan_options(spec, where)
     for m in metrics:
         name, _, solver = m.partition("@")
         if name not in PLAN_METRICS or solver not in spec.solvers:
@@ -293,7 +294,7 @@ def check_out(grid: Grid, out: Path, store: str) -> None:
             d = cell_dir(out, row.name, seed)
             record = finished_record(d)
             if record is not None:
-                done = record["config"]
+                done = {**record["config"], "store": absolute(record["config"].get("store", ""))}  # as run_grid records it
                 now = grid.config(row, seed, store, done.get("device", "auto")).to_dict()
                 diff = [k for k in now if k != "device" and now[k] != done.get(k)]
                 if grid.plan is not None and record.get("plan") != grid.plan:
@@ -313,6 +314,7 @@ def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | N
              scheduler: str | None = None, echo=print, slurm=None, cell: int | None = None) -> dict[tuple[str, int], str]:
     """Run every cell that is not finished (or only cell number `cell`); returns each cell's state
     afterwards. `slurm` (a SlurmSpec): on dask workers that are Slurm jobs, their logs in OUT/slurm-logs."""
+    store = absolute(store)  # each cell's run records where its store is, from any folder
     Store.open(store)  # a missing or foreign store stops the grid here, not once per cell
     if grid.plan is not None:  # and so does a store a planner cannot observe with, or a run that cannot plan
 
@@ -321,6 +323,14 @@ def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | N
         if pipe is None or pipe.dataset.adapter != "lerobot" or not (data.task.blockwise and data.layout.action_dim):
             raise UserError(f"{grid.file}: [plan] needs an action-conditioned rollout store built from a LeRobot dataset "
                             f"(e.g. `collect` then `build --dataset pusher`); {store} is not one")
+        spec = PlanSpec(**grid.plan)
+        for row in grid.rows:  # each row's rollout block (a row may set future_steps), then the env itself
+            lay = StoreData(grid.config(row, grid.seeds[0], store, device)).layout
+            block = lay.future_steps * lay.frames_per_step
+            if any(s not in BASELINES for s in spec.solvers) and spec.horizon % block:
+                raise UserError(f"{grid.file}: plan.horizon {spec.horizon}: row {row.name!r}'s runs predict blocks of "
+                                f"{block} frames; give a multiple of it")
+        check_plan_env(spec, f"{grid.file}: [plan]")
     if grid.by:  # and so does a column the store does not have
 
         StoreData(grid.config(grid.rows[0], grid.seeds[0], store, device)).column(grid.by)

@@ -74,6 +74,11 @@ def refuse(name: str, value, why: str):
 
 def options_from_args(raw: dict, profile: str, header: StoreHeader, ignore: set[str] = frozenset()) -> dict:
     """Our run options for a checkpoint whose trainer ran with `raw` args, over a store with `header`."""
+    for name in sorted(ignore):
+        if name not in raw:
+            raise UserError(f"--ignore-arg {name}: the checkpoint has no arg {name!r} (a typo?)")
+        if name in FIXED or name in NO_EFFECT or name in SETS:
+            raise UserError(f"--ignore-arg {name}: this importer knows {name!r} and reads it; --ignore-arg is for args it does not know")
     unknown = sorted(set(raw) - set(FIXED) - NO_EFFECT - SETS - set(ignore))
     if unknown:
         raise UserError(f"release checkpoint: args {unknown} are not known to this importer (a newer release?); "

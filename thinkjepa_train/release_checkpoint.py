@@ -49,13 +49,17 @@ def read_release_checkpoint(path: Path) -> dict:
     """The checkpoint dict, loaded without running pickled code (weights_only=True)."""
     if not path.is_file():
         raise UserError(f"{path}: no such checkpoint file")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic != b"PK\x03\x04" and magic[:1] != b"\x80":  # torch.save writes a zip archive (or, legacy, a pickle)
+        raise UserError(f"{path}: not a torch checkpoint (neither the zip archive torch.save writes nor a pickle)")
     try:
         doc = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
         first = plain(str(e)).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise UserError(f"{path}: refused: loading it needs pickled code, not only tensors ({first[:160]}); "
                         "only checkpoints that torch.load(weights_only=True) reads are imported") from None
-    except (RuntimeError, EOFError, OSError) as e:
+    except Exception as e:  # noqa: BLE001  (torch's unpickler raises KeyError, IndexError... on bytes that are not a checkpoint)
         raise UserError(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {str(e)[:160]})") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("predictor"), dict) or not isinstance(doc.get("cls_model"), dict):
         have = sorted(doc)[:8] if isinstance(doc, dict) else type(doc).__name__
@@ -130,15 +134,24 @@ def check_profile(profile: str) -> None:
 
 
 def import_config(doc: dict, state: dict, profile: str, store: str, heads: int = 6, overrides: dict | None = None,
-                  ignore_args: set[str] = frozenset()) -> TrainConfig:
+                  ignore_args: set[str] = frozenset(), without_args: bool = False) -> TrainConfig:
     """The run config of an imported checkpoint: the profile, then the sizes its weight shapes give, then
     every option its own `args` determine (release_args), then `overrides` (the --set flags)."""
     check_profile(profile)
     values = TrainConfig.from_file(profile)
     values.update(sizes_from_weights(state))
+    if heads < 1:
+        raise UserError(f"--heads must be >= 1 (the release uses 6), got {heads}")
     values.update({"heads": heads, "store": store, "device": "cpu"})
     args = doc.get("args")
-    if isinstance(args, dict):
+    if not isinstance(args, dict):
+        if not without_args:
+            raise UserError("release checkpoint: it holds no 'args' (its trainer's options), so what it was trained with "
+                            "cannot be checked against the profile (docs/release.md); pass --without-args to import it "
+                            f"with the {profile} profile's options as they are")
+        if ignore_args:
+            raise UserError(f"--ignore-arg {sorted(ignore_args)[0]}: the checkpoint holds no args to ignore")
+    else:
         values.update(check_values(options_from_args(args, profile, Store.open(store).header, ignore_args),
                                    "the checkpoint's args"))
     values.update(check_values(overrides or {}, "import-release --set"))
@@ -146,7 +159,7 @@ def import_config(doc: dict, state: dict, profile: str, store: str, heads: int =
 
 
 def import_checkpoint(source: Path, out: Path, profile: str, store: str, heads: int = 6, overrides: dict | None = None,
-                      ignore_args: set[str] = frozenset(), echo=print) -> Path:
+                      ignore_args: set[str] = frozenset(), echo=print, without_args: bool = False) -> Path:
     """Write run folder `out` from release checkpoint `source` for a model of `profile` over `store`."""
 
     check_profile(profile)  # before the file is read: a wrong flag is named first
@@ -154,7 +167,7 @@ def import_checkpoint(source: Path, out: Path, profile: str, store: str, heads: 
         raise UserError(f"{out} already holds a run; choose another --out")
     doc = read_release_checkpoint(source)
     state, unknown = mapped_state(doc)
-    cfg = import_config(doc, state, profile, store, heads, overrides, ignore_args)
+    cfg = import_config(doc, state, profile, store, heads, overrides, ignore_args, without_args)
     data = StoreData(cfg)
     model = WorldModel(cfg, data.layout, data.task)
     ours = model.state_dict()

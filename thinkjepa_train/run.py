@@ -18,6 +18,7 @@ import torch
 from thinkjepa_cache.infra.devices import pick_device
 from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.infra.jsonio import write_json
+from thinkjepa_cache.store import is_url
 
 from . import checkpoint as ckpt
 from .compute import to_device
@@ -66,6 +67,9 @@ class Run:
         cfg = TrainConfig.from_dict(doc["config"])
         if store:
             cfg.store = store
+        elif not is_url(cfg.store) and not Path(cfg.store).is_absolute() and not Path(cfg.store).exists():
+            raise UserError(f"{path}: the run recorded its store as '{cfg.store}', relative to the folder its fit ran "
+                            "in (runs made now record absolute paths); from here, name it: --store PATH")
         cfg.device = str(dev)
         data = data if data is not None else StoreData(cfg)
         trained_on = doc.get("store")

@@ -57,6 +57,10 @@ class WideDotEnv(DotEnv):
         super().__init__()
         self.action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
 
+    def reset(self, *, seed=None, options=None):  # a goal image, so that plan gets as far as the action width
+        obs, info = super().reset(seed=seed, options=options)
+        return obs, {**info, "goal_image": obs}
+
     def step(self, action):
         return super().step(np.asarray(action)[:2])
 
@@ -80,3 +84,74 @@ def killer(env, seed):
         return rng.uniform(env.action_space.low, env.action_space.high)
 
     return policy
+
+
+class GoalDotEnv(DotEnv):
+    """The dot env as a planning env: reset gives the goal (the dot at the centre) as an image, no state
+    in info (a LeRobot dataset without observation.state)."""
+
+    def reset(self, *, seed=None, options=None):
+        obs, _ = super().reset(seed=seed, options=options)
+        here, self.pos = self.pos, np.full(2, 15.5)
+        goal = self._obs()
+        self.pos = here
+        return obs, {"goal_image": goal}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        info.pop("state")
+        return obs, reward, terminated, truncated, info
+
+
+class DiscreteDotEnv(DotEnv):
+    """The dot env with four discrete moves: an action space collect and plan refuse."""
+
+    def __init__(self, render_mode=None):
+        super().__init__()
+        self.action_space = gym.spaces.Discrete(4)
+
+
+class NoisyDotEnv(DotEnv):
+    """The dot env whose constructor writes start-up noise straight to the process's stdout and stderr
+    (as SDL's XDG_RUNTIME_DIR warning does), and rejects a size other than 32."""
+
+    def __init__(self, render_mode=None, size=32):
+        os.write(1, b"ALSA lib: start-up noise on stdout\n")
+        os.write(2, b"error: XDG_RUNTIME_DIR not set in the environment.\n")
+        if size != 32:
+            raise ValueError(f"size must be 32, got {size}")
+        super().__init__()
+
+
+for name, cls in (("GoalDotEnv", GoalDotEnv), ("DiscreteDotEnv", DiscreteDotEnv), ("NoisyDotEnv", NoisyDotEnv)):
+    if f"thinkjepa-test/{name}-v0" not in gym.registry:
+        gym.register(id=f"thinkjepa-test/{name}-v0", entry_point=cls, max_episode_steps=20)
+
+
+def raising(env, seed):
+    """A policy that fails at its third step, as a user's policy with a bug does."""
+    count = {"t": 0}
+
+    def policy(obs, info):
+        count["t"] += 1
+        if count["t"] == 3:
+            raise ZeroDivisionError("division by zero in the user's policy")
+        return np.zeros(2, np.float32)
+
+    return policy
+
+
+def wrong_shape(env, seed):
+    return lambda obs, info: np.zeros(5, np.float32)
+
+
+def out_of_range(env, seed):
+    """Actions twice the action space's bound: refused, or clipped with --clip-actions."""
+    return lambda obs, info: np.full(2, 2.0, np.float32)
+
+
+def factory_raises(env, seed):
+    raise RuntimeError("the user's factory failed")
+
+
+not_callable = 42

@@ -26,6 +26,8 @@ def collect(
     seed: int = typer.Option(DEFAULT.seed, help="Seed of the resets and the policy: the same seed gives the same dataset."),
     env_kwargs: str = typer.Option("{}", help="JSON object of keyword arguments for gymnasium.make."),
     task: str = typer.Option(DEFAULT.task, help="The episodes' task string (default: the env's own)."),
+    clip_actions: bool = typer.Option(DEFAULT.clip_actions, "--clip-actions",
+                                      help="Clip a policy's actions outside the action space (counted) instead of stopping."),
     no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
 ) -> None:
     """Record episodes (frames, actions, rewards, success, state) as a LeRobot v3.0 dataset; resumable."""
@@ -34,8 +36,8 @@ def collect(
     kwargs = parse_env_kwargs(env_kwargs)
 
     opts = CollectOptions(env=env, episodes=episodes, policy=policy, action_repeat=action_repeat, max_steps=max_steps,
-                          seed=seed, env_kwargs=kwargs, task=task)
+                          seed=seed, env_kwargs=kwargs, task=task, clip_actions=clip_actions)
     with progress_bar("collect", episodes, not no_progress) as advance:
         res = run(out, opts, progress=advance)
     typer.echo(f"{out}: {res['episodes']} episodes ({res['resumed']} resumed), {res['frames']} frames, "
-               f"{res['successes']} reached the goal")
+               f"{res['successes']} reached the goal" + (f", {res['clipped']} actions clipped" if res["clipped"] else ""))

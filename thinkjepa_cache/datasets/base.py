@@ -10,10 +10,22 @@ from pathlib import Path
 
 import numpy as np
 
+from ..infra.errors import UserError
 from ..pipeline import Pipeline
 from ..sampling import SampledClip
 from ..store.schema import TargetSpec
 from ..video import probe, read_frames
+
+
+def confined(root: Path, rel: str, what: str) -> str:
+    """`rel` (a path a dataset's own metadata names) if it resolves, symlinks and '..' followed, to a place
+    inside `root`; else one line naming who named it. A downloaded dataset is untrusted input, like a manifest."""
+    base = Path(root).resolve()
+    path = (base / rel).resolve()
+    if not path.is_relative_to(base):
+        raise UserError(f"{what}: path '{rel}' resolves to {path}, outside the dataset root {base}; "
+                        "a dataset's files must lie inside its root")
+    return rel
 
 
 class DatasetAdapter:
@@ -23,6 +35,7 @@ class DatasetAdapter:
     split_by = "stratify"  # "group": whole groups go to one split; "preset": walk() sets test rows
     group_name = "group"  # what the manifest's group is, for `eval --by` (Physion: scenario, EgoDex: task)
     pipe: Pipeline | None = None
+    walk_is_cheap = False  # walk reads metadata only: a manifest in the root is checked against it (manifest.check_current)
 
     def resolve(self, pipe: Pipeline, root: Path) -> None:
         """Called once the dataset's folder is known, before `walk`: keep the pipeline, and fill in what the

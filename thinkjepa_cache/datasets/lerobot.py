@@ -26,8 +26,8 @@ from ..infra.errors import SampleError, UserError
 from ..pipeline import Pipeline
 from ..sampling import SampledClip
 from ..store.schema import TargetSpec
-from ..video import read_at_times
-from .base import DatasetAdapter
+from ..video import probe, read_at_times
+from .base import DatasetAdapter, confined
 
 VERSIONS = ("v3.0", "v2.1")
 
@@ -65,6 +65,12 @@ def _frames_table(path: str) -> dict[str, np.ndarray]:
     """One data file's columns as numpy (vectors as [rows, dim]); cached, since windows share files."""
     cols = _read_parquet(Path(path))
     return {k: np.asarray(v) for k, v in cols.items()}
+
+
+@functools.lru_cache(maxsize=64)
+def _video_fps(path: str) -> float:
+    """A video file's frame rate from its header (0 when it gives none); cached, since windows share files."""
+    return probe(path)[1]
 
 
 class LeRobotMeta:
@@ -116,21 +122,37 @@ class LeRobotMeta:
             eps += [{k: cols[k][i] for k in keys} for i in range(len(cols["episode_index"]))]
         return sorted(eps, key=lambda e: int(e["episode_index"]))
 
+    def _path(self, key: str, ep: dict, **fields) -> str:
+        """info.json's `key` template filled for one episode, confined to the root: an unknown field or a
+        path that leaves the root is one line naming the template (metadata from a hub is untrusted)."""
+        template = self.info.get(key)
+        where = f"{self.root / 'meta' / 'info.json'}: {key}"
+        if not isinstance(template, str) or not template:
+            raise UserError(f"{where}: not a path template ({template!r})")
+        try:
+            rel = template.format(**fields)
+        except (KeyError, IndexError) as e:
+            raise UserError(f"{where} {template!r} names the field {{{e.args[0]}}}, which a {self.version} dataset "
+                            f"does not fill (it fills {', '.join('{' + f + '}' for f in fields)})") from None
+        except ValueError as e:
+            raise UserError(f"{where} {template!r}: not a format template ({e})") from None
+        return confined(self.root, rel, f"{where} (episode {int(ep['episode_index'])})")
+
     def data_file(self, ep: dict) -> str:
         if self.version == "v2.1":
-            return self.info["data_path"].format(episode_chunk=ep["chunk"], episode_index=int(ep["episode_index"]))
-        return self.info["data_path"].format(chunk_index=int(ep["data/chunk_index"]), file_index=int(ep["data/file_index"]))
+            return self._path("data_path", ep, episode_chunk=ep["chunk"], episode_index=int(ep["episode_index"]))
+        return self._path("data_path", ep, chunk_index=int(ep["data/chunk_index"]), file_index=int(ep["data/file_index"]))
 
     def video_file(self, ep: dict, key: str) -> tuple[str, float]:
         """(the camera's video file relative to the root, the time at which this episode starts in it)."""
-        template = self.info.get("video_path")
-        if not template:
+        if not self.info.get("video_path"):
             raise UserError(f"{self.root / 'meta' / 'info.json'}: no video_path (the dataset stores no videos)")
         if self.version == "v2.1":
-            return template.format(episode_chunk=ep["chunk"], video_key=key, episode_index=int(ep["episode_index"])), 0.0
+            return self._path("video_path", ep, episode_chunk=ep["chunk"], video_key=key,
+                              episode_index=int(ep["episode_index"])), 0.0
         try:
-            return (template.format(video_key=key, chunk_index=int(ep[f"videos/{key}/chunk_index"]),
-                                    file_index=int(ep[f"videos/{key}/file_index"])),
+            return (self._path("video_path", ep, video_key=key, chunk_index=int(ep[f"videos/{key}/chunk_index"]),
+                               file_index=int(ep[f"videos/{key}/file_index"])),
                     float(ep[f"videos/{key}/from_timestamp"]))
         except KeyError as e:
             raise UserError(f"{self.root / 'meta' / 'episodes'}: episode {ep['episode_index']} has no {e.args[0]} "
@@ -155,6 +177,7 @@ class LeRobotAdapter(DatasetAdapter):
     name = "lerobot"
     split_by = "group"  # whole episodes; "table" when the dataset names its own splits
     group_name = "episode"
+    walk_is_cheap = True  # info.json and the episode metadata
     meta: LeRobotMeta | None = None
 
     def resolve(self, pipe: Pipeline, root: Path) -> None:
@@ -169,9 +192,15 @@ class LeRobotAdapter(DatasetAdapter):
         camera = d.camera or meta.video_keys[0]
         if camera not in meta.video_keys:
             raise UserError(f"{info}: no camera {camera!r} (dataset.camera); the dataset has {', '.join(meta.video_keys)}")
+        if d.state_key == "auto":  # the generic pipeline: the conventional state column when the dataset has one
+            d.state_key = "observation.state" if "observation.state" in meta.features else ""
         for role, key in (("action_key", d.action_key), ("state_key", d.state_key)):
             if key and key not in meta.features:
                 raise UserError(f"{info}: no feature {key!r} (dataset.{role}); features: {', '.join(sorted(meta.features))}")
+        stream_fps = (meta.features[camera].get("info") or {}).get("video.fps")
+        if stream_fps is not None and abs(float(stream_fps) - meta.fps) > 1e-3:
+            raise UserError(f"{info}: fps is {meta.fps:g} but the camera {camera!r} says video.fps {float(stream_fps):g}; "
+                            "the frames would be read at the wrong times (fix info.json)")
         width = lambda key: int(np.prod(meta.features[key]["shape"])) if key else 0  # noqa: E731
         found = {"camera": camera, "action_dim": width(d.action_key), "state_dim": width(d.state_key)}
         for key, value in found.items():
@@ -212,13 +241,19 @@ class LeRobotAdapter(DatasetAdapter):
     def _rows(self, row: dict, root: Path) -> dict[str, np.ndarray]:
         """The episode's frame rows inside this window, in frame order: column -> [window, ...]."""
         x = self._extra(row)
-        table = _frames_table(str(root / x["data"]))
+        table = _frames_table(str(root / confined(root, x["data"], f"manifest row {row['sample_id']}: extra.data")))
         mine = np.flatnonzero(table["episode_index"] == x["episode"])
         mine = mine[np.argsort(table["frame_index"][mine], kind="stable")]
         if len(mine) < x["start"] + x["length"]:
             raise SampleError(f"{root / x['data']}: episode {x['episode']} has {len(mine)} frame rows, the episode "
                               f"metadata and the window need {x['start'] + x['length']}")
         take = mine[x["start"]:x["start"] + x["length"]]
+        if "timestamp" in table:
+            stamps = table["timestamp"].astype(np.float64)[take]
+            if len(stamps) > 1 and not (np.diff(stamps) > 0).all():
+                bad = int(np.flatnonzero(np.diff(stamps) <= 0)[0])
+                raise SampleError(f"{root / x['data']}: episode {x['episode']}'s timestamps do not increase with "
+                                  f"frame_index (frame {x['start'] + bad}: {stamps[bad]:.4f} s, then {stamps[bad + 1]:.4f} s)")
         return {k: v[take] for k, v in table.items()}
 
     def num_frames(self, row: dict, root: Path) -> tuple[int, float]:
@@ -227,8 +262,13 @@ class LeRobotAdapter(DatasetAdapter):
 
     def frames(self, row: dict, root: Path, indices: np.ndarray) -> np.ndarray:
         x = self._extra(row)
+        video = self.video_path(row, root)
+        fps = _video_fps(str(video))
+        if fps and abs(fps - float(x["fps"])) > 0.01 * float(x["fps"]):
+            raise SampleError(f"{video}: the video runs at {fps:g} fps, the dataset's info.json says {float(x['fps']):g}; "
+                              "frames addressed by timestamp would be the wrong ones (fix info.json's fps)")
         times = x["video_start"] + self._rows(row, root)["timestamp"].astype(np.float64)[np.asarray(indices)]
-        return read_at_times(self.video_path(row, root), times, tolerance=0.25 / float(x["fps"]))
+        return read_at_times(video, times, tolerance=0.25 / float(x["fps"]))
 
     def target_specs(self, pipe: Pipeline) -> dict[str, TargetSpec]:
         n = pipe.sampling.past_frames + pipe.sampling.future_frames
@@ -250,9 +290,15 @@ class LeRobotAdapter(DatasetAdapter):
                 continue
             if key not in rows:
                 raise SampleError(f"{root / self._extra(row)['data']}: no column {key!r}")
-            arr = np.stack([np.asarray(v, np.float32).reshape(-1) for v in rows[key][idx]])  # [frames, width]
-            if arr.shape[1] != width or not np.isfinite(arr).all():
-                raise SampleError(f"{root / self._extra(row)['data']}: {key} is not finite float[{width}] in "
-                                  f"episode {self._extra(row)['episode']}")
+            where = f"{root / self._extra(row)['data']}: episode {self._extra(row)['episode']}"
+            try:
+                arr = np.stack([np.asarray(v, np.float32).reshape(-1) for v in rows[key][idx]])  # [frames, width]
+            except (TypeError, ValueError) as e:
+                raise SampleError(f"{where}: {key} is not a float vector per frame ({e})") from None
+            if arr.shape[1] != width:
+                raise SampleError(f"{where}: {key} has {arr.shape[1]} values per frame, info.json's features say "
+                                  f"{width} (fix info.json's shape, or the data)")
+            if not np.isfinite(arr).all():
+                raise SampleError(f"{where}: {key} holds non-finite values (frame {int(np.flatnonzero(~np.isfinite(arr).all(1))[0])})")
             out[name] = arr
         return out

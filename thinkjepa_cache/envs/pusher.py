@@ -15,7 +15,10 @@ import math
 
 import gymnasium as gym
 import numpy as np
-import pybullet as pb
+from ..infra.quiet import quiet_fds
+
+with quiet_fds():  # pybullet prints its build time to stdout on import
+    import pybullet as pb
 
 PHYSICS_HZ = 120
 CONTROL_HZ = 10
@@ -34,6 +37,10 @@ class PusherEnv(gym.Env):
 
     def __init__(self, size: int = 64, tolerance: float = 0.03, goal_distance: tuple[float, float] = (0.08, 0.14),
                  render_mode: str | None = "rgb_array", show_goal: bool = False):
+        if not isinstance(size, int) or size < 16 or size % 2:
+            raise ValueError(f"size must be an even number of pixels >= 16 (the mp4 frames are yuv420p), got {size!r}")
+        if not tolerance > 0:
+            raise ValueError(f"tolerance must be > 0 (metres), got {tolerance!r}")
         self.size, self.tolerance, self.goal_distance, self.show_goal = int(size), float(tolerance), goal_distance, show_goal
         self.render_mode = render_mode
         self.observation_space = gym.spaces.Box(0, 255, (self.size, self.size, 3), np.uint8)

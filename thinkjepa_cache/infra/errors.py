@@ -9,6 +9,7 @@ values, a busy store or run folder) or an interrupt (click's "Aborted!"); 2 a us
 from __future__ import annotations
 
 import errno
+import os
 import re
 import sys
 
@@ -114,6 +115,7 @@ def run_cli(app, debug_flag: str = "--debug") -> None:
     debug = debug_flag in sys.argv
     if debug:
         sys.argv.remove(debug_flag)
+        os.environ["THINKJEPA_DEBUG"] = "1"  # infra/quiet.py: third-party start-up output shown too
     try:
         app(standalone_mode=True)  # exits itself: typer.Exit(code), click usage errors (2), Ctrl-C (Abort, 1)
     except SystemExit as e:

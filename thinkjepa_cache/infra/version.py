@@ -1,3 +1,9 @@
-"""The package version, recorded in stores and run folders."""
+"""The package version, recorded in stores and run folders and printed by `--version`: the installed
+distribution's (pyproject.toml is its one source), so a wheel, an editable install and the store agree."""
 
-__version__ = "0.1.0"
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("thinkjepa")
+except PackageNotFoundError:  # imported from a checkout that was never installed (pip install -e . makes it one)
+    __version__ = "0+uninstalled"

@@ -9,7 +9,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as pb
+from ..infra.quiet import quiet_fds
+
+with quiet_fds():  # pybullet prints its build time to stdout on import
+    import pybullet as pb
 
 PHYSICS_HZ = 240
 FLOOR_COLOR = (0.82, 0.8, 0.76, 1.0)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import errno
 import hashlib
 import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -68,6 +69,13 @@ def location(store) -> str:
 
 def is_url(loc: str) -> bool:
     return "://" in loc and not loc.startswith("file://")
+
+
+def absolute(loc: str) -> str:
+    """A store location as a run records it: a local path made absolute (so the run opens it from any
+    folder), a URL unchanged."""
+    loc = str(loc)
+    return loc if is_url(loc) or loc.startswith("file://") else str(Path(loc).absolute())
 
 
 def kv_store(loc: str, read_only: bool):

@@ -59,9 +59,14 @@ def resolve_config(config: Optional[Path], flags: dict) -> TrainConfig:
     from ..config import check_values
     from ..models.world import check_registered
 
+    from thinkjepa_cache.store import absolute
+
     values = TrainConfig.from_file(config) if config is not None else {}
     values.update(check_values({k: v for k, v in flags.items() if v is not None}, "fit"))
-    return check_registered(TrainConfig(**values).validate())
+    cfg = check_registered(TrainConfig(**values).validate())
+    if cfg.store:  # recorded as an absolute path: the run opens its store from any folder
+        cfg.store = absolute(cfg.store)
+    return cfg
 
 
 def default_out(cfg: TrainConfig) -> Path:

@@ -41,6 +41,8 @@ def import_release(
                                                                   "the checkpoint's args give (repeatable)."),
     ignore_arg: Optional[list[str]] = typer.Option(None, help="A checkpoint arg this importer does not know, to leave "
                                                               "out once you know it changes nothing (repeatable)."),
+    without_args: bool = typer.Option(False, "--without-args", help="Import a checkpoint that holds no training "
+                                      "args with the profile's options as they are (nothing to check them against)."),
     print_config: bool = typer.Option(False, help="Print the run config the import would write, and write nothing."),
 ) -> None:
     """Map the release's `predictor` and `cls_model` weights to ours; sizes from the weight shapes, every
@@ -52,9 +54,10 @@ def import_release(
     overrides, ignore = parse_set(set_ or []), set(ignore_arg or [])
     if print_config:
         doc = read_release_checkpoint(checkpoint)
-        cfg = import_config(doc, mapped_state(doc)[0], profile, store, heads, overrides, ignore)
+        cfg = import_config(doc, mapped_state(doc)[0], profile, store, heads, overrides, ignore, without_args)
         typer.echo(json.dumps(cfg.to_dict(), indent=1))
         return
     if out is None:
         raise UserError("import-release needs --out RUN_DIR (or --print-config to only show the config)")
-    import_checkpoint(checkpoint, out, profile, store, heads=heads, overrides=overrides, ignore_args=ignore, echo=typer.echo)
+    import_checkpoint(checkpoint, out, profile, store, heads=heads, overrides=overrides, ignore_args=ignore, echo=typer.echo,
+                      without_args=without_args)

@@ -33,6 +33,7 @@ def plan(
     cost: str = typer.Option("l1", help="Latent cost: l1 (V-JEPA 2-AC's) or l2."),
     models: Optional[str] = typer.Option(None, help="paper | tiny | DIR: the encoders that built the run's store."),
     checkpoint: Optional[str] = typer.Option(None, help="best | last (default: the run's --select)."),
+    store: Optional[str] = typer.Option(None, help="The run's store where it is now (default: the path the run recorded)."),
     device: str = typer.Option("auto", help="auto | cpu | cuda[:N] | mps."),
     no_video: bool = typer.Option(False, "--no-video", help="No mp4 per episode."),
     vlm_goal: bool = typer.Option(False, "--vlm-goal", help="The VLM also sees the goal image (as its last two "
@@ -44,25 +45,29 @@ def plan(
     from thinkjepa_cache.collect import make_env, parse_env_kwargs
     from thinkjepa_cache.infra.errors import UserError
 
-    from ..planning.experiment import make_world, mirror, plan_episodes
+    from ..planning.experiment import check_plan_out, check_plannable, make_world, mirror, plan_episodes
+    from ..planning.options import check_loop
     from ..planning.solvers import get_solver
 
     opts = SolverOptions(horizon=horizon, samples=samples, iterations=iterations, elites=elites)
     get_solver(solver, opts)  # bad solver options: one line, before anything is loaded
-    if execute < 1 or execute > horizon or episodes < 1 or max_steps < 1:
-        raise UserError("--execute must be in 1..--horizon, --episodes and --max-steps >= 1")
+    check_loop(episodes, max_steps, execute, horizon, seed)
     if run is not None and baseline:
         raise UserError("give --run or --baseline, not both")
     if vlm_goal and run is None:
         raise UserError("--vlm-goal is an input of a run's VLM; give --run")
+    if store and run is None:
+        raise UserError("--store is the store a --run was trained on; give --run")
+    check_plan_out(out)
     kwargs = parse_env_kwargs(env_kwargs)
-    opened = None
-    if run is not None:
-        from ..run import Run
-
-        opened = Run.open(run, checkpoint, device=device)
     environment = make_env(env, kwargs)
     try:
+        check_plannable(environment, env, seed)  # Box actions, pixels, a goal image: before the run is loaded
+        opened = None
+        if run is not None:
+            from ..run import Run
+
+            opened = Run.open(run, checkpoint, store=store, device=device)
         world = make_world(environment, opened, baseline, models, cost, vlm_goal)
         res = plan_episodes(environment, world, solver, opts, episodes, seed, max_steps, execute, out,
                             video=not no_video, echo=typer.echo)

@@ -4,14 +4,16 @@
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-from thinkjepa_cache.collect import image_of, make_env, parse_env_kwargs
+from thinkjepa_cache.collect import box_actions, image_of, make_env, parse_env_kwargs
 from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.infra.jsonio import atomic_write
+from thinkjepa_cache.infra.quiet import quiet_fds
 from thinkjepa_cache.video import write_mp4
 
 from .. import tracking
@@ -20,7 +22,7 @@ from ..drawing import pca_rgb
 from ..plots import pyplot, save_figure
 from ..run import Run
 from .mpc import EpisodeRecord, Planner, predicted_for, run_episode, summary
-from .options import BASELINES, PLAN_METRICS, PlanSpec, SolverOptions
+from .options import BASELINES, PLAN_METRICS, PlanSpec, SolverOptions, check_loop
 from .solvers import get_solver
 from .worlds import LatentWorld, OracleWorld
 
@@ -72,9 +74,29 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
               "episodes": [r.to_dict() for r in records]}
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
+        for old in out.glob("episode-*.mp4"):  # an earlier plan's videos beyond this one's episodes (ours: checked)
+            if not (video and int(old.stem.split("-")[1]) < episodes):
+                old.unlink()
         atomic_write(out / "plan.json", json.dumps(result, indent=1))
         cost_plot(records, out / "latent-cost.png")
     return result
+
+
+PLAN_FILES = re.compile(r"plan\.json|latent-cost\.png|episode-\d{3,}\.mp4")  # all that plan writes into --out
+
+
+def check_plan_out(out: Path) -> None:
+    """--out is a new folder, or one an earlier `plan` wrote (plan.json and only plan's files), which is
+    replaced; a file, or a folder holding anything else, is refused before any work."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: a file, not a folder; plan writes plan.json, latent-cost.png and mp4s into a folder")
+    if out.is_dir():
+        names = [p.name for p in out.iterdir()]
+        foreign = [n for n in names if not PLAN_FILES.fullmatch(n)]
+        if names and ("plan.json" not in names or foreign):
+            raise UserError(f"--out {out}: not empty and not a plan folder (it holds {', '.join(sorted(foreign or names)[:3])}); "
+                            "plan replaces only a folder an earlier plan wrote: give a new --out")
 
 
 def episode_frames(frames: list[tuple[np.ndarray, np.ndarray]], trace: list[dict], execute: int, world) -> np.ndarray:
@@ -151,3 +173,48 @@ def cost_plot(records: list[EpisodeRecord], path: Path) -> None:
     b.set(title="true distance to the goal (m)", xlabel="control step")
     fig.tight_layout()
     save_figure(fig, path)
+
+
+def check_plan_options(spec: PlanSpec, where: str) -> None:
+    """Every [plan] number and the solvers' options checked as `plan` checks its flags (a grid must not
+    find them wrong after its cells have trained); the env itself is checked by check_plan_env."""
+    flag = lambda k: f"plan.{k.replace('-', '_')}"  # noqa: E731
+    try:
+        check_loop(spec.episodes, spec.max_steps, spec.execute, spec.horizon, spec.seed, flag)
+        for solver in spec.solvers:
+            if solver not in BASELINES:
+                get_solver(solver, spec.solver_options())
+        kwargs = json.loads(spec.env_kwargs)
+    except UserError as e:
+        raise UserError(f"{where}: {str(e).replace('--', 'plan.')}") from None
+    except ValueError as e:
+        raise UserError(f"{where}: plan.env_kwargs is not JSON ({e})") from None
+    if not isinstance(kwargs, dict):
+        raise UserError(f"{where}: plan.env_kwargs must be a JSON object, e.g. '{{\"size\": 64}}'")
+
+
+def check_plan_env(spec: PlanSpec, where: str) -> None:
+    """A grid's [plan] env made once, before any cell: it builds with its kwargs, acts in a Box, gives pixels
+    and a goal image at reset (each one line naming the grid)."""
+    try:
+        env = make_env(spec.env, parse_env_kwargs(spec.env_kwargs))
+        try:
+            check_plannable(env, spec.env, spec.seed)
+        finally:
+            env.close()
+    except UserError as e:
+        raise UserError(f"{where}: {e}") from None
+
+
+def check_plannable(env, env_id: str, seed: int) -> None:
+    """What the loop needs of an env (docs/planning.md, "An env to plan in"): Box actions, pixels, and a
+    goal image in reset's info."""
+    box_actions(env, env_id)
+    try:
+        with quiet_fds():  # a renderer's first-frame start-up output
+            obs, info = env.reset(seed=seed)
+    except Exception as e:  # noqa: BLE001  (the env's own reset)
+        raise UserError(f"--env {env_id}: reset(seed={seed}) raised {type(e).__name__}: {e}") from None
+    image_of(obs, env)
+    if "goal_image" not in info:
+        raise UserError(f"--env {env_id}: reset() gives no info['goal_image'] to plan toward")

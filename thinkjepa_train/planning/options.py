@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from thinkjepa_cache.infra.errors import UserError
+
 
 @dataclass
 class SolverOptions:
@@ -44,3 +46,14 @@ class PlanSpec:
 
     def solver_options(self) -> SolverOptions:
         return SolverOptions(horizon=self.horizon, samples=self.samples, iterations=self.iterations, elites=self.elites)
+
+
+def check_loop(episodes: int, max_steps: int, execute: int, horizon: int, seed: int, flag=lambda k: f"--{k}") -> None:
+    """The closed loop's numbers, as `plan` and a grid's [plan] both need them, before any work."""
+    if episodes < 1 or max_steps < 1:
+        raise UserError(f"{flag('episodes')} and {flag('max-steps')} must be >= 1, got {episodes} and {max_steps}")
+    if not 1 <= execute <= horizon:
+        raise UserError(f"{flag('execute')} must be in 1..{flag('horizon')} ({horizon}), got {execute}")
+    if seed < 0:
+        raise UserError(f"{flag('seed')} must be >= 0, got {seed}")
+

@@ -1,0 +1,65 @@
+"""The wheel holds the whole product (issue 42): every module and package directory of both stages and
+every pipeline, grid and profile TOML, built from a copy of the checkout the way `pip install .` builds
+it (setuptools' PEP 517 backend), so a new subpackage cannot be left out of what users install. The
+installed wheel itself runs from outside the checkout in CI (.ci/wheel)."""
+
+from __future__ import annotations
+
+import shutil
+import warnings
+import zipfile
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.unit
+
+REPO = Path(__file__).resolve().parents[1]
+PACKAGES = ("thinkjepa_cache", "thinkjepa_train")
+
+
+def _source_files() -> set[str]:
+    """Paths, as the wheel names them, of every .py of both packages and every TOML under pipelines/."""
+    files = {p.relative_to(REPO).as_posix() for pkg in PACKAGES for p in (REPO / pkg).rglob("*.py")
+             if "__pycache__" not in p.parts}
+    files |= {"thinkjepa_cache/pipelines/" + p.relative_to(REPO / "pipelines").as_posix()
+              for p in (REPO / "pipelines").rglob("*.toml")}
+    return files
+
+
+@pytest.fixture(scope="module")
+def wheel_names(tmp_path_factory) -> set[str]:
+    setuptools_build = pytest.importorskip("setuptools.build_meta")
+    src = tmp_path_factory.mktemp("checkout")
+    for name in ("pyproject.toml", "setup.py", "README.md"):
+        if (REPO / name).exists():
+            shutil.copy2(REPO / name, src / name)
+    for name in (*PACKAGES, "pipelines"):
+        shutil.copytree(REPO / name, src / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    out = tmp_path_factory.mktemp("dist")
+    with pytest.MonkeyPatch.context() as mp, warnings.catch_warnings():
+        # setuptools' own warnings (its classes do not unpickle in pytest-xdist's controller) are its business
+        warnings.simplefilter("ignore")
+        mp.chdir(src)
+        name = setuptools_build.build_wheel(str(out))
+    with zipfile.ZipFile(out / name) as whl:
+        return set(whl.namelist())
+
+
+def test_every_module_and_pipeline_is_in_the_wheel(wheel_names):
+    missing = sorted(_source_files() - wheel_names)
+    assert not missing, f"not in the wheel: {missing}"
+
+
+def test_every_package_directory_is_in_the_wheel(wheel_names):
+    dirs = {p.parent.relative_to(REPO).as_posix() for pkg in PACKAGES for p in (REPO / pkg).rglob("*.py")
+            if "__pycache__" not in p.parts}
+    in_wheel = {n.rsplit("/", 1)[0] for n in wheel_names if "/" in n}
+    assert dirs and not (dirs - in_wheel), f"package folders not in the wheel: {sorted(dirs - in_wheel)}"
+    for d in dirs:  # a folder without __init__.py is not found by discovery and not importable as installed
+        assert (REPO / d / "__init__.py").is_file(), f"{d} has modules but no __init__.py"
+
+
+def test_the_wheel_ships_no_tests_or_checkout_files(wheel_names):
+    top = {n.split("/", 1)[0] for n in wheel_names}
+    assert top <= {*PACKAGES, *(t for t in top if t.endswith(".dist-info"))}, sorted(top)
