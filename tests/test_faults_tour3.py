@@ -342,3 +342,70 @@ def test_third_party_start_up_noise_stays_off_the_error_line(tmp_path):
     assert res.stdout == "", res.stdout  # neither the renderer's lines nor pybullet's build time
     res = _script("thinkjepa-train", "plan", "--baseline", "random", "--seed", "-1", "--out", tmp_path / "p")
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and "pybullet" not in res.stdout, res
+
+
+# ---- a resume that failed once: every moment of an epoch's commit ----------------------------------------
+class Killed(BaseException):
+    """Stands for SIGKILL at one moment: nothing after it runs (not an Exception, so no handler records it)."""
+
+
+def _kill_at(monkeypatch, moment: str) -> None:
+    """Arrange one death at `moment` of the first epoch's end (best, then last, then the eval row)."""
+    from thinkjepa_train import checkpoint, training
+
+    calls = {"save": 0, "write": 0}
+    real_save, real_atomic, real_write = checkpoint.save, checkpoint.atomic_write, training.Log.write
+
+    def save(run, name, *a, **k):
+        calls["save"] += 1
+        if moment == "between-best-and-last" and calls["save"] == 2:
+            raise Killed
+        return real_save(run, name, *a, **k)
+
+    def atomic(path, data):
+        if moment == "weights-written-record-not" and Path(path).name == "best.json":
+            raise Killed
+        return real_atomic(path, data)
+
+    def write(self, **row):
+        if row.get("kind") == "eval" and moment in ("after-last-before-log", "mid-log-line"):
+            if moment == "mid-log-line":
+                with open(self.path, "a") as f:
+                    f.write('{"step": 3, "epoch": 0, "kind": "ev')
+            raise Killed
+        return real_write(self, **row)
+
+    monkeypatch.setattr(checkpoint, "save", save)
+    monkeypatch.setattr(checkpoint, "atomic_write", atomic)
+    monkeypatch.setattr(training.Log, "write", write)
+
+
+@pytest.mark.parametrize("moment", ["weights-written-record-not", "between-best-and-last", "after-last-before-log",
+                                    "mid-log-line"])
+def test_a_fit_killed_at_any_moment_of_an_epochs_commit_resumes_to_the_same_run(moment, tmp_path, monkeypatch):
+    """The window behind the grid rerun that failed once in 11 (issue 46): a kill between an epoch's
+    checkpoint files and its log row left a folder the resume refused ("its last checkpoint is gone") or
+    could not load (weights newer than their record). Each moment, then a resume: the same weights as an
+    uninterrupted run and one eval row per epoch."""
+    from safetensors.torch import load_file
+
+    from thinkjepa_train.config import TrainConfig
+    from thinkjepa_train.synthetic import write_synthetic_store
+    from thinkjepa_train.training import fit
+
+    syn = write_synthetic_store(tmp_path / "syn.zarr", n=24)
+    cfg = TrainConfig(store=str(syn), epochs=2, dim=32, depth=1, heads=2, log_every=1000, batch_size=8)
+    fit(cfg, tmp_path / "clean", progress=False, echo=lambda *a: None)
+    with monkeypatch.context() as m:
+        _kill_at(m, moment)
+        with pytest.raises(Killed):
+            fit(cfg, tmp_path / "cut", progress=False, echo=lambda *a: None)
+    done = fit(cfg, tmp_path / "cut", resume=True, progress=False, echo=lambda *a: None)
+    assert done.finished
+    a, b = load_file(tmp_path / "clean" / "last.safetensors"), load_file(tmp_path / "cut" / "last.safetensors")
+    for k in a:
+        if k.startswith(("model.", "optim.")):
+            assert torch.equal(a[k], b[k]), k
+    rows = [json.loads(line) for line in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows if r["kind"] == "eval"] == [0, 1]
+    assert not list((tmp_path / "cut").glob("*.prev.safetensors"))

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import torch
@@ -43,10 +44,13 @@ def save(run: Path, name: str, model: torch.nn.Module, optimizer: torch.optim.Op
                 tensors[f"optim.{pid}.{k}"] = torch.as_tensor(v).detach().cpu().contiguous()
         optim_meta = sd["param_groups"]
     tensors["rng.torch"] = torch.get_rng_state()
-    weights = run / f"{name}.safetensors"
+    weights, prev = run / f"{name}.safetensors", run / f"{name}.prev.safetensors"
+    if weights.is_file():  # kept until the new record is written: a kill in between leaves a consistent pair
+        os.replace(weights, prev)
     atomic_write(weights, serialize(tensors))
     doc = {"format": FORMAT, "version": VERSION, **meta, "optimizer_groups": optim_meta, "weights_sha256": sha256_file(weights)}
     atomic_write(run / f"{name}.json", json.dumps(json_safe(doc), indent=1, default=str, allow_nan=False) + "\n")
+    prev.unlink(missing_ok=True)
 
 
 def load_meta(run: Path, name: str) -> dict:
@@ -66,13 +70,22 @@ def load_meta(run: Path, name: str) -> dict:
     return doc
 
 
+def matching_weights(run: Path, name: str, doc: dict) -> Path | None:
+    """The weights file the record names by hash: `<name>.safetensors`, or, when a save was killed after
+    writing new weights but before their record, the previous weights it kept (`<name>.prev.safetensors`)."""
+    for path in (run / f"{name}.safetensors", run / f"{name}.prev.safetensors"):
+        if path.is_file() and sha256_file(path) == doc["weights_sha256"]:
+            return path
+    return None
+
+
 def load(run: Path, name: str, model: torch.nn.Module, optimizer: torch.optim.Optimizer | None = None,
          restore_rng: bool = False) -> dict:
     """Load weights (and optimizer state and RNG) into the given objects; returns the JSON metadata."""
     doc = load_meta(run, name)
-    weights = run / f"{name}.safetensors"
-    if not weights.is_file() or sha256_file(weights) != doc["weights_sha256"]:
-        raise UserError(f"{weights}: missing or does not match {name}.json (an interrupted save?); "
+    weights = matching_weights(run, name, doc)
+    if weights is None:
+        raise UserError(f"{run / (name + '.safetensors')}: missing or does not match {name}.json; "
                         "use the other checkpoint or retrain")
     tensors = load_file(str(weights))
     state = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}

@@ -247,11 +247,51 @@ def open_run_folder(out: Path, resume: bool) -> bool:
     again from step 0 would append a second run to its log."""
     if (out / "last.json").exists() and not resume:
         raise UserError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
-    if resume and not (out / "last.json").exists() and (logged_an_epoch(out) or (out / "best.json").exists()):
+    if resume:
+        repair_log(out / "metrics.jsonl")
+    if resume and not (out / "last.json").exists() and (logged_an_epoch(out) or (out / "best.json").exists()) \
+            and resume_point(out) != "best":
         raise UserError(f"--resume: {out} holds a run but its last checkpoint (last.json, last.safetensors) is gone, so "
                         "there is nothing to resume from; restore it, or start a new run in another --out")
     out.mkdir(parents=True, exist_ok=True)
-    return resume and (out / "last.json").exists()
+    return resume and resume_point(out) is not None
+
+
+def resume_point(out: Path) -> str | None:
+    """The checkpoint a resume restores: `last`; or `best` where a kill fell between an epoch's two saves
+    (best is saved first, with the same state, so a newer best than last is that epoch's state)."""
+    steps = {}
+    for name in ("last", "best"):
+        try:
+            steps[name] = int(json.loads((out / f"{name}.json").read_text())["step"])
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    if "best" in steps and steps["best"] > steps.get("last", -1):
+        return "best"
+    return "last" if "last" in steps else None
+
+
+def repair_log(path: Path) -> None:
+    """A metrics.jsonl whose last line a kill cut short loses that line (its row is written again by the
+    resumed run, or by log_epoch_row), so every line of the log stays one JSON object."""
+    try:
+        text = path.read_bytes()
+    except OSError:
+        return
+    if text and not text.endswith(b"\n"):
+        with open(path, "r+b") as f:
+            f.truncate(text.rfind(b"\n") + 1)
+
+
+def log_epoch_row(out: Path, log: "Log", state: "Progress") -> None:
+    """On resume: the eval row of the epoch the restored checkpoint evaluated, if a kill came between the
+    checkpoint and the log (the checkpoint is the commit; the log row follows it)."""
+    if not state.metrics:
+        return
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()] \
+        if (out / "metrics.jsonl").is_file() else []
+    if not any(r.get("kind") == "eval" and r.get("step") == state.step for r in rows):
+        log.write(step=state.step, epoch=state.epoch - 1, kind="eval", **state.metrics)
 
 
 def logged_an_epoch(out: Path) -> bool:
@@ -265,7 +305,7 @@ def logged_an_epoch(out: Path) -> bool:
 def check_resume(out: Path, cfg: TrainConfig, data: StoreData) -> None:
     """Before anything starts (trackers included): the run's last config against this one (all but
     RESUME_MAY_CHANGE and the precision auto resolves later) and the store against the run's."""
-    doc = checkpoint.load_meta(out, "last")
+    doc = checkpoint.load_meta(out, resume_point(out) or "last")
     check_unchanged(TrainConfig.from_dict(doc["config"]).to_dict(), cfg.to_dict(), skip={"precision"})
     if doc["store"]["build"] != data.fingerprint["build"]:
         raise UserError(f"--resume: {cfg.store} is not the store this run was trained on")
@@ -283,7 +323,7 @@ def restore_run(out: Path, model: WorldModel, opt, cfg: TrainConfig) -> Progress
     """Weights, optimizer and RNG from `last`; returns where the run stood. check_resume has compared
     the rest of the config and the store before anything started; the precision `auto` resolved to
     needs the built model, so it is compared here."""
-    doc = checkpoint.load(out, "last", model, opt, restore_rng=True)
+    doc = checkpoint.load(out, resume_point(out) or "last", model, opt, restore_rng=True)
     saved = TrainConfig.from_dict(doc["config"]).precision
     if saved != "auto":  # "auto": a run saved before precision was recorded resolved
         check_unchanged({"precision": saved}, {"precision": cfg.precision})
@@ -350,6 +390,8 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
             atomic_write(out / "config.json", json.dumps({"config": cfg.to_dict(), "layout": data.layout.to_dict(),
                                                           "task": task.name, "dims": model.dims}, indent=1) + "\n")
         log = Log(out / "metrics.jsonl", mirror.log_row)
+        if resume and rank == 0:
+            log_epoch_row(out, log, state)
         announce(echo if rank == 0 else None, cfg, data, model, len(train_ds), total, device)
 
         def save(name: str, at: Progress) -> None:
@@ -397,14 +439,14 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
                             torch.distributed.barrier()  # the checkpoint is written before any rank leaves
                         return FitResult(out, state.step, state.metrics, False)
                 state.epoch, state.batch_in_epoch = epoch + 1, 0
-                if rank == 0:
+                if rank == 0:  # the epoch's commit: best (if better), then last, then the log row (log_epoch_row)
                     state.metrics = evaluate(model, data, cfg.eval_split, device, cfg).row()
-                    log.write(step=state.step, epoch=epoch, kind="eval", **state.metrics)
                     value = task.selection_value(state.metrics)
                     if state.best is None or value > state.best:
                         state.best = value
                         save("best", state)
                     save("last", state)
+                    log.write(step=state.step, epoch=epoch, kind="eval", **state.metrics)
         if world > 1:
             torch.distributed.barrier()  # rank 0 evaluates and saves last; the others wait for it
         if rank == 0:
