@@ -63,3 +63,15 @@ def test_every_package_directory_is_in_the_wheel(wheel_names):
 def test_the_wheel_ships_no_tests_or_checkout_files(wheel_names):
     top = {n.split("/", 1)[0] for n in wheel_names}
     assert top <= {*PACKAGES, *(t for t in top if t.endswith(".dist-info"))}, sorted(top)
+
+
+def test_version_of_both_clis_is_the_installed_distributions(capsys):
+    from importlib.metadata import version
+
+    from conftest import run_main
+    from thinkjepa_cache.cli import main as cache_main
+    from thinkjepa_train.cli import main as train_main
+
+    for prog, main in (("thinkjepa-cache", cache_main), ("thinkjepa-train", train_main)):
+        code, out, _ = run_main(main, ["--version"], capsys)
+        assert code == 0 and out.strip() == f"{prog} {version('thinkjepa')}"

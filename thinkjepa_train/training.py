@@ -260,13 +260,17 @@ def open_run_folder(out: Path, resume: bool) -> bool:
 def resume_point(out: Path) -> str | None:
     """The checkpoint a resume restores: `last`; or `best` where a kill fell between an epoch's two saves
     (best is saved first, with the same state, so a newer best than last is that epoch's state)."""
-    steps = {}
+    steps: dict[str, int | None] = {}
     for name in ("last", "best"):
-        try:
-            steps[name] = int(json.loads((out / f"{name}.json").read_text())["step"])
-        except (OSError, ValueError, KeyError, TypeError):
-            continue
-    if "best" in steps and steps["best"] > steps.get("last", -1):
+        path = out / f"{name}.json"
+        if path.is_file():
+            try:
+                steps[name] = int(json.loads(path.read_text())["step"])
+            except (OSError, ValueError, KeyError, TypeError):  # damage (records are written atomically), not a kill
+                steps[name] = None
+    if "last" in steps and steps["last"] is None:
+        return "last"  # load_meta names the damaged record; never a silent fall back to best
+    if steps.get("best") is not None and steps["best"] > steps.get("last", -1):
         return "best"
     return "last" if "last" in steps else None
 
