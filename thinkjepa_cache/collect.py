@@ -77,6 +77,16 @@ def _first_line(e: BaseException) -> str:
     return text.splitlines()[0][:200] if text else "(no message)"
 
 
+def first_reset(env, env_id: str, seed: int) -> tuple:
+    """env.reset(seed=seed) as the first call after make_env: a renderer's start-up output kept off the
+    terminal, and whatever the env's reset raises one line naming it."""
+    try:
+        with quiet_fds():
+            return env.reset(seed=seed)
+    except Exception as e:  # noqa: BLE001  (the env's own reset)
+        raise UserError(f"--env {env_id}: reset(seed={seed}) raised {type(e).__name__}: {_first_line(e)}") from None
+
+
 def box_actions(env, env_id: str):
     """The env's action space if it is a bounded float Box (what the dataset stores and the planner
     searches); any other space is refused before anything is written."""
@@ -240,12 +250,7 @@ def collect(out: Path, opts: CollectOptions, progress: Callable[[int], None] = l
     env = make_env(opts.env, opts.env_kwargs)
     try:
         box_actions(env, opts.env)
-        try:
-            with quiet_fds():  # a renderer's first-frame start-up output
-                first = env.reset(seed=opts.seed)[0]
-        except Exception as e:  # noqa: BLE001  (the env's own reset)
-            raise UserError(f"--env {opts.env}: reset(seed={opts.seed}) raised {type(e).__name__}: {_first_line(e)}") from None
-        image_of(first, env)  # an env without pixels stops here, before anything is written
+        image_of(first_reset(env, opts.env, opts.seed)[0], env)  # an env without pixels stops here, before anything is written
         load_policy(opts.policy, env, opts.seed, opts.action_repeat, factory)  # a factory that fails does too
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(out / OPTIONS_FILE, json.dumps(asdict(opts), indent=2))

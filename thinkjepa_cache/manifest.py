@@ -19,6 +19,7 @@ import pyarrow.json as pajson
 import pyarrow.parquet as pq
 
 from .infra.errors import UserError
+from .infra.paths import resolve_within
 
 SPLITS = ("train", "val", "test")
 REQUIRED = ("sample_id", "split", "video")
@@ -86,8 +87,8 @@ def validate_rows(rows: list[dict], source: str, root: Path | None, extra_roots:
             for c in ("video", "annotation"):
                 if not row[c]:
                     continue
-                path = (root / row[c]).resolve()  # symlinks and '..' resolved: where the bytes really are
-                if not any(path.is_relative_to(r) for r in inside):
+                path, allowed = resolve_within(row[c], root, inside)
+                if not allowed:
                     raise UserError(f"{where} ({sid}): {c} path '{row[c]}' resolves to {path}, outside the dataset root "
                                     f"{root}; fix the manifest, or allow that folder with --extra-root")
                 if not path.is_file():

@@ -35,6 +35,7 @@ from .models.world import check_registered
 from .planning.experiment import check_plan_env, check_plan_options, plan_cell
 from .planning.options import BASELINES, PLAN_METRICS, PlanSpec
 from .planning.solvers import SOLVERS
+from .planning.worlds import check_horizon
 from .run import Run
 from .tasks import horizon_metrics, lower_is_better as task_lower_is_better, reported_metrics
 from .tracking import check_names as check_tracker_names, follow, last_step
@@ -318,18 +319,16 @@ def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | N
     Store.open(store)  # a missing or foreign store stops the grid here, not once per cell
     if grid.plan is not None:  # and so does a store a planner cannot observe with, or a run that cannot plan
 
-        data = StoreData(grid.config(grid.rows[0], grid.seeds[0], store, device))
+        datas = {row.name: StoreData(grid.config(row, grid.seeds[0], store, device)) for row in grid.rows}
+        data = datas[grid.rows[0].name]
         pipe = data.header.pipeline
         if pipe is None or pipe.dataset.adapter != "lerobot" or not (data.task.blockwise and data.layout.action_dim):
             raise UserError(f"{grid.file}: [plan] needs an action-conditioned rollout store built from a LeRobot dataset "
                             f"(e.g. `collect` then `build --dataset pusher`); {store} is not one")
         spec = PlanSpec(**grid.plan)
-        for row in grid.rows:  # each row's rollout block (a row may set future_steps), then the env itself
-            lay = StoreData(grid.config(row, grid.seeds[0], store, device)).layout
-            block = lay.future_steps * lay.frames_per_step
-            if any(s not in BASELINES for s in spec.solvers) and spec.horizon % block:
-                raise UserError(f"{grid.file}: plan.horizon {spec.horizon}: row {row.name!r}'s runs predict blocks of "
-                                f"{block} frames; give a multiple of it")
+        if any(s not in BASELINES for s in spec.solvers):  # each row's rollout block (a row may set future_steps)
+            for name, row_data in datas.items():
+                check_horizon(spec.horizon, row_data.layout, f"{grid.file}: row {name!r}: plan.horizon")
         check_plan_env(spec, f"{grid.file}: [plan]")
     if grid.by:  # and so does a column the store does not have
 

@@ -240,21 +240,20 @@ def is_run_folder(out: Path) -> bool:
     return False
 
 
-def open_run_folder(out: Path, resume: bool) -> bool:
-    """Make the run folder; True when there is a run in it to resume. A folder holding a run is refused
-    without --resume; --resume on a folder with no run yet starts it (a Slurm job's first start), but on a
-    run whose last checkpoint is gone (an epoch was evaluated, so one was saved) it is refused: starting
-    again from step 0 would append a second run to its log."""
+def open_run_folder(out: Path, resume: bool) -> str | None:
+    """Make the run folder; the checkpoint to resume from (resume_point) when there is a run in it to
+    resume, else None. A folder holding a run is refused without --resume; --resume on a folder with no
+    run yet starts it (a Slurm job's first start), but on a run whose last checkpoint is gone (an epoch was
+    evaluated, so one was saved) it is refused: starting again from step 0 would append a second run to
+    its log."""
     if (out / "last.json").exists() and not resume:
         raise UserError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
-    if resume:
-        repair_log(out / "metrics.jsonl")
-    if resume and not (out / "last.json").exists() and (logged_an_epoch(out) or (out / "best.json").exists()) \
-            and resume_point(out) != "best":
+    point = resume_point(out) if resume else None
+    if resume and point is None and (logged_an_epoch(out) or (out / "best.json").exists()):
         raise UserError(f"--resume: {out} holds a run but its last checkpoint (last.json, last.safetensors) is gone, so "
                         "there is nothing to resume from; restore it, or start a new run in another --out")
     out.mkdir(parents=True, exist_ok=True)
-    return resume and resume_point(out) is not None
+    return point
 
 
 def resume_point(out: Path) -> str | None:
@@ -275,25 +274,18 @@ def resume_point(out: Path) -> str | None:
     return "last" if "last" in steps else None
 
 
-def repair_log(path: Path) -> None:
-    """A metrics.jsonl whose last line a kill cut short loses that line (its row is written again by the
-    resumed run, or by log_epoch_row), so every line of the log stays one JSON object."""
-    try:
-        text = path.read_bytes()
-    except OSError:
-        return
+def reconcile_log(out: Path, log: "Log", state: "Progress") -> None:
+    """On an accepted resume, the log made to agree with the restored checkpoint (the commit; the log row
+    follows it): a last line a kill cut short is dropped, and the eval row of the epoch the checkpoint
+    evaluated is written if the kill came before it."""
+    path = out / "metrics.jsonl"
+    text = path.read_bytes() if path.is_file() else b""
     if text and not text.endswith(b"\n"):
         with open(path, "r+b") as f:
             f.truncate(text.rfind(b"\n") + 1)
-
-
-def log_epoch_row(out: Path, log: "Log", state: "Progress") -> None:
-    """On resume: the eval row of the epoch the restored checkpoint evaluated, if a kill came between the
-    checkpoint and the log (the checkpoint is the commit; the log row follows it)."""
     if not state.metrics:
         return
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()] \
-        if (out / "metrics.jsonl").is_file() else []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
     if not any(r.get("kind") == "eval" and r.get("step") == state.step for r in rows):
         log.write(step=state.step, epoch=state.epoch - 1, kind="eval", **state.metrics)
 
@@ -306,10 +298,11 @@ def logged_an_epoch(out: Path) -> bool:
         return False
 
 
-def check_resume(out: Path, cfg: TrainConfig, data: StoreData) -> None:
-    """Before anything starts (trackers included): the run's last config against this one (all but
-    RESUME_MAY_CHANGE and the precision auto resolves later) and the store against the run's."""
-    doc = checkpoint.load_meta(out, resume_point(out) or "last")
+def check_resume(out: Path, cfg: TrainConfig, data: StoreData, point: str = "last") -> None:
+    """Before anything starts (trackers included): the config of the checkpoint resumed from (`point`,
+    open_run_folder's) against this one (all but RESUME_MAY_CHANGE and the precision auto resolves later)
+    and the store against the run's."""
+    doc = checkpoint.load_meta(out, point)
     check_unchanged(TrainConfig.from_dict(doc["config"]).to_dict(), cfg.to_dict(), skip={"precision"})
     if doc["store"]["build"] != data.fingerprint["build"]:
         raise UserError(f"--resume: {cfg.store} is not the store this run was trained on")
@@ -323,11 +316,11 @@ def check_unchanged(saved: dict, now: dict, skip: set[str] = frozenset()) -> Non
                         f"{' ...' if len(diff) > 3 else ''}); only {', '.join(sorted(RESUME_MAY_CHANGE))} may change")
 
 
-def restore_run(out: Path, model: WorldModel, opt, cfg: TrainConfig) -> Progress:
-    """Weights, optimizer and RNG from `last`; returns where the run stood. check_resume has compared
-    the rest of the config and the store before anything started; the precision `auto` resolved to
-    needs the built model, so it is compared here."""
-    doc = checkpoint.load(out, resume_point(out) or "last", model, opt, restore_rng=True)
+def restore_run(out: Path, model: WorldModel, opt, cfg: TrainConfig, point: str = "last") -> Progress:
+    """Weights, optimizer and RNG from checkpoint `point` (resume_point's); returns where the run stood.
+    check_resume has compared the rest of the config and the store before anything started; the
+    precision `auto` resolved to needs the built model, so it is compared here."""
+    doc = checkpoint.load(out, point, model, opt, restore_rng=True)
     saved = TrainConfig.from_dict(doc["config"]).precision
     if saved != "auto":  # "auto": a run saved before precision was recorded resolved
         check_unchanged({"precision": saved}, {"precision": cfg.precision})
@@ -365,9 +358,10 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     device = pick_device(cfg.device, int(os.environ.get("LOCAL_RANK", 0)))
     data = data if data is not None else StoreData(cfg)
     task = data.task
-    resume = open_run_folder(out, resume)
+    point = open_run_folder(out, resume)
+    resume = point is not None
     if resume:
-        check_resume(out, cfg, data)  # a refused resume starts no tracker and writes nothing
+        check_resume(out, cfg, data, point)  # a refused resume starts no tracker and writes nothing
     names = (recorded_trackers(out) if resume else []) if trackers is None else trackers
     mirror = start_trackers(out, names, tracker_label or out.name, cfg.to_dict()) if rank == 0 else Trackers(out, [])
     try:
@@ -387,7 +381,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
         per_epoch = sum(stepped for _, stepped in plan)  # optimiser steps
         total = per_epoch * cfg.epochs
         scaler = torch.amp.GradScaler("cuda") if cfg.precision == "fp16" else None
-        state = restore_run(out, model, opt, cfg) if resume else Progress()
+        state = restore_run(out, model, opt, cfg, point) if resume else Progress()
         if resume and rank == 0:
             echo(f"resumed at step {state.step} (epoch {state.epoch}, batch {state.batch_in_epoch})")
         if not resume and rank == 0:
@@ -395,7 +389,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
                                                           "task": task.name, "dims": model.dims}, indent=1) + "\n")
         log = Log(out / "metrics.jsonl", mirror.log_row)
         if resume and rank == 0:
-            log_epoch_row(out, log, state)
+            reconcile_log(out, log, state)
         announce(echo if rank == 0 else None, cfg, data, model, len(train_ds), total, device)
 
         def save(name: str, at: Progress) -> None:
@@ -443,7 +437,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
                             torch.distributed.barrier()  # the checkpoint is written before any rank leaves
                         return FitResult(out, state.step, state.metrics, False)
                 state.epoch, state.batch_in_epoch = epoch + 1, 0
-                if rank == 0:  # the epoch's commit: best (if better), then last, then the log row (log_epoch_row)
+                if rank == 0:  # the epoch's commit: best (if better), then last, then the log row (reconcile_log)
                     state.metrics = evaluate(model, data, cfg.eval_split, device, cfg).row()
                     value = task.selection_value(state.metrics)
                     if state.best is None or value > state.best:

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ..infra.errors import UserError
+from ..infra.paths import resolve_within
 from ..pipeline import Pipeline
 from ..sampling import SampledClip
 from ..store.schema import TargetSpec
@@ -20,10 +21,9 @@ from ..video import probe, read_frames
 def confined(root: Path, rel: str, what: str) -> str:
     """`rel` (a path a dataset's own metadata names) if it resolves, symlinks and '..' followed, to a place
     inside `root`; else one line naming who named it. A downloaded dataset is untrusted input, like a manifest."""
-    base = Path(root).resolve()
-    path = (base / rel).resolve()
-    if not path.is_relative_to(base):
-        raise UserError(f"{what}: path '{rel}' resolves to {path}, outside the dataset root {base}; "
+    path, allowed = resolve_within(rel, root, [root])
+    if not allowed:
+        raise UserError(f"{what}: path '{rel}' resolves to {path}, outside the dataset root {Path(root).resolve()}; "
                         "a dataset's files must lie inside its root")
     return rel
 

@@ -15,6 +15,7 @@ import math
 
 import gymnasium as gym
 import numpy as np
+
 from ..infra.quiet import quiet_fds
 
 with quiet_fds():  # pybullet prints its build time to stdout on import

@@ -15,7 +15,7 @@ DEBUG_ENV = "THINKJEPA_DEBUG"  # set by the CLIs' --debug (errors.run_cli)
 @contextlib.contextmanager
 def quiet_fds():
     """Within the block, file descriptors 1 and 2 (C-level stdout and stderr, and Python's) go to a
-    scratch file that is dropped afterwards, or copied to stderr under --debug."""
+    scratch file that is dropped afterwards; under --debug nothing is redirected."""
     if os.environ.get(DEBUG_ENV):
         yield
         return

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from ..infra.quiet import quiet_fds
 
 with quiet_fds():  # pybullet prints its build time to stdout on import

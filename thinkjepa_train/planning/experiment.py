@@ -10,10 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from thinkjepa_cache.collect import box_actions, image_of, make_env, parse_env_kwargs
+from thinkjepa_cache.collect import box_actions, first_reset, image_of, make_env, parse_env_kwargs
 from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.infra.jsonio import atomic_write
-from thinkjepa_cache.infra.quiet import quiet_fds
 from thinkjepa_cache.video import write_mp4
 
 from .. import tracking
@@ -45,16 +44,15 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
     """Seeded episodes (seed, seed+1, ...) in closed loop; writes plan.json, latent-cost.png and one mp4
     per episode (the observation beside the goal, and the observed latent beside the predicted one) under
     `out` when given."""
-    obs, info = env.reset(seed=seed)
-    image_of(obs, env)  # an env without pixels: one line, before any work
+    if out is not None:
+        check_plan_out(out)  # its old videos are removed below: only in a folder plan wrote
+    check_plannable(env, env.spec.id if env.spec else str(env), seed)  # Box actions, pixels, a goal image
     planner = None
     if world is not None:
         world.check_env(env)
         world.check_horizon(opts.horizon)
         planner = Planner(world, get_solver(solver_name, opts), env.action_space.low, env.action_space.high,
                           execute=execute, seed=seed)
-    if "goal_image" not in info:
-        raise UserError(f"{env.spec.id if env.spec else env}: reset() gives no info['goal_image'] to plan toward")
     if getattr(world, "latent", False):
         world.record = True  # the latent trace: the closed-loop prediction error and the videos' latent panels
     records: list[EpisodeRecord] = []
@@ -178,19 +176,14 @@ def cost_plot(records: list[EpisodeRecord], path: Path) -> None:
 def check_plan_options(spec: PlanSpec, where: str) -> None:
     """Every [plan] number and the solvers' options checked as `plan` checks its flags (a grid must not
     find them wrong after its cells have trained); the env itself is checked by check_plan_env."""
-    flag = lambda k: f"plan.{k.replace('-', '_')}"  # noqa: E731
     try:
-        check_loop(spec.episodes, spec.max_steps, spec.execute, spec.horizon, spec.seed, flag)
+        check_loop(spec.episodes, spec.max_steps, spec.execute, spec.horizon, spec.seed)
         for solver in spec.solvers:
             if solver not in BASELINES:
                 get_solver(solver, spec.solver_options())
-        kwargs = json.loads(spec.env_kwargs)
-    except UserError as e:
-        raise UserError(f"{where}: {str(e).replace('--', 'plan.')}") from None
-    except ValueError as e:
-        raise UserError(f"{where}: plan.env_kwargs is not JSON ({e})") from None
-    if not isinstance(kwargs, dict):
-        raise UserError(f"{where}: plan.env_kwargs must be a JSON object, e.g. '{{\"size\": 64}}'")
+        parse_env_kwargs(spec.env_kwargs)
+    except UserError as e:  # plan's flags named as the grid's keys: --max-steps -> plan.max_steps
+        raise UserError(f"{where}: " + re.sub(r"--([a-z-]+)", lambda m: "plan." + m[1].replace("-", "_"), str(e))) from None
 
 
 def check_plan_env(spec: PlanSpec, where: str) -> None:
@@ -210,11 +203,7 @@ def check_plannable(env, env_id: str, seed: int) -> None:
     """What the loop needs of an env (docs/planning.md, "An env to plan in"): Box actions, pixels, and a
     goal image in reset's info."""
     box_actions(env, env_id)
-    try:
-        with quiet_fds():  # a renderer's first-frame start-up output
-            obs, info = env.reset(seed=seed)
-    except Exception as e:  # noqa: BLE001  (the env's own reset)
-        raise UserError(f"--env {env_id}: reset(seed={seed}) raised {type(e).__name__}: {e}") from None
+    obs, info = first_reset(env, env_id, seed)
     image_of(obs, env)
     if "goal_image" not in info:
         raise UserError(f"--env {env_id}: reset() gives no info['goal_image'] to plan toward")

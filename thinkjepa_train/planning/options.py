@@ -48,12 +48,11 @@ class PlanSpec:
         return SolverOptions(horizon=self.horizon, samples=self.samples, iterations=self.iterations, elites=self.elites)
 
 
-def check_loop(episodes: int, max_steps: int, execute: int, horizon: int, seed: int, flag=lambda k: f"--{k}") -> None:
+def check_loop(episodes: int, max_steps: int, execute: int, horizon: int, seed: int) -> None:
     """The closed loop's numbers, as `plan` and a grid's [plan] both need them, before any work."""
     if episodes < 1 or max_steps < 1:
-        raise UserError(f"{flag('episodes')} and {flag('max-steps')} must be >= 1, got {episodes} and {max_steps}")
+        raise UserError(f"--episodes and --max-steps must be >= 1, got {episodes} and {max_steps}")
     if not 1 <= execute <= horizon:
-        raise UserError(f"{flag('execute')} must be in 1..{flag('horizon')} ({horizon}), got {execute}")
+        raise UserError(f"--execute must be in 1..--horizon ({horizon}), got {execute}")
     if seed < 0:
-        raise UserError(f"{flag('seed')} must be >= 0, got {seed}")
-
+        raise UserError(f"--seed must be >= 0, got {seed}")

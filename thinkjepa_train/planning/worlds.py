@@ -38,6 +38,13 @@ def l2_cost(pred: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
 COSTS = {"l1": l1_cost, "l2": l2_cost}
 
 
+def check_horizon(horizon: int, layout, flag: str = "--horizon") -> None:
+    """A planned horizon is whole rollout blocks of the run's layout (future_steps x frames_per_step frames)."""
+    block = layout.future_steps * layout.frames_per_step
+    if horizon % block:
+        raise UserError(f"{flag} {horizon}: the run predicts blocks of {block} frames; give a multiple of it")
+
+
 class LatentWorld:
     """A trained rollout run: the observed block and the goal encoded by stage one's encoders (the run's
     store's protocol), candidates rolled out by the predictor, scored by latent distance to the goal."""
@@ -82,9 +89,7 @@ class LatentWorld:
                             f"({self.run.path}); plan in the env the run's data came from")
 
     def check_horizon(self, horizon: int) -> None:
-        if horizon % (self.tf * self.f):
-            raise UserError(f"--horizon {horizon}: the run predicts blocks of {self.tf * self.f} frames; "
-                            "give a multiple of it")
+        check_horizon(horizon, self.run.data.layout)
 
     def _encode(self, clips: list[np.ndarray], actions: list[np.ndarray], vlm_from: list[int] | None = None) -> list[dict]:
         """Items of clips encoded as one store; `vlm_from[k]`: the clip whose VLM features item k reads."""
