@@ -34,11 +34,11 @@ def bench_models(root: Path) -> tuple[Path, Path]:
 
 def measure(per_scenario: int = 2, keep: Path | None = None, rounds: int = 2, device: str = "cpu") -> dict:
     """Models-only and build clips/s on the same simulated clips; `keep` copies the built store there."""
-    from thinkjepa_cache.build import Models, auto_decode_workers, encode_batch, run_build
+    from thinkjepa_cache.build.builder import Models, auto_decode_workers, encode_batch, run_build
     from thinkjepa_cache.datasets import resolve_pipeline
-    from thinkjepa_cache.decode import prepare_sample
+    from thinkjepa_cache.build.decode import prepare_sample
     from thinkjepa_cache.encoders.resolve import ModelChoice
-    from thinkjepa_cache.manifest import load_rows
+    from thinkjepa_cache.datasets.manifest import load_rows
     from thinkjepa_cache.simulate.dataset import SimOptions, simulate_dataset
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -1,6 +1,6 @@
 """Which guidance parameterisation opens at the default settings: the measurement behind the default.
 
-Builds the cue dataset (thinkjepa_cache.simulate.cue: the label is visible only in frames the VLM
+Builds the cue dataset (thinkjepa_cache.datasets.cue: the label is visible only in frames the VLM
 samples) with the tiny models, trains each variant for the default length (20 epochs, lr 1e-4,
 warmup + cosine) and prints, per variant, held-out accuracy and AUC with the run's own VLM features,
 the AUC with the VLM features permuted across samples, and the last block's guidance ratio
@@ -32,11 +32,11 @@ VARIANTS = {  # name -> fit options
 def build_cue_store(tmp: Path, trials: int) -> Path:
     import torch
 
-    from thinkjepa_cache.build import Models, run_build
+    from thinkjepa_cache.build.builder import Models, run_build
     from thinkjepa_cache.datasets import resolve_pipeline
     from thinkjepa_cache.encoders.resolve import resolve_models
-    from thinkjepa_cache.manifest import load_rows
-    from thinkjepa_cache.simulate.cue import write_cue_dataset
+    from thinkjepa_cache.datasets.manifest import load_rows
+    from thinkjepa_cache.datasets.cue import write_cue_dataset
 
     pipe = resolve_pipeline("physion-sim")
     write_cue_dataset(tmp / "data", pipe.sampling, trials=trials)
@@ -48,10 +48,10 @@ def build_cue_store(tmp: Path, trials: int) -> Path:
 def run_variant(store: Path, out: Path, seed: int, **options) -> dict:
     import torch
 
-    from thinkjepa_train.config import TrainConfig
-    from thinkjepa_train.evaluation import evaluate, guidance_gain
-    from thinkjepa_train.run import Run
-    from thinkjepa_train.training import fit
+    from thinkjepa_train.config.settings import TrainConfig
+    from thinkjepa_train.training.evaluate import evaluate, guidance_gain
+    from thinkjepa_train.run.trained import Run
+    from thinkjepa_train.training.fit import fit
 
     cfg = TrainConfig(store=str(store), seed=seed, select="last", **options)
     fit(cfg, out, progress=False, echo=lambda *a: None)

@@ -2,7 +2,7 @@
 the VLM switched off (goal >= 0.9), the token-reading path a v1 store forced, bytes per sample with and
 without tokens, what compressing the bf16 features buys, and an estimate of what one H100 consumes.
 
-The stores are synthetic but in the real format (thinkjepa_train.synthetic, from the store schema):
+The stores are synthetic but in the real format (thinkjepa_train.data.synthetic, from the store schema):
 V-JEPA 16+16 steps x 256 patches x 1024, VLM 8 layers x 1536 prefill tokens (+ 15 thinking tokens) x
 2048, bf16. Each figure is measured in this one run; rates are the median of alternating passes.
 """
@@ -23,8 +23,8 @@ PAPER = dict(past_steps=16, future_steps=16, grid=16, dim=1024, vlm_dim=2048, la
 
 def loader_rate(store: str, rounds: int, **cfg) -> float:
     """Samples/s of one loader process (the DataLoader in the main process) over the train split."""
-    from thinkjepa_train.config import TrainConfig
-    from thinkjepa_train.data import StoreData, make_loader
+    from thinkjepa_train.config.settings import TrainConfig
+    from thinkjepa_train.data.samples import StoreData, make_loader
 
     tc = TrainConfig(store=store, batch_size=4, workers=0, dim=384, depth=12, heads=6, **cfg)
     data = StoreData(tc)
@@ -49,9 +49,9 @@ def stored_bytes(store: str, names=None) -> int:
 def h100_estimate() -> dict:
     """Training FLOPs per sample of the paper predictor (384/12/6, FiLM, 8192 tokens) counted from its
     parameters and attention, over an assumed 40% of the H100's 989 TFLOP/s dense bf16 peak."""
-    from thinkjepa_train.config import TrainConfig
-    from thinkjepa_train.layout import Layout
-    from thinkjepa_train.models.world import WorldModel
+    from thinkjepa_train.config.settings import TrainConfig
+    from thinkjepa_train.config.layout import Layout
+    from thinkjepa_train.world.model import WorldModel
 
     lay = Layout(16, 16, 16, 256, (16, 16), 1024, 2, PAPER["layers"], 2048, 1536, 15)
     model = WorldModel(TrainConfig(dim=384, depth=12, heads=6), lay, "contact")
@@ -69,7 +69,7 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=16, help="samples per store (the train split is 60%%)")
     ap.add_argument("--rounds", type=int, default=3)
     a = ap.parse_args()
-    from thinkjepa_train.synthetic import write_synthetic_store
+    from thinkjepa_train.data.synthetic import write_synthetic_store
 
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()

@@ -4,7 +4,7 @@ refactor that should change nothing can be shown to change nothing, bit for bit.
     python benchmarks/parity.py --out parity.json                    # record (e.g. before a refactor)
     python benchmarks/parity.py --out after.json --compare parity.json  # record again and compare
 
-Each configuration is fitted from a synthetic store in the real stage-one format (thinkjepa_train.synthetic)
+Each configuration is fitted from a synthetic store in the real stage-one format (thinkjepa_train.data.synthetic)
 through the CLI itself (in process), then evaluated, predicted and rolled out where the task has it. What is
 hashed: every checkpoint tensor (best and last), every number in eval/rollout JSON (wall times left out),
 the predictions' Parquet columns. Prints one line per configuration and, with --compare, the count that
@@ -108,7 +108,7 @@ def main() -> None:
     ap.add_argument("--only", nargs="*", help="configuration names (default: all)")
     a = ap.parse_args()
     torch.set_num_threads(1)
-    from thinkjepa_train.synthetic import write_synthetic_store
+    from thinkjepa_train.data.synthetic import write_synthetic_store
 
     result = {}
     with tempfile.TemporaryDirectory(prefix="thinkjepa-parity-") as tmp:

@@ -37,9 +37,9 @@ def make_demo_run(folder: Path, device: str = "cpu") -> Path:
 
 
 def measure(run_dir: Path, models: str | None, device: str, echo=print) -> dict:
-    from thinkjepa_cache.collect import make_env
+    from thinkjepa_cache.envs.collect import make_env
     from thinkjepa_train.api import load_run
-    from thinkjepa_train.compute import to_device
+    from thinkjepa_train.training.compute import to_device
     from thinkjepa_train.planning.options import SolverOptions
     from thinkjepa_train.planning.solvers import get_solver
     from thinkjepa_train.planning.worlds import LatentWorld

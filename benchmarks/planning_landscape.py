@@ -35,7 +35,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--steps", type=int, default=30)
     args = ap.parse_args()
-    from thinkjepa_cache.collect import make_env
+    from thinkjepa_cache.envs.collect import make_env
     from thinkjepa_cache.encoders.tiny import make_tiny_models
     from thinkjepa_cache.encoders.vjepa import VJEPAEncoder
 

@@ -200,9 +200,9 @@ def release_forward(rt, args, predictor, head, store, rows, folder: Path, fps: i
 def ours(run: Path, rows: np.ndarray, fps: int):
     """Our imported run's predicted latents (in the release's frames view) and camera-frame joints, read
     through the trainer's own data path."""
-    from thinkjepa_train.compute import to_device
-    from thinkjepa_train.data import make_loader
-    from thinkjepa_train.run import Run
+    from thinkjepa_train.training.compute import to_device
+    from thinkjepa_train.data.samples import make_loader
+    from thinkjepa_train.run.trained import Run
 
     r = Run.open(run)
     model, data, cfg = r.model, r.data, r.config
@@ -223,7 +223,7 @@ def main() -> None:
         sys.exit("set RELEASE_DIR to a checkout of the release (GGQQWang/ThinkJEPA): it needs cache_train/thinker_train.py")
     rt = release_modules(Path(root))
     from thinkjepa_cache.store import Store
-    from thinkjepa_train.synthetic import write_synthetic_store
+    from thinkjepa_train.data.synthetic import write_synthetic_store
 
     tmp = Path(tempfile.mkdtemp(prefix="release-side-by-side-"))
     store_path = write_synthetic_store(tmp / "store.zarr", n=10, past_steps=8, future_steps=8, grid=2, dim=D, vlm_dim=DC,

@@ -27,7 +27,7 @@ def decode_vs_pyav(tmp: Path) -> dict:
     """All frames of a 150-frame 256x256 h264 clip (Physion-like length): our reader vs a bare PyAV loop."""
     import av
 
-    from thinkjepa_cache.video import read_frames, write_mp4
+    from thinkjepa_cache.formats.video import read_frames, write_mp4
 
     rng = np.random.default_rng(0)
     base = rng.integers(0, 255, (1, 256, 256, 3), dtype=np.uint8)

@@ -4,7 +4,7 @@ and the step time of each attention form (causal by key prefixes, the dense-mask
 the paper predictor on 8+8 steps x 256 patches, alternating rounds, median: the ratio is measured in
 one run.
 
-The store is synthetic but in the real format (thinkjepa_train.synthetic), with V-JEPA L-size latents
+The store is synthetic but in the real format (thinkjepa_train.data.synthetic), with V-JEPA L-size latents
 and Qwen3-VL 2B-width states, so reading and decoding it costs what a real store costs per sample.
 """
 
@@ -19,9 +19,9 @@ import torch
 
 
 def train_steps(model, opt, batches, cfg, device=torch.device("cpu")) -> float:
-    """Samples/s of one pass of the trainer's own optimiser step (thinkjepa_train.training.train_step:
+    """Samples/s of one pass of the trainer's own optimiser step (thinkjepa_train.training.fit.train_step:
     forward, loss, finiteness check, backward, clipping, step) over `batches`."""
-    from thinkjepa_train.training import train_step
+    from thinkjepa_train.training.fit import train_step
 
     t0 = time.perf_counter()
     n = 0
@@ -34,12 +34,12 @@ def train_steps(model, opt, batches, cfg, device=torch.device("cpu")) -> float:
 
 
 def measure(samples: int = 48, workers: int = 1, rounds: int = 3, paper_steps: int = 1, device: str = "cpu") -> dict:
-    from thinkjepa_train.compute import to_device
+    from thinkjepa_train.training.compute import to_device
 
-    from thinkjepa_train.config import TrainConfig
-    from thinkjepa_train.data import StoreData, make_loader
-    from thinkjepa_train.synthetic import write_synthetic_store
-    from thinkjepa_train.training import build_model, make_optimizer
+    from thinkjepa_train.config.settings import TrainConfig
+    from thinkjepa_train.data.samples import StoreData, make_loader
+    from thinkjepa_train.data.synthetic import write_synthetic_store
+    from thinkjepa_train.training.fit import build_model, make_optimizer
 
     with tempfile.TemporaryDirectory() as tmp:
         store = write_synthetic_store(Path(tmp) / "bench.zarr", n=samples, past_steps=4, future_steps=4, grid=8,
@@ -64,8 +64,8 @@ def measure(samples: int = 48, workers: int = 1, rounds: int = 3, paper_steps: i
                   "train_samples": len(ds), "workers": workers, "rounds": rounds}
 
         paper = TrainConfig(dim=384, depth=12, heads=6)
-        from thinkjepa_train.layout import Layout
-        from thinkjepa_train.models.world import WorldModel
+        from thinkjepa_train.config.layout import Layout
+        from thinkjepa_train.world.model import WorldModel
 
         lay = Layout(16, 16, 16, 256, (16, 16), 1024, 2, (0, 4, 8, 12, 16, 20, 24, 27), 2048, 1536, 16)
         torch.manual_seed(0)
@@ -90,10 +90,10 @@ def attention_step_times(batch: int, rounds: int = 5, device: str = "cpu", forms
     being (attention, precision, FlexAttention on CUDA or key prefixes); one model, the form switched
     between alternating rounds so drift hits every form alike. "causal-mask/fp32" is the step before
     issue 24 (the dense mask, float32): the baseline of every ratio."""
-    from thinkjepa_train.config import TrainConfig
-    from thinkjepa_train.layout import Layout
-    from thinkjepa_train.models.world import WorldModel
-    from thinkjepa_train.training import make_optimizer, train_step
+    from thinkjepa_train.config.settings import TrainConfig
+    from thinkjepa_train.config.layout import Layout
+    from thinkjepa_train.world.model import WorldModel
+    from thinkjepa_train.training.fit import make_optimizer, train_step
 
     dev = torch.device(device)
     cfg = TrainConfig(dim=384, depth=12, heads=6)
@@ -123,9 +123,9 @@ def attention_step_times(batch: int, rounds: int = 5, device: str = "cpu", forms
 def compile_step_times(batch: int = 1, rounds: int = 3, device: str = "cpu") -> dict[str, float]:
     """Median seconds per step of the paper predictor eager and under --compile (torch.compile of the
     predictor), causal attention, float32, and the first compiled step (compilation included)."""
-    from thinkjepa_train.config import TrainConfig
-    from thinkjepa_train.layout import Layout
-    from thinkjepa_train.training import build_model, make_optimizer, train_step
+    from thinkjepa_train.config.settings import TrainConfig
+    from thinkjepa_train.config.layout import Layout
+    from thinkjepa_train.training.fit import build_model, make_optimizer, train_step
 
     dev = torch.device(device)
     lay = Layout(8, 8, 8, 256, (16, 16), 1024, 2, (0, 4, 8, 12, 16, 20, 24, 27), 2048, 1536, 16)
@@ -169,8 +169,8 @@ def main() -> None:
     print(f"store-fed / in-memory = {m['ratio']:.3f}  (goal >= 0.9)")
     print(f"paper predictor config (384/12/6, film, 8192 tokens, batch 1): {m['paper_steps_per_s']:.3f} train steps/s "
           f"on {m['threads']} CPU threads ({m['paper_params'] / 1e6:.1f}M parameters)")
-    from thinkjepa_train.compute import precision
-    from thinkjepa_train.config import TrainConfig
+    from thinkjepa_train.training.compute import precision
+    from thinkjepa_train.config.settings import TrainConfig
 
     default = "causal/" + precision(TrainConfig(), torch.device("cpu"), width=384)
     for batch in [int(x) for x in a.attention_batches.split(",") if x]:

@@ -126,14 +126,14 @@ def pipe():
 def tiny_models(pipe):
     import torch
 
-    from thinkjepa_cache.build import Models
+    from thinkjepa_cache.build.builder import Models
     from thinkjepa_cache.encoders.resolve import resolve_models
 
     return Models(resolve_models(pipe, "tiny"), pipe, torch.device("cpu"), torch.float32)
 
 
 def sim_rows(root, pipe):
-    from thinkjepa_cache.manifest import load_rows
+    from thinkjepa_cache.datasets.manifest import load_rows
 
     return load_rows(pipe, root, None)[1]
 
@@ -141,7 +141,7 @@ def sim_rows(root, pipe):
 @pytest.fixture(scope="session")
 def sim_store(sim_root, pipe, tiny_models, tmp_path_factory):
     """The simulated dataset built once with the tiny models."""
-    from thinkjepa_cache.build import run_build
+    from thinkjepa_cache.build.builder import run_build
 
     path = tmp_path_factory.mktemp("store") / "cache.zarr"
     res = run_build(pipe, sim_rows(sim_root, pipe), sim_root, path, tiny_models, decode_workers=0)

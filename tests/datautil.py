@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 
 from thinkjepa_cache.datasets.egodex import JOINTS
-from thinkjepa_cache.video import write_mp4
+from thinkjepa_cache.formats.video import write_mp4
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL_VLM = {"max_new_tokens = 16": "max_new_tokens = 4", "frame_size = 256": "frame_size = 64",

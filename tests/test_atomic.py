@@ -25,7 +25,7 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
 
 
 def test_a_matplotlib_figure_lands_whole(tmp_path):
-    from thinkjepa_train.plots import pyplot
+    from thinkjepa_train.viz.plots import pyplot
 
     plt = pyplot()
     fig = plt.figure()

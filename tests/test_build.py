@@ -19,13 +19,13 @@ import zarr
 from conftest import sim_rows
 from storeutil import assert_same as _assert_same_arrays
 from storeutil import contents as _arrays
-from thinkjepa_cache.build import Models, run_build
+from thinkjepa_cache.build.builder import Models, run_build
 from thinkjepa_cache.encoders.resolve import resolve_models
-from thinkjepa_cache.inspection import verify_store
-from thinkjepa_cache.pipeline import load_pipeline_file
-from thinkjepa_cache.preprocess import qwen_patchify, smart_resize, vjepa_pixels
+from thinkjepa_cache.tools.inspection import verify_store
+from thinkjepa_cache.formats.pipeline import load_pipeline_file
+from thinkjepa_cache.formats.preprocess import qwen_patchify, smart_resize, vjepa_pixels
 from thinkjepa_cache.store import Store, dask_array
-from thinkjepa_cache.video import read_frames, write_mp4
+from thinkjepa_cache.formats.video import read_frames, write_mp4
 
 pytestmark = pytest.mark.integration
 
@@ -192,7 +192,7 @@ def test_full_video_processor_parity_where_torchvision_works():
     pytest.importorskip("torchvision", reason="transformers' video processors need a working torchvision")
     from transformers import Qwen3VLVideoProcessor
 
-    from thinkjepa_cache.preprocess import qwen_pixels
+    from thinkjepa_cache.formats.preprocess import qwen_pixels
 
     frames = torch.randint(0, 256, (1, 8, 64, 64, 3), dtype=torch.uint8)
     proc = Qwen3VLVideoProcessor(size={"shortest_edge": 4096, "longest_edge": 25165824}, do_sample_frames=False)
@@ -333,7 +333,7 @@ def test_vision_tokens_and_deepstack_features_when_kept(sim_root, sim_store, pip
     model's own get_video_features for the same frames, and nothing else in the store changes."""
     import dataclasses
 
-    from thinkjepa_cache.preprocess import qwen_pixels
+    from thinkjepa_cache.formats.preprocess import qwen_pixels
 
     keep = dataclasses.replace(pipe, vlm=dataclasses.replace(pipe.vlm, keep_vision=True))
     models = Models(resolve_models(keep, "tiny"), keep, torch.device("cpu"), torch.float32)
@@ -358,9 +358,9 @@ def test_vision_tokens_and_deepstack_features_when_kept(sim_root, sim_store, pip
     np.testing.assert_array_equal(st.read("vlm/deepstack", 0), bf16(torch.stack(levels)))
     # direct visual conditioning trains from those tokens (film over their mean, xattn over the tokens)
     from thinkjepa_cache.infra.errors import UserError
-    from thinkjepa_train.config import TrainConfig
-    from thinkjepa_train.data import StoreData
-    from thinkjepa_train.training import fit
+    from thinkjepa_train.config.settings import TrainConfig
+    from thinkjepa_train.data.samples import StoreData
+    from thinkjepa_train.training.fit import fit
 
     for cond in ("film", "xattn"):
         cfg = TrainConfig(store=str(store), sources=["vision"], conditioning=cond, epochs=1, eval_split="all",

@@ -12,7 +12,7 @@ import torch
 from safetensors.torch import load_file
 
 from conftest import run_main
-from thinkjepa_train.synthetic import write_synthetic_store
+from thinkjepa_train.data.synthetic import write_synthetic_store
 
 pytestmark = [pytest.mark.integration, pytest.mark.lowest]  # version-sensitive APIs: CI runs these on the oldest versions too
 

@@ -15,7 +15,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from thinkjepa_cache.collect import CollectOptions, collect
+from thinkjepa_cache.envs.collect import CollectOptions, collect
 from thinkjepa_cache.datasets.lerobot import LeRobotMeta
 
 pytestmark = pytest.mark.integration

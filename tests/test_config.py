@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from thinkjepa_cache.infra.errors import UserError
-from thinkjepa_train.config import SECTIONS, TrainConfig
+from thinkjepa_train.config.settings import SECTIONS, TrainConfig
 from thinkjepa_train.models.guidance import (BlockGuidance, GuidanceForm, Signature, block_level, check_conditioning,
                                              conditioning_names, register)
-from thinkjepa_train.models.world import WorldModel, check_registered
+from thinkjepa_train.world.model import WorldModel, check_registered
 from trainutil import SMALL, batch_for, layout
 
 pytestmark = pytest.mark.unit
@@ -53,7 +53,7 @@ def test_a_run_config_json_loads_flat_or_sectioned(tmp_path):
 
 def test_the_shipped_profiles_are_sectioned():
     from thinkjepa_cache.infra.toml_check import read_toml
-    from thinkjepa_train.config import resolve_profile
+    from thinkjepa_train.config.settings import resolve_profile
 
     for name in ("release-v1", "release-v2"):
         raw = read_toml(resolve_profile(name))

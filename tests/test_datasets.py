@@ -17,7 +17,7 @@ import pytest
 
 from thinkjepa_cache.datasets.egodex import JOINTS
 from thinkjepa_cache.datasets.egoexo4d import MAP
-from thinkjepa_cache.datasets.tfrecord import masked_crc, parse_example, read_record, record_offsets
+from thinkjepa_cache.formats.tfrecord import masked_crc, parse_example, read_record, record_offsets
 from thinkjepa_cache.infra.errors import SampleError
 from thinkjepa_cache.store import Store
 
@@ -71,7 +71,7 @@ def test_egodex_targets_joint_order_world_frame_and_failures(tmp_path, cache_cli
         np.testing.assert_array_equal(cam[:, 0, 3], st.read("frames/past", i))  # observed frames' poses only
     assert st.read("targets/trajectory", 0).shape == (16, 52, 3)
     assert JOINTS[0] == "rightLittleFingerMetacarpal" and JOINTS[25] == "rightForearm" and JOINTS[51] == "leftForearm"
-    from thinkjepa_cache.manifest import read_manifest
+    from thinkjepa_cache.datasets.manifest import read_manifest
 
     rows = read_manifest(root / "manifest.parquet", root)
     by_task = {}
@@ -264,7 +264,7 @@ def test_bair_frames_actions_and_broken_records(tmp_path, cache_cli):
 def test_bair_frames_reach_the_encoder_as_stored(tmp_path):
     """The decoded image_aux1 frames are the raw bytes of the record, each fed twice to V-JEPA."""
     from thinkjepa_cache.datasets import resolve_pipeline
-    from thinkjepa_cache.decode import prepare_sample
+    from thinkjepa_cache.build.decode import prepare_sample
 
     base = tmp_path / "softmotion30_44k" / "train"
     base.mkdir(parents=True)
@@ -285,9 +285,9 @@ def test_bair_rollout_blocks_never_see_later_blocks(tmp_path):
 
     import torch
 
-    from thinkjepa_cache.build import Models, encode_batch
+    from thinkjepa_cache.build.builder import Models, encode_batch
     from thinkjepa_cache.datasets import resolve_pipeline
-    from thinkjepa_cache.decode import prepare_sample
+    from thinkjepa_cache.build.decode import prepare_sample
     from thinkjepa_cache.encoders.resolve import resolve_models
 
     _, imgs, _, _ = bair_trajectory(5)
@@ -343,7 +343,7 @@ def test_physion_v15_layout_scenarios_labels_and_its_split(tmp_path, cache_cli):
     store = tmp_path / "physion15.zarr"
     code, log = build(cache_cli, pipe, root, store)
     assert code == 0, log
-    from thinkjepa_cache.manifest import read_manifest
+    from thinkjepa_cache.datasets.manifest import read_manifest
 
     rows = {r["sample_id"]: r for r in read_manifest(root / "manifest.parquet", root)}
     assert {sid for sid, r in rows.items() if r["split"] == "test"} == {f"test/{n}" for n in V15["test"]}  # kept
@@ -394,7 +394,7 @@ def test_egodex_description_as_optional_prompt_context(tiny_models, pipe):
     """Off by default (the description covers the whole episode, future included); on, it follows the prompt."""
     import dataclasses
 
-    from thinkjepa_cache.decode import sample_prompt
+    from thinkjepa_cache.build.decode import sample_prompt
 
     row = {"extra": json.dumps({"description": "fold the towel in half"})}
     assert sample_prompt(row, pipe) is None

@@ -28,9 +28,9 @@ def test_a_shard_task_trusts_the_check_made_once_and_reads_only_its_shard(sim_ro
     row would be a KeyError), neither re-fingerprints the manifest nor reads every marker, builds the
     arrays a single-process build builds, and skips its shard once committed (a task dask reruns)."""
     from conftest import sim_rows
-    from thinkjepa_cache import build
-    from thinkjepa_cache.build import run_build
-    from thinkjepa_cache.distributed import build_one_shard
+    from thinkjepa_cache.build import builder as build
+    from thinkjepa_cache.build.builder import run_build
+    from thinkjepa_cache.build.distributed import build_one_shard
 
     rows = sim_rows(sim_root, pipe)
     path = tmp_path / "part.zarr"
@@ -55,7 +55,7 @@ def test_a_shard_task_trusts_the_check_made_once_and_reads_only_its_shard(sim_ro
 
 
 def test_two_process_gloo_ddp_trains_and_its_checkpoint_loads(tmp_path):
-    from thinkjepa_train.synthetic import write_synthetic_store
+    from thinkjepa_train.data.synthetic import write_synthetic_store
 
     store = write_synthetic_store(tmp_path / "syn.zarr")
     run = tmp_path / "ddp"
@@ -67,7 +67,7 @@ def test_two_process_gloo_ddp_trains_and_its_checkpoint_loads(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     meta = json.loads((run / "last.json").read_text())
     assert meta["world_size"] == 2 and meta["step"] == 2 * 3  # 38 train samples: 19 per rank, 3 batches of 8
-    from thinkjepa_train.evaluation import evaluate
+    from thinkjepa_train.training.evaluate import evaluate
     from trainutil import opened
 
     model, data, cfg = opened(run, "last")

@@ -127,7 +127,7 @@ def test_verify_info_inspect_and_fit_read_from_s3_and_verify_catches_a_missing_s
 
 def test_a_memory_url_store_builds_and_reads(sim_root, pipe, tiny_models, sim_store):
     from conftest import sim_rows
-    from thinkjepa_cache.build import run_build
+    from thinkjepa_cache.build.builder import run_build
 
     url = "memory://thinkjepa-test/cache.zarr"
     res = run_build(pipe, sim_rows(sim_root, pipe), sim_root, url, tiny_models, decode_workers=0, limit=8)

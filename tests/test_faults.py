@@ -18,7 +18,7 @@ import pytest
 import zarr
 
 from conftest import run_main
-from thinkjepa_train.synthetic import write_synthetic_store
+from thinkjepa_train.data.synthetic import write_synthetic_store
 
 pytestmark = pytest.mark.integration
 
@@ -310,7 +310,7 @@ def test_bad_manifest_paths_are_refused_before_any_work(name, change, fragment, 
     from conftest import sim_rows
     from thinkjepa_cache.cli import main
     from thinkjepa_cache.datasets import resolve_pipeline
-    from thinkjepa_cache.manifest import validate_rows, write_manifest
+    from thinkjepa_cache.datasets.manifest import validate_rows, write_manifest
 
     rows = [dict(r) for r in sim_rows(sim_root, resolve_pipeline("physion-sim"))]
     rows[2].update(change)
@@ -324,7 +324,7 @@ def test_bad_manifest_paths_are_refused_before_any_work(name, change, fragment, 
 
 def test_an_extra_root_allows_paths_outside_the_dataset_root(sim_root, tmp_path):
     from thinkjepa_cache.infra.errors import UserError
-    from thinkjepa_cache.manifest import validate_rows
+    from thinkjepa_cache.datasets.manifest import validate_rows
 
     elsewhere = tmp_path / "other"
     elsewhere.mkdir()
@@ -351,7 +351,7 @@ def test_a_shard_is_only_as_big_as_the_dataset(pipe, tiny_models):
     passes; the same value checked as if the shard were full is refused."""
     import dataclasses
 
-    from thinkjepa_cache.build import check_shard_memory
+    from thinkjepa_cache.build.builder import check_shard_memory
     from thinkjepa_cache.infra.errors import UserError
 
     big = dataclasses.replace(pipe, store=dataclasses.replace(pipe.store, shard_samples=10**7))
@@ -470,7 +470,7 @@ def test_a_run_refuses_a_store_rebuilt_in_place_and_non_finite_weights(tmp_path,
     store explicitly proceeds); a checkpoint whose weights are non-finite, with a matching hash, too."""
     from safetensors.torch import load_file, save_file
 
-    from thinkjepa_train.checkpoint import sha256_file
+    from thinkjepa_train.training.checkpoint import sha256_file
     from thinkjepa_train.cli import main as train_main
 
     store, run = tmp_path / "s.zarr", tmp_path / "run"

@@ -22,7 +22,7 @@ import torch
 
 from conftest import run_captured
 from datautil import small_pipeline
-from thinkjepa_cache.collect import CollectOptions, collect
+from thinkjepa_cache.envs.collect import CollectOptions, collect
 
 pytestmark = pytest.mark.integration
 
@@ -225,7 +225,7 @@ def test_a_user_mistake_at_plan_is_exit_2_and_writes_nothing(argv, tmp_path):
 
 def test_import_release_refuses_a_text_file_a_bad_heads_no_args_and_a_mistyped_ignore_arg(tmp_path):
     from test_release import release_checkpoint
-    from thinkjepa_train.synthetic import write_synthetic_store
+    from thinkjepa_train.data.synthetic import write_synthetic_store
 
     store = write_synthetic_store(tmp_path / "t.zarr", task="trajectory", n=16)
     base = ["--store", store, "--profile", "release-v1", "--out", tmp_path / "run"]
@@ -351,7 +351,7 @@ class Killed(BaseException):
 
 def _kill_at(monkeypatch, moment: str) -> None:
     """Arrange one death at `moment` of the first epoch's end (best, then last, then the eval row)."""
-    from thinkjepa_train import checkpoint, training
+    from thinkjepa_train.training import checkpoint, fit as training
 
     calls = {"save": 0, "write": 0}
     real_save, real_atomic, real_write = checkpoint.save, checkpoint.atomic_write, training.Log.write
@@ -389,9 +389,9 @@ def test_a_fit_killed_at_any_moment_of_an_epochs_commit_resumes_to_the_same_run(
     uninterrupted run and one eval row per epoch."""
     from safetensors.torch import load_file
 
-    from thinkjepa_train.config import TrainConfig
-    from thinkjepa_train.synthetic import write_synthetic_store
-    from thinkjepa_train.training import fit
+    from thinkjepa_train.config.settings import TrainConfig
+    from thinkjepa_train.data.synthetic import write_synthetic_store
+    from thinkjepa_train.training.fit import fit
 
     syn = write_synthetic_store(tmp_path / "syn.zarr", n=24)
     cfg = TrainConfig(store=str(syn), epochs=2, dim=32, depth=1, heads=2, log_every=1000, batch_size=8)

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from thinkjepa_train.config import TrainConfig
-from thinkjepa_train.data import StoreData
+from thinkjepa_train.config.settings import TrainConfig
+from thinkjepa_train.data.samples import StoreData
 from thinkjepa_train.models.predictor import Predictor
-from thinkjepa_train.synthetic import write_synthetic_store
+from thinkjepa_train.data.synthetic import write_synthetic_store
 
 pytestmark = pytest.mark.integration
 
@@ -59,7 +59,7 @@ def test_full_attention_is_the_release_bidirectional_form():
 
 def test_rollout_persistence_copies_the_last_observed_block():
     from trainutil import SMALL, batch_for, layout
-    from thinkjepa_train.models.world import WorldModel
+    from thinkjepa_train.world.model import WorldModel
 
     lay = layout(past_steps=2, future_steps=2, stored_future_steps=4, action_dim=3)
     m = WorldModel(TrainConfig(model="persistence", **SMALL), lay, "rollout")
@@ -70,7 +70,7 @@ def test_rollout_persistence_copies_the_last_observed_block():
 
 def test_vlm_only_is_the_guided_predictor_with_the_vjepa_input_zeroed():
     from trainutil import SMALL, batch_for, layout
-    from thinkjepa_train.models.world import WorldModel
+    from thinkjepa_train.world.model import WorldModel
 
     for task in ("contact", "trajectory", "rollout"):
         lay = layout(stored_future_steps=4, action_dim=3 if task == "rollout" else 0)
@@ -94,7 +94,7 @@ def test_vlm_only_is_the_guided_predictor_with_the_vjepa_input_zeroed():
 
 
 def test_streamed_metrics_equal_the_concatenated_ones():
-    from thinkjepa_train.metrics import LatentSums, TrajectorySums, latent_metrics, trajectory_metrics
+    from thinkjepa_train.tasks.metrics import LatentSums, TrajectorySums, latent_metrics, trajectory_metrics
 
     rng = np.random.default_rng(0)
     p, t = rng.normal(size=(10, 3, 4, 8)).astype(np.float32), rng.normal(size=(10, 3, 4, 8)).astype(np.float32)
@@ -117,8 +117,8 @@ def test_evaluation_does_not_depend_on_how_the_split_is_batched(syn, tmp_path):
     are the metrics of the concatenated outputs; only one float per sample is kept."""
     import dataclasses
 
-    from thinkjepa_train.evaluation import evaluate
-    from thinkjepa_train.training import fit
+    from thinkjepa_train.training.evaluate import evaluate
+    from thinkjepa_train.training.fit import fit
     from trainutil import opened
 
     small = dict(dim=32, depth=2, heads=2, log_every=1000, batch_size=3)  # batches that split the shards unevenly
@@ -147,7 +147,7 @@ def test_thinking_span_is_found_across_the_prompt_and_the_generated_tokens():
 
 def test_think_span_removal_reads_the_cached_span_free_means_for_film(syn):
     from thinkjepa_cache.store import Store, thinking_span
-    from thinkjepa_train.synthetic import THINK_IDS
+    from thinkjepa_train.data.synthetic import THINK_IDS
 
     data = StoreData(TrainConfig(store=str(syn), drop_tokens="think-span"))
     assert data.plan == {"enc": "vlm/enc_mean_nospan", "ar": "vlm/ar_mean_nospan"} and "vlm/enc" not in data.reads
@@ -164,7 +164,7 @@ def test_think_span_removal_reads_the_cached_span_free_means_for_film(syn):
 
 
 def test_think_span_removal_hard_zeroes_the_span_for_xattn(syn):
-    from thinkjepa_train.synthetic import THINK_IDS
+    from thinkjepa_train.data.synthetic import THINK_IDS
 
     data = StoreData(TrainConfig(store=str(syn), drop_tokens="think-span", conditioning="xattn"))
     ds = data.dataset("train")
@@ -183,8 +183,8 @@ def test_think_span_removal_hard_zeroes_the_span_for_xattn(syn):
 def test_trajectory_targets_default_to_each_frames_camera_frame(tmp_path):
     from thinkjepa_cache.infra.errors import UserError
     from thinkjepa_cache.store import Store
-    from thinkjepa_train.evaluation import evaluate
-    from thinkjepa_train.training import fit
+    from thinkjepa_train.training.evaluate import evaluate
+    from thinkjepa_train.training.fit import fit
     from trainutil import opened
 
     store = write_synthetic_store(tmp_path / "traj.zarr", task="trajectory")
@@ -211,8 +211,8 @@ def test_trajectory_targets_default_to_each_frames_camera_frame(tmp_path):
 def test_short_window_rollout_recipe_reports_every_horizon(tmp_path):
     """The paper's long-horizon setting in small: train on 1+1-step windows of a 2+2-step store, roll
     out recursively, and report A/F/Acc and the latent distances at each horizon."""
-    from thinkjepa_train.evaluation import rollout_eval
-    from thinkjepa_train.training import fit
+    from thinkjepa_train.training.evaluate import rollout_eval
+    from thinkjepa_train.training.fit import fit
     from trainutil import opened
 
     store = write_synthetic_store(tmp_path / "traj.zarr", task="trajectory")

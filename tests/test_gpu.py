@@ -13,7 +13,7 @@ pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(),
 
 def test_build_on_cuda_matches_cpu(sim_root, sim_store, pipe, tmp_path):
     from conftest import sim_rows
-    from thinkjepa_cache.build import Models, run_build
+    from thinkjepa_cache.build.builder import Models, run_build
     from thinkjepa_cache.encoders.resolve import resolve_models
     from thinkjepa_cache.store import Store
 
@@ -27,11 +27,11 @@ def test_build_on_cuda_matches_cpu(sim_root, sim_store, pipe, tmp_path):
 
 
 def test_fit_on_cuda_with_bf16_autocast_and_load_on_cpu(tmp_path):
-    from thinkjepa_train.config import TrainConfig
-    from thinkjepa_train.evaluation import evaluate
-    from thinkjepa_train.training import fit
+    from thinkjepa_train.config.settings import TrainConfig
+    from thinkjepa_train.training.evaluate import evaluate
+    from thinkjepa_train.training.fit import fit
     from trainutil import opened
-    from thinkjepa_train.synthetic import write_synthetic_store
+    from thinkjepa_train.data.synthetic import write_synthetic_store
 
     store = write_synthetic_store(tmp_path / "s.zarr")
     cfg = TrainConfig(store=str(store), epochs=2, dim=32, depth=2, heads=2, device="cuda", workers=2)
@@ -44,10 +44,10 @@ def test_fit_on_cuda_with_bf16_autocast_and_load_on_cpu(tmp_path):
 
 
 def test_loader_pins_batches_for_cuda_and_latents_arrive_as_float32(tmp_path):
-    from thinkjepa_train.compute import to_device
-    from thinkjepa_train.config import TrainConfig
-    from thinkjepa_train.data import StoreData, make_loader
-    from thinkjepa_train.synthetic import write_synthetic_store
+    from thinkjepa_train.training.compute import to_device
+    from thinkjepa_train.config.settings import TrainConfig
+    from thinkjepa_train.data.samples import StoreData, make_loader
+    from thinkjepa_train.data.synthetic import write_synthetic_store
 
     syn = write_synthetic_store(tmp_path / "syn.zarr", n=16)
     cfg = TrainConfig(store=syn)
@@ -77,9 +77,9 @@ def test_flex_attention_equals_the_masked_reference_on_cuda_outputs_and_gradient
 
 @pytest.mark.parametrize("precision", ["bf16", "fp16", "fp32"])
 def test_precisions_and_compile_train_on_cuda(tmp_path, precision):
-    from thinkjepa_train.config import TrainConfig
-    from thinkjepa_train.synthetic import write_synthetic_store
-    from thinkjepa_train.training import fit
+    from thinkjepa_train.config.settings import TrainConfig
+    from thinkjepa_train.data.synthetic import write_synthetic_store
+    from thinkjepa_train.training.fit import fit
 
     store = write_synthetic_store(tmp_path / "s.zarr", task="trajectory")
     cfg = TrainConfig(store=str(store), epochs=1, dim=64, depth=2, heads=2, device="cuda", precision=precision,

@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 
 from conftest import run_main
-from thinkjepa_train.grid import load_grid, run_grid
-from thinkjepa_train.synthetic import write_synthetic_store
+from thinkjepa_train.experiments.grid import load_grid, run_grid
+from thinkjepa_train.data.synthetic import write_synthetic_store
 
 pytestmark = pytest.mark.integration
 
@@ -179,7 +179,7 @@ def test_the_table_marks_the_best_value_per_column_and_runs_while_cells_are_pend
     import shutil
 
     from thinkjepa_train.cli import main
-    from thinkjepa_train.grid_table import best_per_metric, collect
+    from thinkjepa_train.experiments.grid_table import best_per_metric, collect
 
     partial = tmp_path / "partial"
     shutil.copytree(reference, partial)
@@ -268,7 +268,7 @@ def test_a_worker_killed_each_time_it_runs_a_cell_fails_that_cell_and_every_othe
 
 def test_a_finished_cell_run_again_returns_its_record_and_does_no_work(reference, grid_file, store):
     """What dask does when the worker holding a finished cell's result dies: it runs the task again."""
-    from thinkjepa_train.grid import run_cell
+    from thinkjepa_train.experiments.grid import run_cell
 
     grid = load_grid(grid_file)
     result = reference / "runs" / "film" / "seed0" / "result.json"
@@ -280,7 +280,7 @@ def test_a_finished_cell_run_again_returns_its_record_and_does_no_work(reference
 
 
 def test_a_grid_by_a_column_tables_every_metric_per_group(store, tmp_path):
-    from thinkjepa_train.grid_table import write_table
+    from thinkjepa_train.experiments.grid_table import write_table
 
     text = GRID.split("[rows.none]")[0].replace('metrics = ["acc", "auc", "gain"]', 'metrics = ["acc", "auc", "gain"]\nby = "group"')
     text = text.replace("epochs = 2", "epochs = 1") + '[rows.film]\nlabel = "FiLM"\n'

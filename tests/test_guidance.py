@@ -1,6 +1,6 @@
 """Guidance carries what the VLM sees: the end-to-end cue test (guidance at init: test_guidance_init.py).
 
-The cue test makes its own videos in the Physion layout (thinkjepa_cache.simulate.cue): a bright square
+The cue test makes its own videos in the Physion layout (thinkjepa_cache.datasets.cue): a bright square
 on the frames that only the VLM samples marks the positive trials. It builds them with the tiny models
 through the real stage-one pipeline, then trains at the default settings, so the label reaches the
 predictor only through the real VLM's hidden states and the guidance.
@@ -14,9 +14,9 @@ import pytest
 import torch
 
 from conftest import run_captured
-from thinkjepa_train.config import TrainConfig
-from thinkjepa_train.evaluation import evaluate
-from thinkjepa_train.training import fit
+from thinkjepa_train.config.settings import TrainConfig
+from thinkjepa_train.training.evaluate import evaluate
+from thinkjepa_train.training.fit import fit
 
 from trainutil import QUIET, opened
 
@@ -26,8 +26,8 @@ pytestmark = pytest.mark.integration
 @pytest.fixture(scope="module")
 def cue_store(tmp_path_factory, pipe, tiny_models):
     """96 cue trials built with the tiny models (the label is visible only in VLM-only frames)."""
-    from thinkjepa_cache.build import run_build
-    from thinkjepa_cache.simulate.cue import cue_frames, write_cue_dataset
+    from thinkjepa_cache.build.builder import run_build
+    from thinkjepa_cache.datasets.cue import cue_frames, write_cue_dataset
     from conftest import sim_rows
 
     root = tmp_path_factory.mktemp("cue") / "data"
@@ -98,7 +98,7 @@ def test_v1s_batch_averaged_guidance_cannot_carry_a_per_sample_cue(film_run):
     that costs a trained v1 model in accuracy on the cue: the slow test below."""
     import dataclasses
 
-    from thinkjepa_train.data import StoreData
+    from thinkjepa_train.data.samples import StoreData
 
     model, _, cfg = opened(film_run[0], None)
     moved = {}

@@ -6,8 +6,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from thinkjepa_train.config import TrainConfig
-from thinkjepa_train.models.world import WorldModel
+from thinkjepa_train.config.settings import TrainConfig
+from thinkjepa_train.world.model import WorldModel
 
 from trainutil import SMALL, batch_for, layout
 
@@ -53,7 +53,7 @@ def test_release_gates_starve_the_film_mlp_at_step_zero():
 
 
 def test_guidance_lr_is_its_own_optimizer_group():
-    from thinkjepa_train.training import make_optimizer
+    from thinkjepa_train.training.fit import make_optimizer
 
     lay = layout()
     m = WorldModel(TrainConfig(conditioning="xattn", **SMALL), lay, "contact")

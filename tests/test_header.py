@@ -11,9 +11,9 @@ import pytest
 from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.store import Store, StoreHeader
 from thinkjepa_cache.store.header import dims_from_schema
-from thinkjepa_train.config import TrainConfig
-from thinkjepa_train.data import StoreData
-from thinkjepa_train.synthetic import write_synthetic_store
+from thinkjepa_train.config.settings import TrainConfig
+from thinkjepa_train.data.samples import StoreData
+from thinkjepa_train.data.synthetic import write_synthetic_store
 
 pytestmark = pytest.mark.integration
 

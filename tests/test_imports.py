@@ -7,7 +7,6 @@ hides a circle. A type named only for annotations (`if TYPE_CHECKING:`) is not a
 from __future__ import annotations
 
 import ast
-from fnmatch import fnmatch
 from pathlib import Path
 
 import pytest
@@ -17,29 +16,21 @@ pytestmark = pytest.mark.unit
 ROOT = Path(__file__).resolve().parents[1]
 C, T = "thinkjepa_cache", "thinkjepa_train"
 LAYERS = [  # bottom first: a module may import its own layer and those above it in this list, never below
-    ("infrastructure", [f"{C}.infra", f"{C}.infra.*"]),
-    ("formats", [f"{C}.pipeline", f"{C}.simulate", f"{C}.simulate.options", f"{C}.simulate.scenarios",
-                 f"{C}.simulate.engine", f"{C}.envs", f"{C}.envs.*", f"{C}.video", f"{C}.preprocess", f"{C}.slurm",
-                 f"{C}.store.schema", f"{C}.store.codec", f"{C}.store.tokens",
-                 f"{C}.store.tables", f"{C}.datasets.tfrecord"]),
-    ("store, sampling, encoders", [f"{C}.store", f"{C}.store.*", f"{C}.sampling", f"{C}.lerobot_writer",
-                                   f"{C}.simulate.*", f"{C}.encoders", f"{C}.encoders.*"]),
-    ("dataset adapters", [f"{C}.datasets", f"{C}.datasets.*"]),
-    ("stage one's services", [f"{C}.manifest", f"{C}.decode", f"{C}.inspection", f"{C}.source_frames",
-                              f"{C}.release_cache", f"{C}.upgrade", f"{C}.audit", f"{C}.collect", f"{C}.cluster"]),
+    ("infrastructure", [f"{C}.infra"]),
+    ("formats, simulators, environments, the cluster", [f"{C}.formats", f"{C}.simulate", f"{C}.envs", f"{C}.cluster"]),
+    ("the store and the encoders", [f"{C}.store", f"{C}.encoders"]),
+    ("datasets", [f"{C}.datasets"]),
+    ("tools over a store, the release's cache", [f"{C}.tools", f"{C}.release"]),
     ("the build", [f"{C}.build"]),
-    ("stage one's front", [f"{C}.distributed", f"{C}.new_videos", f"{C}.observe", f"{C}.prompt_baseline", f"{C}.api"]),
-    ("stage two's parts", [f"{T}.config", f"{T}.layout", f"{T}.metrics", f"{T}.drawing", f"{T}.plots",
-                           f"{T}.checkpoint", f"{T}.tracking", f"{T}.synthetic", f"{T}.release_args", f"{T}.models",
-                           f"{T}.models.guidance", f"{T}.models.guidance.*", f"{T}.models.heads", f"{T}.models.predictor",
-                           f"{T}.planning", f"{T}.planning.options", f"{T}.planning.solvers", f"{T}.planning.solvers.*"]),
-    ("tasks", [f"{T}.tasks", f"{T}.tasks.*"]),
-    ("data and the world model", [f"{T}.data", f"{T}.losses", f"{T}.models.world", f"{T}.compute"]),
-    ("training, evaluation, rendering, planning", [f"{T}.training", f"{T}.evaluation", f"{T}.render",
-                                                   f"{T}.planning.mpc", f"{T}.planning.worlds"]),
-    ("the run", [f"{T}.run", f"{T}.release_checkpoint"]),
-    ("experiments and the Python API", [f"{T}.grid", f"{T}.grid_table", f"{T}.planning.experiment", f"{T}.api"]),
-    ("commands", [f"{C}.cli", f"{C}.cli.*", f"{T}.cli", f"{T}.cli.*"]),
+    ("stage one's Python API", [f"{C}.api"]),
+    ("stage two's parts", [f"{T}.config", f"{T}.viz", f"{T}.models"]),
+    ("tasks", [f"{T}.tasks"]),
+    ("data and the world model", [f"{T}.data", f"{T}.world"]),
+    ("training and evaluation", [f"{T}.training"]),
+    ("planning", [f"{T}.planning"]),
+    ("the run, the release's checkpoints", [f"{T}.run", f"{T}.release"]),
+    ("experiments and the Python API", [f"{T}.experiments", f"{T}.api"]),
+    ("commands", [f"{C}.cli", f"{T}.cli"]),
     ("entry points", [C, T, f"{C}.__main__", f"{T}.__main__"]),
 ]
 COMMANDS = ("commands", "entry points")  # they import what is below them inside each command: parsing stays light
@@ -55,14 +46,12 @@ def modules() -> dict[str, Path]:
 
 
 def layer_of(name: str) -> int:
-    """The most specific layer whose patterns match `name` (an exact name beats a wildcard)."""
-    exact = [k for k, (_, pats) in enumerate(LAYERS) if name in pats]
-    if exact:
-        return exact[0]
-    wild = [k for k, (_, pats) in enumerate(LAYERS) if any(fnmatch(name, p) for p in pats if "*" in p)]
-    if not wild:
-        raise KeyError(name)
-    return wild[-1] if len(wild) == 1 else max(wild, key=lambda k: max(len(p) for p in LAYERS[k][1] if fnmatch(name, p)))
+    """The layer of the folder `name` lives in (a folder stands for every module under it); the entry
+    points and the APIs are named as modules."""
+    for k, (_, places) in enumerate(LAYERS):
+        if any(name == p or (p not in (C, T) and name.startswith(p + ".")) for p in places):
+            return k
+    raise KeyError(name)
 
 
 def imports(name: str, path: Path, known) -> list[tuple[str, int, bool, str]]:
@@ -175,3 +164,10 @@ def test_the_checks_find_a_circle_and_an_upward_import():
     assert circles({"a": {"b"}, "b": set()}) == []
     assert layer_of(f"{C}.store.core") < layer_of(f"{C}.datasets.physion") < layer_of(f"{T}.tasks.contact")
     assert layer_of(f"{T}.tasks.base") < layer_of(f"{T}.data") < layer_of(f"{T}.run") < layer_of(f"{T}.cli.fit")
+
+
+def test_every_module_lives_in_a_folder():
+    """The folders are the architecture: beside them, a package holds only its entry points."""
+    loose = [f"{pkg}/{f.name}" for pkg in (C, T) for f in sorted((ROOT / pkg).glob("*.py"))
+             if f.name not in ("__init__.py", "__main__.py", "api.py")]
+    assert not loose, f"modules outside a folder (docs/architecture.md says where each kind of thing goes): {loose}"

@@ -197,7 +197,7 @@ def test_a_build_killed_with_sigkill_leaves_a_stale_lease_that_the_rerun_takes_o
 
 
 def test_two_fits_into_one_run_folder_never_interleave(tmp_path):
-    from thinkjepa_train.synthetic import write_synthetic_store
+    from thinkjepa_train.data.synthetic import write_synthetic_store
 
     syn = write_synthetic_store(tmp_path / "syn.zarr")
     run = tmp_path / "run"
@@ -211,7 +211,7 @@ def test_two_fits_into_one_run_folder_never_interleave(tmp_path):
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     steps = [(r["kind"], r["step"]) for r in rows]
     assert len(steps) == len(set(steps))  # every log row once: one writer
-    from thinkjepa_train.config import TrainConfig
+    from thinkjepa_train.config.settings import TrainConfig
 
     winner_lr = 3e-4 if results[1].returncode == 0 else TrainConfig.defaults()["lr"]
     saved = json.loads((run / "config.json").read_text())["config"]

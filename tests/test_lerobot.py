@@ -19,11 +19,11 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from thinkjepa_cache.collect import CollectOptions, collect
+from thinkjepa_cache.envs.collect import CollectOptions, collect
 from thinkjepa_cache.datasets import get_adapter
-from thinkjepa_cache.pipeline import load_pipeline_file
+from thinkjepa_cache.formats.pipeline import load_pipeline_file
 from thinkjepa_cache.store import Store
-from thinkjepa_cache.video import write_mp4
+from thinkjepa_cache.formats.video import write_mp4
 
 from conftest import run_captured
 from datautil import small_pipeline
@@ -171,7 +171,7 @@ def test_v21_layout_reads_the_same_with_the_datasets_own_splits(tmp_path):
     assert pipe.dataset.camera == "observation.images.top" and pipe.dataset.action_dim == 3
     assert [(r["sample_id"], r["split"]) for r in rows] == [("episode_000000/w000", "train"), ("episode_000001/w000", "test")]
     assert ad.split_by == "table"
-    from thinkjepa_cache.sampling import sample_clip
+    from thinkjepa_cache.datasets.sampling import sample_clip
 
     for e, row in enumerate(rows):
         clip = sample_clip(ad.num_frames(row, root)[0], pipe.sampling)

@@ -13,8 +13,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from thinkjepa_cache.datasets import available_datasets, resolve_pipeline
-from thinkjepa_cache.manifest import assign_splits, read_manifest, write_manifest
-from thinkjepa_cache.pipeline import pipeline_from_dict
+from thinkjepa_cache.datasets.manifest import assign_splits, read_manifest, write_manifest
+from thinkjepa_cache.formats.pipeline import pipeline_from_dict
 
 pytestmark = pytest.mark.integration
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from thinkjepa_train.metrics import contact_metrics, latent_metrics, roc_auc, roc_curve, trajectory_metrics
+from thinkjepa_train.tasks.metrics import contact_metrics, latent_metrics, roc_auc, roc_curve, trajectory_metrics
 
 pytestmark = pytest.mark.unit
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from thinkjepa_cache.store import Store
-from thinkjepa_cache.video import write_mp4
+from thinkjepa_cache.formats.video import write_mp4
 
 pytestmark = pytest.mark.integration
 

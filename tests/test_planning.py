@@ -14,8 +14,8 @@ import torch
 
 from conftest import run_captured
 from datautil import small_pipeline
-from thinkjepa_cache.collect import CollectOptions, collect, make_env
-from thinkjepa_train.planning.experiment import plan_episodes
+from thinkjepa_cache.envs.collect import CollectOptions, collect, make_env
+from thinkjepa_train.experiments.planning import plan_episodes
 from thinkjepa_train.planning.options import SolverOptions
 from thinkjepa_train.planning.worlds import OracleWorld
 
@@ -92,7 +92,7 @@ def test_a_trained_run_plans_in_closed_loop(pusher_run, tmp_path):
     assert ep["prediction_error"] > 0 and res["summary"]["prediction_error"]["mean"] == ep["prediction_error"]
     assert ep["persistence_error"] > 0  # the pusher moved between control steps
     # the video: observation | goal | observed latent | the latent the previous plan predicted for that moment
-    from thinkjepa_cache.video import probe, read_frames
+    from thinkjepa_cache.formats.video import probe, read_frames
 
     n, _, h, w = probe(out / "episode-000.mp4")
     assert (n, h, w) == (3, 64, 4 * 64)
@@ -157,7 +157,7 @@ def test_the_vlm_sees_the_goal_only_when_asked(pusher_run):
 
 
 def test_what_cannot_be_planned_is_one_line_before_any_work(pusher_run, tmp_path):
-    from thinkjepa_train.synthetic import write_synthetic_store
+    from thinkjepa_train.data.synthetic import write_synthetic_store
 
     sys.path.insert(0, str(Path(__file__).parent / "lerobot"))
     try:
@@ -236,7 +236,7 @@ def test_a_planning_grid_runs_fit_then_plan_per_cell_and_tables_it(pusher_run, t
     assert code == 2 and "was planned with another [plan] than the grid's now" in err, err
     syn_grid = tmp_path / "syn.toml"
     syn_grid.write_text(PLAN_GRID)
-    from thinkjepa_train.synthetic import write_synthetic_store
+    from thinkjepa_train.data.synthetic import write_synthetic_store
 
     code, _, err = train("grid", "run", syn_grid, "--store", write_synthetic_store(tmp_path / "syn.zarr"), "--out", tmp_path / "h")
     assert code == 2 and "[plan] needs an action-conditioned rollout store built from a LeRobot dataset" in err, err

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from thinkjepa_cache.prompt_baseline import interpolate, parse_waypoints, score
+from thinkjepa_cache.build.prompt_baseline import interpolate, parse_waypoints, score
 
 from datautil import egodex_episode, small_pipeline
 

@@ -13,9 +13,9 @@ import pytest
 import torch
 
 from thinkjepa_train.cli import main as train_main
-from thinkjepa_train.config import TrainConfig
-from thinkjepa_train.models.world import WorldModel
-from thinkjepa_train.synthetic import write_synthetic_store
+from thinkjepa_train.config.settings import TrainConfig
+from thinkjepa_train.world.model import WorldModel
+from thinkjepa_train.data.synthetic import write_synthetic_store
 
 from conftest import run_main
 from datautil import egodex_episode, small_egodex_store, small_pipeline
@@ -163,7 +163,7 @@ def test_import_release_checkpoint_loads_every_parameter_and_evaluates(traj_stor
     torch.testing.assert_close(model.head.fc_out.weight, doc["cls_model"]["fc_out.weight"])
     # its forward on a fixed input: the release weights loaded in memory, and after the run folder's round trip
     direct = WorldModel(cfg, data.layout, data.task).eval()
-    from thinkjepa_train.release_checkpoint import mapped_state
+    from thinkjepa_train.release.checkpoint import mapped_state
 
     state, _ = mapped_state(doc)
     direct.load_state_dict(state)
@@ -292,7 +292,7 @@ EPISODES = {"fold": [0, 1, 2], "pour": [0, 1], "stack": [0, 1, 2], "wipe": [0, 1
 
 @pytest.fixture(scope="module")
 def imported(tmp_path_factory):
-    from thinkjepa_cache.release_cache import import_release_cache
+    from thinkjepa_cache.release.cache import import_release_cache
 
     tmp = tmp_path_factory.mktemp("bundle")
     files = release_bundle(tmp / "bundle", EPISODES, test={"pour/0.npz", "wipe/1.npz"})
@@ -394,7 +394,7 @@ def test_bad_bundles_are_one_line_naming_the_file_and_check(tmp_path, capsys):
 
 @pytest.mark.parametrize("name", ["release-v1", "release-v2"])
 def test_release_profiles_train_on_an_imported_cache(imported, tmp_path, capsys, name):
-    from thinkjepa_train.data import StoreData
+    from thinkjepa_train.data.samples import StoreData
 
     bundle, store, files = imported
     run = tmp_path / name
@@ -418,7 +418,7 @@ def test_release_profiles_train_on_an_imported_cache(imported, tmp_path, capsys,
 
 def test_manifest_with_a_release_split_method(tmp_path, capsys):
     from thinkjepa_cache.cli import main as cache_main
-    from thinkjepa_cache.manifest import read_manifest
+    from thinkjepa_cache.datasets.manifest import read_manifest
 
     root = tmp_path / "egodex"
     for k, task in enumerate(["fold", "pour", "stack"]):

@@ -9,7 +9,7 @@ import torch
 from thinkjepa_cache.infra.errors import UserError, describe, plain
 from thinkjepa_cache.store import StoreDims, StoreHeader
 from thinkjepa_train.models.predictor import token_positions
-from thinkjepa_train.release_args import DEFAULTS, FIXED, NO_EFFECT, SETS, options_from_args
+from thinkjepa_train.release.args import DEFAULTS, FIXED, NO_EFFECT, SETS, options_from_args
 
 pytestmark = pytest.mark.unit
 

@@ -8,12 +8,12 @@ import math
 import pytest
 import torch
 
-from thinkjepa_train.config import TrainConfig
+from thinkjepa_train.config.settings import TrainConfig
 from thinkjepa_train.models.guidance import Signature, block_level
 from thinkjepa_train.models.heads import ReleaseTrajectoryHead
 from thinkjepa_train.models.predictor import Predictor, apply_rope, rope_tables
-from thinkjepa_train.models.world import WorldModel, batch_mean_guidance
-from thinkjepa_train.training import lr_factor
+from thinkjepa_train.world.model import WorldModel, batch_mean_guidance
+from thinkjepa_train.training.fit import lr_factor
 
 from trainutil import batch_for, layout
 
@@ -162,7 +162,7 @@ def split_rows(groups: dict[str, int]) -> list[dict]:
 def test_release_v1_split_is_a_seeded_shuffle_of_sorted_paths():
     import random
 
-    from thinkjepa_cache.manifest import release_split
+    from thinkjepa_cache.datasets.manifest import release_split
 
     rows = split_rows({"fold": 7, "pour": 5, "stack": 8})
     out = release_split(rows, "release-v1", 0.9, 42)
@@ -174,7 +174,7 @@ def test_release_v1_split_is_a_seeded_shuffle_of_sorted_paths():
 
 
 def test_release_v2_split_deals_a_subset_and_keeps_task_groups_whole():
-    from thinkjepa_cache.manifest import release_split
+    from thinkjepa_cache.datasets.manifest import release_split
 
     rows = split_rows({f"task{k}": 3 + k for k in range(8)})  # 52 samples in 8 groups
     out = release_split(rows, "release-v2", 0.9, 42, subset=40)

@@ -14,8 +14,8 @@ import zarr
 
 from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.store import FORMAT_VERSION, Store
-from thinkjepa_train.config import TrainConfig
-from thinkjepa_train.data import StoreData
+from thinkjepa_train.config.settings import TrainConfig
+from thinkjepa_train.data.samples import StoreData
 
 pytestmark = pytest.mark.integration
 

@@ -13,7 +13,7 @@ import pytest
 from thinkjepa_cache.datasets.physion import read_labels_csv
 from thinkjepa_cache.simulate.dataset import SimOptions, simulate_dataset
 from thinkjepa_cache.simulate.engine import run_trial
-from thinkjepa_cache.video import probe, read_frames
+from thinkjepa_cache.formats.video import probe, read_frames
 
 pytestmark = pytest.mark.integration
 
@@ -113,8 +113,8 @@ def test_the_cue_dataset_marks_only_vlm_frames_and_reruns(cache_cli, tmp_path):
     import csv
 
     from thinkjepa_cache.datasets import resolve_pipeline
-    from thinkjepa_cache.simulate.cue import cue_frames
-    from thinkjepa_cache.video import read_frames
+    from thinkjepa_cache.datasets.cue import cue_frames
+    from thinkjepa_cache.formats.video import read_frames
 
     out = tmp_path / "cue"
     code, text, err = cache_cli("simulate", "--cue", "4", "--out", out)

@@ -22,7 +22,7 @@ from safetensors.numpy import load_file
 
 from thinkjepa_cache.cli import main as cache_main
 from thinkjepa_train.cli import main as train_main
-from thinkjepa_train.synthetic import write_synthetic_store
+from thinkjepa_train.data.synthetic import write_synthetic_store
 
 from conftest import run_main
 from storeutil import assert_same, contents

@@ -7,9 +7,9 @@ import pytest
 
 import json
 
-from thinkjepa_cache.slurm import SlurmSpec
+from thinkjepa_cache.cluster.slurm import SlurmSpec
 from thinkjepa_train.cli import main as train_main
-from thinkjepa_train.synthetic import write_synthetic_store
+from thinkjepa_train.data.synthetic import write_synthetic_store
 
 from conftest import run_main
 

@@ -66,7 +66,7 @@ def test_each_observed_latent_is_matched_to_the_plan_that_predicted_it():
 
 
 def test_a_planning_grid_checks_its_plan_table_before_anything_runs(tmp_path):
-    from thinkjepa_train.grid import load_grid, lower_is_better
+    from thinkjepa_train.experiments.grid import load_grid, lower_is_better
 
     def grid(plan: str, metrics: str = '["success@cem"]') -> Path:
         f = tmp_path / "g.toml"

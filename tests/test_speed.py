@@ -9,10 +9,10 @@ import json
 import pytest
 import torch
 
-from thinkjepa_train.config import TrainConfig
+from thinkjepa_train.config.settings import TrainConfig
 from thinkjepa_train.models.predictor import flex_causal_attention, frame_causal_attention, frame_causal_mask
-from thinkjepa_train.synthetic import write_synthetic_store
-from thinkjepa_train.training import accumulation_plan, build_model, fit, make_optimizer, train_step
+from thinkjepa_train.data.synthetic import write_synthetic_store
+from thinkjepa_train.training.fit import accumulation_plan, build_model, fit, make_optimizer, train_step
 
 from conftest import run_main
 from trainutil import QUIET, SMALL, batch_for, layout
@@ -133,7 +133,7 @@ def test_precision_options(tmp_path, capsys):
 
 
 def test_auto_precision_is_resolved_by_device_and_width_and_recorded(tmp_path):
-    from thinkjepa_train.compute import cpu_has_bf16, precision
+    from thinkjepa_train.training.compute import cpu_has_bf16, precision
 
     cfg = TrainConfig()
     assert precision(cfg, torch.device("cpu"), 64) == "fp32"  # tiny predictors: bf16 measured 2.1x slower

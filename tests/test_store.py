@@ -12,14 +12,14 @@ import zarr
 
 from conftest import sim_rows
 from storeutil import contents, to_v1
-from thinkjepa_cache.build import array_specs, run_build
+from thinkjepa_cache.build.builder import array_specs, run_build
 from thinkjepa_cache.infra.errors import UserError
-from thinkjepa_cache.inspection import verify_store
+from thinkjepa_cache.tools.inspection import verify_store
 from thinkjepa_cache.store import Store
-from thinkjepa_cache.upgrade import upgrade_store
-from thinkjepa_train.config import TrainConfig
-from thinkjepa_train.data import StoreData
-from thinkjepa_train.synthetic import write_synthetic_store
+from thinkjepa_cache.tools.upgrade import upgrade_store
+from thinkjepa_train.config.settings import TrainConfig
+from thinkjepa_train.data.samples import StoreData
+from thinkjepa_train.data.synthetic import write_synthetic_store
 
 pytestmark = pytest.mark.integration
 
@@ -82,7 +82,7 @@ def test_cached_means_are_the_masked_means_of_the_stored_tokens(sim_store):
 
 
 def test_a_store_without_tokens_trains_film_and_refuses_xattn(sim_root, sim_store, pipe, tiny_models, tmp_path, cache_cli):
-    from thinkjepa_train.training import fit
+    from thinkjepa_train.training.fit import fit
 
     lean = tmp_path / "lean.zarr"
     code, _, err = cache_cli("build", "--dataset", "physion-sim", "--root", sim_root, "--store", lean, "--models", "tiny",
@@ -113,7 +113,7 @@ def v1_store(sim_store, tmp_path):
 
 @pytest.mark.lowest
 def test_v1_stores_read_and_upgrade_to_what_a_v2_build_trains(v1_store, sim_store, tmp_path, cache_cli):
-    from thinkjepa_train.training import fit
+    from thinkjepa_train.training.fit import fit
 
     st = Store.open(v1_store)
     assert st.version == 1 and not st.has("vlm/enc_mean") and "consolidated_metadata" in json.loads((v1_store / "zarr.json").read_text())
@@ -188,7 +188,7 @@ def test_a_foreign_folder_is_never_overwritten(sim_root, pipe, tiny_models, tmp_
 def test_latents_reach_the_loader_as_bf16_bits_and_become_float32_on_the_device(tmp_path):
     import torch
 
-    from thinkjepa_train.compute import to_device
+    from thinkjepa_train.training.compute import to_device
 
     syn = write_synthetic_store(tmp_path / "syn.zarr", n=16)
     ds = StoreData(TrainConfig(store=syn)).dataset("train")
@@ -202,7 +202,7 @@ def test_latents_reach_the_loader_as_bf16_bits_and_become_float32_on_the_device(
 
 
 def test_in_memory_reads_each_shard_once_and_trains_the_same(tmp_path, monkeypatch):
-    from thinkjepa_train.training import fit
+    from thinkjepa_train.training.fit import fit
 
     syn = write_synthetic_store(tmp_path / "syn.zarr", n=32)
     calls = []
@@ -223,7 +223,7 @@ def test_in_memory_reads_each_shard_once_and_trains_the_same(tmp_path, monkeypat
 def test_in_memory_refuses_a_split_that_does_not_fit(tmp_path, monkeypatch):
     import os
 
-    from thinkjepa_train.training import fit
+    from thinkjepa_train.training.fit import fit
 
     syn = write_synthetic_store(tmp_path / "syn.zarr", n=16)
     monkeypatch.setattr(os, "sysconf", lambda name: 1 if name == "SC_AVPHYS_PAGES" else 4096)

@@ -8,7 +8,7 @@ import json
 import pytest
 
 from thinkjepa_train.cli.tabulate import table
-from thinkjepa_train.grid_table import collect, markdown
+from thinkjepa_train.experiments.grid_table import collect, markdown
 
 pytestmark = pytest.mark.unit
 

@@ -18,7 +18,7 @@ from torch import nn
 
 from conftest import run_main
 from thinkjepa_cache.store import Store, TargetSpec
-from thinkjepa_train.synthetic import write_synthetic_store
+from thinkjepa_train.data.synthetic import write_synthetic_store
 from thinkjepa_train.tasks import Accumulator, Task, get_task, register, reported_metrics
 
 pytestmark = pytest.mark.integration
@@ -174,7 +174,7 @@ def test_a_task_name_is_taken_once():
 
 
 def test_a_tasks_errors_are_lower_is_better_in_grid_tables():
-    from thinkjepa_train.grid import lower_is_better
+    from thinkjepa_train.experiments.grid import lower_is_better
 
     assert lower_is_better("mae") and lower_is_better("latent_fd") and not lower_is_better("auc")  # Score declares mae
     assert lower_is_better("A@8") and not lower_is_better("Acc@8")  # the trajectory task's per-horizon metrics

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from thinkjepa_train.cli import main as train_main
-from thinkjepa_train.synthetic import write_synthetic_store
-from thinkjepa_train.tracking import Tracker, Trackers, flatten
+from thinkjepa_train.data.synthetic import write_synthetic_store
+from thinkjepa_train.training.tracking import Tracker, Trackers, flatten
 
 from conftest import run_main
 from trainutil import two_row_grid
@@ -191,7 +191,7 @@ def test_a_tracker_failing_mid_run_is_dropped_with_one_warning(tmp_path, capsys)
 def test_a_grid_names_each_cells_tracker_run_by_grid_row_and_seed(store, tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    from thinkjepa_train.grid import load_grid, run_grid
+    from thinkjepa_train.experiments.grid import load_grid, run_grid
 
     text = two_row_grid("tracked", 1, 'trackers = ["tensorboard"]')
     (tmp_path / "tracked.toml").write_text(text)

@@ -10,14 +10,14 @@ import pytest
 import torch
 
 from thinkjepa_cache.infra.errors import UserError
-from thinkjepa_train.config import TrainConfig
-from thinkjepa_train.data import ShardShuffleSampler, StoreData
-from thinkjepa_train.evaluation import evaluate
+from thinkjepa_train.config.settings import TrainConfig
+from thinkjepa_train.data.samples import ShardShuffleSampler, StoreData
+from thinkjepa_train.training.evaluate import evaluate
 from thinkjepa_train.models.guidance import pyramid_level
 from thinkjepa_train.models.predictor import Predictor, frame_causal_mask
-from thinkjepa_train.models.world import WorldModel, check_registered
-from thinkjepa_train.synthetic import THINK_IDS, write_synthetic_store
-from thinkjepa_train.training import fit
+from thinkjepa_train.world.model import WorldModel, check_registered
+from thinkjepa_train.data.synthetic import THINK_IDS, write_synthetic_store
+from thinkjepa_train.training.fit import fit
 
 from trainutil import QUIET, SMALL, batch_for, layout, opened
 
@@ -240,7 +240,7 @@ def test_vlm_token_means_mask_padding_and_dropped_tokens(syn):
 
 
 def test_layer_selection():
-    from thinkjepa_train.data import select_layers
+    from thinkjepa_train.data.samples import select_layers
 
     stored = [0, 4, 8, 12, 16, 20, 24, 27]
     assert select_layers("all", stored) == list(range(8))
@@ -278,7 +278,7 @@ def test_store_checks_name_what_is_missing(syn, tmp_path):
 
 
 def test_a_run_refuses_a_store_of_another_layout_opened_or_swapped_in(syn, tmp_path):
-    from thinkjepa_train.run import Run
+    from thinkjepa_train.run.trained import Run
 
     fit(TrainConfig(store=str(syn), epochs=1, **SMALL), tmp_path / "r", **QUIET)
     wider = write_synthetic_store(tmp_path / "wider.zarr", grid=3)  # 9 patches a step, not 4
@@ -291,7 +291,7 @@ def test_a_run_refuses_a_store_of_another_layout_opened_or_swapped_in(syn, tmp_p
 
 
 def test_trajectory_and_rollout_tasks_train_and_roll_out(syn, tmp_path):
-    from thinkjepa_train.evaluation import rollout_eval
+    from thinkjepa_train.training.evaluate import rollout_eval
 
     m = fit(TrainConfig(store=str(syn), task="trajectory", epochs=1, **SMALL), tmp_path / "traj", **QUIET).metrics
     assert {"ade", "fde", "acc", "latent_fd"} <= set(m)

@@ -109,7 +109,7 @@ def test_held_out_contact_accuracy_above_chance_on_a_larger_simulation(tmp_path)
 
 
 def test_trajectory_run_writes_plots_predictions_and_a_table(tmp_path, train_cli):
-    from thinkjepa_train.synthetic import write_synthetic_store
+    from thinkjepa_train.data.synthetic import write_synthetic_store
 
     store = write_synthetic_store(tmp_path / "traj.zarr", task="trajectory")
     run = tmp_path / "runs" / "traj"
@@ -134,9 +134,9 @@ def test_eval_by_a_column_reports_every_group_and_their_mean(tmp_path, capsys, s
     import numpy as np
 
     from thinkjepa_train.cli import main
-    from thinkjepa_train.synthetic import write_synthetic_store
-    from thinkjepa_train.config import TrainConfig
-    from thinkjepa_train.data import StoreData
+    from thinkjepa_train.data.synthetic import write_synthetic_store
+    from thinkjepa_train.config.settings import TrainConfig
+    from thinkjepa_train.data.samples import StoreData
 
     store = write_synthetic_store(tmp_path / "s.zarr", n=48)
     run = tmp_path / "run"

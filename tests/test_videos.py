@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from thinkjepa_cache.datasets.videos import VideosAdapter
-from thinkjepa_cache.video import write_mp4
+from thinkjepa_cache.formats.video import write_mp4
 
 from conftest import run_main
 

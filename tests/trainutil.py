@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from thinkjepa_train.layout import Layout
+from thinkjepa_train.config.layout import Layout
 
 QUIET = dict(progress=False, echo=lambda *a: None)
 SMALL = dict(dim=32, depth=2, heads=2, log_every=1000)
@@ -60,8 +60,8 @@ def batch_for(lay: Layout, b: int = 3, seed: int = 0) -> dict:
 
 
 def opened(run, which=None, store=None):
-    """(model, data, config) of a run folder opened on the CPU (thinkjepa_train.run.Run.open)."""
-    from thinkjepa_train.run import Run
+    """(model, data, config) of a run folder opened on the CPU (thinkjepa_train.run.trained.Run.open)."""
+    from thinkjepa_train.run.trained import Run
 
     r = Run.open(run, which, store, "cpu")
     return r.model, r.data, r.config

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .build import BuildResult, Models, pick_dtype, run_build
+from .build.builder import BuildResult, Models, pick_dtype, run_build
 from .datasets import resolve_pipeline
 from .encoders.resolve import check_available, resolve_models
 from .infra.devices import pick_device
-from .manifest import load_rows
+from .datasets.manifest import load_rows
 from .store import Store, dask_array, open_xarray
 
 

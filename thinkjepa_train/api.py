@@ -5,9 +5,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .config import TrainConfig
-from .run import Run
-from .training import FitResult, fit
+from .config.settings import TrainConfig
+from .run.trained import Run
+from .training.fit import FitResult, fit
 
 
 def train(out: str | Path, config: TrainConfig | None = None, resume: bool = False, progress: bool = False,

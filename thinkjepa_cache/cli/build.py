@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import typer
 
-from ..cluster import check_cluster_options
+from ..cluster.engine import check_cluster_options
 from ..infra.cluster_options import Cluster, SlurmConfig, SlurmPairs
 from ..infra.errors import UserError
-from ..manifest import load_rows
+from ..datasets.manifest import load_rows
 from ..infra.progress import progress_bar
 from .app import app
 from .data_options import Dataset, ExtraRoots, Manifest, Models, Root
@@ -44,7 +44,7 @@ def build(
     if (workers is not None or scheduler or spec) and decode_workers:
         raise UserError("--decode-workers is for a single-process build: dask workers decode inline (a worker process "
                         "may not start processes of its own); scale with --workers instead")
-    from ..build import Models, pick_dtype, run_build
+    from ..build.builder import Models, pick_dtype, run_build
     from ..infra.devices import pick_device
     from ..encoders.resolve import check_available, resolve_models
 
@@ -58,14 +58,14 @@ def build(
     n = len(rows) if limit is None else min(-(-limit // shard) * shard, len(rows))
     with progress_bar("build", n, not no_progress) as advance:
         if workers or scheduler or spec:
-            from ..distributed import run_distributed_build
+            from ..build.distributed import run_distributed_build
 
             pick_device(device)  # a bad --device fails here, not on every worker
             res = run_distributed_build(pipe, rows, root, store, choice, device=device, dtype=dtype, workers=workers,
                                         scheduler=scheduler, overwrite=overwrite, retry_failed=retry_failed,
                                         limit=limit, progress=advance, slurm=spec, echo=typer.echo)
         else:
-            from ..build import auto_decode_workers
+            from ..build.builder import auto_decode_workers
 
             dev = pick_device(device)
             loaded = Models(choice, pipe, dev, pick_dtype(dtype, dev))

@@ -1,6 +1,6 @@
 """`thinkjepa-cache collect`: record a Gymnasium environment's episodes as a LeRobot v3.0 dataset.
 
-The defaults are CollectOptions' (thinkjepa_cache/collect.py)."""
+The defaults are CollectOptions' (thinkjepa_cache/envs/collect.py)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from ..collect import CollectOptions
+from ..envs.collect import CollectOptions
 from ..infra.progress import progress_bar
 from .app import app
 
@@ -31,7 +31,7 @@ def collect(
     no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
 ) -> None:
     """Record episodes (frames, actions, rewards, success, state) as a LeRobot v3.0 dataset; resumable."""
-    from ..collect import collect as run, parse_env_kwargs
+    from ..envs.collect import collect as run, parse_env_kwargs
 
     kwargs = parse_env_kwargs(env_kwargs)
 

@@ -22,7 +22,7 @@ def import_release(
 ) -> None:
     """Import the bundle after the release's own checks. Exit 0: all imported; 3: some files failed (recorded)."""
     from ..infra.progress import progress_bar
-    from ..release_cache import import_release_cache, read_lines, MANIFESTS
+    from ..release.cache import import_release_cache, read_lines, MANIFESTS
 
     n = sum(len(read_lines(bundle / MANIFESTS / f)) for f in ("train_cache.txt", "test_cache.txt")) if bundle.is_dir() else 0
     with progress_bar("import", n, enabled=progress) as advance:

@@ -10,9 +10,9 @@ import typer
 
 from ..datasets import ADAPTERS, get_adapter, plugins
 from ..infra.errors import UserError
-from ..manifest import pipeline_splits, write_manifest
+from ..datasets.manifest import pipeline_splits, write_manifest
 from ..datasets import resolve_pipeline
-from ..pipeline import check_split_ratios
+from ..formats.pipeline import check_split_ratios
 from .app import app
 from .data_options import Root
 
@@ -54,7 +54,7 @@ def manifest(
 
 def list_adapters() -> None:
     """One line per adapter: its name, where it comes from, and its pipeline."""
-    from ..pipeline import pipeline_dir
+    from ..formats.pipeline import pipeline_dir
 
     rows = [(name, f"built-in {cls.__module__}.{cls.__qualname__}", str(Path(str(pipeline_dir())) / f"{name}.toml"))
             for name, cls in sorted(ADAPTERS.items())]

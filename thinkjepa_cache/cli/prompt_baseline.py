@@ -1,4 +1,4 @@
-"""`thinkjepa-cache prompt-baseline`: the zero-shot prompt-only trajectory baseline (thinkjepa_cache/prompt_baseline.py)."""
+"""`thinkjepa-cache prompt-baseline`: the zero-shot prompt-only trajectory baseline (thinkjepa_cache/build/prompt_baseline.py)."""
 
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ def prompt_baseline(
     if split not in ("train", "val", "test", "all"):
         raise UserError(f"--split must be train, val, test or all, got {split!r}")
     from ..infra.jsonio import write_json
-    from ..prompt_baseline import run_prompt_baseline
+    from ..build.prompt_baseline import run_prompt_baseline
 
     result = run_prompt_baseline(dataset, root, manifest, models, tuple(extra_root or ()), vlm, split, limit, waypoints,
                                  max_new_tokens, device, progress=not no_progress)

@@ -52,7 +52,7 @@ def write_cue(out: Path, trials: int, frames: int, size: int, fps: int, seed: in
     from ..infra.errors import UserError
     from ..infra.jsonio import atomic_write
     from ..datasets import resolve_pipeline
-    from ..simulate.cue import write_cue_dataset
+    from ..datasets.cue import write_cue_dataset
 
     if trials < 2:
         raise UserError(f"--cue {trials}: the cue dataset needs at least 2 trials (labels alternate)")

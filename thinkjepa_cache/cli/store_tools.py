@@ -13,7 +13,7 @@ from .app import app
 @app.command()
 def info(store: str = typer.Argument(..., help="A thinkjepa Zarr store: a path or an fsspec URL.")) -> None:
     """Samples done and failed, arrays (shape, dtype, bytes on disk, compression ratio), provenance."""
-    from ..inspection import store_info
+    from ..tools.inspection import store_info
 
     typer.echo(store_info(store))
 
@@ -24,7 +24,7 @@ def verify(store: str = typer.Argument(..., help="A thinkjepa Zarr store: a path
                                                                    "samples (unreadable, non-finite, lost), so the next build rebuilds them.")) -> None:
     """Check every committed sample: readable (every chunk's crc32c), finite, shards present, first-axis
     lengths, token lengths and frame indices sane. Exit 0 if all good, 1 otherwise."""
-    from ..inspection import uncommit as clear, verify_report
+    from ..tools.inspection import uncommit as clear, verify_report
 
     problems, checked, damaged = verify_report(store)
     for p in problems:
@@ -51,13 +51,13 @@ def inspect(store: str = typer.Argument(..., help="A thinkjepa Zarr store: a pat
     if sample is None:
         if out is not None:
             raise UserError("--out goes with --sample K (the sample to draw)")
-        from ..inspection import inspect_text
+        from ..tools.inspection import inspect_text
 
         typer.echo(inspect_text(store))
         return
     if out is None:
         raise UserError("--sample needs --out PNG")
-    from ..audit import audit_picture
+    from ..tools.audit import audit_picture
 
     for line in audit_picture(store, sample, out, root, manifest):
         typer.echo(line)
@@ -71,7 +71,7 @@ def upgrade(store: str = typer.Argument(..., help="A format v1 thinkjepa store (
     per-sample strings to Parquet tables, label dimensions. Resumable: rerun after an interruption."""
     from ..infra.progress import progress_bar
     from ..store import Store
-    from ..upgrade import upgrade_store
+    from ..tools.upgrade import upgrade_store
 
     with progress_bar("upgrade", Store.open(store).num_shards, not no_progress) as advance:
         done = upgrade_store(store, progress=advance)

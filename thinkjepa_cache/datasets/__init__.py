@@ -13,7 +13,7 @@ from importlib import resources
 from pathlib import Path
 
 from ..infra.errors import UserError
-from ..pipeline import Pipeline, load_pipeline_file, pipeline_dir
+from ..formats.pipeline import Pipeline, load_pipeline_file, pipeline_dir
 from .bair import BAIRAdapter
 from .base import DatasetAdapter
 from .egodex import EgoDexAdapter

@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 
 from ..infra.errors import SampleError, UserError
-from ..pipeline import Pipeline
-from ..sampling import SampledClip
+from ..formats.pipeline import Pipeline
+from .sampling import SampledClip
 from ..store.schema import TargetSpec
 from .base import DatasetAdapter
-from .tfrecord import parse_example, read_record, record_offsets
+from ..formats.tfrecord import parse_example, read_record, record_offsets
 
 SIZE = 64
 FPS = 10.0  # nominal rate of the pushing videos; only used for the VLM's frame timestamps

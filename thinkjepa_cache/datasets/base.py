@@ -12,10 +12,10 @@ import numpy as np
 
 from ..infra.errors import UserError
 from ..infra.paths import resolve_within
-from ..pipeline import Pipeline
-from ..sampling import SampledClip
+from ..formats.pipeline import Pipeline
+from .sampling import SampledClip
 from ..store.schema import TargetSpec
-from ..video import probe, read_frames
+from ..formats.video import probe, read_frames
 
 
 def confined(root: Path, rel: str, what: str) -> str:

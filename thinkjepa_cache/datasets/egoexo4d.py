@@ -30,10 +30,10 @@ from pathlib import Path
 import numpy as np
 
 from ..infra.errors import SampleError, UserError
-from ..pipeline import Pipeline
-from ..sampling import SampledClip
+from ..formats.pipeline import Pipeline
+from .sampling import SampledClip
 from ..store.schema import TargetSpec
-from ..video import probe, read_frames
+from ..formats.video import probe, read_frames
 from .base import DatasetAdapter, to_camera_frame
 from .egodex import JOINTS
 

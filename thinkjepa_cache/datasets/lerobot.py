@@ -23,10 +23,10 @@ from pathlib import Path
 import numpy as np
 
 from ..infra.errors import SampleError, UserError
-from ..pipeline import Pipeline
-from ..sampling import SampledClip
+from ..formats.pipeline import Pipeline
+from .sampling import SampledClip
 from ..store.schema import TargetSpec
-from ..video import probe, read_at_times
+from ..formats.video import probe, read_at_times
 from .base import DatasetAdapter, confined
 
 VERSIONS = ("v3.0", "v2.1")

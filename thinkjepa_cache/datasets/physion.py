@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from ..infra.errors import SampleError, UserError
-from ..pipeline import Pipeline
-from ..sampling import SampledClip
+from ..formats.pipeline import Pipeline
+from .sampling import SampledClip
 from ..store.schema import TargetSpec
 from .base import DatasetAdapter
 

@@ -26,8 +26,8 @@ import numpy as np
 import torch
 
 from ..infra.errors import SampleError, UserError
-from ..pipeline import VLMSection
-from ..preprocess import qwen_pixels, smart_resize
+from ..formats.pipeline import VLMSection
+from ..formats.preprocess import qwen_pixels, smart_resize
 from .resolve import weights_identity
 
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..infra.errors import UserError
-from ..pipeline import Pipeline
+from ..formats.pipeline import Pipeline
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from ..preprocess import vjepa_pixels
+from ..formats.preprocess import vjepa_pixels
 from .resolve import weights_identity
 
 

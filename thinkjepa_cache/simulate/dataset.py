@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..infra.errors import UserError
-from ..video import write_mp4
+from ..formats.video import write_mp4
 from .engine import run_trial
 from .options import SimOptions
 from .scenarios import SCENARIOS, sample_params

@@ -1,5 +1,5 @@
 """The store package: the schema (one home for every array's shape, dtype and dimension names), the
-Zarr reader/writer, per-sample string tables, lazy views, the typed header and the reading of format v1 stores (thinkjepa_cache/upgrade.py rewrites them as v2). Stage two imports
+Zarr reader/writer, per-sample string tables, lazy views, the typed header and the reading of format v1 stores (thinkjepa_cache/tools/upgrade.py rewrites them as v2). Stage two imports
 stage one's data only through here."""
 
 from .codec import decode, encode, to_tensor

@@ -1,5 +1,5 @@
 """Reading a format v1 store, which recorded no schema: its header and dims from its arrays' shapes, the
-one place shapes are read that way. `thinkjepa-cache upgrade` (thinkjepa_cache/upgrade.py) rewrites it as v2."""
+one place shapes are read that way. `thinkjepa-cache upgrade` (thinkjepa_cache/tools/upgrade.py) rewrites it as v2."""
 
 from __future__ import annotations
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import typer
 
-from .. import tracking
-from ..plots import per_frame_plot
+from ..training import tracking
+from ..viz.plots import per_frame_plot
 from .app import app
 from .run_options import Checkpoint, Device, RunDir, Split, Store, Trackers
 
@@ -43,7 +43,7 @@ def evaluate_cmd(
 ) -> None:
     """Evaluate with the paper's metrics (docs/metrics.md) and the guidance gain; the per-frame curves; the
     task's plots (ROC, trajectories, per-frame-<split>.png)."""
-    from ..run import Run
+    from ..run.trained import Run
 
     opened = Run.open(run, checkpoint, store, device)
     cfg = opened.config

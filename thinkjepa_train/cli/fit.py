@@ -14,7 +14,7 @@ from typing import Optional
 
 import typer
 
-from ..config import TrainConfig
+from ..config.settings import TrainConfig
 from .app import app
 
 
@@ -32,8 +32,8 @@ def _fit(config: Optional[Path], out: Optional[Path], resume: bool, progress: bo
     """Train; evaluates on the val split each epoch and keeps the best checkpoint by the task's metric."""
     import os
 
-    from ..tracking import check_names
-    from ..training import fit as run_fit
+    from ..training.tracking import check_names
+    from ..training.fit import fit as run_fit
 
     if resume and config is None and out is not None and (out / "config.json").is_file():
         config = out / "config.json"  # `fit --out RUN --resume`: the run's own config; flags still checked against it
@@ -56,8 +56,8 @@ def _fit(config: Optional[Path], out: Optional[Path], resume: bool, progress: bo
 
 def resolve_config(config: Optional[Path], flags: dict) -> TrainConfig:
     """TrainConfig's defaults, then the --config file, then the flags given; validated."""
-    from ..config import check_values
-    from ..models.world import check_registered
+    from ..config.settings import check_values
+    from ..world.model import check_registered
 
     from thinkjepa_cache.store import absolute
 
@@ -73,7 +73,7 @@ def default_out(cfg: TrainConfig) -> Path:
     """runs/<task>-<conditioning or model>: the task from --task or the store's header (fit opens the store)."""
     from thinkjepa_cache.store import Store
 
-    from ..data import resolve_task
+    from ..data.samples import resolve_task
 
     task = cfg.task or resolve_task(cfg, Store.open(cfg.store)).name
     return Path("runs") / f"{task}-{cfg.conditioning if cfg.model == 'jepa' else cfg.model}"

@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from thinkjepa_cache.infra.cluster_options import Cluster, SlurmConfig, SlurmPairs
-from thinkjepa_cache.cluster import check_cluster_options
+from thinkjepa_cache.cluster.engine import check_cluster_options
 from thinkjepa_cache.infra.errors import UserError
 
 from .app import app
@@ -18,7 +18,7 @@ app.add_typer(grid_app, name="grid")
 
 def resolve_grid_file(grid: str) -> Path:
     """A path to a grid TOML, or the name of a shipped one (main-egodex = pipelines/grids/main-egodex.toml)."""
-    from thinkjepa_cache.pipeline import pipeline_dir
+    from thinkjepa_cache.formats.pipeline import pipeline_dir
 
     p = Path(grid)
     if p.is_file():
@@ -43,7 +43,7 @@ def run(
 ) -> None:
     """Run every row x seed not finished yet (resuming interrupted ones, retrying failed ones). Exit 0: all
     finished; 1: some cells failed (listed; the others ran); 2: a bad grid, stopped before any run."""
-    from ..grid import cells, load_grid, run_grid
+    from ..experiments.grid import cells, load_grid, run_grid
 
     slurm_spec = check_cluster_options(workers, scheduler, cluster, slurm_config, slurm)
     if cell is not None and (workers or scheduler or slurm_spec):
@@ -69,7 +69,7 @@ def run(
 def table(out: Path = typer.Argument(..., help="A grid output folder (of `grid run --out`).")) -> None:
     """The grid's table in the paper's layout (markdown and CSV, best per column marked, the paper's numbers
     beside ours) and a PNG; reads only the run folders, so it works while the grid runs."""
-    from ..grid_table import write_table
+    from ..experiments.grid_table import write_table
 
     typer.echo(write_table(out))
     typer.echo(f"wrote {out / 'table.md'}, {out / 'table.csv'}, {out / 'table.png'}")

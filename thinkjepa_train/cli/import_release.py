@@ -49,7 +49,7 @@ def import_release(
     option the checkpoint's own training args determine from them (docs/release.md)."""
     from thinkjepa_cache.infra.errors import UserError
 
-    from ..release_checkpoint import import_checkpoint, import_config, mapped_state, read_release_checkpoint
+    from ..release.checkpoint import import_checkpoint, import_config, mapped_state, read_release_checkpoint
 
     overrides, ignore = parse_set(set_ or []), set(ignore_arg or [])
     if print_config:

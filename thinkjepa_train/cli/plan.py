@@ -42,10 +42,10 @@ def plan(
 ) -> None:
     """Model-predictive control: encode the observed block and the goal, search actions with the predictor
     in latent space, execute, repeat -> plan.json (per episode and mean ± std), latent-cost.png, mp4s."""
-    from thinkjepa_cache.collect import make_env, parse_env_kwargs
+    from thinkjepa_cache.envs.collect import make_env, parse_env_kwargs
     from thinkjepa_cache.infra.errors import UserError
 
-    from ..planning.experiment import check_plan_out, check_plannable, make_world, mirror, plan_episodes
+    from ..experiments.planning import check_plan_out, check_plannable, make_world, mirror, plan_episodes
     from ..planning.options import check_loop
     from ..planning.solvers import get_solver
 
@@ -65,7 +65,7 @@ def plan(
         check_plannable(environment, env, seed)  # Box actions, pixels, a goal image: before the run is loaded
         opened = None
         if run is not None:
-            from ..run import Run
+            from ..run.trained import Run
 
             opened = Run.open(run, checkpoint, store=store, device=device)
         world = make_world(environment, opened, baseline, models, cost, vlm_goal)

@@ -25,19 +25,19 @@ def predict(
     trajectories (flattened; the shape in the schema metadata), per-sample latent FD (rollout)."""
     if videos:
         return predict_videos(run, videos, models, out, checkpoint, device)
-    from ..run import Run
+    from ..run.trained import Run
 
     write_predictions(Run.open(run, checkpoint, store, device), split, out or run / f"predictions-{split}.parquet")
 
 
 def predict_videos(run: Path, videos: list[Path], models: str | None, out: Path | None, checkpoint, device: str) -> None:
-    """Stage one on the clips into a temporary store (thinkjepa_cache.new_videos), then the run on it."""
+    """Stage one on the clips into a temporary store (thinkjepa_cache.build.new_videos), then the run on it."""
     import tempfile
 
     from thinkjepa_cache.infra.errors import UserError
-    from thinkjepa_cache.new_videos import build_videos_store
+    from thinkjepa_cache.build.new_videos import build_videos_store
 
-    from ..run import Run
+    from ..run.trained import Run
 
     opened = Run.open(run, checkpoint, device=device)
     data, cfg = opened.data, opened.config

@@ -40,7 +40,7 @@ def render(
     for rollout, the true and predicted latents as PCA-to-RGB images (docs/train.md#seeing-predictions)."""
     from thinkjepa_cache.infra.errors import UserError
 
-    from ..run import Run
+    from ..run.trained import Run
 
     if sum(x is not None for x in (samples, worst, best)) > 1:
         raise UserError("pass one of --samples, --worst and --best")
@@ -52,7 +52,7 @@ def render(
     chosen = sample_list(samples) if samples is not None else None
     if chosen is None and best is None and worst is None:
         worst = 3
-    from .. import tracking
+    from ..training import tracking
 
     written = Run.open(run, checkpoint, store, device).render(split, out, chosen, worst, best, root, manifest, width, fps,
                                                                gif, camera, echo=typer.echo)

@@ -6,8 +6,8 @@ import typer
 
 from thinkjepa_cache.infra.errors import UserError
 
-from .. import tracking
-from ..plots import rollout_plot
+from ..training import tracking
+from ..viz.plots import rollout_plot
 from .app import app
 from .run_options import Checkpoint, Device, RunDir, Split, Store, Trackers
 
@@ -22,7 +22,7 @@ def rollout(
 ) -> None:
     """A@H, F@H, Acc@H (trajectory tasks) and latent FD/SL1/CD@H, the per-step and stability curves
     -> rollout-<split>.json and rollout-<split>.png."""
-    from ..run import Run
+    from ..run.trained import Run
 
     try:
         hs = sorted({int(h) for h in horizons.split(",")})

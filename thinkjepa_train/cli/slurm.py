@@ -25,7 +25,7 @@ PASS_THROUGH = {"allow_extra_args": True, "ignore_unknown_options": True}
 
 def header(spec, name: str, log: Path, nodes: int, cpus: int, more: list[str]) -> list[str]:
     """The #SBATCH lines of one job (one task per node), then the environment line."""
-    from thinkjepa_cache.slurm import directives
+    from thinkjepa_cache.cluster.slurm import directives
 
     lines = ["#!/bin/bash", f"#SBATCH --job-name={name}", f"#SBATCH --nodes={nodes}", "#SBATCH --ntasks-per-node=1",
              f"#SBATCH --cpus-per-task={cpus}", f"#SBATCH --mem={spec.memory}", f"#SBATCH --output={log}",
@@ -89,7 +89,7 @@ def submit(script: str, path: Path, dry_run: bool) -> str | None:
 
 def spec_from(slurm_config, slurm, dry_run: bool):
     """The job options, checked; and unless dry_run, sbatch and the partition against the cluster."""
-    from thinkjepa_cache.slurm import SlurmSpec, check_slurm
+    from thinkjepa_cache.cluster.slurm import SlurmSpec, check_slurm
 
     spec = SlurmSpec.from_options(slurm_config, slurm)
     if not dry_run:
@@ -140,7 +140,7 @@ def slurm_grid(
 ) -> None:
     """One job array, one task per cell not yet finished: `grid run --cell K` (the same resume and
     failure records as `grid run`); then `grid table OUT`."""
-    from ..grid import cells, load_grid
+    from ..experiments.grid import cells, load_grid
     from .grid import resolve_grid_file
 
     path = resolve_grid_file(grid).resolve()

@@ -86,7 +86,7 @@ class Planner:
 def run_episode(env, planner: Planner | None, seed: int, max_steps: int, rng: np.random.Generator | None = None,
                 on_frame=None) -> EpisodeRecord:
     """One seeded episode; `planner` None acts uniformly at random (the baseline)."""
-    from thinkjepa_cache.collect import image_of  # lazy: brings av, pyarrow
+    from thinkjepa_cache.envs.collect import image_of  # lazy: brings av, pyarrow
 
     obs, info = env.reset(seed=seed)
     goal_image = info["goal_image"]

@@ -17,16 +17,16 @@ from torch import nn
 
 from thinkjepa_cache.infra.errors import UserError
 
-from ..drawing import plain_frames
+from ..viz.drawing import plain_frames
 
 if TYPE_CHECKING:
     from thinkjepa_cache.store import Store, StoreHeader
 
-    from ..config import TrainConfig
-    from ..data import SampleDataset
-    from ..drawing import RenderSample
-    from ..layout import Layout
-    from ..models.world import WorldModel
+    from ..config.settings import TrainConfig
+    from ..data.samples import SampleDataset
+    from ..viz.drawing import RenderSample
+    from ..config.layout import Layout
+    from ..world.model import WorldModel
 
 
 @dataclass(frozen=True)
@@ -191,7 +191,7 @@ class Task:
         return []
 
     def render(self, sample: "RenderSample", width: int) -> list[np.ndarray]:
-        """`render`'s frames [H, W, 3] uint8 of one sample (thinkjepa_train.drawing has the helpers): by
+        """`render`'s frames [H, W, 3] uint8 of one sample (thinkjepa_train.viz.drawing has the helpers): by
         default each frame with its role and the latent FD of its step."""
         return plain_frames(sample, width)
 

@@ -9,10 +9,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..drawing import Canvas, error_line, frame_label, wrap
-from ..metrics import contact_metrics, roc_curve
+from ..viz.drawing import Canvas, error_line, frame_label, wrap
+from .metrics import contact_metrics, roc_curve
 from ..models.heads import ContactHead
-from ..plots import pyplot, save_figure
+from ..viz.plots import pyplot, save_figure
 from .base import Accumulator, Task, Window
 
 

@@ -9,7 +9,7 @@ import torch
 
 from thinkjepa_cache.infra.errors import UserError
 
-from ..drawing import Canvas, error_line, frame_label, pca_rgb
+from ..viz.drawing import Canvas, error_line, frame_label, pca_rgb
 from .base import Task, Window
 
 

@@ -11,11 +11,11 @@ import torch
 from thinkjepa_cache.datasets.egodex import FINGERS, JOINTS
 from thinkjepa_cache.infra.errors import UserError
 
-from ..config import PREDICTOR_MODELS
-from ..drawing import PRED_COLOUR, TRUE_COLOUR, Canvas, error_line, frame_label, project
-from ..metrics import TrajectorySums
+from ..config.settings import PREDICTOR_MODELS
+from ..viz.drawing import PRED_COLOUR, TRUE_COLOUR, Canvas, error_line, frame_label, project
+from .metrics import TrajectorySums
 from ..models.heads import ReleaseTrajectoryHead, TrajectoryHead
-from ..plots import pyplot, save_figure
+from ..viz.plots import pyplot, save_figure
 from .base import Accumulator, Task, Window
 
 

@@ -1,0 +1,1 @@
+"""The build: decoding a sample, running the encoders, writing shards; on a cluster, on new clips, on observations."""

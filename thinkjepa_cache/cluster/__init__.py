@@ -1,0 +1,1 @@
+"""The dask engine both stages scale out on, and Slurm beneath it."""

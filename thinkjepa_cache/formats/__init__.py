@@ -1,0 +1,1 @@
+"""File formats and configs: the pipeline TOML, video I/O, frame preprocessing, TFRecord, the LeRobot writer."""

@@ -1,0 +1,1 @@
+"""The public release's cache imported into a store."""

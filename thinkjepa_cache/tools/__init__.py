@@ -1,0 +1,1 @@
+"""Tools over a finished store: info, inspect, verify, audit, upgrade."""

@@ -1,0 +1,1 @@
+"""A run's settings (TrainConfig) and the shapes its model is built for (Layout)."""

@@ -1,0 +1,1 @@
+"""Store -> batches, and synthetic stores in the real format."""

@@ -1,0 +1,1 @@
+"""Experiments over many runs: grids and their tables, plan's episodes."""

@@ -1,0 +1,1 @@
+"""The public release's checkpoints and arguments, imported into a run."""

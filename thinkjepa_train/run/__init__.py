@@ -1,0 +1,1 @@
+"""A trained run opened for use (Run), and drawing its samples."""

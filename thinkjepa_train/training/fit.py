@@ -1,0 +1,457 @@
+"""fit: one readable training loop over a stage-one store.
+
+A run folder holds `config.json`, `metrics.jsonl` (one JSON object per log line), checkpoints
+`last.*` and `best.*` (see checkpoint.py), `eval-<split>.json`, `rollout-<split>.json` and PNG plots.
+Resume restores weights, optimizer, RNG and the position in the epoch: with the epoch's order a function
+of (seed, epoch), a resumed run ends with the same weights as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import torch
+
+from thinkjepa_cache.infra.devices import pick_device
+from thinkjepa_cache.infra.errors import RuntimeFailure, UserError
+from thinkjepa_cache.infra.jsonio import atomic_write, json_safe
+from thinkjepa_cache.infra.lease import Lease, run_lease
+from thinkjepa_cache.infra.progress import progress_bar
+
+from . import checkpoint
+from .compute import autocast, precision, seed_everything, to_device
+from ..config.settings import TrainConfig
+from ..data.samples import StoreData, make_loader
+from .evaluate import evaluate
+from ..config.layout import Layout
+from .losses import total_loss
+from ..world.model import WorldModel, check_registered
+from ..viz.plots import learning_curves
+from ..tasks import Task
+from .tracking import Trackers, recorded as recorded_trackers, start as start_trackers
+
+SMALL_EVAL_SPLIT = 30  # below this many val samples, `best` selection gets a warning
+
+
+# Settings a resumed run may change: they do not change what is computed (epochs extends the schedule).
+RESUME_MAY_CHANGE = {"epochs", "device", "workers", "prefetch", "in_memory", "log_every", "checkpoint_every", "select",
+                     "compile"}
+
+
+def lr_factor(step: int, total: int, cfg: TrainConfig, epoch: int = 0, head: bool = False) -> float:
+    """Linear warmup, then cosine to zero, 10x steps, or constant. The release's schedule: no warmup, a
+    constant predictor lr, and the head's lr x0.1 at epochs int(E/3) and int(2E/3) (MultiStepLR per epoch)."""
+    if cfg.schedule == "release":
+        return 0.1 ** sum(epoch >= m for m in (int(cfg.epochs / 3), int(cfg.epochs * 2 / 3))) if head else 1.0
+    warm = cfg.warmup_steps or max(1, int(0.05 * total))
+    if step < warm:
+        return (step + 1) / warm
+    if cfg.schedule == "cosine":
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
+    if cfg.schedule == "step":
+        every = cfg.step_every or max(1, total // 3)
+        return 0.1 ** ((step - warm) // every)
+    return 1.0
+
+
+def build_model(cfg: TrainConfig, layout: Layout, task: Task | str, device: torch.device) -> WorldModel:
+    seed_everything(cfg.seed)
+    model = WorldModel(cfg, layout, task).to(device)
+    if cfg.compile and model.predictor is not None:
+        model.predictor.compile()  # in place: parameter names (and checkpoints) unchanged
+    return model
+
+
+def make_optimizer(model: WorldModel, cfg: TrainConfig) -> torch.optim.Optimizer | None:
+    """AdamW over three groups: predictor (--lr), guidance (--guidance-lr, 0 = --lr), heads (--head-lr);
+    the fused kernel (one per step instead of one per tensor: 1.05x on the tiny predictor's CPU step)."""
+    plan = ((model.body_parameters(), cfg.lr), (model.guidance_parameters(), cfg.guidance_lr or cfg.lr),
+            (model.head_parameters(), cfg.head_lr))
+    groups = [{"params": ps, "lr": lr, "base_lr": lr, "head": k == 2} for k, (ps, lr) in enumerate(plan) if ps]
+    return torch.optim.AdamW(groups, weight_decay=cfg.weight_decay, fused=True) if groups else None
+
+
+class Log:
+    """Append-only JSONL metrics log; `mirror` gets each row too (the run's trackers)."""
+
+    def __init__(self, path: Path, mirror=None):
+        self.path, self.mirror = path, mirror
+
+    def write(self, **row) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(json_safe(row), allow_nan=False) + "\n")
+        if self.mirror is not None:
+            self.mirror(row)
+
+
+@dataclass
+class Progress:
+    """Where a run stands, saved in every checkpoint and restored by --resume: optimiser steps taken, the
+    epoch and batch to continue from, the best selection value so far and the last evaluation's row."""
+
+    step: int = 0
+    epoch: int = 0
+    batch_in_epoch: int = 0
+    best: tuple[float, float] | None = None  # None: no epoch evaluated yet
+    metrics: dict = field(default_factory=dict)
+
+    def to_meta(self) -> dict:
+        return {"step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
+                "best": None if self.best is None else list(self.best), "metrics": self.metrics}
+
+    @classmethod
+    def from_meta(cls, doc: dict) -> "Progress":
+        best = None if doc["best"] is None else tuple(doc["best"])
+        return cls(doc["step"], doc["epoch"], doc["batch_in_epoch"], best, doc["metrics"])
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """What `fit` returns: the run folder, the steps taken, the last evaluation's row ({} before one),
+    and whether the run went to its last epoch (False when `stop_after` ended it)."""
+
+    run: Path
+    steps: int
+    metrics: dict
+    finished: bool
+
+
+def wrap_ddp(model: WorldModel, device: torch.device, world: int) -> torch.nn.Module:
+    """The model as the training step calls it: DDP-wrapped under torchrun, itself otherwise."""
+    if world == 1:
+        return model
+    from torch.nn.parallel import DistributedDataParallel
+
+    return DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+
+def announce(echo, cfg: TrainConfig, data: StoreData, model: WorldModel, n_train: int, total: int,
+             device: torch.device) -> None:
+    """The run in one line (echo None: say nothing), and a warning when the eval split is too small to
+    pick a best epoch on. An empty eval split stops here, on every rank, before any training."""
+    n_eval = len(data.indices(cfg.eval_split))
+    if echo is None:
+        return
+    n_params = sum(p.numel() for p in model.parameters())
+    echo(f"task {data.task.name}, model {cfg.model}, conditioning {cfg.conditioning}, {n_params / 1e6:.2f}M parameters, "
+         f"{n_train} train samples, {total} steps on {device}")
+    echo(f"reads {', '.join(data.reads)}")
+    if n_eval < SMALL_EVAL_SPLIT and cfg.select == "best":
+        echo(f"warning: the {cfg.eval_split} split has {n_eval} samples (< {SMALL_EVAL_SPLIT}): choosing the best "
+             "epoch on it is noisy (ties go to the lower val loss); --select last uses the final weights")
+
+
+def hold_in_memory(ds, echo) -> None:
+    """--in-memory: read the training split once into host memory, after checking that it fits."""
+    need = ds.memory_bytes()
+    avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    if need > 0.8 * avail:
+        raise UserError(f"--in-memory: the training split takes {need / 1e9:.2f} GB, more than 80% of the "
+                        f"{avail / 1e9:.2f} GB of free memory; train without --in-memory (it streams shards)")
+    ds.hold_in_memory()
+    if echo is not None:
+        echo(f"training split held in memory: {need / 1e9:.3f} GB; batches served from this process")
+
+
+def train_step(model: WorldModel, opt: torch.optim.Optimizer, batch: dict, cfg: TrainConfig, device: torch.device,
+               forward: torch.nn.Module | None = None, diverged=None, weight: float = 1.0, step: bool = True,
+               scaler=None) -> tuple[torch.Tensor, dict, float | None]:
+    """Forward (through `forward`, the DDP wrapper, when given), loss, backward of weight x loss into the
+    accumulated gradients; with `step`, clipping, the optimiser step and zeroed gradients (a micro-batch
+    of --grad-accum passes step=False). Returns (loss, its parts, grad norm or None). A non-finite loss
+    stops before the step that would spread it into the weights; `diverged(batch)` makes that error.
+    `scaler`: the fp16 gradient scaler."""
+    batch = to_device(batch, device)
+    with autocast(device, cfg):
+        loss, parts = total_loss((forward or model)(batch), batch, cfg, model.task)
+    if not bool(torch.isfinite(loss.detach())):
+        opt.zero_grad(set_to_none=True)
+        raise diverged(batch) if diverged is not None else RuntimeFailure("non-finite loss: training diverged")
+    scaled = loss * weight
+    (scaler.scale(scaled) if scaler is not None else scaled).backward()
+    if not step:
+        return loss, parts, None
+    if scaler is not None:
+        scaler.unscale_(opt)
+    grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip) if cfg.clip > 0 else None
+    if scaler is not None:
+        scaler.step(opt)
+        scaler.update()
+    else:
+        opt.step()
+    opt.zero_grad(set_to_none=True)
+    return loss, parts, None if grad_norm is None else float(grad_norm)
+
+
+def accumulation_plan(batch_sizes: list[int], accum: int) -> list[tuple[float, bool]]:
+    """Per batch of an epoch: (its weight, whether the optimiser steps after it). Groups of `accum`
+    batches (the last one may be shorter) form one step, each batch weighted by its share of the group's
+    samples, so a group's gradient is the gradient of the mean loss over its samples."""
+    plan = []
+    for lo in range(0, len(batch_sizes), accum):
+        group = batch_sizes[lo:lo + accum]
+        plan += [(n / sum(group), j == len(group) - 1) for j, n in enumerate(group)]
+    return plan
+
+
+def divergence(step: int, epoch: int, batch: dict, data: StoreData, out: Path) -> RuntimeFailure:
+    """The error of a non-finite loss. The inputs were checked finite when read, so the model diverged:
+    say which batch, and what to change."""
+    idx = batch["index"].tolist()
+    ids = ", ".join(f"{i} ({data.sample_id[i]})" for i in idx[:5])
+    return RuntimeFailure(f"non-finite loss at step {step + 1} (epoch {epoch}) on samples {ids}{' ...' if len(idx) > 5 else ''} "
+                          f"with finite inputs: training diverged; lower --lr or set --clip, then rerun (no checkpoint "
+                          f"was written from this state; {out / 'last.json'} is the last good one, if any)")
+
+
+def stop_requested(stop_file: Path, rank: int, world: int, device: torch.device) -> bool:
+    """Whether the stop file exists, as rank 0 sees it, agreed by every rank (one all-reduce), so all
+    ranks stop after the same step."""
+    flag = float(rank == 0 and Path(stop_file).exists())
+    if world == 1:
+        return bool(flag)
+    t = torch.tensor([flag], device=device)
+    torch.distributed.all_reduce(t)
+    return bool(t.item())
+
+
+def is_run_folder(out: Path) -> bool:
+    """Whether fit may write into `out`: it is missing or empty, or a run folder by its own records (a
+    config.json that fit wrote, a checkpoint record, the slurm-config.json of `slurm fit`, or only the
+    run's lease), never a folder of the user's that happens to hold a config.json."""
+    if not out.is_dir():
+        return True
+    names = {p.name for p in out.iterdir()}
+    if names <= {".lease"} or "last.json" in names or "best.json" in names:
+        return True
+    for name, keys in (("config.json", {"config", "layout", "task"}), ("slurm-config.json", {"config"})):
+        try:  # fit's own record, or the config `slurm fit` resolved for the job it submitted into this folder
+            doc = json.loads((out / name).read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(doc, dict) and keys <= set(doc):
+            return True
+    return False
+
+
+def open_run_folder(out: Path, resume: bool) -> str | None:
+    """Make the run folder; the checkpoint to resume from (resume_point) when there is a run in it to
+    resume, else None. A folder holding a run is refused without --resume; --resume on a folder with no
+    run yet starts it (a Slurm job's first start), but on a run whose last checkpoint is gone (an epoch was
+    evaluated, so one was saved) it is refused: starting again from step 0 would append a second run to
+    its log."""
+    if (out / "last.json").exists() and not resume:
+        raise UserError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    point = resume_point(out) if resume else None
+    if resume and point is None and (logged_an_epoch(out) or (out / "best.json").exists()):
+        raise UserError(f"--resume: {out} holds a run but its last checkpoint (last.json, last.safetensors) is gone, so "
+                        "there is nothing to resume from; restore it, or start a new run in another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    return point
+
+
+def resume_point(out: Path) -> str | None:
+    """The checkpoint a resume restores: `last`; or `best` where a kill fell between an epoch's two saves
+    (best is saved first, with the same state, so a newer best than last is that epoch's state)."""
+    steps: dict[str, int | None] = {}
+    for name in ("last", "best"):
+        path = out / f"{name}.json"
+        if path.is_file():
+            try:
+                steps[name] = int(json.loads(path.read_text())["step"])
+            except (OSError, ValueError, KeyError, TypeError):  # damage (records are written atomically), not a kill
+                steps[name] = None
+    if "last" in steps and steps["last"] is None:
+        return "last"  # load_meta names the damaged record; never a silent fall back to best
+    if steps.get("best") is not None and steps["best"] > steps.get("last", -1):
+        return "best"
+    return "last" if "last" in steps else None
+
+
+def reconcile_log(out: Path, log: "Log", state: "Progress") -> None:
+    """On an accepted resume, the log made to agree with the restored checkpoint (the commit; the log row
+    follows it): a last line a kill cut short is dropped, and the eval row of the epoch the checkpoint
+    evaluated is written if the kill came before it."""
+    path = out / "metrics.jsonl"
+    text = path.read_bytes() if path.is_file() else b""
+    if text and not text.endswith(b"\n"):
+        with open(path, "r+b") as f:
+            f.truncate(text.rfind(b"\n") + 1)
+    if not state.metrics:
+        return
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
+    if not any(r.get("kind") == "eval" and r.get("step") == state.step for r in rows):
+        log.write(step=state.step, epoch=state.epoch - 1, kind="eval", **state.metrics)
+
+
+def logged_an_epoch(out: Path) -> bool:
+    """Whether the run's log holds an eval row (written at an epoch's end, after its checkpoint)."""
+    try:
+        return any('"kind": "eval"' in line for line in (out / "metrics.jsonl").read_text().splitlines())
+    except OSError:
+        return False
+
+
+def check_resume(out: Path, cfg: TrainConfig, data: StoreData, point: str = "last") -> None:
+    """Before anything starts (trackers included): the config of the checkpoint resumed from (`point`,
+    open_run_folder's) against this one (all but RESUME_MAY_CHANGE and the precision auto resolves later)
+    and the store against the run's."""
+    doc = checkpoint.load_meta(out, point)
+    check_unchanged(TrainConfig.from_dict(doc["config"]).to_dict(), cfg.to_dict(), skip={"precision"})
+    if doc["store"]["build"] != data.fingerprint["build"]:
+        raise UserError(f"--resume: {cfg.store} is not the store this run was trained on")
+
+
+def check_unchanged(saved: dict, now: dict, skip: set[str] = frozenset()) -> None:
+    """Refuse a resume whose config differs from the run's in anything but RESUME_MAY_CHANGE (and `skip`)."""
+    diff = [k for k in now if k not in RESUME_MAY_CHANGE | skip and now[k] != saved[k]]
+    if diff:
+        raise UserError(f"--resume: the config differs from the run's ({', '.join(f'{k}: run has {saved[k]!r}, now {now[k]!r}' for k in diff[:3])}"
+                        f"{' ...' if len(diff) > 3 else ''}); only {', '.join(sorted(RESUME_MAY_CHANGE))} may change")
+
+
+def restore_run(out: Path, model: WorldModel, opt, cfg: TrainConfig, point: str = "last") -> Progress:
+    """Weights, optimizer and RNG from checkpoint `point` (resume_point's); returns where the run stood.
+    check_resume has compared the rest of the config and the store before anything started; the
+    precision `auto` resolved to needs the built model, so it is compared here."""
+    doc = checkpoint.load(out, point, model, opt, restore_rng=True)
+    saved = TrainConfig.from_dict(doc["config"]).precision
+    if saved != "auto":  # "auto": a run saved before precision was recorded resolved
+        check_unchanged({"precision": saved}, {"precision": cfg.precision})
+    return Progress.from_meta(doc)
+
+
+def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True, stop_after: int | None = None,
+        rank: int = 0, world: int = 1, echo=print, lease: Lease | None = None, data: StoreData | None = None,
+        trackers: list[str] | None = None, tracker_label: str | None = None, stop_file: Path | None = None) -> FitResult:
+    """Train. `stop_after` ends the run after that many steps (tests of resume); `data` is the store
+    already opened for this config (a grid cell opens it once for fit and evaluation). Rank 0 holds the
+    run folder's lease for the whole run (or works under `lease`, a grid cell's). `trackers` (tracking.py)
+    mirror the log under the name `tracker_label`; None: a resumed run's own, a new run none. When
+    `stop_file` appears (a Slurm job near its limit: cluster.md), every rank stops after the current
+    step, `last` is saved there, and fit returns unfinished: `--resume` continues bit for bit."""
+    check_registered(cfg.validate())
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: is a file, not a run folder; choose another --out")
+    if lease is None and rank == 0 and not is_run_folder(out):
+        raise UserError(f"--out {out}: the folder holds files that are not a thinkjepa run; nothing was written there: "
+                        "choose a new or empty folder")
+    if lease is None and rank == 0:
+        created = not out.exists()
+        out.mkdir(parents=True, exist_ok=True)
+        try:
+            with run_lease(out) as held:
+                return fit(cfg, out, resume, progress, stop_after, rank, world, echo, held, data, trackers, tracker_label,
+                           stop_file)
+        except BaseException:
+            if created and {p.name for p in out.iterdir()} <= {".lease"}:  # a refused or failed start: leave nothing
+                shutil.rmtree(out, ignore_errors=True)
+            raise
+    commit = lease.check if lease is not None else (lambda: None)
+    device = pick_device(cfg.device, int(os.environ.get("LOCAL_RANK", 0)))
+    data = data if data is not None else StoreData(cfg)
+    task = data.task
+    point = open_run_folder(out, resume)
+    resume = point is not None
+    if resume:
+        check_resume(out, cfg, data, point)  # a refused resume starts no tracker and writes nothing
+    names = (recorded_trackers(out) if resume else []) if trackers is None else trackers
+    mirror = start_trackers(out, names, tracker_label or out.name, cfg.to_dict()) if rank == 0 else Trackers(out, [])
+    try:
+        model = build_model(cfg, data.layout, task, device)
+        # auto resolved once, recorded in config.json and the checkpoints; a resume that would resolve it
+        # otherwise (another kind of machine) is refused by restore_run's config check
+        cfg = replace(cfg, precision=precision(cfg, device, model.dims["dim"]))
+        ddp_model = wrap_ddp(model, device, world)
+        opt = make_optimizer(model, cfg)
+        train_ds = data.dataset("train", full_future=task.blockwise)
+        if cfg.in_memory:
+            hold_in_memory(train_ds, echo if rank == 0 else None)
+        loader, sampler = make_loader(train_ds, cfg, shuffle=True, rank=rank, world=world, device=device)
+        n_epoch = len(sampler.order())
+        sizes = [min(cfg.batch_size, n_epoch - lo) for lo in range(0, n_epoch, cfg.batch_size)]  # one epoch's batches
+        plan = accumulation_plan(sizes, cfg.grad_accum)
+        per_epoch = sum(stepped for _, stepped in plan)  # optimiser steps
+        total = per_epoch * cfg.epochs
+        scaler = torch.amp.GradScaler("cuda") if cfg.precision == "fp16" else None
+        state = restore_run(out, model, opt, cfg, point) if resume else Progress()
+        if resume and rank == 0:
+            echo(f"resumed at step {state.step} (epoch {state.epoch}, batch {state.batch_in_epoch})")
+        if not resume and rank == 0:
+            atomic_write(out / "config.json", json.dumps({"config": cfg.to_dict(), "layout": data.layout.to_dict(),
+                                                          "task": task.name, "dims": model.dims}, indent=1) + "\n")
+        log = Log(out / "metrics.jsonl", mirror.log_row)
+        if resume and rank == 0:
+            reconcile_log(out, log, state)
+        announce(echo if rank == 0 else None, cfg, data, model, len(train_ds), total, device)
+
+        def save(name: str, at: Progress) -> None:
+            commit()  # still the run folder's one writer
+            checkpoint.save(out, name, model, opt, {"config": cfg.to_dict(), "task": task.name, "layout": data.layout.to_dict(),
+                                                    "world_size": world, **at.to_meta(), "store": data.fingerprint})
+
+        if opt is None:  # persistence on trajectories: nothing to train, evaluate only
+            state = replace(state, epoch=cfg.epochs, metrics=evaluate(model, data, cfg.eval_split, device, cfg).row())
+            save("last", state)
+            save("best", state)
+            log.write(step=0, epoch=cfg.epochs, kind="eval", **state.metrics)
+            return FitResult(out, 0, state.metrics, True)
+        model.train()
+        t0 = time.perf_counter()
+        with progress_bar("fit", total, enabled=progress and rank == 0) as advance:
+            advance(state.step)
+            for epoch in range(state.epoch, cfg.epochs):
+                sampler.set_epoch(epoch, state.batch_in_epoch * cfg.batch_size)
+                loader.generator.manual_seed(cfg.seed * 1000 + epoch)
+                for b, batch in enumerate(loader, start=state.batch_in_epoch):
+                    weight, stepped = plan[b]
+                    for g in opt.param_groups:
+                        g["lr"] = g["base_lr"] * lr_factor(state.step, total, cfg, epoch, g.get("head", False))
+                    loss, parts, grad_norm = train_step(model, opt, batch, cfg, device, ddp_model,
+                                                        lambda bad: divergence(state.step, epoch, bad, data, out),
+                                                        weight=weight, step=stepped, scaler=scaler)
+                    if not stepped:
+                        continue  # a micro-batch: its gradient waits for the rest of its group
+                    state.step += 1
+                    advance()
+                    if rank == 0 and (state.step % cfg.log_every == 0 or state.step == 1):
+                        log.write(step=state.step, epoch=epoch, kind="train", loss=float(loss.detach()), **parts,
+                                  lr=opt.param_groups[0]["lr"], grad_norm=grad_norm, elapsed_s=round(time.perf_counter() - t0, 3))
+                    if rank == 0 and cfg.checkpoint_every and state.step % cfg.checkpoint_every == 0:
+                        save("last", replace(state, epoch=epoch, batch_in_epoch=b + 1, metrics={}))  # not evaluated yet
+                    if stop_after is not None and state.step >= stop_after:
+                        return FitResult(out, state.step, state.metrics, False)
+                    if stop_file is not None and stop_requested(stop_file, rank, world, device):
+                        if rank == 0:
+                            save("last", replace(state, epoch=epoch, batch_in_epoch=b + 1, metrics={}))
+                            echo(f"stopped on request ({stop_file} appeared): checkpointed at step {state.step}; "
+                                 "`fit --resume` continues")
+                        if world > 1:
+                            torch.distributed.barrier()  # the checkpoint is written before any rank leaves
+                        return FitResult(out, state.step, state.metrics, False)
+                state.epoch, state.batch_in_epoch = epoch + 1, 0
+                if rank == 0:  # the epoch's commit: best (if better), then last, then the log row (reconcile_log)
+                    state.metrics = evaluate(model, data, cfg.eval_split, device, cfg).row()
+                    value = task.selection_value(state.metrics)
+                    if state.best is None or value > state.best:
+                        state.best = value
+                        save("best", state)
+                    save("last", state)
+                    log.write(step=state.step, epoch=epoch, kind="eval", **state.metrics)
+        if world > 1:
+            torch.distributed.barrier()  # rank 0 evaluates and saves last; the others wait for it
+        if rank == 0:
+            learning_curves(out)
+            mirror.media([out / "curves.png", out / "guidance.png"], "plots", state.step)
+            echo(f"done: {state.step} steps; {cfg.eval_split} " + ", ".join(f"{k} {v:.4g}" for k, v in state.metrics.items()
+                                                                              if isinstance(v, float)))
+        return FitResult(out, state.step, state.metrics, True)
+    finally:
+        mirror.close()

@@ -1,0 +1,1 @@
+"""Drawing frames and plotting curves: what tasks, runs and planners draw with."""

@@ -1,0 +1,1 @@
+"""The world model a task, a guidance form and a model kind make up."""
