@@ -21,11 +21,11 @@ from storeutil import assert_same as _assert_same_arrays
 from storeutil import contents as _arrays
 from thinkjepa_cache.build.builder import Models, run_build
 from thinkjepa_cache.encoders.resolve import resolve_models
-from thinkjepa_cache.tools.inspection import verify_store
 from thinkjepa_cache.formats.pipeline import load_pipeline_file
 from thinkjepa_cache.formats.preprocess import qwen_patchify, smart_resize, vjepa_pixels
-from thinkjepa_cache.store import Store, dask_array
 from thinkjepa_cache.formats.video import read_frames, write_mp4
+from thinkjepa_cache.store import Store, dask_array
+from thinkjepa_cache.tools.inspection import verify_store
 
 pytestmark = pytest.mark.integration
 

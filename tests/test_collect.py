@@ -15,8 +15,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from thinkjepa_cache.envs.collect import CollectOptions, collect
 from thinkjepa_cache.datasets.lerobot import LeRobotMeta
+from thinkjepa_cache.envs.collect import CollectOptions, collect
 
 pytestmark = pytest.mark.integration
 HERE = Path(__file__).parent / "lerobot"

@@ -351,10 +351,10 @@ class Killed(BaseException):
 
 def _kill_at(monkeypatch, moment: str) -> None:
     """Arrange one death at `moment` of the first epoch's end (best, then last, then the eval row)."""
-    from thinkjepa_train.training import checkpoint, fit as training
+    from thinkjepa_train.training import checkpoint, run_folder
 
     calls = {"save": 0, "write": 0}
-    real_save, real_atomic, real_write = checkpoint.save, checkpoint.atomic_write, training.Log.write
+    real_save, real_atomic, real_write = checkpoint.save, checkpoint.atomic_write, run_folder.Log.write
 
     def save(run, name, *a, **k):
         calls["save"] += 1
@@ -377,7 +377,7 @@ def _kill_at(monkeypatch, moment: str) -> None:
 
     monkeypatch.setattr(checkpoint, "save", save)
     monkeypatch.setattr(checkpoint, "atomic_write", atomic)
-    monkeypatch.setattr(training.Log, "write", write)
+    monkeypatch.setattr(run_folder.Log, "write", write)
 
 
 @pytest.mark.parametrize("moment", ["weights-written-record-not", "between-best-and-last", "after-last-before-log",

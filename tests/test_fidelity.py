@@ -8,8 +8,8 @@ import torch
 
 from thinkjepa_train.config.settings import TrainConfig
 from thinkjepa_train.data.samples import StoreData
-from thinkjepa_train.models.predictor import Predictor
 from thinkjepa_train.data.synthetic import write_synthetic_store
+from thinkjepa_train.models.predictor import Predictor
 
 pytestmark = pytest.mark.integration
 

@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 
 from conftest import run_main
-from thinkjepa_train.experiments.grid import load_grid, run_grid
 from thinkjepa_train.data.synthetic import write_synthetic_store
+from thinkjepa_train.experiments.grid import load_grid, run_grid
 
 pytestmark = pytest.mark.integration
 

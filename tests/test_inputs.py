@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import pytest
 
+from thinkjepa_cache.datasets.manifest import validate_rows
 from thinkjepa_cache.datasets.videos import as_label
 from thinkjepa_cache.infra.errors import UserError
-from thinkjepa_cache.datasets.manifest import validate_rows
 
 pytestmark = pytest.mark.unit
 

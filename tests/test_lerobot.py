@@ -19,11 +19,11 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from thinkjepa_cache.envs.collect import CollectOptions, collect
 from thinkjepa_cache.datasets import get_adapter
+from thinkjepa_cache.envs.collect import CollectOptions, collect
 from thinkjepa_cache.formats.pipeline import load_pipeline_file
-from thinkjepa_cache.store import Store
 from thinkjepa_cache.formats.video import write_mp4
+from thinkjepa_cache.store import Store
 
 from conftest import run_captured
 from datautil import small_pipeline

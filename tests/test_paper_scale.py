@@ -11,8 +11,8 @@ import sys
 import numpy as np
 import pytest
 
-from thinkjepa_cache.store import Store
 from thinkjepa_cache.formats.video import write_mp4
+from thinkjepa_cache.store import Store
 
 pytestmark = pytest.mark.integration
 

@@ -14,8 +14,8 @@ import torch
 
 from thinkjepa_train.cli import main as train_main
 from thinkjepa_train.config.settings import TrainConfig
-from thinkjepa_train.world.model import WorldModel
 from thinkjepa_train.data.synthetic import write_synthetic_store
+from thinkjepa_train.world.model import WorldModel
 
 from conftest import run_main
 from datautil import egodex_episode, small_egodex_store, small_pipeline

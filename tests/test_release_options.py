@@ -12,8 +12,8 @@ from thinkjepa_train.config.settings import TrainConfig
 from thinkjepa_train.models.guidance import Signature, block_level
 from thinkjepa_train.models.heads import ReleaseTrajectoryHead
 from thinkjepa_train.models.predictor import Predictor, apply_rope, rope_tables
-from thinkjepa_train.world.model import WorldModel, batch_mean_guidance
 from thinkjepa_train.training.fit import lr_factor
+from thinkjepa_train.world.model import WorldModel, batch_mean_guidance
 
 from trainutil import batch_for, layout
 

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from thinkjepa_cache.datasets.physion import read_labels_csv
+from thinkjepa_cache.formats.video import probe, read_frames
 from thinkjepa_cache.simulate.dataset import SimOptions, simulate_dataset
 from thinkjepa_cache.simulate.engine import run_trial
-from thinkjepa_cache.formats.video import probe, read_frames
 
 pytestmark = pytest.mark.integration
 

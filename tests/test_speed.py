@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from thinkjepa_train.config.settings import TrainConfig
-from thinkjepa_train.models.predictor import flex_causal_attention, frame_causal_attention, frame_causal_mask
 from thinkjepa_train.data.synthetic import write_synthetic_store
+from thinkjepa_train.models.predictor import flex_causal_attention, frame_causal_attention, frame_causal_mask
 from thinkjepa_train.training.fit import accumulation_plan, build_model, fit, make_optimizer, train_step
 
 from conftest import run_main

@@ -14,8 +14,8 @@ from conftest import sim_rows
 from storeutil import contents, to_v1
 from thinkjepa_cache.build.builder import array_specs, run_build
 from thinkjepa_cache.infra.errors import UserError
-from thinkjepa_cache.tools.inspection import verify_store
 from thinkjepa_cache.store import Store
+from thinkjepa_cache.tools.inspection import verify_store
 from thinkjepa_cache.tools.upgrade import upgrade_store
 from thinkjepa_train.config.settings import TrainConfig
 from thinkjepa_train.data.samples import StoreData

@@ -12,12 +12,12 @@ import torch
 from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_train.config.settings import TrainConfig
 from thinkjepa_train.data.samples import ShardShuffleSampler, StoreData
-from thinkjepa_train.training.evaluate import evaluate
+from thinkjepa_train.data.synthetic import THINK_IDS, write_synthetic_store
 from thinkjepa_train.models.guidance import pyramid_level
 from thinkjepa_train.models.predictor import Predictor, frame_causal_mask
-from thinkjepa_train.world.model import WorldModel, check_registered
-from thinkjepa_train.data.synthetic import THINK_IDS, write_synthetic_store
+from thinkjepa_train.training.evaluate import evaluate
 from thinkjepa_train.training.fit import fit
+from thinkjepa_train.world.model import WorldModel, check_registered
 
 from trainutil import QUIET, SMALL, batch_for, layout, opened
 

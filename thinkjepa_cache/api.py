@@ -7,9 +7,9 @@ from pathlib import Path
 
 from .build.builder import BuildResult, Models, pick_dtype, run_build
 from .datasets import resolve_pipeline
+from .datasets.manifest import load_rows
 from .encoders.resolve import check_available, resolve_models
 from .infra.devices import pick_device
-from .datasets.manifest import load_rows
 from .store import Store, dask_array, open_xarray
 
 

@@ -19,14 +19,14 @@ import numpy as np
 import torch
 
 from ..datasets import get_adapter
-from .decode import PreparedSample, prepare_sample
 from ..encoders.qwen import QwenThinker
 from ..encoders.resolve import ModelChoice
 from ..encoders.vjepa import VJEPAEncoder
-from ..infra.errors import CorruptData, SampleError, UserError
-from ..tools.inspection import schema_problems
-from ..infra.lease import store_lease
 from ..formats.pipeline import Pipeline
+from ..infra.errors import CorruptData, SampleError, UserError
+from ..infra.lease import store_lease
+from ..tools.inspection import schema_problems
+from .decode import PreparedSample, prepare_sample
 from ..store import (ArraySpec, Store, StoreDims, StoreHeader, config_difference, delete, encode, exists, fingerprint, location,
                     store_schema, stream_means, tables)
 

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from ..datasets import get_adapter
-from ..infra.errors import SampleError
-from ..formats.pipeline import Pipeline
 from ..datasets.sampling import SampledClip, sample_clip
+from ..formats.pipeline import Pipeline
+from ..infra.errors import SampleError
 
 
 @dataclass

@@ -16,13 +16,13 @@ from pathlib import Path
 
 from distributed import WorkerPlugin, get_worker
 
-from .builder import BuildResult, Models, build_shards, check_shard_memory, open_or_create, pending_shards, pick_dtype
 from ..cluster.engine import dask_client
 from ..encoders.resolve import ModelChoice
+from ..formats.pipeline import Pipeline
 from ..infra.devices import pick_device
 from ..infra.lease import fence, store_lease, store_lease_folder
-from ..formats.pipeline import Pipeline
 from ..store import Store, fingerprint, location
+from .builder import BuildResult, Models, build_shards, check_shard_memory, open_or_create, pending_shards, pick_dtype
 
 PLUGIN = "thinkjepa-models"
 

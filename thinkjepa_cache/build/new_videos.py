@@ -7,9 +7,9 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
+from ..datasets.manifest import validate_rows
 from ..encoders.resolve import check_available, resolve_models
 from ..infra.errors import UserError
-from ..datasets.manifest import validate_rows
 from ..store import StoreHeader
 
 

@@ -11,12 +11,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .builder import Models, run_build
 from ..datasets import get_adapter
-from ..infra.errors import UserError
-from ..formats.lerobot_writer import Episode, write_dataset
 from ..datasets.manifest import validate_rows
+from ..formats.lerobot_writer import Episode, write_dataset
 from ..formats.pipeline import Pipeline
+from ..infra.errors import UserError
+from .builder import Models, run_build
 
 
 def clip_episode(frames: np.ndarray, actions: np.ndarray, state_dim: int, task: str) -> Episode:

@@ -16,15 +16,15 @@ import re
 import numpy as np
 import torch
 
-from .builder import pick_dtype
 from ..datasets import resolve_pipeline
-from .decode import prepare_sample
+from ..datasets.manifest import load_rows
 from ..encoders.qwen import QwenThinker
 from ..encoders.resolve import check_available, resolve_models
 from ..infra.devices import pick_device
 from ..infra.errors import SampleError, UserError
 from ..infra.progress import progress_bar
-from ..datasets.manifest import load_rows
+from .builder import pick_dtype
+from .decode import prepare_sample
 
 HANDS = ("right", "left")  # joints 0-25 are the right hand, 26-51 the left (datasets/egodex.JOINTS)
 ACC_THRESHOLD_M = 0.05

@@ -5,9 +5,9 @@ from __future__ import annotations
 import typer
 
 from ..cluster.engine import check_cluster_options
+from ..datasets.manifest import load_rows
 from ..infra.cluster_options import Cluster, SlurmConfig, SlurmPairs
 from ..infra.errors import UserError
-from ..datasets.manifest import load_rows
 from ..infra.progress import progress_bar
 from .app import app
 from .data_options import Dataset, ExtraRoots, Manifest, Models, Root

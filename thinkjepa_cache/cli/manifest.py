@@ -9,10 +9,10 @@ from typing import Optional
 import typer
 
 from ..datasets import ADAPTERS, get_adapter, plugins
-from ..infra.errors import UserError
-from ..datasets.manifest import pipeline_splits, write_manifest
 from ..datasets import resolve_pipeline
+from ..datasets.manifest import pipeline_splits, write_manifest
 from ..formats.pipeline import check_split_ratios
+from ..infra.errors import UserError
 from .app import app
 from .data_options import Root
 

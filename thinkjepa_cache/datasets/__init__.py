@@ -12,8 +12,8 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from ..infra.errors import UserError
 from ..formats.pipeline import Pipeline, load_pipeline_file, pipeline_dir
+from ..infra.errors import UserError
 from .bair import BAIRAdapter
 from .base import DatasetAdapter
 from .egodex import EgoDexAdapter

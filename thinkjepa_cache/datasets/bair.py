@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..infra.errors import SampleError, UserError
 from ..formats.pipeline import Pipeline
-from .sampling import SampledClip
+from ..formats.tfrecord import parse_example, read_record, record_offsets
+from ..infra.errors import SampleError, UserError
 from ..store.schema import TargetSpec
 from .base import DatasetAdapter
-from ..formats.tfrecord import parse_example, read_record, record_offsets
+from .sampling import SampledClip
 
 SIZE = 64
 FPS = 10.0  # nominal rate of the pushing videos; only used for the VLM's frame timestamps

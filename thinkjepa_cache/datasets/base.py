@@ -10,12 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..formats.pipeline import Pipeline
+from ..formats.video import probe, read_frames
 from ..infra.errors import UserError
 from ..infra.paths import resolve_within
-from ..formats.pipeline import Pipeline
-from .sampling import SampledClip
 from ..store.schema import TargetSpec
-from ..formats.video import probe, read_frames
+from .sampling import SampledClip
 
 
 def confined(root: Path, rel: str, what: str) -> str:

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from ..formats.pipeline import SamplingSection
-from .sampling import sample_clip
 from ..formats.video import write_mp4
+from .sampling import sample_clip
 
 SCENARIO = "Cue"
 

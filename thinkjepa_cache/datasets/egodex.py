@@ -16,12 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..infra.errors import SampleError, UserError
 from ..formats.pipeline import Pipeline
-from .sampling import SampledClip
-from ..store.schema import TargetSpec
 from ..formats.video import probe
+from ..infra.errors import SampleError, UserError
+from ..store.schema import TargetSpec
 from .base import DatasetAdapter, to_camera_frame
+from .sampling import SampledClip
 
 FINGERS = ("LittleFinger", "RingFinger", "MiddleFinger", "IndexFinger")
 FINGER_PARTS = ("Metacarpal", "Knuckle", "IntermediateBase", "IntermediateTip", "Tip")

@@ -29,13 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..infra.errors import SampleError, UserError
 from ..formats.pipeline import Pipeline
-from .sampling import SampledClip
-from ..store.schema import TargetSpec
 from ..formats.video import probe, read_frames
+from ..infra.errors import SampleError, UserError
+from ..store.schema import TargetSpec
 from .base import DatasetAdapter, to_camera_frame
 from .egodex import JOINTS
+from .sampling import SampledClip
 
 MIN_VIEWS = 2
 _FINGERS = {"index": "IndexFinger", "middle": "MiddleFinger", "ring": "RingFinger", "pinky": "LittleFinger"}

@@ -22,12 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..infra.errors import SampleError, UserError
 from ..formats.pipeline import Pipeline
-from .sampling import SampledClip
-from ..store.schema import TargetSpec
 from ..formats.video import probe, read_at_times
+from ..infra.errors import SampleError, UserError
+from ..store.schema import TargetSpec
 from .base import DatasetAdapter, confined
+from .sampling import SampledClip
 
 VERSIONS = ("v3.0", "v2.1")
 

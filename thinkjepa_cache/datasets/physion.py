@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..infra.errors import SampleError, UserError
 from ..formats.pipeline import Pipeline
-from .sampling import SampledClip
+from ..infra.errors import SampleError, UserError
 from ..store.schema import TargetSpec
 from .base import DatasetAdapter
+from .sampling import SampledClip
 
 VIDEO_DIR = "mp4s-redyellow"
 V15_DIR = "physion_mp4s"

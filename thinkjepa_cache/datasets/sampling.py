@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..infra.errors import SampleError
 from ..formats.pipeline import SamplingSection
+from ..infra.errors import SampleError
 
 
 def uniform_indices(n: int, count: int) -> np.ndarray:

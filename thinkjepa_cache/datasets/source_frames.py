@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import get_adapter
 from ..infra.errors import UserError
-from .manifest import load_rows
 from ..store import Store
+from . import get_adapter
+from .manifest import load_rows
 
 
 class SourceFrames:

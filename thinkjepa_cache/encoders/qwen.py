@@ -25,9 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..infra.errors import SampleError, UserError
 from ..formats.pipeline import VLMSection
 from ..formats.preprocess import qwen_pixels, smart_resize
+from ..infra.errors import SampleError, UserError
 from .resolve import weights_identity
 
 

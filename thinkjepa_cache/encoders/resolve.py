@@ -10,8 +10,8 @@ import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..infra.errors import UserError
 from ..formats.pipeline import Pipeline
+from ..infra.errors import UserError
 
 
 @dataclass(frozen=True)

@@ -16,10 +16,10 @@ from typing import Callable
 
 import numpy as np
 
+from ..formats.lerobot_writer import Episode, write_dataset
 from ..infra.errors import UserError
 from ..infra.jsonio import atomic_write
 from ..infra.quiet import quiet_fds
-from ..formats.lerobot_writer import Episode, write_dataset
 
 OPTIONS_FILE = "collect.json"
 STAGING = ".episodes"

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..datasets.sampling import SampledClip
 from ..infra.errors import SampleError, UserError
 from ..infra.lease import store_lease
-from ..datasets.sampling import SampledClip
 from ..store import Store, StoreDims, StoreHeader, encode, exists, fingerprint, location, stream_means
 
 MANIFESTS = Path("manifests/portable_v1")

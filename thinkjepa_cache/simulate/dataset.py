@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..infra.errors import UserError
 from ..formats.video import write_mp4
+from ..infra.errors import UserError
 from .engine import run_trial
 from .options import SimOptions
 from .scenarios import SCENARIOS, sample_params

@@ -27,8 +27,8 @@ from ..infra.errors import CorruptData, RuntimeFailure, UserError, storage_probl
 from . import tables
 from .codec import decode, to_tensor
 from .header import StoreHeader
-from .v1 import v1_header
 from .schema import FORMAT, FORMAT_VERSION, SAMPLE_COLUMNS, SMALL_BYTES, STRING_ARRAYS_V1, ArraySpec
+from .v1 import v1_header
 
 CREATING = "thinkjepa_creating"
 # Zarr skips chunks equal to the fill value; a committed shard must exist as an object (a missing one is

@@ -15,9 +15,9 @@ import datetime as _dt
 import json
 from dataclasses import dataclass, field
 
-from ..infra.version import __version__
-from ..infra.errors import UserError
 from ..formats.pipeline import pipeline_from_dict
+from ..infra.errors import UserError
+from ..infra.version import __version__
 from .schema import FORMAT, FORMAT_VERSION, ArraySpec, StoreDims, TargetSpec, schema_from_json, schema_to_json, store_schema
 
 # documentation written into every header (read by people, not code)

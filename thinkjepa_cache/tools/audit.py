@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..infra.errors import SampleError, UserError
 from ..datasets.source_frames import SourceFrames
-from ..store import Store
+from ..infra.errors import SampleError, UserError
 from ..infra.jsonio import atomic_path
+from ..store import Store
 
 PAST, FUTURE, VLM, BOUNDARY = "tab:blue", "tab:orange", "tab:green", "tab:red"
 

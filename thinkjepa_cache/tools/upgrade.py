@@ -18,13 +18,13 @@ import numpy as np
 import zarr
 from zarr.core.sync import sync
 
-from ..infra.version import __version__
-from ..infra.errors import UserError
-from ..store import tables
-from ..infra.lease import store_lease
-from ..store.core import Store, chunk_codecs, get_bytes, kv_store, location, put_bytes
 from ..datasets import get_adapter
 from ..formats.pipeline import pipeline_from_dict
+from ..infra.errors import UserError
+from ..infra.lease import store_lease
+from ..infra.version import __version__
+from ..store import tables
+from ..store.core import Store, chunk_codecs, get_bytes, kv_store, location, put_bytes
 from ..store.schema import FORMAT_VERSION, STRING_ARRAYS_V1, TargetSpec
 from ..store.tokens import stream_means
 from ..store.v1 import v1_header

@@ -15,6 +15,7 @@ from typing import Optional
 import typer
 
 from ..config.settings import TrainConfig
+from ..models.kinds import model_kind
 from .app import app
 
 
@@ -34,9 +35,10 @@ def _fit(config: Optional[Path], out: Optional[Path], resume: bool, progress: bo
 
     from ..training.tracking import check_names
     from ..training.fit import fit as run_fit
+    from ..training.run_folder import RunFolder
 
-    if resume and config is None and out is not None and (out / "config.json").is_file():
-        config = out / "config.json"  # `fit --out RUN --resume`: the run's own config; flags still checked against it
+    if resume and config is None and out is not None:
+        config = RunFolder(out).config_file()  # `fit --out RUN --resume`: the run's own config; flags still checked against it
     cfg = resolve_config(config, flags)
     trackers = None if tracker is None else check_names([n for t in tracker for n in t.split(",")])
     out = out or default_out(cfg)
@@ -76,7 +78,7 @@ def default_out(cfg: TrainConfig) -> Path:
     from ..data.samples import resolve_task
 
     task = cfg.task or resolve_task(cfg, Store.open(cfg.store)).name
-    return Path("runs") / f"{task}-{cfg.conditioning if cfg.model == 'jepa' else cfg.model}"
+    return Path("runs") / f"{task}-{model_kind(cfg).run_name(cfg)}"
 
 
 def fit(**kwargs) -> None:

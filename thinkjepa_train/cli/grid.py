@@ -6,8 +6,8 @@ from pathlib import Path
 
 import typer
 
-from thinkjepa_cache.infra.cluster_options import Cluster, SlurmConfig, SlurmPairs
 from thinkjepa_cache.cluster.engine import check_cluster_options
+from thinkjepa_cache.infra.cluster_options import Cluster, SlurmConfig, SlurmPairs
 from thinkjepa_cache.infra.errors import UserError
 
 from .app import app

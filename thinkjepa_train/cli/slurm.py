@@ -3,7 +3,6 @@ grid (one array task per cell), submit it, print the job id; `--dry-run` prints 
 
 from __future__ import annotations
 
-import json
 import shlex
 import subprocess
 from pathlib import Path
@@ -12,7 +11,6 @@ import typer
 
 from thinkjepa_cache.infra.cluster_options import SlurmConfig, SlurmPairs
 from thinkjepa_cache.infra.errors import UserError
-from thinkjepa_cache.infra.jsonio import atomic_write
 
 from .app import app
 
@@ -107,6 +105,7 @@ def slurm_fit(
     saved as RUN/slurm-config.json, and the job runs `fit --resume` from it, so a requeued or preempted
     job continues. Nodes, processes, GPUs, time and the rest: --slurm KEY=VALUE (nodes, procs_per_node,
     gpus, cores, memory, time, partition, account, extra, env, python, signal_seconds)."""
+    from ..training.run_folder import RunFolder
     from .fit import resolve_config
 
     cmd = typer.main.get_command(app).commands["fit"]
@@ -121,8 +120,7 @@ def slurm_fit(
     cfg = resolve_config(config, params)
     spec = spec_from(slurm_config, slurm, dry_run)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write(out / "slurm-config.json", json.dumps({"config": cfg.to_dict()}, indent=1) + "\n")
+    RunFolder(out).write_slurm_config(cfg.to_dict())
     job = submit(fit_script(spec, out), out / "slurm-fit.sbatch", dry_run)
     if job:
         typer.echo(f"submitted job {job}: {out / 'slurm-fit.sbatch'}; log {out / f'slurm-{job}.out'}; "

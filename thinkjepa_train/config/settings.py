@@ -13,12 +13,12 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from thinkjepa_cache.formats.pipeline import pipeline_dir
 from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.infra.toml_check import check_table, field_types, read_toml
-from thinkjepa_cache.formats.pipeline import pipeline_dir
 
-MODELS = ("jepa", "vlm-only", "vlm-mlp", "persistence")
-PREDICTOR_MODELS = ("jepa", "vlm-only")  # the models with a latent predictor (and guidance)
+from ..models.kinds import model_kind, renamed_kind
+
 SOURCES = ("enc", "ar", "vision")  # vision: the stored vision-tower tokens (direct visual conditioning)
 GUIDANCE_INITS = ("zero", "tanh-gate")
 SELECT = ("best", "last")
@@ -137,11 +137,7 @@ class TrainConfig:
             if not ok:
                 raise UserError(msg)
 
-        need(self.model in MODELS, f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
-        need(not self.predict_change or self.model == "jepa", f"--predict-change needs --model jepa (a latent predictor "
-             f"over the V-JEPA latents), got {self.model!r}")
-        need(not (self.model == "vlm-only" and self.conditioning == "none"),
-             "--model vlm-only reads the VLM only through guidance: pick --conditioning film, adaln or xattn")
+        model_kind(self).check(self)  # an unknown --model, and what the kind cannot have
         need(bool(self.sources) and all(s in SOURCES for s in self.sources) and len(set(self.sources)) == len(self.sources)
              and ("vision" not in self.sources or self.sources == ["vision"]),
              f"--sources must be enc, ar, enc,ar or vision (alone), got {','.join(self.sources)!r}")
@@ -222,8 +218,7 @@ class TrainConfig:
         if unknown:
             raise UserError(f"checkpoint config has unknown keys {unknown}: written by a newer thinkjepa?")
         if "guidance_init" not in d:  # saved before guidance_init: tanh gates, world-frame targets, vlm-only = MLP
-            d = {**d, "guidance_init": "tanh-gate", "traj_frame": "world",
-                 "model": "vlm-mlp" if d.get("model") == "vlm-only" else d.get("model", "jepa")}
+            d = {**d, "guidance_init": "tanh-gate", "traj_frame": "world", "model": renamed_kind(d.get("model", "jepa"))}
         return cls(**d)
 
     def __str__(self) -> str:

@@ -18,9 +18,10 @@ from thinkjepa_cache.datasets import get_adapter
 from thinkjepa_cache.infra.errors import RuntimeFailure, UserError
 from thinkjepa_cache.store import Store, fingerprint, location, thinking_span
 
-from ..config.settings import PREDICTOR_MODELS, TrainConfig
 from ..config.layout import Layout
+from ..config.settings import TrainConfig
 from ..models.guidance import reads_tokens
+from ..models.kinds import model_kind, uses_vlm
 from ..tasks import Task, Window, get_task, task_names
 
 
@@ -35,13 +36,9 @@ def resolve_task(cfg: TrainConfig, store: Store) -> Task:
     return get_task(stored)
 
 
-def uses_vlm(cfg: TrainConfig) -> bool:
-    return cfg.model == "vlm-mlp" or (cfg.model in PREDICTOR_MODELS and cfg.conditioning != "none")
-
-
 def guided_by_tokens(cfg: TrainConfig) -> bool:
     """Whether a predictor's guidance reads the VLM's tokens (xattn) rather than their per-layer means."""
-    return reads_tokens(cfg) and cfg.model in PREDICTOR_MODELS
+    return reads_tokens(cfg) and model_kind(cfg).has_predictor
 
 
 def guidance_plan(cfg: TrainConfig, store: Store) -> dict[str, str]:

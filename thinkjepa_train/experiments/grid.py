@@ -31,15 +31,15 @@ from thinkjepa_cache.store import Store, absolute
 
 from ..config.settings import TrainConfig, check_values
 from ..data.samples import StoreData
-from ..world.model import check_registered
-from .planning import check_plan_env, check_plan_options, plan_cell
 from ..planning.options import BASELINES, PLAN_METRICS, PlanSpec
 from ..planning.solvers import SOLVERS
 from ..planning.worlds import check_horizon
 from ..run.trained import Run
 from ..tasks import horizon_metrics, lower_is_better as task_lower_is_better, reported_metrics
-from ..training.tracking import check_names as check_tracker_names, follow, last_step
 from ..training.fit import fit
+from ..training.tracking import check_names as check_tracker_names, follow, last_step
+from ..world.model import check_registered
+from .planning import check_plan_env, check_plan_options, plan_cell
 
 GRID_KEYS = {"title": str, "paper_table": str, "dataset": str, "seeds": list[int], "metrics": list[str], "split": str,
              "rollout": list[int], "by": str, "trackers": list[str]}  # [grid]: its keys and their types

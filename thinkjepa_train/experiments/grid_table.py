@@ -15,8 +15,8 @@ from thinkjepa_cache.infra.errors import UserError
 
 from thinkjepa_cache.infra.jsonio import atomic_path, atomic_write
 
-from .grid import cell_dir, finished_record, lower_is_better
 from ..viz.plots import pyplot, save_figure
+from .grid import cell_dir, finished_record, lower_is_better
 
 
 def collect(out: Path) -> tuple[dict, list[dict]]:

@@ -11,19 +11,19 @@ from pathlib import Path
 import numpy as np
 
 from thinkjepa_cache.envs.collect import box_actions, first_reset, image_of, make_env, parse_env_kwargs
+from thinkjepa_cache.formats.video import write_mp4
 from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.infra.jsonio import atomic_write
-from thinkjepa_cache.formats.video import write_mp4
 
-from ..training import tracking
-from ..data.samples import uses_vlm
-from ..viz.drawing import pca_rgb
-from ..viz.plots import pyplot, save_figure
-from ..run.trained import Run
+from ..models.kinds import uses_vlm
 from ..planning.mpc import EpisodeRecord, Planner, predicted_for, run_episode, summary
 from ..planning.options import BASELINES, PLAN_METRICS, PlanSpec, SolverOptions, check_loop
 from ..planning.solvers import get_solver
 from ..planning.worlds import LatentWorld, OracleWorld
+from ..run.trained import Run
+from ..training import tracking
+from ..viz.drawing import pca_rgb
+from ..viz.plots import pyplot, save_figure
 
 
 def make_world(env, run=None, baseline: str = "", models: str | None = None, cost: str = "l1", vlm_goal: bool = False):

@@ -13,14 +13,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.build.new_videos import recorded_models
 from thinkjepa_cache.build.observe import build_clip_store, clip_episode
 from thinkjepa_cache.datasets.sampling import sample_clip
+from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.store import Store
 
+from ..data.samples import SampleDataset, StoreData
+from ..models.kinds import uses_vlm
 from ..training.compute import autocast
-from ..data.samples import SampleDataset, StoreData, uses_vlm
 
 CHUNK = 256  # candidates per predictor call: memory grows with this, not with --samples
 GOAL_PROMPT = " The last two frames show the goal."  # --vlm-goal: what the VLM is told about them

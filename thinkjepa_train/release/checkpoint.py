@@ -17,13 +17,13 @@ from thinkjepa_cache.infra.errors import UserError, plain
 from thinkjepa_cache.infra.jsonio import atomic_write, json_safe
 from thinkjepa_cache.store import Store
 
-from ..training import checkpoint
-from ..training.checkpoint import sha256_file
 from ..config.settings import TrainConfig, check_values
 from ..data.samples import StoreData
+from ..training import checkpoint
+from ..training.checkpoint import sha256_file
+from ..training.run_folder import Progress, RunFolder
 from ..world.model import WorldModel, check_registered
 from .args import options_from_args
-from ..training.fit import Progress
 
 PROFILES = ("release-v1", "release-v2")
 
@@ -163,7 +163,7 @@ def import_checkpoint(source: Path, out: Path, profile: str, store: str, heads: 
     """Write run folder `out` from release checkpoint `source` for a model of `profile` over `store`."""
 
     check_profile(profile)  # before the file is read: a wrong flag is named first
-    if (out / "last.json").exists() or (out / "config.json").exists():
+    if RunFolder(out).holds_run():
         raise UserError(f"{out} already holds a run; choose another --out")
     doc = read_release_checkpoint(source)
     state, unknown = mapped_state(doc)
@@ -186,8 +186,7 @@ def import_checkpoint(source: Path, out: Path, profile: str, store: str, heads: 
     record = {"source": str(source.resolve()), "sha256": sha256_file(source), "profile": profile,
               "epoch": doc.get("epoch"), "best": doc.get("best"), "target_epochs": doc.get("target_epochs"), "args": args}
     atomic_write(out / "release-import.json", json.dumps(json_safe(record), indent=1, default=str) + "\n")
-    atomic_write(out / "config.json", json.dumps({"config": cfg.to_dict(), "layout": data.layout.to_dict(),
-                                                  "task": data.task.name, "dims": model.dims}, indent=1) + "\n")
+    RunFolder(out).write_config(cfg.to_dict(), data.layout.to_dict(), data.task.name, model.dims)
     epoch = int(doc["epoch"]) + 1 if isinstance(doc.get("epoch"), int) else cfg.epochs
     progress = Progress(epoch=epoch)
     meta = {"config": cfg.to_dict(), "task": data.task.name, "layout": data.layout.to_dict(), "world_size": 1,

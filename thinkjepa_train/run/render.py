@@ -14,14 +14,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from thinkjepa_cache.datasets.source_frames import SourceFrames
+from thinkjepa_cache.formats.video import write_mp4
 from thinkjepa_cache.infra.errors import SampleError, UserError
 from thinkjepa_cache.infra.jsonio import write_json
-from thinkjepa_cache.datasets.source_frames import SourceFrames
 from thinkjepa_cache.store import Store
-from thinkjepa_cache.formats.video import write_mp4
 
-from ..viz.drawing import RenderSample, safe_name, write_gif
 from ..training.evaluate import eval_batches, evaluate
+from ..viz.drawing import RenderSample, safe_name, write_gif
 
 if TYPE_CHECKING:
     from .trained import Run

@@ -20,18 +20,18 @@ from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.infra.jsonio import write_json
 from thinkjepa_cache.store import is_url
 
-from ..training import checkpoint as ckpt
-from ..training.compute import to_device
 from ..config.settings import TrainConfig
 from ..data.samples import StoreData, make_loader
-from ..training.evaluate import EvalResult, evaluate, evaluate_by, guidance_gain, predictions, rollout_eval
-from ..world.model import WorldModel
 from ..planning.mpc import Planner
 from ..planning.options import SolverOptions
 from ..planning.solvers import get_solver
 from ..planning.worlds import LatentWorld
-from .render import render_run
 from ..tasks import Task
+from ..training import checkpoint as ckpt
+from ..training.compute import to_device
+from ..training.evaluate import EvalResult, evaluate, evaluate_by, guidance_gain, predictions, rollout_eval
+from ..world.model import WorldModel
+from .render import render_run
 
 
 def check_layout(data: StoreData, trained: dict, store: str, run: Path) -> None:

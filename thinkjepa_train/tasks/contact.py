@@ -9,11 +9,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..viz.drawing import Canvas, error_line, frame_label, wrap
-from .metrics import contact_metrics, roc_curve
 from ..models.heads import ContactHead
+from ..viz.drawing import Canvas, error_line, frame_label, wrap
 from ..viz.plots import pyplot, save_figure
 from .base import Accumulator, Task, Window
+from .metrics import contact_metrics, roc_curve
 
 
 class ContactSums(Accumulator):

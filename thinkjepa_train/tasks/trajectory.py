@@ -11,12 +11,12 @@ import torch
 from thinkjepa_cache.datasets.egodex import FINGERS, JOINTS
 from thinkjepa_cache.infra.errors import UserError
 
-from ..config.settings import PREDICTOR_MODELS
-from ..viz.drawing import PRED_COLOUR, TRUE_COLOUR, Canvas, error_line, frame_label, project
-from .metrics import TrajectorySums
 from ..models.heads import ReleaseTrajectoryHead, TrajectoryHead
+from ..models.kinds import model_kind
+from ..viz.drawing import PRED_COLOUR, TRUE_COLOUR, Canvas, error_line, frame_label, project
 from ..viz.plots import pyplot, save_figure
 from .base import Accumulator, Task, Window
+from .metrics import TrajectorySums
 
 
 def trajectory_array(cfg) -> str:
@@ -107,7 +107,7 @@ class Trajectory(Task):
         """Every head option applies here."""
 
     def head(self, cfg, layout, predicts: bool):
-        if cfg.model not in PREDICTOR_MODELS:  # persistence copies the last observed position
+        if not model_kind(cfg).has_predictor:  # persistence copies the last observed position
             return None
         frames = layout.future_steps * layout.frames_per_step
         steps = layout.future_steps + (0 if cfg.head_input == "future" else layout.past_steps)

@@ -9,13 +9,14 @@ import numpy as np
 import pyarrow as pa
 import torch
 
-from .compute import autocast, to_device
 from ..config.settings import TrainConfig
-from ..data.samples import SampleDataset, StoreData, make_loader, uses_vlm
-from .losses import total_loss
-from ..tasks.metrics import LatentSums
+from ..data.samples import SampleDataset, StoreData, make_loader
+from ..models.kinds import uses_vlm
 from ..models.predictor import GuidanceProbe
+from ..tasks.metrics import LatentSums
 from ..world.model import WorldModel
+from .compute import autocast, to_device
+from .losses import total_loss
 
 
 @dataclass(frozen=True)
@@ -109,7 +110,7 @@ def guidance_gain(model: WorldModel, data: StoreData, split: str, device: torch.
                   own: dict, seed: int = 0) -> dict | None:
     """The task metric with each sample's own VLM features and with another sample's (permuted across
     the split); None for a model that reads no VLM features."""
-    if not uses_vlm(cfg) or cfg.model == "persistence":
+    if not uses_vlm(cfg):
         return None
     permuted = evaluate(model, data, split, device, cfg, permute_vlm=seed).row()
     key, higher = data.task.selection

@@ -1,39 +1,37 @@
-"""fit: one readable training loop over a stage-one store.
+"""fit: one readable training loop over a stage-one store, as a recipe (FitRecipe: setup, train, save,
+cleanup) over a run folder (run_folder.py: what it holds and its rules).
 
-A run folder holds `config.json`, `metrics.jsonl` (one JSON object per log line), checkpoints
-`last.*` and `best.*` (see checkpoint.py), `eval-<split>.json`, `rollout-<split>.json` and PNG plots.
 Resume restores weights, optimizer, RNG and the position in the epoch: with the epoch's order a function
 of (seed, epoch), a resumed run ends with the same weights as an uninterrupted one.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import shutil
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
 
 from thinkjepa_cache.infra.devices import pick_device
 from thinkjepa_cache.infra.errors import RuntimeFailure, UserError
-from thinkjepa_cache.infra.jsonio import atomic_write, json_safe
-from thinkjepa_cache.infra.lease import Lease, run_lease
+from thinkjepa_cache.infra.lease import Lease
 from thinkjepa_cache.infra.progress import progress_bar
 
-from . import checkpoint
-from .compute import autocast, precision, seed_everything, to_device
+from ..config.layout import Layout
 from ..config.settings import TrainConfig
 from ..data.samples import StoreData, make_loader
-from .evaluate import evaluate
-from ..config.layout import Layout
-from .losses import total_loss
-from ..world.model import WorldModel, check_registered
-from ..viz.plots import learning_curves
 from ..tasks import Task
+from ..viz.plots import learning_curves
+from ..world.model import WorldModel, check_registered
+from . import checkpoint
+from .compute import autocast, precision, seed_everything, to_device
+from .evaluate import evaluate
+from .losses import total_loss
+from .run_folder import Progress, RunFolder
 from .tracking import Trackers, recorded as recorded_trackers, start as start_trackers
 
 SMALL_EVAL_SPLIT = 30  # below this many val samples, `best` selection gets a warning
@@ -75,40 +73,6 @@ def make_optimizer(model: WorldModel, cfg: TrainConfig) -> torch.optim.Optimizer
             (model.head_parameters(), cfg.head_lr))
     groups = [{"params": ps, "lr": lr, "base_lr": lr, "head": k == 2} for k, (ps, lr) in enumerate(plan) if ps]
     return torch.optim.AdamW(groups, weight_decay=cfg.weight_decay, fused=True) if groups else None
-
-
-class Log:
-    """Append-only JSONL metrics log; `mirror` gets each row too (the run's trackers)."""
-
-    def __init__(self, path: Path, mirror=None):
-        self.path, self.mirror = path, mirror
-
-    def write(self, **row) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps(json_safe(row), allow_nan=False) + "\n")
-        if self.mirror is not None:
-            self.mirror(row)
-
-
-@dataclass
-class Progress:
-    """Where a run stands, saved in every checkpoint and restored by --resume: optimiser steps taken, the
-    epoch and batch to continue from, the best selection value so far and the last evaluation's row."""
-
-    step: int = 0
-    epoch: int = 0
-    batch_in_epoch: int = 0
-    best: tuple[float, float] | None = None  # None: no epoch evaluated yet
-    metrics: dict = field(default_factory=dict)
-
-    def to_meta(self) -> dict:
-        return {"step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
-                "best": None if self.best is None else list(self.best), "metrics": self.metrics}
-
-    @classmethod
-    def from_meta(cls, doc: dict) -> "Progress":
-        best = None if doc["best"] is None else tuple(doc["best"])
-        return cls(doc["step"], doc["epoch"], doc["batch_in_epoch"], best, doc["metrics"])
 
 
 @dataclass(frozen=True)
@@ -221,86 +185,9 @@ def stop_requested(stop_file: Path, rank: int, world: int, device: torch.device)
     return bool(t.item())
 
 
-def is_run_folder(out: Path) -> bool:
-    """Whether fit may write into `out`: it is missing or empty, or a run folder by its own records (a
-    config.json that fit wrote, a checkpoint record, the slurm-config.json of `slurm fit`, or only the
-    run's lease), never a folder of the user's that happens to hold a config.json."""
-    if not out.is_dir():
-        return True
-    names = {p.name for p in out.iterdir()}
-    if names <= {".lease"} or "last.json" in names or "best.json" in names:
-        return True
-    for name, keys in (("config.json", {"config", "layout", "task"}), ("slurm-config.json", {"config"})):
-        try:  # fit's own record, or the config `slurm fit` resolved for the job it submitted into this folder
-            doc = json.loads((out / name).read_text())
-        except (OSError, ValueError):
-            continue
-        if isinstance(doc, dict) and keys <= set(doc):
-            return True
-    return False
-
-
-def open_run_folder(out: Path, resume: bool) -> str | None:
-    """Make the run folder; the checkpoint to resume from (resume_point) when there is a run in it to
-    resume, else None. A folder holding a run is refused without --resume; --resume on a folder with no
-    run yet starts it (a Slurm job's first start), but on a run whose last checkpoint is gone (an epoch was
-    evaluated, so one was saved) it is refused: starting again from step 0 would append a second run to
-    its log."""
-    if (out / "last.json").exists() and not resume:
-        raise UserError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
-    point = resume_point(out) if resume else None
-    if resume and point is None and (logged_an_epoch(out) or (out / "best.json").exists()):
-        raise UserError(f"--resume: {out} holds a run but its last checkpoint (last.json, last.safetensors) is gone, so "
-                        "there is nothing to resume from; restore it, or start a new run in another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    return point
-
-
-def resume_point(out: Path) -> str | None:
-    """The checkpoint a resume restores: `last`; or `best` where a kill fell between an epoch's two saves
-    (best is saved first, with the same state, so a newer best than last is that epoch's state)."""
-    steps: dict[str, int | None] = {}
-    for name in ("last", "best"):
-        path = out / f"{name}.json"
-        if path.is_file():
-            try:
-                steps[name] = int(json.loads(path.read_text())["step"])
-            except (OSError, ValueError, KeyError, TypeError):  # damage (records are written atomically), not a kill
-                steps[name] = None
-    if "last" in steps and steps["last"] is None:
-        return "last"  # load_meta names the damaged record; never a silent fall back to best
-    if steps.get("best") is not None and steps["best"] > steps.get("last", -1):
-        return "best"
-    return "last" if "last" in steps else None
-
-
-def reconcile_log(out: Path, log: "Log", state: "Progress") -> None:
-    """On an accepted resume, the log made to agree with the restored checkpoint (the commit; the log row
-    follows it): a last line a kill cut short is dropped, and the eval row of the epoch the checkpoint
-    evaluated is written if the kill came before it."""
-    path = out / "metrics.jsonl"
-    text = path.read_bytes() if path.is_file() else b""
-    if text and not text.endswith(b"\n"):
-        with open(path, "r+b") as f:
-            f.truncate(text.rfind(b"\n") + 1)
-    if not state.metrics:
-        return
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
-    if not any(r.get("kind") == "eval" and r.get("step") == state.step for r in rows):
-        log.write(step=state.step, epoch=state.epoch - 1, kind="eval", **state.metrics)
-
-
-def logged_an_epoch(out: Path) -> bool:
-    """Whether the run's log holds an eval row (written at an epoch's end, after its checkpoint)."""
-    try:
-        return any('"kind": "eval"' in line for line in (out / "metrics.jsonl").read_text().splitlines())
-    except OSError:
-        return False
-
-
 def check_resume(out: Path, cfg: TrainConfig, data: StoreData, point: str = "last") -> None:
     """Before anything starts (trackers included): the config of the checkpoint resumed from (`point`,
-    open_run_folder's) against this one (all but RESUME_MAY_CHANGE and the precision auto resolves later)
+    RunFolder.open's) against this one (all but RESUME_MAY_CHANGE and the precision auto resolves later)
     and the store against the run's."""
     doc = checkpoint.load_meta(out, point)
     check_unchanged(TrainConfig.from_dict(doc["config"]).to_dict(), cfg.to_dict(), skip={"precision"})
@@ -317,7 +204,7 @@ def check_unchanged(saved: dict, now: dict, skip: set[str] = frozenset()) -> Non
 
 
 def restore_run(out: Path, model: WorldModel, opt, cfg: TrainConfig, point: str = "last") -> Progress:
-    """Weights, optimizer and RNG from checkpoint `point` (resume_point's); returns where the run stood.
+    """Weights, optimizer and RNG from checkpoint `point` (RunFolder.resume_point's); returns where the run stood.
     check_resume has compared the rest of the config and the store before anything started; the
     precision `auto` resolved to needs the built model, so it is compared here."""
     doc = checkpoint.load(out, point, model, opt, restore_rng=True)
@@ -337,86 +224,114 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
     `stop_file` appears (a Slurm job near its limit: cluster.md), every rank stops after the current
     step, `last` is saved there, and fit returns unfinished: `--resume` continues bit for bit."""
     check_registered(cfg.validate())
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out}: is a file, not a run folder; choose another --out")
-    if lease is None and rank == 0 and not is_run_folder(out):
-        raise UserError(f"--out {out}: the folder holds files that are not a thinkjepa run; nothing was written there: "
-                        "choose a new or empty folder")
-    if lease is None and rank == 0:
-        created = not out.exists()
-        out.mkdir(parents=True, exist_ok=True)
-        try:
-            with run_lease(out) as held:
-                return fit(cfg, out, resume, progress, stop_after, rank, world, echo, held, data, trackers, tracker_label,
-                           stop_file)
-        except BaseException:
-            if created and {p.name for p in out.iterdir()} <= {".lease"}:  # a refused or failed start: leave nothing
-                shutil.rmtree(out, ignore_errors=True)
-            raise
-    commit = lease.check if lease is not None else (lambda: None)
-    device = pick_device(cfg.device, int(os.environ.get("LOCAL_RANK", 0)))
-    data = data if data is not None else StoreData(cfg)
-    task = data.task
-    point = open_run_folder(out, resume)
-    resume = point is not None
-    if resume:
-        check_resume(out, cfg, data, point)  # a refused resume starts no tracker and writes nothing
-    names = (recorded_trackers(out) if resume else []) if trackers is None else trackers
-    mirror = start_trackers(out, names, tracker_label or out.name, cfg.to_dict()) if rank == 0 else Trackers(out, [])
+    folder = RunFolder(out)
+    folder.check_writable(ours=lease is None and rank == 0)
+    recipe = FitRecipe(cfg, folder, resume, progress, stop_after, rank, world, echo, lease, data, trackers,
+                       tracker_label, stop_file)
+    if lease is not None or rank != 0:
+        return recipe.run()
+    created = not folder.path.exists()
+    folder.path.mkdir(parents=True, exist_ok=True)
     try:
-        model = build_model(cfg, data.layout, task, device)
+        with folder.lease() as held:
+            recipe.lease = held
+            return recipe.run()
+    except BaseException:
+        if created and {p.name for p in folder.path.iterdir()} <= {".lease"}:  # a refused or failed start: leave nothing
+            shutil.rmtree(folder.path, ignore_errors=True)
+        raise
+
+
+class FitRecipe:
+    """One training run, in the steps of a recipe (torchtune's): `setup` opens the store, the run folder
+    (refusing a resume that does not match), the trackers, the model, optimiser and loader; `train` runs
+    the epochs; `save` commits a checkpoint under the lease; `cleanup` closes the trackers. `fit` makes
+    one and runs it under the run folder's lease."""
+
+    def __init__(self, cfg: TrainConfig, folder: RunFolder, resume: bool = False, progress: bool = True,
+                 stop_after: int | None = None, rank: int = 0, world: int = 1, echo=print, lease: Lease | None = None,
+                 data: StoreData | None = None, trackers: list[str] | None = None, tracker_label: str | None = None,
+                 stop_file: Path | None = None):
+        self.cfg, self.folder, self.out, self.resume = cfg, folder, folder.path, resume
+        self.progress, self.stop_after, self.rank, self.world, self.echo = progress, stop_after, rank, world, echo
+        self.lease, self.data, self.trackers, self.tracker_label, self.stop_file = lease, data, trackers, tracker_label, stop_file
+        self.mirror: Trackers | None = None
+
+    def run(self) -> FitResult:
+        try:
+            self.setup()
+            return self.train()
+        finally:
+            self.cleanup()
+
+    def setup(self) -> None:
+        cfg, out, rank, world = self.cfg, self.out, self.rank, self.world
+        self.commit = self.lease.check if self.lease is not None else (lambda: None)
+        self.device = device = pick_device(cfg.device, int(os.environ.get("LOCAL_RANK", 0)))
+        self.data = data = self.data if self.data is not None else StoreData(cfg)
+        self.task = task = data.task
+        point = self.folder.open(self.resume)
+        self.resume = resume = point is not None
+        if resume:
+            check_resume(out, cfg, data, point)  # a refused resume starts no tracker and writes nothing
+        names = (recorded_trackers(out) if resume else []) if self.trackers is None else self.trackers
+        self.mirror = start_trackers(out, names, self.tracker_label or out.name, cfg.to_dict()) if rank == 0 else Trackers(out, [])
+        self.model = model = build_model(cfg, data.layout, task, device)
         # auto resolved once, recorded in config.json and the checkpoints; a resume that would resolve it
         # otherwise (another kind of machine) is refused by restore_run's config check
-        cfg = replace(cfg, precision=precision(cfg, device, model.dims["dim"]))
-        ddp_model = wrap_ddp(model, device, world)
-        opt = make_optimizer(model, cfg)
-        train_ds = data.dataset("train", full_future=task.blockwise)
+        self.cfg = cfg = replace(cfg, precision=precision(cfg, device, model.dims["dim"]))
+        self.ddp_model = wrap_ddp(model, device, world)
+        self.opt = make_optimizer(model, cfg)
+        self.train_ds = train_ds = data.dataset("train", full_future=task.blockwise)
         if cfg.in_memory:
-            hold_in_memory(train_ds, echo if rank == 0 else None)
-        loader, sampler = make_loader(train_ds, cfg, shuffle=True, rank=rank, world=world, device=device)
-        n_epoch = len(sampler.order())
+            hold_in_memory(train_ds, self.echo if rank == 0 else None)
+        self.loader, self.sampler = make_loader(train_ds, cfg, shuffle=True, rank=rank, world=world, device=device)
+        n_epoch = len(self.sampler.order())
         sizes = [min(cfg.batch_size, n_epoch - lo) for lo in range(0, n_epoch, cfg.batch_size)]  # one epoch's batches
-        plan = accumulation_plan(sizes, cfg.grad_accum)
-        per_epoch = sum(stepped for _, stepped in plan)  # optimiser steps
-        total = per_epoch * cfg.epochs
-        scaler = torch.amp.GradScaler("cuda") if cfg.precision == "fp16" else None
-        state = restore_run(out, model, opt, cfg, point) if resume else Progress()
+        self.plan = accumulation_plan(sizes, cfg.grad_accum)
+        per_epoch = sum(stepped for _, stepped in self.plan)  # optimiser steps
+        self.total = per_epoch * cfg.epochs
+        self.scaler = torch.amp.GradScaler("cuda") if cfg.precision == "fp16" else None
+        self.state = restore_run(out, model, self.opt, cfg, point) if resume else Progress()
         if resume and rank == 0:
-            echo(f"resumed at step {state.step} (epoch {state.epoch}, batch {state.batch_in_epoch})")
+            self.echo(f"resumed at step {self.state.step} (epoch {self.state.epoch}, batch {self.state.batch_in_epoch})")
         if not resume and rank == 0:
-            atomic_write(out / "config.json", json.dumps({"config": cfg.to_dict(), "layout": data.layout.to_dict(),
-                                                          "task": task.name, "dims": model.dims}, indent=1) + "\n")
-        log = Log(out / "metrics.jsonl", mirror.log_row)
+            self.folder.write_config(cfg.to_dict(), data.layout.to_dict(), task.name, model.dims)
+        self.log = self.folder.log(self.mirror.log_row)
         if resume and rank == 0:
-            reconcile_log(out, log, state)
-        announce(echo if rank == 0 else None, cfg, data, model, len(train_ds), total, device)
+            self.folder.reconcile_log(self.log, self.state)
+        announce(self.echo if rank == 0 else None, cfg, data, model, len(train_ds), self.total, device)
 
-        def save(name: str, at: Progress) -> None:
-            commit()  # still the run folder's one writer
-            checkpoint.save(out, name, model, opt, {"config": cfg.to_dict(), "task": task.name, "layout": data.layout.to_dict(),
-                                                    "world_size": world, **at.to_meta(), "store": data.fingerprint})
+    def save(self, name: str, at: Progress) -> None:
+        """Checkpoint `name` (last | best) at `at`, as the run folder's one writer."""
+        self.commit()
+        checkpoint.save(self.out, name, self.model, self.opt,
+                        {"config": self.cfg.to_dict(), "task": self.task.name, "layout": self.data.layout.to_dict(),
+                         "world_size": self.world, **at.to_meta(), "store": self.data.fingerprint})
 
+    def train(self) -> FitResult:
+        cfg, out, rank, world, state = self.cfg, self.out, self.rank, self.world, self.state
+        model, opt, data, task, log, device = self.model, self.opt, self.data, self.task, self.log, self.device
         if opt is None:  # persistence on trajectories: nothing to train, evaluate only
-            state = replace(state, epoch=cfg.epochs, metrics=evaluate(model, data, cfg.eval_split, device, cfg).row())
-            save("last", state)
-            save("best", state)
+            self.state = state = replace(state, epoch=cfg.epochs, metrics=evaluate(model, data, cfg.eval_split, device, cfg).row())
+            self.save("last", state)
+            self.save("best", state)
             log.write(step=0, epoch=cfg.epochs, kind="eval", **state.metrics)
             return FitResult(out, 0, state.metrics, True)
         model.train()
         t0 = time.perf_counter()
-        with progress_bar("fit", total, enabled=progress and rank == 0) as advance:
+        with progress_bar("fit", self.total, enabled=self.progress and rank == 0) as advance:
             advance(state.step)
             for epoch in range(state.epoch, cfg.epochs):
-                sampler.set_epoch(epoch, state.batch_in_epoch * cfg.batch_size)
-                loader.generator.manual_seed(cfg.seed * 1000 + epoch)
-                for b, batch in enumerate(loader, start=state.batch_in_epoch):
-                    weight, stepped = plan[b]
+                self.sampler.set_epoch(epoch, state.batch_in_epoch * cfg.batch_size)
+                self.loader.generator.manual_seed(cfg.seed * 1000 + epoch)
+                for b, batch in enumerate(self.loader, start=state.batch_in_epoch):
+                    weight, stepped = self.plan[b]
                     for g in opt.param_groups:
-                        g["lr"] = g["base_lr"] * lr_factor(state.step, total, cfg, epoch, g.get("head", False))
-                    loss, parts, grad_norm = train_step(model, opt, batch, cfg, device, ddp_model,
+                        g["lr"] = g["base_lr"] * lr_factor(state.step, self.total, cfg, epoch, g.get("head", False))
+                    loss, parts, grad_norm = train_step(model, opt, batch, cfg, device, self.ddp_model,
                                                         lambda bad: divergence(state.step, epoch, bad, data, out),
-                                                        weight=weight, step=stepped, scaler=scaler)
+                                                        weight=weight, step=stepped, scaler=self.scaler)
                     if not stepped:
                         continue  # a micro-batch: its gradient waits for the rest of its group
                     state.step += 1
@@ -425,14 +340,14 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
                         log.write(step=state.step, epoch=epoch, kind="train", loss=float(loss.detach()), **parts,
                                   lr=opt.param_groups[0]["lr"], grad_norm=grad_norm, elapsed_s=round(time.perf_counter() - t0, 3))
                     if rank == 0 and cfg.checkpoint_every and state.step % cfg.checkpoint_every == 0:
-                        save("last", replace(state, epoch=epoch, batch_in_epoch=b + 1, metrics={}))  # not evaluated yet
-                    if stop_after is not None and state.step >= stop_after:
+                        self.save("last", replace(state, epoch=epoch, batch_in_epoch=b + 1, metrics={}))  # not evaluated yet
+                    if self.stop_after is not None and state.step >= self.stop_after:
                         return FitResult(out, state.step, state.metrics, False)
-                    if stop_file is not None and stop_requested(stop_file, rank, world, device):
+                    if self.stop_file is not None and stop_requested(self.stop_file, rank, world, device):
                         if rank == 0:
-                            save("last", replace(state, epoch=epoch, batch_in_epoch=b + 1, metrics={}))
-                            echo(f"stopped on request ({stop_file} appeared): checkpointed at step {state.step}; "
-                                 "`fit --resume` continues")
+                            self.save("last", replace(state, epoch=epoch, batch_in_epoch=b + 1, metrics={}))
+                            self.echo(f"stopped on request ({self.stop_file} appeared): checkpointed at step {state.step}; "
+                                      "`fit --resume` continues")
                         if world > 1:
                             torch.distributed.barrier()  # the checkpoint is written before any rank leaves
                         return FitResult(out, state.step, state.metrics, False)
@@ -442,16 +357,18 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, progress: bool = True
                     value = task.selection_value(state.metrics)
                     if state.best is None or value > state.best:
                         state.best = value
-                        save("best", state)
-                    save("last", state)
+                        self.save("best", state)
+                    self.save("last", state)
                     log.write(step=state.step, epoch=epoch, kind="eval", **state.metrics)
         if world > 1:
             torch.distributed.barrier()  # rank 0 evaluates and saves last; the others wait for it
         if rank == 0:
             learning_curves(out)
-            mirror.media([out / "curves.png", out / "guidance.png"], "plots", state.step)
-            echo(f"done: {state.step} steps; {cfg.eval_split} " + ", ".join(f"{k} {v:.4g}" for k, v in state.metrics.items()
-                                                                              if isinstance(v, float)))
+            self.mirror.media([out / "curves.png", out / "guidance.png"], "plots", state.step)
+            self.echo(f"done: {state.step} steps; {cfg.eval_split} " + ", ".join(
+                f"{k} {v:.4g}" for k, v in state.metrics.items() if isinstance(v, float)))
         return FitResult(out, state.step, state.metrics, True)
-    finally:
-        mirror.close()
+
+    def cleanup(self) -> None:
+        if self.mirror is not None:
+            self.mirror.close()

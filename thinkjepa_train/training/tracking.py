@@ -18,6 +18,8 @@ from pathlib import Path
 from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.infra.jsonio import atomic_write
 
+from .run_folder import RunFolder
+
 STATE_FILE = "trackers.json"
 PACKAGES = {"tensorboard": ("tensorboard", "tensorboard"), "wandb": ("wandb", "wandb"), "mlflow": ("mlflow", "mlflow")}
 PROJECT = "thinkjepa"  # W&B project and MLflow experiment, unless WANDB_PROJECT / MLFLOW_EXPERIMENT_NAME say otherwise
@@ -303,7 +305,7 @@ def follow(run: Path, enabled: bool = True) -> Trackers:
     names = recorded(run) if enabled else []
     if not names:
         return Trackers(Path(run), [])
-    meta = json.loads((Path(run) / "config.json").read_text())
+    meta = RunFolder(run).read_config()
     return start(run, names, Path(run).name, meta["config"])
 
 

@@ -1,9 +1,5 @@
-"""The trained model: predictor + guidance + task head, or a baseline.
-
-Baselines: vlm-only (the paper's: the same predictor, guidance and head with the V-JEPA input zeroed,
-so the VLM features are all it has; it has latent metrics and rolls out), vlm-mlp (an MLP on the VLM
-signature, no predictor), persistence (copy the last observed step or block).
-"""
+"""The trained model: predictor + guidance + task head, or a baseline; what each kind of model is made
+of and how it predicts is its kind's (models/kinds.py)."""
 
 from __future__ import annotations
 
@@ -14,12 +10,13 @@ from torch import nn
 
 from thinkjepa_cache.infra.errors import UserError
 
-from ..config.settings import PREDICTOR_MODELS, TrainConfig
 from ..config.layout import Layout
-from ..tasks import Task, check_task, get_task
+from ..config.settings import TrainConfig
 from ..models.guidance import Signature, check_conditioning, guidance_form, make_conditioner
 from ..models.heads import VLMOnlyHead
+from ..models.kinds import model_kind
 from ..models.predictor import Predictor
+from ..tasks import Task, check_task, get_task
 
 
 def check_registered(cfg: TrainConfig) -> TrainConfig:
@@ -76,14 +73,14 @@ class WorldModel(nn.Module):
         super().__init__()
         task = get_task(task) if isinstance(task, str) else task
         task.check_config(cfg)
-        self.cfg, self.task, self.data_layout = cfg, task, layout
+        self.cfg, self.task, self.data_layout, self.kind = cfg, task, layout, model_kind(cfg)
         self.layout = layout = frames_view(layout) if cfg.latent_view == "frames" else layout
         dims = resolve_dims(cfg, layout)
         self.dims = dims
         d, levels = layout.dim, max(1, len(layout.vlm_layers))
         self.predictor = None
         form = guidance_form(cfg)  # None: no guidance
-        if cfg.model in PREDICTOR_MODELS and task.needs_predictor(cfg):
+        if self.kind.has_predictor and task.needs_predictor(cfg):
             self.predictor = Predictor(d, dims["dim"], dims["depth"], dims["heads"], layout.grid, cfg.mlp_ratio,
                                        cfg.dropout, xattn=form is not None and form.cross_attention, action_dim=layout.action_dim,
                                        xattn_zero=cfg.guidance_init == "zero", attention=cfg.attention, rope=cfg.rope,
@@ -96,7 +93,7 @@ class WorldModel(nn.Module):
         if self.predictor is not None:
             self.conditioner = make_conditioner(cfg, layout.vlm_dim, dims["dim"], dims["depth"], dims["cond_hidden"], levels)
         self.head = self.vlm_head = None
-        if cfg.model == "vlm-mlp":
+        if self.kind.vlm_head:
             self.vlm_head = VLMOnlyHead(Signature(layout.vlm_dim, dims["dim"], cfg.sources, cfg.adapters, cfg.signature),
                                         levels, task.vlm_head_shape(layout))
         else:
@@ -118,8 +115,8 @@ class WorldModel(nn.Module):
 
     @property
     def predicts(self) -> bool:
-        """Whether the model predicts future latents (a predictor, or the persistence copy)."""
-        return self.predictor is not None or self.cfg.model == "persistence"
+        """Whether the model predicts future latents (its predictor, or a kind that copies them)."""
+        return self.predictor is not None if self.kind.has_predictor else self.kind.predicts
 
     def head_parameters(self) -> list[nn.Parameter]:
         return [p for m in (self.head, self.vlm_head) if m is not None for p in m.parameters()]
@@ -136,12 +133,7 @@ class WorldModel(nn.Module):
 
     def predict_block(self, past: torch.Tensor, steps: int, guidance, actions=None) -> torch.Tensor:
         """Next `steps` latents [B, steps, P, D] from the context [B, tp, P, D]."""
-        if self.cfg.model == "persistence":
-            if self.task.blockwise and past.shape[1] >= steps:
-                return past[:, -steps:]  # BAIR's persistence: copy the last observed block
-            return past[:, -1:].expand(-1, steps, -1, -1)  # copy the last observed step
-        out = self.predictor(past, steps, guidance, actions)  # [B, steps, P, D]
-        return out + past[:, -1:] if self.cfg.predict_change else out
+        return self.kind.predict_block(self, past, steps, guidance, actions)
 
     def guidance(self, batch: dict):
         if self.conditioner is None:
@@ -149,8 +141,8 @@ class WorldModel(nn.Module):
         return self.conditioner(batch_mean_guidance(batch, self.cfg.sources) if self.cfg.guidance_batch_mean else batch)
 
     def visual(self, latents: torch.Tensor) -> torch.Tensor:
-        """The V-JEPA latents as the model may see them, in its view: zeros for the vlm-only baseline."""
-        return self.to_view(torch.zeros_like(latents) if self.cfg.model == "vlm-only" else latents)
+        """The V-JEPA latents as the model may see them, in its view: zeros for a kind that does not see them."""
+        return self.to_view(latents if self.kind.sees_latents else torch.zeros_like(latents))
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         """One window: observed past -> predicted future latents and the task output."""
