@@ -105,6 +105,15 @@ def cache_cli(capsys):
 
 
 @pytest.fixture(scope="session")
+def syn(tmp_path_factory) -> Path:
+    """The default synthetic store (thinkjepa_train.data.synthetic: the real stage-one format), made once per
+    session and shared: read it, never change it (copy it first)."""
+    from thinkjepa_train.data.synthetic import write_synthetic_store
+
+    return write_synthetic_store(tmp_path_factory.mktemp("syn") / "syn.zarr")
+
+
+@pytest.fixture(scope="session")
 def sim_root(tmp_path_factory) -> Path:
     """24 simulated trials (6 scenarios x 4), 48 frames at 64x64: the shared small dataset."""
     import subprocess

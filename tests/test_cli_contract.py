@@ -20,11 +20,6 @@ REPO = Path(__file__).resolve().parents[1]
 SMALL = ["--dim", "32", "--depth", "2", "--heads", "2", "--epochs", "2", "--no-progress"]
 
 
-@pytest.fixture(scope="module")
-def syn(tmp_path_factory):
-    return write_synthetic_store(tmp_path_factory.mktemp("contract") / "syn.zarr")
-
-
 @pytest.fixture
 def train_cli(capsys):
     from thinkjepa_train.cli import main

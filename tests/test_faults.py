@@ -110,11 +110,6 @@ def test_every_usage_error_of_every_command_is_a_usage_line_and_exit_2(tmp_path,
 
 # ---- the fault table ----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def syn(tmp_path_factory):
-    return write_synthetic_store(tmp_path_factory.mktemp("faults") / "syn.zarr")
-
-
-@pytest.fixture(scope="module")
 def trained(syn, tmp_path_factory):
     """A finished run on the synthetic store."""
     run = tmp_path_factory.mktemp("faults-run") / "run"

@@ -14,11 +14,6 @@ from thinkjepa_train.models.predictor import Predictor
 pytestmark = pytest.mark.integration
 
 
-@pytest.fixture(scope="module")
-def syn(tmp_path_factory):
-    return write_synthetic_store(tmp_path_factory.mktemp("fid") / "syn.zarr")
-
-
 def test_enc_tokens_uses_only_the_first_n_prefill_tokens(syn):
     from thinkjepa_cache.store import Store
 

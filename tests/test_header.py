@@ -19,8 +19,8 @@ pytestmark = pytest.mark.integration
 
 
 @pytest.fixture
-def syn(tmp_path):
-    return write_synthetic_store(tmp_path / "syn.zarr", n=16)
+def store16(tmp_path):
+    return write_synthetic_store(tmp_path / "store16.zarr", n=16)
 
 
 def rewrite_header(path, edit) -> None:
@@ -50,41 +50,41 @@ def test_the_built_header_reads_back_equal_and_describes_the_arrays(sim_store):
     (lambda a: a["dims"].update(patches=9), "the store header's schema does not follow from its dims"),
     (lambda a: a["dims"].update(tubelets=2), "malformed (KeyError: 'dims.tubelets is not a StoreDims field')"),
 ])
-def test_an_unknown_missing_or_inconsistent_key_stops_every_reader_with_one_line(syn, cache_cli, edit, says, tmp_path):
-    rewrite_header(syn, edit)
-    for args in (["info", syn], ["verify", syn]):
+def test_an_unknown_missing_or_inconsistent_key_stops_every_reader_with_one_line(store16, cache_cli, edit, says, tmp_path):
+    rewrite_header(store16, edit)
+    for args in (["info", store16], ["verify", store16]):
         code, out, err = cache_cli(*args)
         assert code == 2 and says in err and len(err.strip().splitlines()) == 1, (args, err)
     with pytest.raises(UserError, match="store header"):
-        StoreData(TrainConfig(store=syn))
+        StoreData(TrainConfig(store=store16))
 
 
-def test_a_header_from_before_dims_is_recovered_exactly_and_upgrade_writes_it(syn, cache_cli):
-    st = Store.open(syn)
-    dims, layout = st.header.dims, StoreData(TrainConfig(store=syn)).layout
+def test_a_header_from_before_dims_is_recovered_exactly_and_upgrade_writes_it(store16, cache_cli):
+    st = Store.open(store16)
+    dims, layout = st.header.dims, StoreData(TrainConfig(store=store16)).layout
     assert dims_from_schema(st.attrs["schema"]) == dims  # every field of dims shows in the schema
-    rewrite_header(syn, lambda a: a.pop("dims"))
-    assert Store.open(syn).header.dims == dims and StoreData(TrainConfig(store=syn)).layout == layout
-    code, _, err = cache_cli("upgrade", syn, "--no-progress")
+    rewrite_header(store16, lambda a: a.pop("dims"))
+    assert Store.open(store16).header.dims == dims and StoreData(TrainConfig(store=store16)).layout == layout
+    code, _, err = cache_cli("upgrade", store16, "--no-progress")
     assert code == 0, err
-    assert Store.open(syn).attrs["dims"] == st.attrs["dims"]
+    assert Store.open(store16).attrs["dims"] == st.attrs["dims"]
 
 
-def test_the_trainer_takes_shapes_from_the_header_never_from_the_arrays(syn, monkeypatch):
-    layout = StoreData(TrainConfig(store=syn, task="rollout")).layout
+def test_the_trainer_takes_shapes_from_the_header_never_from_the_arrays(store16, monkeypatch):
+    layout = StoreData(TrainConfig(store=store16, task="rollout")).layout
 
     def no_shapes(self, name):
         raise AssertionError(f"the trainer read the shape of {name}")
 
     monkeypatch.setattr(Store, "shape", no_shapes)
     for task in ("contact", "trajectory", "rollout"):
-        StoreData(TrainConfig(store=syn, task=task))
-    assert StoreData(TrainConfig(store=syn, task="rollout")).layout == layout
+        StoreData(TrainConfig(store=store16, task=task))
+    assert StoreData(TrainConfig(store=store16, task="rollout")).layout == layout
     assert layout.action_dim == 2 * 4 and layout.joints == 4  # from the header's targets: 2 frames x 4, 4 joints
 
 
-def test_the_synthetic_store_writes_the_same_kind_of_header(syn):
-    assert Store.open(syn).header.sampling is None  # no pipeline built it
-    attrs = Store.open(syn).attrs
+def test_the_synthetic_store_writes_the_same_kind_of_header(store16):
+    assert Store.open(store16).header.sampling is None  # no pipeline built it
+    attrs = Store.open(store16).attrs
     assert {f.name for f in dataclasses.fields(StoreHeader)} - {"upgraded_from"} <= set(attrs)
     assert json.loads(json.dumps(attrs)) == attrs  # JSON types only

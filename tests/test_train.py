@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,11 +21,6 @@ from thinkjepa_train.world.model import WorldModel, check_registered
 from trainutil import QUIET, SMALL, batch_for, layout, opened
 
 pytestmark = pytest.mark.integration
-
-@pytest.fixture(scope="module")
-def syn(tmp_path_factory) -> Path:
-    return write_synthetic_store(tmp_path_factory.mktemp("syn") / "syn.zarr")
-
 
 @pytest.mark.parametrize("conditioning", ["film", "xattn", "adaln", "none"])
 @pytest.mark.parametrize("sources", [["enc"], ["ar"], ["enc", "ar"]])

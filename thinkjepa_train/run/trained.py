@@ -30,6 +30,7 @@ from ..tasks import Task
 from ..training import checkpoint as ckpt
 from ..training.compute import to_device
 from ..training.evaluate import EvalResult, evaluate, evaluate_by, guidance_gain, predictions, rollout_eval
+from ..training.run_folder import RunFolder
 from ..world.model import WorldModel
 from .render import render_run
 
@@ -58,12 +59,11 @@ class Run:
         """A run folder written by `fit` (or `import-release`): `checkpoint` best | last (default: the run's
         --select), over another `store` of the same layout, or over `data`, that store already opened;
         `device` a name (auto | cpu | cuda[:N]) or a torch.device."""
-        if checkpoint not in (None, "", "best", "last"):
-            raise UserError(f"--checkpoint must be best or last, got {checkpoint!r}")
-        path = Path(path)
+        folder = RunFolder(path)
+        which = folder.selected(checkpoint)
+        path = folder.path
         dev = device if isinstance(device, torch.device) else pick_device(device)
-        which = checkpoint or ckpt.load_meta(path, "last")["config"].get("select", "best")
-        doc = ckpt.load_meta(path, which)
+        doc = folder.record(which)
         cfg = TrainConfig.from_dict(doc["config"])
         if store:
             cfg.store = store

@@ -157,6 +157,19 @@ class RunFolder:
         if not any(r.get("kind") == "eval" and r.get("step") == state.step for r in rows):
             log.write(step=state.step, epoch=state.epoch - 1, kind="eval", **state.metrics)
 
+    # --- the checkpoints (checkpoint.py writes and loads them) -------------------------------------------
+    def record(self, name: str) -> dict:
+        """Checkpoint `name`'s record (best | last), checked (a missing or damaged one is a UserError)."""
+        from .checkpoint import load_meta  # lazy: brings torch and safetensors
+
+        return load_meta(self.path, name)
+
+    def selected(self, checkpoint: str | None) -> str:
+        """The checkpoint to open: `checkpoint` (best | last), or the run's own --select."""
+        if checkpoint not in (None, "", "best", "last"):
+            raise UserError(f"--checkpoint must be best or last, got {checkpoint!r}")
+        return checkpoint or self.record("last")["config"].get("select", "best")
+
     # --- the records ------------------------------------------------------------------------------------
     def write_config(self, cfg: dict, layout: dict, task: str, dims: dict) -> None:
         atomic_write(self.path / CONFIG, json.dumps({"config": cfg, "layout": layout, "task": task, "dims": dims},
