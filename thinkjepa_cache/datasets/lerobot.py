@@ -7,9 +7,13 @@ data files (action, state, timestamp) and one camera's mp4, addressed by timesta
 holds several episodes; the episode metadata says where each starts). Not read: stats, images stored
 inside Parquet (`dtype: image`), other cameras, rewards.
 
-Each episode gives `length // (past_frames + future_frames)` non-overlapping windows (BAIR's protocol:
-an observed block, then the rollout blocks), each a manifest row grouped by its episode, so a split
-never divides an episode. The dataset's own `splits` (info.json) are kept when they name more than
+Each episode gives windows of `past_frames + future_frames` sampled frames (BAIR's protocol: an observed
+block, then the rollout blocks), back to back or, with `sampling.window_stride`, one starting every that
+many frames (overlapping: every window the episodes hold); each is a manifest row grouped by its episode,
+so a split never divides an episode. `sampling.dense_stride` k is a frame skip: a sampled frame every k
+steps (a window spans (past + future) k frames, observed_frames = past_frames k), and each sampled frame's
+action is the k actions taken from it to the next, concatenated (DINO-WM's frameskip), so one latent step
+carries every action that moved it. The dataset's own `splits` (info.json) are kept when they name more than
 `train`; otherwise episodes are split by the pipeline's seeded ratios. The episode's task string goes
 into the row's `extra` as `task`: `vlm.prompt_context = "task"` appends it to the VLM prompt.
 """
@@ -208,11 +212,18 @@ class LeRobotAdapter(DatasetAdapter):
                 raise UserError(f"{info}: dataset.{key} is {getattr(d, key)!r} in the pipeline, {value!r} in the dataset; "
                                 "build this dataset with its own pipeline (or a fresh store)")
             setattr(d, key, value)
+        s = pipe.sampling
+        if s.mode != "window" or s.observed_frames != s.past_frames * s.dense_stride:
+            raise UserError(f"{pipe.source_file or pipe.dataset.name}: LeRobot windows need sampling.mode = \"window\" and observed_frames = "
+                            f"past_frames x dense_stride ({s.past_frames} x {s.dense_stride} = {s.past_frames * s.dense_stride}), "
+                            f"got {s.mode!r} and {s.observed_frames}: the observed block is the window's first past_frames frames")
 
     def walk(self, root: Path) -> list[dict]:
         pipe = self.pipeline()
         meta = self.meta if self.meta is not None and self.meta.root == Path(root) else LeRobotMeta(root)
-        window = pipe.sampling.past_frames + pipe.sampling.future_frames
+        s = pipe.sampling
+        window = (s.past_frames + s.future_frames) * s.dense_stride  # frames a window spans
+        stride = s.window_stride or window
         splits = meta.own_splits()
         self.split_by = "table" if splits else "group"
         rows = []
@@ -221,8 +232,8 @@ class LeRobotAdapter(DatasetAdapter):
             video, start_time = meta.video_file(ep, pipe.dataset.camera)
             tasks = ep.get("tasks") or []
             task = str(tasks[0]) if len(tasks) else meta.tasks.get(int(ep.get("task_index", -1)), "")
-            for w in range(int(ep["length"]) // window):
-                extra = {"episode": e, "start": w * window, "length": window, "data": meta.data_file(ep),
+            for w in range(max(0, (int(ep["length"]) - window) // stride + 1)):
+                extra = {"episode": e, "start": w * stride, "length": window, "data": meta.data_file(ep),
                          "video_start": start_time, "fps": meta.fps, "task": task}
                 row = {"sample_id": f"episode_{e:06d}/w{w:03d}", "video": video, "group": f"episode_{e:06d}",
                        "label": -1, "annotation": "", "extra": json.dumps(extra)}
@@ -230,7 +241,7 @@ class LeRobotAdapter(DatasetAdapter):
                     row["split"] = splits[e]
                 rows.append(row)
         if not rows:
-            raise UserError(f"{root}: no episode has {window} frames (sampling.past_frames + future_frames); "
+            raise UserError(f"{root}: no episode has {window} frames ((sampling.past_frames + future_frames) x dense_stride); "
                             f"{len(meta.episodes)} episodes, the longest {max((int(e['length']) for e in meta.episodes), default=0)}")
         return rows
 
@@ -275,7 +286,8 @@ class LeRobotAdapter(DatasetAdapter):
         d = pipe.dataset
         if not d.action_dim:
             raise UserError("the lerobot pipeline's dataset.action_dim is unresolved (build from the dataset's folder)")
-        specs = {"actions": TargetSpec((n, d.action_dim), "float32", ("frame", "action_dim"))}
+        skip = pipe.sampling.dense_stride  # each sampled frame carries the actions to the next one
+        specs = {"actions": TargetSpec((n, d.action_dim * skip), "float32", ("frame", "action_dim"))}
         if d.state_dim:
             specs["state"] = TargetSpec((n, d.state_dim), "float32", ("frame", "state_dim"))
         return specs
@@ -283,6 +295,7 @@ class LeRobotAdapter(DatasetAdapter):
     def targets(self, row: dict, root: Path, clip: SampledClip, pipe: Pipeline) -> dict[str, np.ndarray]:
         rows = self._rows(row, root)
         idx = np.concatenate([clip.past, clip.future])
+        skip = pipe.sampling.dense_stride
         out = {}
         for name, key, width in (("actions", pipe.dataset.action_key, pipe.dataset.action_dim),
                                  ("state", pipe.dataset.state_key, pipe.dataset.state_dim)):
@@ -300,5 +313,8 @@ class LeRobotAdapter(DatasetAdapter):
                                   f"{width} (fix info.json's shape, or the data)")
             if not np.isfinite(arr).all():
                 raise SampleError(f"{where}: {key} holds non-finite values (frame {int(np.flatnonzero(~np.isfinite(arr).all(1))[0])})")
+            if name == "actions" and skip > 1:  # frame skip: the k actions from each sampled frame to the next
+                arr = np.stack([np.stack([np.asarray(v, np.float32).reshape(-1) for v in rows[key][i:i + skip]]).reshape(-1)
+                                for i in idx])  # [frames, k * width]
             out[name] = arr
         return out

@@ -20,6 +20,7 @@ from ..formats.lerobot_writer import Episode, write_dataset
 from ..infra.errors import UserError
 from ..infra.jsonio import atomic_write
 from ..infra.quiet import quiet_fds
+from .policies import POLICIES, builtin_policy, is_builtin, parse_mix
 
 OPTIONS_FILE = "collect.json"
 STAGING = ".episodes"
@@ -29,8 +30,8 @@ STAGING = ".episodes"
 class CollectOptions:
     env: str = "thinkjepa/Pusher-v0"
     episodes: int = 64
-    policy: str = "random"  # random | module:callable (a factory: (env, seed) -> policy(obs, info) -> action)
-    action_repeat: int = 1  # random: hold each drawn action this many steps
+    policy: str = "random"  # random | push | expert | mix:A=p,... (policies.py) | module:callable (a factory: (env, seed) -> policy)
+    action_repeat: int = 1  # random and push: hold each drawn action this many steps
     max_steps: int = 0  # 0: the env's own time limit
     seed: int = 0
     env_kwargs: dict = field(default_factory=dict)
@@ -114,15 +115,20 @@ def image_of(obs, env) -> np.ndarray:
 
 
 def policy_factory(spec: str, action_repeat: int) -> Callable | None:
-    """The factory `--policy module:callable` names, imported and checked to be callable (None for random),
-    before anything is written; a --action-repeat it would ignore is refused."""
-    if spec == "random":
+    """The factory `--policy module:callable` names, imported and checked to be callable (None for a built-in
+    policy, whose mixture is checked here), before anything is written; a --action-repeat it would ignore is
+    refused."""
+    if is_builtin(spec):
+        if spec.startswith("mix:"):
+            parse_mix(spec)
+        if action_repeat != 1 and spec == "expert":
+            raise UserError("--action-repeat applies to --policy random and push; the expert steers every step")
         return None
     module, _, name = spec.partition(":")
     if not module or not name:
-        raise UserError(f"--policy {spec!r}: give 'random' or 'module:callable'")
+        raise UserError(f"--policy {spec!r}: give {', '.join(POLICIES)}, mix:NAME=WEIGHT,... or module:callable")
     if action_repeat != 1:
-        raise UserError(f"--action-repeat {action_repeat} applies to --policy random only; "
+        raise UserError(f"--action-repeat {action_repeat} applies to the built-in random and push policies only; "
                         "a policy of your own decides how long it holds an action")
     try:
         factory = getattr(importlib.import_module(module), name)
@@ -138,21 +144,10 @@ def policy_factory(spec: str, action_repeat: int) -> Callable | None:
 
 
 def load_policy(spec: str, env, seed: int, action_repeat: int, factory: Callable | None = None) -> Callable:
-    """The policy of one episode: `random` (uniform over the action space, each draw held action_repeat
-    steps) or `module:callable`, a factory called as factory(env, seed) that returns policy(obs, info)."""
-    if spec == "random":
-        rng = np.random.default_rng(seed)
-        space = env.action_space
-        held = {"action": None, "left": 0}
-
-        def random_policy(obs, info):
-            if held["left"] == 0:
-                held["action"] = rng.uniform(space.low, space.high).astype(space.dtype)
-                held["left"] = action_repeat
-            held["left"] -= 1
-            return held["action"]
-
-        return random_policy
+    """The policy of one episode: a built-in one (policies.py: random, push, expert, a mixture) or
+    `module:callable`, a factory called as factory(env, seed) that returns policy(obs, info)."""
+    if is_builtin(spec):
+        return builtin_policy(spec, env, seed, action_repeat)
     factory = factory or policy_factory(spec, action_repeat)
     try:
         policy = factory(env, seed)

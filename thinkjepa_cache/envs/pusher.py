@@ -112,6 +112,13 @@ class PusherEnv(gym.Env):
         pb.changeConstraint(self.anchor, [*self._target, 0.03], maxForce=200, physicsClientId=c)
         self.goal = np.asarray(snap["goal"], np.float64).copy()
 
+    def push_state(self) -> dict:
+        """What the built-in data policies steer by (envs/policies.py): positions on the table (m), the
+        distance at which the pusher touches the box, and how far one full action moves the pusher."""
+        s = self.state()
+        return {"agent": s[:2], "object": s[2:4], "goal": self.goal[:2], "reach": BOX + PUSHER + 0.01,
+                "step": MAX_SPEED / CONTROL_HZ}
+
     def goal_distance_now(self) -> float:
         """The box's distance to the goal position (m): what success is measured on."""
         s = self.state()

@@ -58,8 +58,9 @@ class SamplingSection:
     observed_frames: int = 0  # > 0 overrides observation_ratio
     past_frames: int = 32
     future_frames: int = 32
-    dense_stride: int = 1
+    dense_stride: int = 1  # LeRobot windows: the frame skip (one sampled frame every k steps, its k actions)
     vlm_frames: int = 16  # N_u, drawn only from observed frames
+    window_stride: int = 0  # LeRobot windows: a new window every this many frames; 0 = back to back, no overlap
 
 
 @dataclass
@@ -165,6 +166,8 @@ def validate(p: Pipeline, file: str) -> Pipeline:
     for key in ("past_frames", "future_frames", "dense_stride", "vlm_frames"):
         if getattr(s, key) < 1:
             raise UserError(f"{file}: 'sampling.{key}' must be >= 1")
+    if s.window_stride < 0:
+        raise UserError(f"{file}: 'sampling.window_stride' must be >= 1, or 0 (windows back to back)")
     fb = p.vjepa.future_block_frames
     if fb < 0 or (fb and (s.future_frames % fb or fb * p.vjepa.repeat_frames % 2)):
         raise UserError(f"{file}: 'vjepa.future_block_frames' ({fb}) must divide sampling.future_frames "

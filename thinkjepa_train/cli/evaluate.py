@@ -44,6 +44,7 @@ def evaluate_cmd(
     """Evaluate with the paper's metrics (docs/metrics.md) and the guidance gain; the per-frame curves; the
     task's plots (ROC, trajectories, per-frame-<split>.png)."""
     from ..run.trained import Run
+    from ..training.evaluate import diagnostics_line
 
     opened = Run.open(run, checkpoint, store, device)
     cfg = opened.config
@@ -63,6 +64,8 @@ def evaluate_cmd(
     typer.echo(metrics_table(metrics))
     if gain is not None:
         typer.echo(gain_line(gain))
+    if "actions" in metrics:
+        typer.echo(diagnostics_line(metrics["actions"]))
     if by:
         typer.echo(by_table(metrics["by"], opened.task.columns))
     typer.echo(f"wrote {run / f'eval-{split}.json'}")

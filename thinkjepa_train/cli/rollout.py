@@ -23,6 +23,7 @@ def rollout(
     """A@H, F@H, Acc@H (trajectory tasks) and latent FD/SL1/CD@H, the per-step and stability curves
     -> rollout-<split>.json and rollout-<split>.png."""
     from ..run.trained import Run
+    from ..training.evaluate import diagnostics_line
 
     try:
         hs = sorted({int(h) for h in horizons.split(",")})
@@ -43,4 +44,6 @@ def rollout(
     for h, row in result["horizons"].items():
         typer.echo(f"H={h:>3}  " + ("  ".join(f"{k} {v:.4f}" for k, v in row.items()) if "skipped" not in row
                                      else f"skipped: {row['skipped']}"))
+    if "actions" in result:
+        typer.echo(diagnostics_line(result["actions"]))
     typer.echo(f"wrote {run / name}")

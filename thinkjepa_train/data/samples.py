@@ -245,21 +245,29 @@ class StoreData:
         return idx
 
     def dataset(self, split: str, full_future: bool = False, permute_vlm: int | None = None,
-                start: str = "boundary", indices: np.ndarray | None = None) -> "SampleDataset":
+                start: str = "boundary", indices: np.ndarray | None = None,
+                permute_actions: int | None = None) -> "SampleDataset":
         """The split as a Dataset; `permute_vlm` (a seed) gives every sample the VLM features of another
-        sample of the split (a random cyclic derangement), the control for the guidance gain. start
+        sample of the split (a random cyclic derangement), the control for the guidance gain, and
+        `permute_actions` its actions (the control for what the actions are worth). start
         "clip" (with full_future): the context is the clip's first past steps and every later step is
         future (release v1's rollout); "boundary": the last past steps, the stored future after them.
         `indices`: these committed store indices instead of the split's."""
         idx = self.indices(split) if indices is None else self.chosen(indices)
-        vlm_from = None
-        if permute_vlm is not None:
-            if len(idx) < 2:
-                raise UserError(f"split {split!r} has {len(idx)} sample: permuting VLM features needs at least 2")
-            cycle = np.random.default_rng([permute_vlm, len(idx)]).permutation(len(idx))
-            vlm_from = np.empty_like(idx)
-            vlm_from[cycle] = idx[np.roll(cycle, -1)]  # position cycle[k] reads sample cycle[k+1]: no fixed point
-        return SampleDataset(self, idx, full_future, vlm_from, from_clip_start=full_future and start == "clip")
+        vlm_from = None if permute_vlm is None else derangement(idx, permute_vlm, split, "VLM features")
+        actions_from = None if permute_actions is None else derangement(idx, permute_actions, split, "actions")
+        return SampleDataset(self, idx, full_future, vlm_from, from_clip_start=full_future and start == "clip",
+                             actions_from=actions_from)
+
+
+def derangement(idx: np.ndarray, seed: int, split: str, what: str) -> np.ndarray:
+    """Per position, another sample of `idx` (a random cyclic derangement: no sample keeps its own)."""
+    if len(idx) < 2:
+        raise UserError(f"split {split!r} has {len(idx)} sample: permuting {what} needs at least 2")
+    cycle = np.random.default_rng([seed, len(idx)]).permutation(len(idx))
+    out = np.empty_like(idx)
+    out[cycle] = idx[np.roll(cycle, -1)]  # position cycle[k] reads sample cycle[k+1]: no fixed point
+    return out
 
 
 class SampleDataset(Dataset):
@@ -267,10 +275,11 @@ class SampleDataset(Dataset):
     the store is opened lazily in each worker process."""
 
     def __init__(self, data: StoreData, indices: np.ndarray, full_future: bool = False,
-                 vlm_from: np.ndarray | None = None, from_clip_start: bool = False):
+                 vlm_from: np.ndarray | None = None, from_clip_start: bool = False, actions_from: np.ndarray | None = None):
         self.data = data  # the opened store: header, config, task, layout, small arrays (no open handles)
         self.indices = indices
         self.vlm_from = vlm_from  # per position: the sample whose VLM features it reads (None = its own)
+        self.actions_from = actions_from  # per position: the sample whose actions it reads (None = its own)
         self.full_future = full_future  # rollout evaluation reads every stored future step
         self.from_clip_start = from_clip_start  # the window starts at the clip's first step
         self._store: Store | None = None
@@ -415,6 +424,8 @@ class SampleDataset(Dataset):
         f = lay.frames_per_step
         window = Window(lo * f, (lo + tp) * f, (lo + tp + tf) * f, tp, tf)  # dense frames
         item.update(self.data.task.item(self, i, window))
+        if self.actions_from is not None and "actions" in item:  # the same latents, another sample's actions
+            item["actions"] = self.data.task.item(self, int(self.actions_from[k]), window)["actions"]
         return item
 
 

@@ -65,6 +65,10 @@ class LatentWorld:
         if self.pipe is None or self.pipe.dataset.adapter != "lerobot":
             raise UserError(f"{run.path}: its store was not built from a LeRobot dataset, so live observations cannot "
                             "be encoded with its protocol; plan with a run trained on collected episodes")
+        if self.pipe.sampling.dense_stride != 1:
+            raise UserError(f"{run.path}: its store samples every {self.pipe.sampling.dense_stride}th frame (a frame skip); "
+                            "the planner executes one action per latent step, so plan with a run whose store has "
+                            "sampling.dense_stride = 1")
         lay = run.data.layout
         self.tp, self.tf, self.f = lay.past_steps, lay.future_steps, lay.frames_per_step
         self.action_dim = lay.action_dim // self.f  # per frame

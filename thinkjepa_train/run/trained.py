@@ -29,7 +29,8 @@ from ..planning.worlds import LatentWorld
 from ..tasks import Task
 from ..training import checkpoint as ckpt
 from ..training.compute import to_device
-from ..training.evaluate import EvalResult, evaluate, evaluate_by, guidance_gain, predictions, rollout_eval
+from ..training.evaluate import (EvalResult, action_diagnostics, evaluate, evaluate_by, guidance_gain, predictions,
+                                  rollout_eval)
 from ..training.run_folder import RunFolder
 from ..world.model import WorldModel
 from .render import render_run
@@ -130,7 +131,15 @@ class Run:
             metrics["guidance_gain"] = g
         if by:
             metrics["by"] = self.evaluate_by(split, by)
+        d = self.action_diagnostics(split)
+        if d is not None:
+            metrics["actions"] = d
         return metrics, result
+
+    def action_diagnostics(self, split: str = "test", start: str = "boundary") -> dict | None:
+        """The model's latent error beside persistence's and with permuted actions (an action-conditioned
+        run; None otherwise): evaluation.action_diagnostics."""
+        return action_diagnostics(self.model, self.data, split, self.device, self.config, start)
 
     # ---- predicting ------------------------------------------------------------------------
     def predictions(self, split: str = "test", indices=None) -> pa.Table:
@@ -145,7 +154,9 @@ class Run:
         """Recursive rollout at each horizon in dense frames (evaluation.rollout_eval)."""
         if self.model.vlm_head is not None:
             raise UserError("rollout needs a latent predictor; this run is the vlm-mlp baseline")
-        return rollout_eval(self.model, self.data, split, horizons, self.device, self.config, start)
+        result = rollout_eval(self.model, self.data, split, horizons, self.device, self.config, start)
+        d = self.action_diagnostics(split, start)
+        return {**result, "actions": d} if d is not None else result
 
     def batches(self, split: str = "train", batch_size: int | None = None, shuffle: bool = False):
         """The split as the trainer reads it: dicts of torch tensors on the run's device."""

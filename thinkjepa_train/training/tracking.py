@@ -55,6 +55,10 @@ def flatten(row: dict) -> dict[str, float]:
             for g in v:
                 out.update({f"{prefix}/guidance/block{g['block']}/{gk}": gv for gk, gv in g.items()
                             if gk != "block" and _number(gv)})
+        elif k == "actions" and isinstance(v, dict):  # action_diagnostics: each one's errors and the two ratios
+            out.update({f"{prefix}/actions/{name}/{mk}": float(mv) for name, m in v.items() if isinstance(m, dict)
+                        for mk, mv in m.items() if _number(mv)})
+            out.update({f"{prefix}/actions/{name}": float(m) for name, m in v.items() if _number(m)})
         elif _number(v):
             out[f"{prefix}/{k}"] = float(v)
     if "epoch" in row:

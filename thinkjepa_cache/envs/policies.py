@@ -1,0 +1,148 @@
+"""Built-in data policies for `collect --policy`: what the recorded episodes show decides what a world
+model can learn from them (REFERENCE 8: random actions rarely move the object; stable-worldmodel's "weak
+policy" keeps random actions within reach of it; DINO-WM's PushT data are noisy expert replays).
+
+  random          uniform over the action space, each draw held --action-repeat steps
+  push            random pushes (the weak policy's kind of data): every few steps a random direction, and
+                  the object pushed along it, with action noise, so the object moves about at random
+  expert          a noisy scripted expert: go behind the object, push it toward the goal; Gaussian noise
+  mix:A=p,B=q     each episode draws one of the named policies with those weights (seeded per episode)
+
+`push` and `expert` need the positions an env knows: `env.unwrapped.push_state()` returning a dict with
+`agent`, `object` and `goal` (x, y in the frame the actions move the agent in, where action (1, 0) moves
+the agent along +x), `reach` (the distance at which the agent touches the object) and `step` (how far one
+full action moves the agent). Our
+pusher has it; any env with velocity-like actions in two dimensions can add it (docs/planning.md).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from ..infra.errors import UserError
+
+Policy = Callable[[object, dict], np.ndarray]  # policy(obs, info) -> action
+
+
+def push_state(env) -> dict:
+    """The positions `push` and `expert` steer by (the env's push_state()), as float arrays."""
+    fn = getattr(env.unwrapped, "push_state", None)
+    if not callable(fn):
+        raise UserError(f"{env.spec.id if env.spec else env}: the push and expert policies need "
+                        "env.unwrapped.push_state() -> {agent, object, goal, reach} (docs/planning.md); "
+                        "use --policy random or a policy of your own")
+    s = fn()
+    return {k: np.asarray(s[k], np.float64) for k in ("agent", "object", "goal")} | {k: float(s[k]) for k in ("reach", "step")}
+
+
+def _toward(delta: np.ndarray, space, step: float) -> np.ndarray:
+    """The action that moves the agent along `delta`: full speed, or less for a gap under one step."""
+    n = float(np.linalg.norm(delta))
+    a = np.zeros(space.shape, np.float64)
+    if n > 1e-9:
+        a[:2] = delta / n * min(1.0, n / step)
+    return a
+
+
+def random_policy(env, seed: int, action_repeat: int = 1) -> Policy:
+    rng = np.random.default_rng(seed)
+    space = env.action_space
+    held = {"action": None, "left": 0}
+
+    def policy(obs, info):
+        if held["left"] == 0:
+            held["action"] = rng.uniform(space.low, space.high).astype(space.dtype)
+            held["left"] = action_repeat
+        held["left"] -= 1
+        return held["action"]
+
+    return policy
+
+
+def steer(s: dict, goal: np.ndarray, space) -> np.ndarray:
+    """The scripted push: behind the object (as seen from `goal`), around its side if in front of it, then
+    through it toward `goal`."""
+    to_goal = goal - s["object"]
+    d = float(np.linalg.norm(to_goal))
+    direction = to_goal / d if d > 1e-9 else np.zeros(2)
+    behind = s["object"] - direction * s["reach"]
+    off = behind - s["agent"]
+    ahead = float(np.dot(s["agent"] - s["object"], direction))
+    if np.linalg.norm(off) > 0.5 * s["reach"] or ahead > -0.5 * s["reach"]:
+        side = np.array([-direction[1], direction[0]])
+        return _toward(off + (side * s["reach"] if ahead > -0.5 * s["reach"] else 0.0), space, s["step"])
+    return _toward(direction * max(d, s["reach"]), space, s["step"])
+
+
+def weak_push_policy(env, seed: int, action_repeat: int = 1, noise: float = 0.3, hold: int = 8) -> Policy:
+    """Random pushes: every `hold` steps (times --action-repeat) a new random direction, and the object
+    pushed along it (the scripted push toward a point that way), with action noise: the object moves
+    about at random, in every direction, as the weak policy's data shows it."""
+    push_state(env)  # refused here, before anything is recorded, for an env that cannot say where things are
+    rng = np.random.default_rng(seed)
+    space = env.action_space
+    aim = {"goal": None, "left": 0}
+
+    def policy(obs, info):
+        s = push_state(env)
+        if aim["left"] == 0:
+            angle = rng.uniform(-np.pi, np.pi)
+            aim["goal"] = s["object"] + 4.0 * s["reach"] * np.array([np.cos(angle), np.sin(angle)])
+            aim["left"] = hold * action_repeat
+        aim["left"] -= 1
+        a = steer(s, aim["goal"], space) + rng.normal(0.0, noise, space.shape)
+        return np.clip(a, space.low, space.high).astype(space.dtype)
+
+    return policy
+
+
+def expert_policy(env, seed: int, action_repeat: int = 1, noise: float = 0.3) -> Policy:
+    """Behind the object (as seen from the goal), then push it toward the goal; Gaussian action noise."""
+    push_state(env)
+    rng = np.random.default_rng(seed)
+    space = env.action_space
+
+    def policy(obs, info):
+        s = push_state(env)
+        a = steer(s, s["goal"], space) + rng.normal(0.0, noise, space.shape)
+        return np.clip(a, space.low, space.high).astype(space.dtype)
+
+    return policy
+
+
+POLICIES: dict[str, Callable] = {"random": random_policy, "push": weak_push_policy, "expert": expert_policy}
+
+
+def parse_mix(spec: str) -> dict[str, float]:
+    """`mix:expert=0.5,push=0.5` -> their weights (normalised); anything else is one line."""
+    body = spec.removeprefix("mix:")
+    weights = {}
+    for part in body.split(","):
+        name, _, w = part.partition("=")
+        try:
+            weight = float(w)
+        except ValueError:
+            weight = float("nan")
+        if name not in POLICIES or not weight >= 0:
+            raise UserError(f"--policy {spec!r}: give mix:NAME=WEIGHT,... over {', '.join(POLICIES)} with weights >= 0")
+        weights[name] = weight
+    total = sum(weights.values())
+    if total <= 0:
+        raise UserError(f"--policy {spec!r}: the weights sum to 0")
+    return {k: v / total for k, v in weights.items()}
+
+
+def is_builtin(spec: str) -> bool:
+    return spec in POLICIES or spec.startswith("mix:")
+
+
+def builtin_policy(spec: str, env, seed: int, action_repeat: int = 1) -> Policy:
+    """The built-in policy `spec` names for the episode reset with `seed`."""
+    if spec.startswith("mix:"):
+        weights = parse_mix(spec)
+        names = sorted(weights)
+        pick = np.random.default_rng([seed, 7]).choice(len(names), p=[weights[n] for n in names])
+        spec = names[int(pick)]
+    return POLICIES[spec](env, seed, action_repeat)
