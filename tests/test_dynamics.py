@@ -50,3 +50,30 @@ def test_a_predictor_learns_what_its_actions_do_and_other_actions_undo_it():
     permuted = latent_error(model, {**test, "actions": test["actions"].roll(1, 0)})
     assert own < 0.5 * persistence, (own, persistence)
     assert permuted > 1.5 * own, (permuted, own)
+
+
+def test_the_rollout_loss_trains_through_the_models_own_blocks():
+    """--rollout-weight: in training the recursive rollout (block 2 from predicted block 1) is an output with
+    gradients and a part of the loss; it is the rollout evaluation computes; teacher forcing is unchanged."""
+    from thinkjepa_train.training.losses import total_loss
+    from trainutil import batch_for
+
+    torch.manual_seed(0)
+    lay = layout(past_steps=2, future_steps=2, stored_future_steps=4, action_dim=3)
+    plain = TrainConfig(**SMALL, conditioning="none", task="rollout").validate()
+    cfg = TrainConfig(**SMALL, conditioning="none", task="rollout", rollout_weight=0.5).validate()
+    model = build_model(cfg, lay, "rollout", torch.device("cpu")).train()
+    batch = batch_for(lay)
+    out = model(batch)
+    assert out["future_rollout"].requires_grad and out["future_rollout"].shape == batch["future"].shape
+    loss, parts = total_loss(out, batch, cfg, model.task)
+    assert set(parts) == {"latent", "rollout"}
+    loss.backward()
+    assert model.predictor.out_proj.weight.grad is not None
+    model.eval()
+    assert torch.allclose(model.rollout(batch, 2)["future_hat"], out["future_rollout"].detach(), atol=1e-5)
+    assert "future_rollout" not in model(batch)  # evaluation: teacher forcing as without the option
+    same = build_model(plain, lay, "rollout", torch.device("cpu")).train()
+    assert "future_rollout" not in same(batch)
+    with pytest.raises(Exception, match="--rollout-weight"):
+        build_model(TrainConfig(**SMALL, rollout_weight=1.0).validate(), layout(), "contact", torch.device("cpu"))

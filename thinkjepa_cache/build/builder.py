@@ -336,16 +336,19 @@ def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path, models: 
     return result
 
 
-def build_shards(store: Store, pipe: Pipeline, rows, root: Path, models: Models, todo: list[int], decode_workers: int,
-                 progress, fence) -> int:
+def build_shards(store: Store, pipe: Pipeline, rows, root: Path | None, models: Models, todo: list[int], decode_workers: int,
+                 progress, fence, feeder=None) -> int:
     """Decode, encode and write the shards `todo` of a store already checked against this build; `rows`
     maps each sample index of those shards to its manifest row (a list, or a dict of one shard's rows).
-    `fence` is called before each shard's commit. Returns the samples committed."""
+    `fence` is called before each shard's commit. `feeder` gives the samples already prepared, in order
+    (in_memory.py: frames that are not in a dataset); by default they are decoded from `root`. Returns
+    the samples committed."""
     specs = store.schema()
     think = models.vlm.special_ids.get("think", [])
     jobs = [(i, rows[i]) for sh in todo for i in range(*store.shard_range(sh))]
     bs = max(1, min(pipe.vjepa.batch_size, pipe.vlm.batch_size))
-    feeder = DecodeAhead(jobs, root, pipe, decode_workers, ahead=2 * bs + decode_workers)
+    if feeder is None:
+        feeder = DecodeAhead(jobs, root, pipe, decode_workers, ahead=2 * bs + decode_workers)
     writer = ShardWriter(store)
     committed = 0
     try:

@@ -122,6 +122,13 @@ def rgb_to_yuv420p(img: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(np.concatenate(planes, axis=0)), 0, 255).astype(np.uint8)
 
 
+def as_stored(frames: np.ndarray) -> np.ndarray:
+    """[T, H, W, 3] uint8 frames as a lossless yuv420p video of them (write_mp4(lossless=True), what `collect`
+    writes) decodes them: the chroma subsampled, converted back by FFmpeg as decoding does; no file."""
+    return np.stack([av.VideoFrame.from_ndarray(rgb_to_yuv420p(img), format="yuv420p").to_ndarray(format="rgb24")
+                     for img in frames])
+
+
 def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: int, crf: int = 18, lossless: bool = False) -> None:
     """Write [T, H, W, 3] uint8 frames as h264 yuv420p, one thread, bit-exact flags. The decoded frames of a
     rerun are identical with `lossless`; the mp4 bytes can still differ between processes (docs/simulate.md).

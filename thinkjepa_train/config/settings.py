@@ -32,7 +32,7 @@ SECTIONS = {  # every TrainConfig field in exactly one section (tests/test_confi
     "guidance": ("conditioning", "cond_hidden", "guidance_init", "adapters", "signature", "layer_map", "shared_gate",
                  "guidance_batch_mean"),
     "head": ("contact_head", "head", "head_input", "head_detach"),
-    "optimisation": ("latent_loss", "latent_weight", "task_weight", "lr", "guidance_lr", "head_lr", "weight_decay",
+    "optimisation": ("latent_loss", "latent_weight", "rollout_weight", "task_weight", "lr", "guidance_lr", "head_lr", "weight_decay",
                      "clip", "batch_size", "grad_accum"),
     "schedule": ("epochs", "schedule", "warmup_steps", "step_every", "seed", "eval_split", "select",
                  "checkpoint_every", "log_every"),
@@ -102,6 +102,9 @@ class TrainConfig:
     dropout: float = opt(0.0, "Dropout in the predictor's attention, after its projections and in its MLP.")
     latent_loss: str = opt("mse", "mse | l1")
     latent_weight: float = opt(1.0, "Weight of the latent loss.")
+    rollout_weight: float = opt(0.0, "Rollout task: also the latent loss of the recursive rollout, each block predicted "
+                                     "from the model's own earlier blocks (V-JEPA 2-AC's auto_steps), at this weight; "
+                                     "0 = teacher forcing only.")
     task_weight: float = opt(1.0, "Weight of the task loss.")
     epochs: int = opt(20, "Epochs.")
     batch_size: int = opt(8, "Samples per step.")
@@ -162,6 +165,7 @@ class TrainConfig:
         need(self.lr > 0 and self.head_lr > 0 and self.guidance_lr >= 0,
              "--lr and --head-lr must be > 0 and --guidance-lr >= 0 (0 = --lr)")
         need(self.latent_loss in ("mse", "l1"), f"--latent-loss must be mse or l1, got {self.latent_loss!r}")
+        need(self.rollout_weight >= 0, f"--rollout-weight must be >= 0, got {self.rollout_weight}")
         need(self.schedule in ("cosine", "step", "constant", "release"),
              f"--schedule must be cosine, step, constant or release, got {self.schedule!r}")
         need(self.epochs >= 1 and self.batch_size >= 1, "--epochs and --batch-size must be at least 1")

@@ -6,15 +6,13 @@ Both take the observation history and the goal (`observe`), then score candidate
 from __future__ import annotations
 
 import copy
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from thinkjepa_cache.build.new_videos import recorded_models
-from thinkjepa_cache.build.observe import build_clip_store, clip_episode
+from thinkjepa_cache.build.in_memory import drop, encode_clips
 from thinkjepa_cache.datasets.sampling import sample_clip
 from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.store import Store
@@ -78,6 +76,7 @@ class LatentWorld:
         self.fps = int(round(float(Store.open(run.data.path).read("meta/fps", 0))))  # the dataset's frame rate
         self.task_text = ""  # the episode's task string for the VLM prompt (the env's, set by check_env)
         self.context: dict | None = None
+        self.goal, self.goal_key = None, None  # the goal's latent at its last context step [P, D], and its image's key
         self.timings: dict[str, float] = {}
         self.record = False  # keep `trace` (plan's episodes do; a user's endless loop does not)
         self.trace: list[dict] = []  # per control step: the observed latent and the chosen plan's predicted ones
@@ -97,11 +96,11 @@ class LatentWorld:
         check_horizon(horizon, self.run.data.layout)
 
     def _encode(self, clips: list[np.ndarray], actions: list[np.ndarray], vlm_from: list[int] | None = None) -> list[dict]:
-        """Items of clips encoded as one store; `vlm_from[k]`: the clip whose VLM features item k reads."""
+        """Items of clips encoded in memory as the run's store was built (build/in_memory.py), read back by
+        the training reader; `vlm_from[k]`: the clip whose VLM features item k reads."""
         task = self.task_text + (GOAL_PROMPT if self.vlm_goal else "")
-        eps = [clip_episode(c, a, self.pipe.dataset.state_dim, task) for c, a in zip(clips, actions)]
-        with tempfile.TemporaryDirectory(prefix="thinkjepa-plan-") as tmp:
-            loc = build_clip_store(self.pipe, self.models, eps, self.fps, Path(tmp))
+        loc = encode_clips(self.pipe, self.models, clips, actions, self.fps, task)
+        try:
             cfg = copy.copy(self.run.config)
             cfg.store = loc
             data = StoreData(cfg)
@@ -110,6 +109,8 @@ class LatentWorld:
             idx = data.indices("all")
             ds = SampleDataset(data, idx, vlm_from=None if vlm_from is None else idx[np.asarray(vlm_from)])
             return [ds[k] for k in range(len(vlm_from or clips))]
+        finally:
+            drop(loc)
 
     def observe(self, frames: list[np.ndarray], actions: list[np.ndarray], goal_image: np.ndarray) -> None:
         """frames: every observation so far (the last is the current one); actions: those executed so far."""
@@ -124,18 +125,20 @@ class LatentWorld:
         done = [np.zeros(self.action_dim, np.float32)] * (need - 1 - len(done)) + done
         filler = [seen[-1]] * (self.window - need)  # the future window is never seen: the last frame held
         clip = np.stack(seen + filler)
-        goal = np.stack([goal_image] * self.window)
         pad = np.zeros((self.window, self.action_dim), np.float32)
+        key = hash(np.ascontiguousarray(goal_image).tobytes())
+        if self.goal_key != key:  # the goal is encoded once per episode (once per goal image), not per step
+            self.goal = self._encode([np.stack([goal_image] * self.window)], [pad])[0]["past"][-1].float()  # [P, D]
+            self.goal_key = key
         if self.vlm_goal:  # the VLM's last temporal patch (its last two sampled frames) shows the goal; V-JEPA's clip does not
             shown = clip.copy()
             shown[sample_clip(self.window, self.pipe.sampling).vlm[-2:]] = goal_image
-            obs_item, goal_item = self._encode([clip, goal, shown], [pad, pad, pad], vlm_from=[2, 1])
+            obs_item = self._encode([clip, shown], [pad, pad], vlm_from=[1])[0]
         else:
-            obs_item, goal_item = self._encode([clip, goal], [pad, pad])
+            obs_item = self._encode([clip], [pad])[0]
         self.context = {k: v.float() if v.is_floating_point() else v  # stored bf16 -> float32, as to_device does
                         for k, v in obs_item.items() if k not in ("future", "actions", "index")}
         self.executed = torch.from_numpy(np.stack(done)) if done else torch.zeros(0, self.action_dim)  # [tp*f - 1, A]
-        self.goal = goal_item["past"][-1].float()  # [P, D]: the goal's latent at the last context step
         if self.record:
             self.trace.append({"observed": self.context["past"][-1].numpy()})  # [P, D]
         self.timings["encode"] = self.timings.get("encode", 0.0) + time.perf_counter() - t0

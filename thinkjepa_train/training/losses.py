@@ -21,6 +21,8 @@ def total_loss(out: dict, batch: dict, cfg: TrainConfig, task: Task, evaluating:
     parts: dict[str, torch.Tensor] = {}
     if "future_hat" in out and (evaluating or out["future_hat"].requires_grad):
         parts["latent"] = cfg.latent_weight * latent_loss(out["future_hat"], batch["future"], cfg.latent_loss)
+    if "future_rollout" in out:  # --rollout-weight: the recursive rollout's error (training only)
+        parts["rollout"] = cfg.rollout_weight * latent_loss(out["future_rollout"], batch["future"], cfg.latent_loss)
     own = task.loss(out, batch, cfg, evaluating)
     if own is not None:
         parts["task"] = cfg.task_weight * own

@@ -73,6 +73,8 @@ class WorldModel(nn.Module):
         super().__init__()
         task = get_task(task) if isinstance(task, str) else task
         task.check_config(cfg)
+        if cfg.rollout_weight and not task.blockwise:
+            raise UserError(f"--rollout-weight trains on a recursive rollout of blocks: the rollout task's, not {task.name}'s")
         self.cfg, self.task, self.data_layout, self.kind = cfg, task, layout, model_kind(cfg)
         self.layout = layout = frames_view(layout) if cfg.latent_view == "frames" else layout
         dims = resolve_dims(cfg, layout)
@@ -169,11 +171,18 @@ class WorldModel(nn.Module):
         guidance = self.guidance(batch)
         preds = [self.predict_block(seq[:, k * tf:k * tf + tp], tf, guidance, self._actions(batch, k, tp, tf))
                  for k in range(n)]
-        return {"future_hat": self.from_view(torch.cat(preds, dim=1))}
+        out = {"future_hat": self.from_view(torch.cat(preds, dim=1))}
+        if self.training and self.cfg.rollout_weight and n > 1:  # the model fed its own blocks, with gradients
+            out["future_rollout"] = self.recursive(batch, n)["future_hat"]
+        return out
 
     @torch.no_grad()
     def rollout(self, batch: dict, blocks: int) -> dict[str, torch.Tensor]:
         """Recursive rollout (paper Eqs. 3-4): each predicted block becomes the next block's context."""
+        return self.recursive(batch, blocks)
+
+    def recursive(self, batch: dict, blocks: int) -> dict[str, torch.Tensor]:
+        """rollout, with gradients where they are on (the rollout loss trains through it)."""
         tp, tf = self.layout.past_steps, self.layout.future_steps
         ctx, guidance = self.visual(batch["past"]), self.guidance(batch)
         preds, per_block = [], []

@@ -1,0 +1,81 @@
+"""Stage one on frames in memory (the planner's observations): the latents and VLM features `build` would
+store for them, with a store's recorded protocol (sampling, preprocessing, models, layers, prompt), written
+into an in-memory store (fsspec `memory://`), so no file is written and the reader is the training one.
+
+A clip is one window of frames as a LeRobot dataset recorded by `collect` holds them: each frame is given
+back as the dataset's lossless yuv420p video gives it (`video.as_stored`), then sampled, repeated and
+encoded by the build's own code (`builder.build_shards`, fed these samples instead of decoded rows)."""
+
+from __future__ import annotations
+
+import itertools
+import json
+
+import numpy as np
+
+from ..datasets.sampling import sample_clip
+from ..formats.pipeline import Pipeline
+from ..formats.video import as_stored
+from ..infra.errors import UserError
+from ..store import delete
+from .builder import Models, build_shards, open_or_create
+from .decode import PreparedSample, sample_prompt
+
+_COUNTER = itertools.count()
+
+
+class Prepared:
+    """build_shards' feeder over samples already prepared in memory (in order)."""
+
+    def __init__(self, samples: list[PreparedSample]):
+        self.samples = iter(samples)
+
+    def next(self) -> PreparedSample:
+        return next(self.samples)
+
+    def close(self) -> None:
+        return None
+
+
+def clip_sample(index: int, frames: np.ndarray, actions: np.ndarray, fps: float, pipe: Pipeline, task: str,
+                state_dim: int) -> PreparedSample:
+    """One window of frames [W, H, W, 3] uint8 and its actions [W, A] as prepare_sample gives a LeRobot row."""
+    s = pipe.sampling
+    window = s.past_frames + s.future_frames
+    if len(frames) != window or len(actions) != window:
+        raise UserError(f"a clip of {len(frames)} frames and {len(actions)} actions; the run's windows are {window}")
+    clip = sample_clip(window, s)
+    frames = as_stored(frames)
+    rep = pipe.vjepa.repeat_frames
+    idx = np.concatenate([clip.past, clip.future])
+    targets = {"actions": np.asarray(actions, np.float32)[idx]}
+    if state_dim:
+        targets["state"] = np.zeros((len(idx), state_dim), np.float32)
+    row = {"extra": json.dumps({"task": task})}
+    return PreparedSample(index, clip, np.repeat(frames[clip.past], rep, axis=0), np.repeat(frames[clip.future], rep, axis=0),
+                          frames[clip.vlm], float(fps), window, targets, sample_prompt(row, pipe))
+
+
+def encode_clips(pipe: Pipeline, models: Models, clips: list[np.ndarray], actions: list[np.ndarray], fps: float,
+                 task: str = "") -> str:
+    """An in-memory store (its location) with one sample per clip, in order; `drop` it when done."""
+    if pipe.dataset.adapter != "lerobot" or pipe.sampling.dense_stride != 1:
+        raise UserError(f"planning encodes observations as the run's LeRobot store was built (one frame per step); this "
+                        f"store's adapter is {pipe.dataset.adapter!r} with dense_stride {pipe.sampling.dense_stride}")
+    samples = [clip_sample(i, c, a, fps, pipe, task, pipe.dataset.state_dim) for i, (c, a) in enumerate(zip(clips, actions))]
+    rows = [{"sample_id": f"clip_{i:03d}", "split": "test", "video": "", "label": -1, "annotation": ""}
+            for i in range(len(samples))]
+    loc = f"memory://thinkjepa-observations/{next(_COUNTER)}.zarr"
+    store = open_or_create(loc, pipe, models, rows, overwrite=True)
+    build_shards(store, pipe, rows, None, models, list(range(store.num_shards)), 0, lambda n=1: None, lambda: None,
+                 feeder=Prepared(samples))
+    failed = store.failures()
+    if failed:
+        drop(loc)
+        raise UserError(f"encoding the observations failed: {next(iter(failed.values()))}")
+    return loc
+
+
+def drop(loc: str) -> None:
+    """Free an in-memory store."""
+    delete(loc)
