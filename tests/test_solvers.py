@@ -85,3 +85,26 @@ def test_a_planning_grid_checks_its_plan_table_before_anything_runs(tmp_path):
             ('solvers = ["cem"]', '["auc"]', "metric 'auc': a planning grid reports")):
         with pytest.raises(UserError, match=re.escape(needle)):
             load_grid(grid(plan, metrics))
+
+
+def test_the_cost_over_every_predicted_step_is_the_mean_of_each_steps_distance():
+    """--cost l1 scores the last predicted latent; l1-all the mean over every predicted step, so a plan that
+    reaches the goal early and stays ranks before one that only ends there."""
+    from thinkjepa_train.planning.worlds import COSTS, LatentWorld
+
+    assert COSTS == ["l1", "l2", "l1-all", "l2-all"]
+    goal = torch.zeros(4, 3)  # [P, D]
+    early = torch.stack([torch.zeros(4, 3), torch.zeros(4, 3), torch.zeros(4, 3)])  # at the goal from step 1
+    late = torch.stack([torch.ones(4, 3), torch.ones(4, 3), torch.zeros(4, 3)])  # there only at the end
+    costs = {}
+    for cost in ("l1", "l1-all"):
+        world = LatentWorld.__new__(LatentWorld)  # the scoring alone: no run, no encoders
+        world.cost_fn, world.every_step, world.goal, world.timings = abs_l1, cost.endswith("-all"), goal, {}
+        world.predict = lambda cand: torch.stack([early, late])  # [N, S, P, D]
+        costs[cost] = world.cost(torch.zeros(2, 3, 2)).tolist()
+    assert costs["l1"] == [0.0, 0.0]
+    assert costs["l1-all"] == pytest.approx([0.0, 2 / 3])
+
+
+def abs_l1(pred, goal):
+    return (pred - goal).abs().mean((1, 2))

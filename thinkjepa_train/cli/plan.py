@@ -30,7 +30,8 @@ def plan(
     iterations: int = typer.Option(DEFAULT.iterations, help="Solver iterations per control step."),
     elites: int = typer.Option(DEFAULT.elites, help="cem: candidates kept to refit the distribution."),
     execute: int = typer.Option(1, help="Actions executed per plan before replanning."),
-    cost: str = typer.Option("l1", help="Latent cost: l1 (V-JEPA 2-AC's) or l2."),
+    cost: str = typer.Option("l1", help="Latent cost: l1 (V-JEPA 2-AC's) or l2 between the last predicted latent and "
+                             "the goal's; l1-all or l2-all: the mean over every predicted step."),
     models: Optional[str] = typer.Option(None, help="paper | tiny | DIR: the encoders that built the run's store."),
     checkpoint: Optional[str] = typer.Option(None, help="best | last (default: the run's --select)."),
     store: Optional[str] = typer.Option(None, help="The run's store where it is now (default: the path the run recorded)."),

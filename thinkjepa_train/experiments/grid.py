@@ -234,6 +234,8 @@ def _run_cell(grid: Grid, row: Row, seed: int, store: str, out_p: Path, device: 
             metrics = {k: v for k, v in scores.items() if isinstance(v, float)}
             if "guidance_gain" in scores:
                 metrics["gain"] = scores["guidance_gain"]["gain"]
+            if "actions" in scores:  # what the run learned about its actions: the two ratios
+                metrics.update({k: scores["actions"][k] for k in ("vs_persistence", "permuted_vs_own")})
         record = {"row": row.name, "seed": seed, "config": cfg.to_dict(), "plan": grid.plan, "split": grid.split, "metrics": metrics,
                   "wall_s": round(time.time() - t0, 2), "torch_threads": torch.get_num_threads()}
         if grid.by:

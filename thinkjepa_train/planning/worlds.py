@@ -34,7 +34,10 @@ def l2_cost(pred: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     return (pred - goal).pow(2).mean((1, 2)).sqrt()
 
 
-COSTS = {"l1": l1_cost, "l2": l2_cost}
+DISTANCES = {"l1": l1_cost, "l2": l2_cost}
+# l1 | l2: the last predicted latent's distance to the goal; l1-all | l2-all: the mean over every predicted
+# step (eb_jepa measured 97% success against 89% with the last state alone)
+COSTS = [*DISTANCES, *(f"{d}-all" for d in DISTANCES)]
 
 
 def check_horizon(horizon: int, layout, flag: str = "--horizon") -> None:
@@ -58,7 +61,8 @@ class LatentWorld:
             raise UserError(f"--cost must be one of {', '.join(COSTS)}, got {cost!r}")
         if vlm_goal and not uses_vlm(run.config):
             raise UserError(f"--vlm-goal: {run.path} is a conditioning {run.config.conditioning!r} run, which reads no VLM features")
-        self.run, self.cost_fn, self.chunk, self.vlm_goal = run, COSTS[cost], chunk, vlm_goal
+        self.run, self.cost_fn, self.chunk, self.vlm_goal = run, DISTANCES[cost.removesuffix("-all")], chunk, vlm_goal
+        self.every_step = cost.endswith("-all")
         self.pipe = run.data.header.pipeline
         if self.pipe is None or self.pipe.dataset.adapter != "lerobot":
             raise UserError(f"{run.path}: its store was not built from a LeRobot dataset, so live observations cannot "
@@ -166,7 +170,12 @@ class LatentWorld:
     def cost(self, cand: torch.Tensor) -> torch.Tensor:
         t0 = time.perf_counter()
         pred = self.predict(cand)  # [N, S, P, D]
-        c = self.cost_fn(pred[:, -1], self.goal.to(pred.device)).cpu()
+        goal = self.goal.to(pred.device)
+        if self.every_step:  # the mean over the predicted steps of each one's distance to the goal
+            n, s = pred.shape[:2]
+            c = self.cost_fn(pred.reshape(n * s, *pred.shape[2:]), goal).reshape(n, s).mean(1).cpu()
+        else:
+            c = self.cost_fn(pred[:, -1], goal).cpu()
         self.timings["predictor"] = self.timings.get("predictor", 0.0) + time.perf_counter() - t0
         return c
 

@@ -15,9 +15,11 @@ from .rollout import Rollout
 from .trajectory import Trajectory, trajectory_array
 
 _TASKS: dict[str, Task] = {}
-GENERIC_METRICS = ("latent_fd", "latent_sl1", "latent_cd", "loss", "gain")  # what any evaluation reports (gain: guided rows)
+# what any evaluation reports (gain: guided rows; vs_persistence, permuted_vs_own: action-conditioned rollout rows,
+# evaluation.action_diagnostics)
+GENERIC_METRICS = ("latent_fd", "latent_sl1", "latent_cd", "loss", "gain", "vs_persistence", "permuted_vs_own")
 GENERIC_HORIZON_METRICS = ("latent_fd", "latent_sl1", "latent_cd")
-GENERIC_LOWER = ("latent_fd", "latent_sl1", "latent_cd", "loss")
+GENERIC_LOWER = ("latent_fd", "latent_sl1", "latent_cd", "loss", "vs_persistence")
 
 
 def register(task: Task) -> Task:
