@@ -12,6 +12,9 @@ from pathlib import Path
 
 import pytest
 
+TESTS = Path(__file__).resolve().parent  # tests/: shared helpers, fixtures' data (lerobot/, plugins/)
+REPO = TESTS.parent
+
 # Tiny models are made once per test session in a private folder, never in the user's cache.
 os.environ["THINKJEPA_HOME"] = tempfile.mkdtemp(prefix="thinkjepa-test-home-")
 if os.environ.get("PYTEST_XDIST_WORKER"):  # parallel test processes (docs/testing.md): one core each, and the

@@ -26,7 +26,7 @@ def declared_tiers(path: Path) -> list[str]:
 
 
 def test_every_test_file_declares_exactly_one_tier():
-    files = sorted(TESTS.glob("test_*.py"))
+    files = sorted(TESTS.rglob("test_*.py"))
     assert len(files) > 30
     bad = {p.name: declared_tiers(p) for p in files if len(declared_tiers(p)) != 1}
     assert not bad, f"declare one tier per file (pytestmark = pytest.mark.<{'|'.join(TIERS)}>): {bad}"

@@ -1,5 +1,5 @@
 """Open a dataset with LeRobot's own reader (`ledataset`) and print what it read, as JSON: run by
-tests/test_lerobot.py with an interpreter that has it installed (usage: python read_with_lerobot.py ROOT).
+tests/cache/test_lerobot.py with an interpreter that has it installed (usage: python read_with_lerobot.py ROOT).
 
 Frames are not decoded here: LeRobot decodes video through torchcodec or torchvision, neither of which
 loads beside the CPU torch here; its metadata, episode index and Parquet frames are what it reads."""

@@ -1,5 +1,5 @@
 """Write a small LeRobot v3.0 dataset with LeRobot's own writer (`ledataset`, the standalone copy of
-lerobot's dataset module): run by tests/test_lerobot.py with an interpreter that has it installed.
+lerobot's dataset module): run by tests/cache/test_lerobot.py with an interpreter that has it installed.
 
 usage: python write_with_lerobot.py OUT EPISODES FRAMES SEED
 Frames are drawn from a seeded generator (smooth images, so the lossy video keeps them close), actions

@@ -3,7 +3,7 @@
 Each trial is a clip of label-independent moving blobs; in a positive trial, a bright square is drawn
 on the frames that the VLM samples (paper Eq. 1) but that neither dense V-JEPA window covers. A
 guided predictor can therefore beat chance only through the VLM features: this is the end-to-end
-check that guidance carries what the VLM sees (tests/test_guidance.py, benchmarks/guidance_init.py).
+check that guidance carries what the VLM sees (tests/train/test_guidance.py, benchmarks/guidance_init.py).
 The cue frames come from the pipeline's own sampling, so the dataset follows the pipeline.
 """
 

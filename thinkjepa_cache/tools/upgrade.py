@@ -6,7 +6,7 @@ tokens (progress kept in the root attribute `upgrading`, so a killed upgrade con
 shard); (2) per-sample strings are copied into the Parquet tables; (3) every array's zarr.json gets its
 dimension names; (4) the root attributes are rewritten once as v2 with the schema (the commit); (5) the
 v1 string arrays are removed. v1 means come from bf16-rounded tokens, a v2 build's from the unrounded
-states: they agree within bf16 rounding (tests/test_store.py).
+states: they agree within bf16 rounding (tests/cache/test_store.py).
 """
 
 from __future__ import annotations

@@ -24,7 +24,7 @@ GUIDANCE_INITS = ("zero", "tanh-gate")
 SELECT = ("best", "last")
 
 
-SECTIONS = {  # every TrainConfig field in exactly one section (tests/test_config.py checks it)
+SECTIONS = {  # every TrainConfig field in exactly one section (tests/train/test_config.py checks it)
     "data": ("store", "task", "sources", "layers", "enc_tokens", "drop_tokens", "traj_frame", "past_steps",
              "future_steps", "latent_view"),
     "model": ("model", "dim", "depth", "heads", "mlp_ratio", "attention", "rope", "rope_positions", "norm_eps",

@@ -16,7 +16,7 @@ import pytest
 import torch
 from torch import nn
 
-from conftest import run_main
+from conftest import REPO, TESTS, run_main
 from thinkjepa_cache.store import Store, TargetSpec
 from thinkjepa_train.data.synthetic import write_synthetic_store
 from thinkjepa_train.tasks import Accumulator, Task, get_task, register, reported_metrics
@@ -147,7 +147,7 @@ def test_a_task_plug_in_is_found_through_its_entry_point(scored, tmp_path):
     dist.mkdir(parents=True)
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: score-task\nVersion: 0.1\n")
     (dist / "entry_points.txt").write_text("[thinkjepa.tasks]\nscore = score_task\n")
-    (site / "score_task.py").write_text(f"import sys\nsys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+    (site / "score_task.py").write_text(f"import sys\nsys.path.insert(0, {str(TESTS)!r})\n"
                                         "import test_tasks  # noqa: F401  (registers Score on import)\n")
     bin_dir = Path(sys.executable).parent
     env = {**os.environ, "PYTHONPATH": str(site)}
@@ -184,7 +184,7 @@ def test_no_task_is_known_by_name_outside_the_task_modules():
     """What makes a task one file: nothing else in stage two branches on a task's name."""
     import re
 
-    root = Path(__file__).resolve().parents[1] / "thinkjepa_train"
+    root = REPO / "thinkjepa_train"
     branch = re.compile(r"task\s*(==|!=)|[\"'](contact|trajectory|rollout)[\"']\s*(==|!=|in\b)|(==|!=)\s*[\"'](contact|trajectory|rollout)[\"']")
     hits = [f"{p.relative_to(root)}:{k}: {line.strip()}" for p in root.rglob("*.py") if "tasks" not in p.parts
             for k, line in enumerate(p.read_text().splitlines(), 1) if branch.search(line)]

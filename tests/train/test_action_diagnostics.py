@@ -2,7 +2,7 @@
 whose every latent step is the last one plus a known function of the actions (data/synthetic.py's rollout
 dynamics), a predictor that predicts the change learns it (its error below persistence's) and uses its
 actions (fed another sample's actions, its error rises); both are printed and recorded by eval and rollout
-(evaluation.action_diagnostics). The fast form of the mechanism is tests/test_dynamics.py."""
+(evaluation.action_diagnostics). The fast form of the mechanism is tests/train/test_dynamics.py."""
 
 from __future__ import annotations
 

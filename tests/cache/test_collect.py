@@ -15,11 +15,13 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from conftest import TESTS
+
 from thinkjepa_cache.datasets.lerobot import LeRobotMeta
 from thinkjepa_cache.envs.collect import CollectOptions, collect
 
 pytestmark = pytest.mark.integration
-HERE = Path(__file__).parent / "lerobot"
+HERE = TESTS / "lerobot"
 DOT = "policies:thinkjepa-test/DotEnv-v0"  # gymnasium imports the module named before the colon
 
 

@@ -12,6 +12,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from conftest import REPO
+
 from thinkjepa_cache.datasets import available_datasets, resolve_pipeline
 from thinkjepa_cache.datasets.manifest import assign_splits, read_manifest, write_manifest
 from thinkjepa_cache.formats.pipeline import pipeline_from_dict
@@ -115,16 +117,15 @@ def test_bad_pipeline_names_file_and_key(tmp_path, cache_cli, text, needle):
 
 
 def test_pipelines_ship_in_the_wheel(tmp_path):
-    from pathlib import Path
 
-    repo = Path(__file__).resolve().parents[1]
+    repo = REPO
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path), str(repo)],
                    check=True, capture_output=True)
     (whl,) = tmp_path.glob("*.whl")
     names = zipfile.ZipFile(whl).namelist()
     for name in available_datasets():
         assert f"thinkjepa_cache/pipelines/{name}.toml" in names
-    for grid in (Path(__file__).resolve().parents[1] / "pipelines" / "grids").glob("*.toml"):
+    for grid in (REPO / "pipelines" / "grids").glob("*.toml"):
         assert f"thinkjepa_cache/pipelines/grids/{grid.name}" in names
 
 

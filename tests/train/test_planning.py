@@ -6,13 +6,12 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from conftest import run_captured
+from conftest import TESTS, run_captured
 from datautil import small_pipeline
 from thinkjepa_cache.envs.collect import CollectOptions, collect, make_env
 from thinkjepa_train.experiments.planning import plan_episodes
@@ -159,7 +158,7 @@ def test_the_vlm_sees_the_goal_only_when_asked(pusher_run):
 def test_what_cannot_be_planned_is_one_line_before_any_work(pusher_run, tmp_path):
     from thinkjepa_train.data.synthetic import write_synthetic_store
 
-    sys.path.insert(0, str(Path(__file__).parent / "lerobot"))
+    sys.path.insert(0, str(TESTS / "lerobot"))
     try:
         for env_id, needle in (("policies:thinkjepa-test/VectorEnv-v0", "neither its observations nor render() are RGB images"),
                                ("policies:thinkjepa-test/WideDotEnv-v0", "the env's actions are (3,), the run's 2 per frame"),
@@ -169,7 +168,7 @@ def test_what_cannot_be_planned_is_one_line_before_any_work(pusher_run, tmp_path
             assert code == 2 and needle in err and err.strip().count("\n") == 0, err
             assert not (tmp_path / "x").exists()
     finally:
-        sys.path.remove(str(Path(__file__).parent / "lerobot"))
+        sys.path.remove(str(TESTS / "lerobot"))
     syn = write_synthetic_store(tmp_path / "syn.zarr")
     code, _, err = train("fit", "--store", syn, "--out", tmp_path / "contact", "--epochs", 1, "--dim", 32, "--depth", 1,
                          "--heads", 2, "--no-progress")

@@ -125,7 +125,7 @@ def release_checkpoint(W: int, D: int, Dc: int, depth: int, joints: int, hidden:
 
 
 # vars(args) of the release's parser for its README's training command with --trajmode traj, at the
-# synthetic store's 4 + 4 frames (tests/test_release_args.py checks each argument's effect)
+# synthetic store's 4 + 4 frames (tests/train/test_release_args.py checks each argument's effect)
 RELEASE_ARGS = {"epochs": 200, "predictor": "thinkjepa", "backbone": "vjepa", "optimize_together_downstream": True,
                 "seed": 42, "train_batch_size": 16, "past_T": 4, "future_T": 4, "temporal_stride": 1, "trajmode": "traj",
                 "thinkjepa_vlm_source": "both", "thinkjepa_vlm_layer_selector": "last", "thinkjepa_vlm_cond_mode": "film",

@@ -25,11 +25,11 @@ from thinkjepa_cache.formats.pipeline import load_pipeline_file
 from thinkjepa_cache.formats.video import write_mp4
 from thinkjepa_cache.store import Store
 
-from conftest import run_captured
+from conftest import TESTS, run_captured
 from datautil import small_pipeline
 
 pytestmark = pytest.mark.integration
-HERE = Path(__file__).parent / "lerobot"
+HERE = TESTS / "lerobot"
 LEROBOT_PYTHON = os.environ.get("THINKJEPA_LEROBOT_PYTHON", "")
 
 

@@ -4,9 +4,10 @@ what it is made of, and nothing outside its module branches on the kind's name."
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import pytest
+
+from conftest import REPO
 import torch
 
 from thinkjepa_train.config.settings import TrainConfig
@@ -15,7 +16,6 @@ from thinkjepa_train.world.model import WorldModel
 from trainutil import SMALL, batch_for, layout
 
 pytestmark = pytest.mark.unit
-ROOT = Path(__file__).resolve().parents[1]
 
 
 class MeanCopy(kinds.Persistence):
@@ -58,7 +58,7 @@ def test_a_kind_of_ones_own_is_validated_built_and_predicts_as_it_says(monkeypat
 def test_nothing_outside_the_kinds_module_branches_on_a_kinds_name():
     """A comparison of --model with a string anywhere else would be a kind's rule living outside its kind."""
     pattern = re.compile(r"\.model\s*(==|!=|in\b|not in\b)|model\"?\)?\s*==\s*\"(jepa|vlm-only|vlm-mlp|persistence)\"")
-    found = [f"{f.relative_to(ROOT)}:{k}: {line.strip()}" for f in sorted((ROOT / "thinkjepa_train").rglob("*.py"))
+    found = [f"{f.relative_to(REPO)}:{k}: {line.strip()}" for f in sorted((REPO / "thinkjepa_train").rglob("*.py"))
              if f.name != "kinds.py" for k, line in enumerate(f.read_text().splitlines(), 1)
              if pattern.search(line) and "from_dict" not in line]
     assert found == [], "branches on the model kind outside models/kinds.py:\n" + "\n".join(found)

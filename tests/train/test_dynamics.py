@@ -1,7 +1,7 @@
 """Proof of mechanism, fast form: a predictor trained on latents whose change is a known function of the
 actions learns it (its error falls below persistence's), and feeding it other samples' actions raises its
 error, so what it learned passes through its actions. In memory (the world model and the trainer's own
-step and loss on tensors); tests/test_action_diagnostics.py shows the same through a store, fit and eval."""
+step and loss on tensors); tests/train/test_action_diagnostics.py shows the same through a store, fit and eval."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """Scale-out: a dask shard task's work in-process; two-process gloo DDP trains and its checkpoint loads.
-(Two dask workers building what one process builds, resuming across both: tests/test_ecosystem.py, on S3.)"""
+(Two dask workers building what one process builds, resuming across both: tests/cache/test_ecosystem.py, on S3.)"""
 
 from __future__ import annotations
 

@@ -14,13 +14,12 @@ from pathlib import Path
 
 import pytest
 
-from conftest import run_main
+from conftest import REPO, run_main
 from thinkjepa_train.data.synthetic import write_synthetic_store
 from thinkjepa_train.experiments.grid import load_grid, run_grid
 
 pytestmark = pytest.mark.integration
 
-REPO = Path(__file__).resolve().parents[1]
 GRID = """
 [grid]
 title = "test grid"

@@ -8,7 +8,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import dask.array as da
 import numpy as np
@@ -16,7 +15,7 @@ import pytest
 import torch
 import zarr
 
-from conftest import sim_rows
+from conftest import REPO, sim_rows
 from storeutil import assert_same as _assert_same_arrays
 from storeutil import contents as _arrays
 from thinkjepa_cache.build.builder import Models, run_build
@@ -30,7 +29,6 @@ from thinkjepa_cache.tools.inspection import verify_store
 pytestmark = pytest.mark.integration
 
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 
