@@ -155,3 +155,29 @@ def factory_raises(env, seed):
 
 
 not_callable = 42
+
+
+class SnapshotDotEnv(DotEnv):
+    """The dot env as a peer's env might be: it knows its goal (the centre) as a snapshot and can be put in
+    any state, but gives no goal image (GoalImage renders one)."""
+
+    def __init__(self, render_mode="rgb_array"):
+        super().__init__()
+        self.render_mode = render_mode
+
+    def render(self):
+        return self._obs()
+
+    def get_state(self):
+        return self.pos.copy()
+
+    def set_state(self, snapshot):
+        self.pos = np.asarray(snapshot, np.float64).copy()
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = super().reset(seed=seed, options=options)
+        return obs, {**info, "goal_snapshot": np.full(2, 15.5)}
+
+
+if "thinkjepa-test/SnapshotDotEnv-v0" not in gym.registry:
+    gym.register(id="thinkjepa-test/SnapshotDotEnv-v0", entry_point=SnapshotDotEnv, max_episode_steps=20)

@@ -1,0 +1,45 @@
+"""GoalImage (thinkjepa_cache/envs/goal_image.py): an env that knows its goal state but shows no goal image
+is given one (rendered in its goal snapshot, the episode left where reset put it), so `plan` accepts it
+unedited; an env without the snapshot protocol or without a goal is one line."""
+
+from __future__ import annotations
+
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from conftest import TESTS
+from thinkjepa_cache.envs.goal_image import GoalImage, register_goal_image
+from thinkjepa_cache.infra.errors import UserError
+
+pytestmark = pytest.mark.unit
+sys.path.insert(0, str(TESTS / "lerobot"))
+import policies  # noqa: E402  (registers thinkjepa-test/*)
+
+
+def test_the_goal_is_rendered_in_the_goal_snapshot_and_the_episode_left_as_reset_made_it():
+    from thinkjepa_train.experiments.planning import check_plannable
+
+    plain = gym.make("thinkjepa-test/SnapshotDotEnv-v0")
+    with pytest.raises(UserError, match="goal_image"):
+        check_plannable(plain, "thinkjepa-test/SnapshotDotEnv-v0", 0)
+    env = GoalImage(gym.make("thinkjepa-test/SnapshotDotEnv-v0"))
+    obs, info = env.reset(seed=3)
+    centre = policies.SnapshotDotEnv()
+    centre.pos = np.full(2, 15.5)
+    assert np.array_equal(info["goal_image"], centre._obs())
+    assert np.array_equal(obs, env.unwrapped._obs()) and not np.array_equal(obs, info["goal_image"])
+    check_plannable(env, "wrapped", 0)
+    register_goal_image("thinkjepa-test/SnapshotDotEnv-goal-v0", "thinkjepa-test/SnapshotDotEnv-v0")
+    _, info = gym.make("thinkjepa-test/SnapshotDotEnv-goal-v0").reset(seed=3)
+    assert np.array_equal(info["goal_image"], centre._obs())
+
+
+def test_an_env_without_snapshots_or_a_goal_is_one_line():
+    with pytest.raises(UserError, match="get_state or set_state"):
+        GoalImage(gym.make("thinkjepa-test/DotEnv-v0"))
+    env = GoalImage(gym.make("thinkjepa-test/SnapshotDotEnv-v0"), goal_snapshot=lambda env, info: None)
+    with pytest.raises(UserError, match="goal_snapshot"):
+        env.reset(seed=0)
