@@ -147,7 +147,7 @@ def test_a_task_plug_in_is_found_through_its_entry_point(scored, tmp_path):
     dist.mkdir(parents=True)
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: score-task\nVersion: 0.1\n")
     (dist / "entry_points.txt").write_text("[thinkjepa.tasks]\nscore = score_task\n")
-    (site / "score_task.py").write_text(f"import sys\nsys.path.insert(0, {str(TESTS)!r})\n"
+    (site / "score_task.py").write_text(f"import sys\nsys.path[:0] = [{str(TESTS / 'train')!r}, {str(TESTS)!r}]\n"
                                         "import test_tasks  # noqa: F401  (registers Score on import)\n")
     bin_dir = Path(sys.executable).parent
     env = {**os.environ, "PYTHONPATH": str(site)}
