@@ -56,12 +56,22 @@ def clip_sample(index: int, frames: np.ndarray, actions: np.ndarray, fps: float,
                           frames[clip.vlm], float(fps), window, targets, sample_prompt(row, pipe))
 
 
+def check_encodable(pipe: Pipeline | None, where) -> None:
+    """Observations can be encoded as `pipe` built its store: a LeRobot store, one sampled frame per step
+    (the planner executes one action per latent step). `where` names the run in the message."""
+    if pipe is None or pipe.dataset.adapter != "lerobot":
+        raise UserError(f"{where}: its store was not built from a LeRobot dataset, so live observations cannot "
+                        "be encoded with its protocol; plan with a run trained on collected episodes")
+    if pipe.sampling.dense_stride != 1:
+        raise UserError(f"{where}: its store samples every {pipe.sampling.dense_stride}th frame (a frame skip); "
+                        "the planner executes one action per latent step, so plan with a run whose store has "
+                        "sampling.dense_stride = 1")
+
+
 def encode_clips(pipe: Pipeline, models: Models, clips: list[np.ndarray], actions: list[np.ndarray], fps: float,
                  task: str = "") -> str:
     """An in-memory store (its location) with one sample per clip, in order; `drop` it when done."""
-    if pipe.dataset.adapter != "lerobot" or pipe.sampling.dense_stride != 1:
-        raise UserError(f"planning encodes observations as the run's LeRobot store was built (one frame per step); this "
-                        f"store's adapter is {pipe.dataset.adapter!r} with dense_stride {pipe.sampling.dense_stride}")
+    check_encodable(pipe, "the observations' pipeline")
     samples = [clip_sample(i, c, a, fps, pipe, task, pipe.dataset.state_dim) for i, (c, a) in enumerate(zip(clips, actions))]
     rows = [{"sample_id": f"clip_{i:03d}", "split": "test", "video": "", "label": -1, "annotation": ""}
             for i in range(len(samples))]

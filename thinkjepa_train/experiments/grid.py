@@ -21,6 +21,7 @@ import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from thinkjepa_cache.build.in_memory import check_encodable
 from thinkjepa_cache.cluster.engine import dask_client
 from thinkjepa_cache.infra.devices import pick_device
 from thinkjepa_cache.infra.errors import RuntimeFailure, UserError
@@ -327,6 +328,7 @@ def run_grid(grid: Grid, store: str, out, device: str = "auto", workers: int | N
         if pipe is None or pipe.dataset.adapter != "lerobot" or not (data.task.blockwise and data.layout.action_dim):
             raise UserError(f"{grid.file}: [plan] needs an action-conditioned rollout store built from a LeRobot dataset "
                             f"(e.g. `collect` then `build --dataset pusher`); {store} is not one")
+        check_encodable(pipe, f"{grid.file}: [plan]: {store}")  # what the planner's encode needs, as plan checks it
         spec = PlanSpec(**grid.plan)
         if any(s not in BASELINES for s in spec.solvers):  # each row's rollout block (a row may set future_steps)
             for name, row_data in datas.items():

@@ -11,8 +11,8 @@ import time
 import numpy as np
 import torch
 
+from thinkjepa_cache.build.in_memory import check_encodable, drop, encode_clips
 from thinkjepa_cache.build.new_videos import recorded_models
-from thinkjepa_cache.build.in_memory import drop, encode_clips
 from thinkjepa_cache.datasets.sampling import sample_clip
 from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.store import Store
@@ -64,13 +64,7 @@ class LatentWorld:
         self.run, self.cost_fn, self.chunk, self.vlm_goal = run, DISTANCES[cost.removesuffix("-all")], chunk, vlm_goal
         self.every_step = cost.endswith("-all")
         self.pipe = run.data.header.pipeline
-        if self.pipe is None or self.pipe.dataset.adapter != "lerobot":
-            raise UserError(f"{run.path}: its store was not built from a LeRobot dataset, so live observations cannot "
-                            "be encoded with its protocol; plan with a run trained on collected episodes")
-        if self.pipe.sampling.dense_stride != 1:
-            raise UserError(f"{run.path}: its store samples every {self.pipe.sampling.dense_stride}th frame (a frame skip); "
-                            "the planner executes one action per latent step, so plan with a run whose store has "
-                            "sampling.dense_stride = 1")
+        check_encodable(self.pipe, run.path)
         lay = run.data.layout
         self.tp, self.tf, self.f = lay.past_steps, lay.future_steps, lay.frames_per_step
         self.action_dim = lay.action_dim // self.f  # per frame

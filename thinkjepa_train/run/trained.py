@@ -131,15 +131,18 @@ class Run:
             metrics["guidance_gain"] = g
         if by:
             metrics["by"] = self.evaluate_by(split, by)
-        d = self.action_diagnostics(split)
+        own, p = None, self.task.latent_prefix
+        if self.task.blockwise and f"{p}fd_per_step" in result.curves:  # the evaluation just rolled the split out
+            own = {**{k: result.metrics[f"{p}{k}"] for k in ("fd", "sl1", "cd")}, "fd_per_step": result.curves[f"{p}fd_per_step"]}
+        d = self.action_diagnostics(split, own=own)
         if d is not None:
             metrics["actions"] = d
         return metrics, result
 
-    def action_diagnostics(self, split: str = "test", start: str = "boundary") -> dict | None:
+    def action_diagnostics(self, split: str = "test", start: str = "boundary", own: dict | None = None) -> dict | None:
         """The model's latent error beside persistence's and with permuted actions (an action-conditioned
         run; None otherwise): evaluation.action_diagnostics."""
-        return action_diagnostics(self.model, self.data, split, self.device, self.config, start)
+        return action_diagnostics(self.model, self.data, split, self.device, self.config, start, own=own)
 
     # ---- predicting ------------------------------------------------------------------------
     def predictions(self, split: str = "test", indices=None) -> pa.Table:

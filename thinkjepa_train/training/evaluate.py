@@ -177,26 +177,31 @@ def rollout_curves(fd_per_step: list[float], block_steps: int, own) -> dict[str,
 
 
 def action_diagnostics(model: WorldModel, data: StoreData, split: str, device: torch.device, cfg: TrainConfig,
-                       start: str = "boundary", seed: int = 0) -> dict | None:
+                       start: str = "boundary", seed: int = 0, own: dict | None = None) -> dict | None:
     """What an action-conditioned predictor has learned about its actions, on a split, over its recursive
     rollout of every stored future step: the latent error (FD, SL1, CD; FD per step) of the model, of
     persistence ("nothing changes": the last observed latent held) and of the model fed another sample's
     actions (the same latents; a cyclic derangement), with the two ratios the dynamics claims are read
     from: the model's FD over persistence's (below 1: it predicts change) and the permuted actions' FD
-    over the model's (above 1: it uses its actions). None for a model without actions or predictor."""
+    over the model's (above 1: it uses its actions). None for a model without actions or predictor. `own`:
+    the model's row (fd, sl1, cd, fd_per_step) where the caller has just rolled out the same split (eval's
+    evaluation of a blockwise task), so that rollout is not run again."""
     lay = data.layout
     if lay.action_dim == 0 or model.predictor is None:
         return None
     blocks = lay.stored_future_steps // lay.future_steps
-    sums = {"model": LatentSums(), "persistence": LatentSums(), "permuted_actions": LatentSums()}
-    for batch, out in eval_batches(model, data.dataset(split, full_future=True, start=start), cfg, device, blocks):
-        true = batch["future"].float().cpu().numpy()  # [B, S, P, D]
-        sums["model"].add(out["future_hat"].float().cpu().numpy(), true)
-        sums["persistence"].add(np.broadcast_to(batch["past"][:, -1:].float().cpu().numpy(), true.shape), true)
-    permuted = data.dataset(split, full_future=True, start=start, permute_actions=seed)
+    sums = {"persistence": LatentSums(), "permuted_actions": LatentSums()}
+    permuted = data.dataset(split, full_future=True, start=start, permute_actions=seed)  # the same latents, in order
     for batch, out in eval_batches(model, permuted, cfg, device, blocks):
-        sums["permuted_actions"].add(out["future_hat"].float().cpu().numpy(), batch["future"].float().cpu().numpy())
-    rows = {name: {**s.result(), "fd_per_step": s.fd_per_step()} for name, s in sums.items()}
+        true = batch["future"].float().cpu().numpy()  # [B, S, P, D]
+        sums["permuted_actions"].add(out["future_hat"].float().cpu().numpy(), true)
+        sums["persistence"].add(np.broadcast_to(batch["past"][:, -1:].float().cpu().numpy(), true.shape), true)
+    if own is None:
+        mine = LatentSums()
+        for batch, out in eval_batches(model, data.dataset(split, full_future=True, start=start), cfg, device, blocks):
+            mine.add(out["future_hat"].float().cpu().numpy(), batch["future"].float().cpu().numpy())
+        own = {**mine.result(), "fd_per_step": mine.fd_per_step()}
+    rows = {"model": own, **{name: {**s.result(), "fd_per_step": s.fd_per_step()} for name, s in sums.items()}}
     fd = {name: row["fd"] for name, row in rows.items()}
     return {**rows, "vs_persistence": fd["model"] / fd["persistence"] if fd["persistence"] > 0 else float("nan"),
             "permuted_vs_own": fd["permuted_actions"] / fd["model"] if fd["model"] > 0 else float("nan")}

@@ -185,11 +185,11 @@ def stop_requested(stop_file: Path, rank: int, world: int, device: torch.device)
     return bool(t.item())
 
 
-def check_resume(out: Path, cfg: TrainConfig, data: StoreData, point: str = "last") -> None:
+def check_resume(folder: RunFolder, cfg: TrainConfig, data: StoreData, point: str = "last") -> None:
     """Before anything starts (trackers included): the config of the checkpoint resumed from (`point`,
     RunFolder.open's) against this one (all but RESUME_MAY_CHANGE and the precision auto resolves later)
     and the store against the run's."""
-    doc = checkpoint.load_meta(out, point)
+    doc = folder.record(point)
     check_unchanged(TrainConfig.from_dict(doc["config"]).to_dict(), cfg.to_dict(), skip={"precision"})
     if doc["store"]["build"] != data.fingerprint["build"]:
         raise UserError(f"--resume: {cfg.store} is not the store this run was trained on")
@@ -273,7 +273,7 @@ class FitRecipe:
         point = self.folder.open(self.resume)
         self.resume = resume = point is not None
         if resume:
-            check_resume(out, cfg, data, point)  # a refused resume starts no tracker and writes nothing
+            check_resume(self.folder, cfg, data, point)  # a refused resume starts no tracker and writes nothing
         names = (recorded_trackers(out) if resume else []) if self.trackers is None else self.trackers
         self.mirror = start_trackers(out, names, self.tracker_label or out.name, cfg.to_dict()) if rank == 0 else Trackers(out, [])
         self.model = model = build_model(cfg, data.layout, task, device)

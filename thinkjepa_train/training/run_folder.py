@@ -58,9 +58,6 @@ class RunFolder:
     def __init__(self, path: str | Path):
         self.path = Path(path)
 
-    def __truediv__(self, name: str) -> Path:
-        return self.path / name
-
     # --- is it ours -------------------------------------------------------------------------------------
     def is_ours(self) -> bool:
         """Whether fit may write here: missing or empty, or a run folder by its own records (a config.json

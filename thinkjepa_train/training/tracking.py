@@ -315,6 +315,4 @@ def follow(run: Path, enabled: bool = True) -> Trackers:
 
 def last_step(run: Path) -> int:
     """The run's last optimiser step: where eval's and render's values go on the trackers' axis."""
-    from . import checkpoint  # lazy: brings torch
-
-    return int(checkpoint.load_meta(run, "last").get("step", 0))
+    return int(RunFolder(run).record("last").get("step", 0))
