@@ -304,17 +304,16 @@ class LeRobotAdapter(DatasetAdapter):
             if key not in rows:
                 raise SampleError(f"{root / self._extra(row)['data']}: no column {key!r}")
             where = f"{root / self._extra(row)['data']}: episode {self._extra(row)['episode']}"
+            # with a frame skip k, each sampled frame's actions are the k from it to the next, checked like any
+            taken = (idx[:, None] + np.arange(skip)).ravel() if name == "actions" else idx
             try:
-                arr = np.stack([np.asarray(v, np.float32).reshape(-1) for v in rows[key][idx]])  # [frames, width]
+                arr = np.stack([np.asarray(v, np.float32).reshape(-1) for v in rows[key][taken]])  # [rows, width]
             except (TypeError, ValueError) as e:
                 raise SampleError(f"{where}: {key} is not a float vector per frame ({e})") from None
             if arr.shape[1] != width:
                 raise SampleError(f"{where}: {key} has {arr.shape[1]} values per frame, info.json's features say "
                                   f"{width} (fix info.json's shape, or the data)")
             if not np.isfinite(arr).all():
-                raise SampleError(f"{where}: {key} holds non-finite values (frame {int(np.flatnonzero(~np.isfinite(arr).all(1))[0])})")
-            if name == "actions" and skip > 1:  # frame skip: the k actions from each sampled frame to the next
-                arr = np.stack([np.stack([np.asarray(v, np.float32).reshape(-1) for v in rows[key][i:i + skip]]).reshape(-1)
-                                for i in idx])  # [frames, k * width]
-            out[name] = arr
+                raise SampleError(f"{where}: {key} holds non-finite values (frame {int(taken[np.flatnonzero(~np.isfinite(arr).all(1))[0]])})")
+            out[name] = arr.reshape(len(idx), -1)  # [frames, width], or [frames, k * width] with a frame skip
         return out
