@@ -3,6 +3,12 @@
 They are loaded back through the same `from_pretrained` path as the paper checkpoints, which makes
 the whole pipeline run offline. The VLM keeps the paper model's 28 decoder layers (narrow), so the
 pyramid layer list {0, 4, ..., 27} means the same thing for both. Made once, seeded, deterministic.
+
+The tiny V-JEPA's patch filters are random but spatially smooth (each filter low-passed by a Gaussian,
+`PATCH_FILTER_SIGMA` pixels), as a trained ViT's first-layer filters are: with i.i.d. pixel weights an
+object moving two pixels inside a patch moves the patch's latent in a direction that is a high-frequency
+function of where it was, and no predictor learns the pusher's dynamics from it (docs/planning.md,
+"What carries motion").
 """
 
 from __future__ import annotations
@@ -35,6 +41,11 @@ _CORPUS = [
     "seconds 0123456789 . < > the a an of on in to and is are was it this that with",
     "Dominoes fall one after another; a tower of blocks is unstable; a container holds a ball.",
 ]
+
+
+# What the tiny models are made by: a folder made by another recipe is made again (READY.json records it).
+TINY_RECIPE = 2  # 2: smooth patch filters
+PATCH_FILTER_SIGMA = 4.0  # pixels
 
 
 def tiny_home() -> Path:
@@ -86,6 +97,21 @@ def tiny_qwen_config(vocab: dict[str, int], hidden: int = 64, layers: int = 28):
     )
 
 
+def smooth_patch_filters(model, sigma: float) -> None:
+    """Low-pass each of V-JEPA 2's patch filters over its pixels (a separable Gaussian, edges replicated), keeping
+    the filters' overall standard deviation: still random weights, now a smooth function of position."""
+    w = model.encoder.embeddings.patch_embeddings.proj.weight  # [D, 3, tubelet, p, p]
+    r = max(1, int(3 * sigma))
+    x = torch.arange(-r, r + 1, dtype=torch.float32)
+    g = torch.exp(-x**2 / (2 * sigma**2))
+    g = g / g.sum()
+    with torch.no_grad():
+        v = w.reshape(-1, 1, *w.shape[-2:]).float()  # [D*3*tubelet, 1, p, p]
+        v = torch.nn.functional.conv2d(torch.nn.functional.pad(v, (r, r, 0, 0), mode="replicate"), g.view(1, 1, 1, -1))
+        v = torch.nn.functional.conv2d(torch.nn.functional.pad(v, (0, 0, r, r), mode="replicate"), g.view(1, 1, -1, 1))
+        w.copy_((v * (w.std() / v.std())).reshape(w.shape))
+
+
 def make_tiny_models(root: Path | None = None, force: bool = False) -> tuple[Path, Path]:
     """Create (once) and return the folders of the tiny V-JEPA 2 and Qwen3-VL checkpoints."""
     from transformers import Qwen3VLForConditionalGeneration, VJEPA2Model
@@ -96,17 +122,19 @@ def make_tiny_models(root: Path | None = None, force: bool = False) -> tuple[Pat
     root = Path(root) if root else tiny_home()
     vj, qw = root / "vjepa2-tiny", root / "qwen3vl-tiny"
     marker = root / "READY.json"
-    if marker.is_file() and not force:
+    if marker.is_file() and not force and json.loads(marker.read_text()).get("recipe") == TINY_RECIPE:
         return vj, qw
     tmp = root.with_name(root.name + f".tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     torch.manual_seed(0)
-    VJEPA2Model(tiny_vjepa_config()).save_pretrained(tmp / vj.name)
+    vjepa = VJEPA2Model(tiny_vjepa_config())
+    smooth_patch_filters(vjepa, PATCH_FILTER_SIGMA)
+    vjepa.save_pretrained(tmp / vj.name)
     tok = build_tokenizer(tmp / qw.name)
     torch.manual_seed(1)
     Qwen3VLForConditionalGeneration(tiny_qwen_config(tok.get_vocab())).save_pretrained(tmp / qw.name)
-    (tmp / "READY.json").write_text(json.dumps({"thinkjepa": __version__, "vjepa": vj.name, "vlm": qw.name}) + "\n")
+    (tmp / "READY.json").write_text(json.dumps({"thinkjepa": __version__, "recipe": TINY_RECIPE, "vjepa": vj.name, "vlm": qw.name}) + "\n")
     if root.exists():
         shutil.rmtree(root)
     root.parent.mkdir(parents=True, exist_ok=True)
