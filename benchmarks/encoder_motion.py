@@ -1,0 +1,114 @@
+"""Which tiny V-JEPA carries the pusher's motion? The measurement behind docs/planning.md's "What carries motion".
+
+Records push-policy episodes of our pusher in process (64 steps each, not ended at the goal), encodes them
+with tiny V-JEPA 2 variants the way the pusher pipeline does (each frame fed twice: one latent step per
+frame, 8 per window), and fits dynamics_probe.py's per-patch probe on the first 80% of the episodes:
+z[t+1] - z[t] from z[t], the patch's position and the true state change (or the actions), scored on the
+rest against persistence and against the same probe with its input shuffled across windows.
+
+    python benchmarks/encoder_motion.py [--episodes 200] [--epochs 100] [--sigma 0 4] [--skip 1]
+
+Prints one row per (filter smoothing, input): probe / persistence (below 1: predictable) and shuffled /
+own (above 1: the input's information, not the latents' alone), and the probe's train-split ratio (close
+to the test's: the probe underfits and more epochs would lower both).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from dynamics_probe import error, fit_probe, shuffled  # noqa: E402
+
+
+def record(episodes: int, steps: int = 64):
+    """[E, steps, 64, 64, 3] frames, [E, steps, 5] states, [E, steps, 2] actions of push-policy episodes."""
+    from thinkjepa_cache.envs.policies import weak_push_policy
+    from thinkjepa_cache.envs.pusher import PusherEnv
+
+    env = PusherEnv(size=64)
+    frames, states, actions = [], [], []
+    for seed in range(episodes):
+        obs, info = env.reset(seed=seed)
+        policy = weak_push_policy(env, seed)
+        f, s, a = [obs], [info["state"]], []
+        for _ in range(steps):
+            act = policy(obs, info)
+            obs, _, _, _, info = env.step(act)
+            f.append(obs)
+            s.append(info["state"])
+            a.append(act)
+        frames.append(np.stack(f[:steps]))
+        states.append(np.stack(s[:steps]))
+        actions.append(np.stack(a))
+    env.close()
+    return np.stack(frames), np.stack(states), np.stack(actions)
+
+
+@torch.inference_mode()
+def encode(frames: np.ndarray, sigma: float) -> np.ndarray:
+    """[E, T, 64, 64, 3] -> [E, T/8, 8, P, D]: windows of 8 frames, each fed twice (the pusher pipeline's
+    repeat_frames = 2), through the tiny V-JEPA 2 made as encoders/tiny.py makes it, with `sigma`."""
+    from transformers import VJEPA2Model
+
+    from thinkjepa_cache.encoders.tiny import smooth_patch_filters, tiny_vjepa_config
+    from thinkjepa_cache.formats.preprocess import vjepa_pixels
+
+    torch.manual_seed(0)
+    model = VJEPA2Model(tiny_vjepa_config()).eval()
+    if sigma > 0:
+        smooth_patch_filters(model, sigma)
+    e, t = frames.shape[:2]
+    windows = t // 8
+    out = []
+    for ep in frames:
+        x = torch.from_numpy(ep[: windows * 8]).reshape(windows, 8, *ep.shape[1:]).repeat_interleave(2, 1)
+        z = model(pixel_values_videos=vjepa_pixels(x, 64), skip_predictor=True).last_hidden_state
+        out.append(z.reshape(windows, 8, -1, z.shape[-1]).numpy())  # [windows, 8, P, D]
+    return np.stack(out)
+
+
+def transitions(z, states, actions, rows):
+    """z[t], dz, {state: [s, ds], action: a} over the consecutive steps of each window of episodes `rows`."""
+    e, w = len(z[rows]), z.shape[1]
+    zz = z[rows].reshape(e * w, 8, *z.shape[3:])  # [n, 8, P, D]
+    s = states[rows][:, : w * 8].reshape(e * w, 8, -1)
+    a = actions[rows][:, : w * 8].reshape(e * w, 8, -1)[:, :-1]  # the action from step t to t+1
+    n = len(zz)
+    zt, dz = zz[:, :-1].reshape(n * 7, *zz.shape[2:]), np.diff(zz, axis=1).reshape(n * 7, *zz.shape[2:])
+    inputs = {"state": np.concatenate([s[:, :-1], np.diff(s, axis=1)], -1).reshape(n * 7, -1),
+              "action": a.reshape(n * 7, -1)}
+    return zt.astype(np.float32), dz.astype(np.float32), inputs, n
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--epochs", type=int, default=100)
+    ap.add_argument("--sigma", type=float, nargs="+", default=[0.0, 4.0], help="patch filter smoothing, pixels")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    frames, states, actions = record(args.episodes)
+    train, test = slice(0, int(0.8 * args.episodes)), slice(int(0.8 * args.episodes), args.episodes)
+    print(f"{'sigma':>5} {'input':<7} {'n train':>8} {'persistence':>12} {'probe/pers':>10} {'shuf/own':>9} {'train':>6}")
+    for sigma in args.sigma:
+        z = encode(frames, sigma)
+        ztr, dztr, xtr, ntr = transitions(z, states, actions, train)
+        zte, dzte, xte, nte = transitions(z, states, actions, test)
+        persistence = float(np.linalg.norm(dzte, axis=-1).mean())
+        for name in ("state", "action"):
+            probe = fit_probe(ztr, dztr, xtr[name], args.epochs)
+            own = error(probe, zte, dzte, xte[name])
+            on_train = error(probe, ztr, dztr, xtr[name]) / float(np.linalg.norm(dztr, axis=-1).mean())
+            shuf = error(fit_probe(ztr, dztr, shuffled(xtr[name], ntr), args.epochs), zte, dzte, shuffled(xte[name], nte))
+            print(f"{sigma:>5.1f} {name:<7} {len(ztr):>8} {persistence:>12.4f} {own / persistence:>10.3f} "
+                  f"{shuf / own:>9.3f} {on_train:>6.3f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
