@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from dynamics_probe import error, fit_probe, shuffled  # noqa: E402
+from dynamics_probe import error, fit_probe, shuffled
 
 
 def record(episodes: int, steps: int = 64):
@@ -63,7 +63,7 @@ def encode(frames: np.ndarray, sigma: float) -> np.ndarray:
     model = VJEPA2Model(tiny_vjepa_config()).eval()
     if sigma > 0:
         smooth_patch_filters(model, sigma)
-    e, t = frames.shape[:2]
+    t = frames.shape[1]
     windows = t // 8
     out = []
     for ep in frames:
