@@ -6,7 +6,7 @@ frame, 8 per window), and fits dynamics_probe.py's per-patch probe on the first 
 z[t+1] - z[t] from z[t], the patch's position and the true state change (or the actions), scored on the
 rest against persistence and against the same probe with its input shuffled across windows.
 
-    python benchmarks/encoder_motion.py [--episodes 200] [--epochs 100] [--sigma 0 4] [--skip 1]
+    python benchmarks/encoder_motion.py [--episodes 200] [--epochs 100] [--sigma 0 4]
 
 Prints one row per (filter smoothing, input): probe / persistence (below 1: predictable) and shuffled /
 own (above 1: the input's information, not the latents' alone), and the probe's train-split ratio (close
@@ -53,16 +53,11 @@ def record(episodes: int, steps: int = 64):
 @torch.inference_mode()
 def encode(frames: np.ndarray, sigma: float) -> np.ndarray:
     """[E, T, 64, 64, 3] -> [E, T/8, 8, P, D]: windows of 8 frames, each fed twice (the pusher pipeline's
-    repeat_frames = 2), through the tiny V-JEPA 2 made as encoders/tiny.py makes it, with `sigma`."""
-    from transformers import VJEPA2Model
-
-    from thinkjepa_cache.encoders.tiny import smooth_patch_filters, tiny_vjepa_config
+    repeat_frames = 2), through encoders/tiny.py's tiny V-JEPA 2 with patch filters low-passed by `sigma` (0: i.i.d.)."""
+    from thinkjepa_cache.encoders.tiny import tiny_vjepa
     from thinkjepa_cache.formats.preprocess import vjepa_pixels
 
-    torch.manual_seed(0)
-    model = VJEPA2Model(tiny_vjepa_config()).eval()
-    if sigma > 0:
-        smooth_patch_filters(model, sigma)
+    model = tiny_vjepa(sigma).eval()
     t = frames.shape[1]
     windows = t // 8
     out = []

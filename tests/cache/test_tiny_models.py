@@ -17,13 +17,7 @@ pytestmark = pytest.mark.unit
 
 
 def _model(smooth: bool):
-    from transformers import VJEPA2Model
-
-    torch.manual_seed(0)
-    model = VJEPA2Model(tiny.tiny_vjepa_config()).eval()
-    if smooth:
-        tiny.smooth_patch_filters(model, tiny.PATCH_FILTER_SIGMA)
-    return model
+    return tiny.tiny_vjepa(tiny.PATCH_FILTER_SIGMA if smooth else 0.0).eval()
 
 
 def _neighbour_correlation(w: torch.Tensor) -> float:
@@ -90,9 +84,8 @@ def test_a_folder_made_by_another_recipe_is_made_again(tmp_path, monkeypatch):
             made.append(path.name)
             path.mkdir(parents=True)
 
-    monkeypatch.setattr("transformers.VJEPA2Model", Fake)
     monkeypatch.setattr("transformers.Qwen3VLForConditionalGeneration", Fake)
-    monkeypatch.setattr(tiny, "smooth_patch_filters", lambda model, sigma: None)
+    monkeypatch.setattr(tiny, "tiny_vjepa", lambda: Fake(None))
     monkeypatch.setattr(tiny, "build_tokenizer", lambda out: type("T", (), {"get_vocab": lambda self: {
         k: i for i, k in enumerate(tiny.SPECIAL_TOKENS)}})())
     monkeypatch.setattr(tiny, "tiny_qwen_config", lambda vocab: None)

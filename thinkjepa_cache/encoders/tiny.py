@@ -112,9 +112,21 @@ def smooth_patch_filters(model, sigma: float) -> None:
         w.copy_((v * (w.std() / v.std())).reshape(w.shape))
 
 
+def tiny_vjepa(sigma: float = PATCH_FILTER_SIGMA):
+    """The tiny V-JEPA 2 as make_tiny_models saves it (seed 0, patch filters low-passed by `sigma` pixels;
+    0: the i.i.d. filters of a plain initialisation, for comparison)."""
+    from transformers import VJEPA2Model
+
+    torch.manual_seed(0)
+    model = VJEPA2Model(tiny_vjepa_config())
+    if sigma > 0:
+        smooth_patch_filters(model, sigma)
+    return model
+
+
 def make_tiny_models(root: Path | None = None, force: bool = False) -> tuple[Path, Path]:
     """Create (once) and return the folders of the tiny V-JEPA 2 and Qwen3-VL checkpoints."""
-    from transformers import Qwen3VLForConditionalGeneration, VJEPA2Model
+    from transformers import Qwen3VLForConditionalGeneration
     from transformers.utils import logging as hf_logging
 
     hf_logging.disable_progress_bar()
@@ -127,10 +139,7 @@ def make_tiny_models(root: Path | None = None, force: bool = False) -> tuple[Pat
     tmp = root.with_name(root.name + f".tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    torch.manual_seed(0)
-    vjepa = VJEPA2Model(tiny_vjepa_config())
-    smooth_patch_filters(vjepa, PATCH_FILTER_SIGMA)
-    vjepa.save_pretrained(tmp / vj.name)
+    tiny_vjepa().save_pretrained(tmp / vj.name)
     tok = build_tokenizer(tmp / qw.name)
     torch.manual_seed(1)
     Qwen3VLForConditionalGeneration(tiny_qwen_config(tok.get_vocab())).save_pretrained(tmp / qw.name)
