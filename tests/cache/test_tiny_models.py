@@ -97,4 +97,7 @@ def test_a_folder_made_by_another_recipe_is_made_again(tmp_path, monkeypatch):
     (root / "READY.json").write_text(json.dumps({"thinkjepa": "0.1.0", "vjepa": "vjepa2-tiny", "vlm": "qwen3vl-tiny"}))
     tiny.make_tiny_models(root)  # the first recipe's folder (no "recipe"): made again
     assert len(made) == 4
+    (root / "READY.json").write_text("{not json")  # a marker that is not ours to read: made again, no traceback
+    tiny.make_tiny_models(root)
+    assert len(made) == 6
     assert json.loads((root / "READY.json").read_text())["recipe"] == tiny.TINY_RECIPE

@@ -112,6 +112,15 @@ def smooth_patch_filters(model, sigma: float) -> None:
         w.copy_((v * (w.std() / v.std())).reshape(w.shape))
 
 
+def _recipe(marker: Path):
+    """The recipe a READY.json records (None for one that is not a JSON object: that folder is made again)."""
+    try:
+        doc = json.loads(marker.read_text())
+    except ValueError:
+        return None
+    return doc.get("recipe") if isinstance(doc, dict) else None
+
+
 def tiny_vjepa(sigma: float = PATCH_FILTER_SIGMA):
     """The tiny V-JEPA 2 as make_tiny_models saves it (seed 0, patch filters low-passed by `sigma` pixels;
     0: the i.i.d. filters of a plain initialisation, for comparison)."""
@@ -134,7 +143,7 @@ def make_tiny_models(root: Path | None = None, force: bool = False) -> tuple[Pat
     root = Path(root) if root else tiny_home()
     vj, qw = root / "vjepa2-tiny", root / "qwen3vl-tiny"
     marker = root / "READY.json"
-    if marker.is_file() and not force and json.loads(marker.read_text()).get("recipe") == TINY_RECIPE:
+    if marker.is_file() and not force and _recipe(marker) == TINY_RECIPE:
         return vj, qw
     tmp = root.with_name(root.name + f".tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
