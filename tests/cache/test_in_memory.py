@@ -61,3 +61,29 @@ def test_the_in_memory_encode_equals_the_store_round_trip(tmp_path):
         drop(loc)
     with pytest.raises(Exception):
         Store.open(loc)
+
+
+def test_an_encode_without_the_vlm_never_runs_it_and_stores_the_same_latents(tmp_path, monkeypatch):
+    """vlm=False (the planner of a run that reads no VLM features): the V-JEPA latents, targets and frame
+    indices are those of the full encode, the VLM is never called, its lengths are 0."""
+    pipe = resolve_pipeline("pusher")
+    clip = window_of(11, pipe)
+    write_dataset(tmp_path / "clip", [clip], fps=10)
+    get_adapter("lerobot").resolve(pipe, tmp_path / "clip")  # the action size, as the run's store recorded it
+    models = Models(resolve_models(pipe, "tiny"), pipe, torch.device("cpu"), torch.float32)
+    full = encode_clips(pipe, models, [clip.frames], [clip.action], 10, clip.task)
+
+    def no_vlm(*a, **k):
+        raise AssertionError("the VLM ran")
+
+    monkeypatch.setattr(models.vlm, "run", no_vlm)
+    bare = encode_clips(pipe, models, [clip.frames], [clip.action], 10, clip.task, vlm=False)
+    a, b = Store.open(full), Store.open(bare)
+    try:
+        for name in [n for n in a.schema() if n.startswith(("vjepa/", "targets/", "frames/", "meta/"))]:
+            assert np.array_equal(a.read(name, slice(0, 1)), b.read(name, slice(0, 1))), name
+        assert a.read("vlm/ar_len", slice(0, 1))[0] > 0 and b.read("vlm/ar_len", slice(0, 1))[0] == 0
+        assert int(b.read("done", slice(0, 1)).sum()) == 1
+    finally:
+        drop(full)
+        drop(bare)

@@ -25,12 +25,19 @@ def env():
 
 def box_moved(env, policy: str) -> tuple[list[float], int]:
     """Per episode the length of the box's path (m), and how many episodes reached the goal."""
-    moved, reached = [], 0
+    moved, reached, _ = recorded(env, policy)
+    return moved, reached
+
+
+def recorded(env, policy: str) -> tuple[list[float], int, float]:
+    """box_moved's figures, and the pusher's mean distance to the box over every step (m)."""
+    moved, reached, apart = [], 0, []
     for seed in SEEDS:
         ep = record_episode(env, builtin_policy(policy, env, seed), seed, 0, "t", policy)
         moved.append(float(np.linalg.norm(np.diff(ep.state[:, 2:4], axis=0), axis=1).sum()))
         reached += bool(ep.success.any())
-    return moved, reached
+        apart.extend(np.linalg.norm(ep.state[:, :2] - ep.state[:, 2:4], axis=1))
+    return moved, reached, float(np.mean(apart))
 
 
 def test_push_moves_the_box_more_than_random_and_the_expert_reaches_the_goal(env):
@@ -41,8 +48,22 @@ def test_push_moves_the_box_more_than_random_and_the_expert_reaches_the_goal(env
     assert expert_reached >= 7, expert_reached
 
 
+def test_near_keeps_random_actions_next_to_the_box(env):
+    """`near` (stable-worldmodel's weak policy): uniform actions, the pusher kept near the box, so the box
+    moves more than under random actions and the actions are not one direction held, as push's are."""
+    random_moved, _, random_apart = recorded(env, "random")
+    near_moved, _, near_apart = recorded(env, "near")
+    assert near_apart < 0.7 * random_apart, (near_apart, random_apart)
+    assert np.mean(near_moved) > 1.5 * np.mean(random_moved), (near_moved, random_moved)
+    near = record_episode(env, builtin_policy("near", env, 300), 300, 30, "t").action
+    push = record_episode(env, builtin_policy("push", env, 300), 300, 30, "t").action
+    turn = {k: np.mean(np.sum(a[1:] * a[:-1], 1) / (np.linalg.norm(a[1:], axis=1) * np.linalg.norm(a[:-1], axis=1)))
+            for k, a in (("near", near), ("push", push))}  # mean cosine between successive actions
+    assert turn["near"] < 0.5 < turn["push"], turn
+
+
 def test_policies_are_seeded_and_a_mixture_draws_one_per_episode(env):
-    for spec in ("random", "push", "expert"):
+    for spec in ("random", "near", "push", "expert"):
         a = record_episode(env, builtin_policy(spec, env, 5), 5, 10, "t").action
         b = record_episode(env, builtin_policy(spec, env, 5), 5, 10, "t").action
         assert np.array_equal(a, b), spec

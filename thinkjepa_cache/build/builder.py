@@ -206,16 +206,19 @@ class DecodeAhead:
             self.pool.join()
 
 
-def encode_batch(models: Models, batch: list[PreparedSample]) -> list[dict]:
+def encode_batch(models: Models, batch: list[PreparedSample], vlm: bool = True) -> list[dict]:
     """Run the frozen models on one batch; past and future windows in separate V-JEPA forwards, and
-    with vjepa.future_block_frames each rollout block of the future in its own forward."""
+    with vjepa.future_block_frames each rollout block of the future in its own forward. vlm False: the
+    VLM is not run (its result None)."""
     past = models.vjepa.encode(torch.from_numpy(np.stack([s.past for s in batch])))  # [B, Tp/2, P, D]
     fut = torch.from_numpy(np.stack([s.future for s in batch]))  # [B, Tf*rep, H, W, 3] frames as fed
     step = models.future_block or fut.shape[1]
     future = torch.cat([models.vjepa.encode(fut[:, k:k + step]) for k in range(0, fut.shape[1], step)], dim=1)  # [B, Tf/2, P, D]
-    vlm = models.vlm.run(torch.from_numpy(np.stack([s.vlm for s in batch])), [s.clip.vlm for s in batch],
-                         [s.fps for s in batch], [s.prompt for s in batch])
-    return [{"past": past[i], "future": future[i], "vlm": vlm[i]} for i in range(len(batch))]
+    if not vlm:
+        return [{"past": past[i], "future": future[i], "vlm": None} for i in range(len(batch))]
+    states = models.vlm.run(torch.from_numpy(np.stack([s.vlm for s in batch])), [s.clip.vlm for s in batch],
+                            [s.fps for s in batch], [s.prompt for s in batch])
+    return [{"past": past[i], "future": future[i], "vlm": states[i]} for i in range(len(batch))]
 
 
 def _batches(items: list, size: int):
@@ -234,16 +237,25 @@ def _batches(items: list, size: int):
 def shard_arrays(specs: dict[str, ArraySpec], pipe: Pipeline, n: int, results: dict[int, tuple],
                  think: list[int]) -> tuple[dict, list[str]]:
     """(dense numpy rows for one shard, generated texts) from per-sample results: pad values where a
-    sample is shorter or failed; the per-layer means from the unrounded states."""
+    sample is shorter or failed; the per-layer means from the unrounded states. A sample encoded without
+    the VLM (its "vlm" None) keeps the VLM arrays' pad values and lengths 0."""
     out = {name: np.full((n, *sp.shape), sp.pad, dtype=sp.dtype) for name, sp in specs.items()
            if name not in ("done", "failed")}
     text = [""] * n
     logical = pipe.store.dtype
     for k, (prep, enc) in results.items():
-        v = enc["vlm"]
-        s_len, a_len = v.enc.shape[1], v.ar.shape[1]
         out["vjepa/past"][k] = encode(enc["past"], logical)
         out["vjepa/future"][k] = encode(enc["future"], logical)
+        out["frames/past"][k], out["frames/future"][k] = prep.clip.past, prep.clip.future
+        out["frames/vlm"][k], out["frames/boundary"][k] = prep.clip.vlm, prep.clip.boundary
+        for name, value in prep.targets.items():
+            out[f"targets/{name}"][k] = value
+        out["meta/num_frames"][k], out["meta/fps"][k] = prep.num_frames, prep.fps
+        v = enc["vlm"]
+        if v is None:
+            out["vlm/enc_len"][k], out["vlm/ar_len"][k] = 0, 0
+            continue
+        s_len, a_len = v.enc.shape[1], v.ar.shape[1]
         if "vlm/enc" in out:
             out["vlm/enc"][k, :, :s_len] = encode(v.enc, logical)
             out["vlm/ar"][k, :, :a_len] = encode(v.ar, logical)
@@ -256,11 +268,6 @@ def shard_arrays(specs: dict[str, ArraySpec], pipe: Pipeline, n: int, results: d
         text[k] = v.text
         if v.vision is not None:
             out["vlm/vision"][k], out["vlm/deepstack"][k] = encode(v.vision, logical), encode(v.deepstack, logical)
-        out["frames/past"][k], out["frames/future"][k] = prep.clip.past, prep.clip.future
-        out["frames/vlm"][k], out["frames/boundary"][k] = prep.clip.vlm, prep.clip.boundary
-        for name, value in prep.targets.items():
-            out[f"targets/{name}"][k] = value
-        out["meta/num_frames"][k], out["meta/fps"][k] = prep.num_frames, prep.fps
     return out, text
 
 
@@ -337,12 +344,13 @@ def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path, models: 
 
 
 def build_shards(store: Store, pipe: Pipeline, rows, root: Path | None, models: Models, todo: list[int], decode_workers: int,
-                 progress, fence, feeder=None) -> int:
+                 progress, fence, feeder=None, vlm: bool = True) -> int:
     """Decode, encode and write the shards `todo` of a store already checked against this build; `rows`
     maps each sample index of those shards to its manifest row (a list, or a dict of one shard's rows).
     `fence` is called before each shard's commit. `feeder` gives the samples already prepared, in order
-    (in_memory.py: frames that are not in a dataset); by default they are decoded from `root`. Returns
-    the samples committed."""
+    (in_memory.py: frames that are not in a dataset); by default they are decoded from `root`. vlm False
+    (in_memory.py only): the VLM is not run and its arrays keep their pad values. Returns the samples
+    committed."""
     specs = store.schema()
     think = models.vlm.special_ids.get("think", [])
     jobs = [(i, rows[i]) for sh in todo for i in range(*store.shard_range(sh))]
@@ -367,7 +375,7 @@ def build_shards(store: Store, pipe: Pipeline, rows, root: Path | None, models: 
                     reasons[item.index - lo] = f"{rows[item.index]['sample_id']}: {e}"
             results: dict[int, tuple] = {}
             for batch in _batches(prepared, bs):
-                for prep, enc in zip(batch, encode_batch(models, batch)):
+                for prep, enc in zip(batch, encode_batch(models, batch, vlm)):
                     results[prep.index - lo] = (prep, enc)
             done_rows = np.array([k in results for k in range(hi - lo)])
             failed_rows = np.array([bool(r) for r in reasons])

@@ -69,8 +69,10 @@ def check_encodable(pipe: Pipeline | None, where) -> None:
 
 
 def encode_clips(pipe: Pipeline, models: Models, clips: list[np.ndarray], actions: list[np.ndarray], fps: float,
-                 task: str = "") -> str:
-    """An in-memory store (its location) with one sample per clip, in order; `drop` it when done."""
+                 task: str = "", vlm: bool = True) -> str:
+    """An in-memory store (its location) with one sample per clip, in order; `drop` it when done. vlm False:
+    the VLM is not run and its arrays stay empty, for a reader that reads no VLM features (the planner of a
+    `conditioning none` run): most of an encode's time is the VLM generating its thinking tokens."""
     check_encodable(pipe, "the observations' pipeline")
     samples = [clip_sample(i, c, a, fps, pipe, task, pipe.dataset.state_dim) for i, (c, a) in enumerate(zip(clips, actions))]
     rows = [{"sample_id": f"clip_{i:03d}", "split": "test", "video": "", "label": -1, "annotation": ""}
@@ -78,7 +80,7 @@ def encode_clips(pipe: Pipeline, models: Models, clips: list[np.ndarray], action
     loc = f"memory://thinkjepa-observations/{next(_COUNTER)}.zarr"
     store = open_or_create(loc, pipe, models, rows, overwrite=True)
     build_shards(store, pipe, rows, None, models, list(range(store.num_shards)), 0, lambda n=1: None, lambda: None,
-                 feeder=Prepared(samples))
+                 feeder=Prepared(samples), vlm=vlm)
     failed = store.failures()
     if failed:
         drop(loc)

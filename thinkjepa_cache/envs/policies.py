@@ -3,12 +3,15 @@ model can learn from them (REFERENCE 8: random actions rarely move the object; s
 policy" keeps random actions within reach of it; DINO-WM's PushT data are noisy expert replays).
 
   random          uniform over the action space, each draw held --action-repeat steps
+  near            uniform random actions while the agent is near the object, a step back toward it when
+                  it strays (stable-worldmodel's weak policy, literally): every kind of action, near the object,
+                  as a planner's candidates are
   push            random pushes (the weak policy's kind of data): every few steps a random direction, and
                   the object pushed along it, with action noise, so the object moves about at random
   expert          a noisy scripted expert: go behind the object, push it toward the goal; Gaussian noise
   mix:A=p,B=q     each episode draws one of the named policies with those weights (seeded per episode)
 
-`push` and `expert` need the positions an env knows: `env.unwrapped.push_state()` returning a dict with
+`near`, `push` and `expert` need the positions an env knows: `env.unwrapped.push_state()` returning a dict with
 `agent`, `object` and `goal` (x, y in the frame the actions move the agent in, where action (1, 0) moves
 the agent along +x), `reach` (the distance at which the agent touches the object) and `step` (how far one
 full action moves the agent). Our
@@ -98,6 +101,29 @@ def weak_push_policy(env, seed: int, action_repeat: int = 1, noise: float = 0.3,
     return policy
 
 
+def near_policy(env, seed: int, action_repeat: int = 1, radius: float = 1.5) -> Policy:
+    """Uniform random actions, each held --action-repeat steps, while the agent is within `radius` x reach
+    of the object; beyond it, a full step back toward the object plus a random one, halved: the data
+    show what arbitrary actions do next to the object (pushes, glancing touches and misses alike)."""
+    push_state(env)
+    rng = np.random.default_rng(seed)
+    space = env.action_space
+    held = {"action": None, "left": 0}
+
+    def policy(obs, info):
+        s = push_state(env)
+        if held["left"] == 0:
+            held["action"] = rng.uniform(space.low, space.high)
+            held["left"] = action_repeat
+        held["left"] -= 1
+        a = held["action"]
+        if np.linalg.norm(s["object"] - s["agent"]) > radius * s["reach"]:
+            a = 0.5 * (_toward(s["object"] - s["agent"], space, s["step"]) + a)
+        return np.clip(a, space.low, space.high).astype(space.dtype)
+
+    return policy
+
+
 def expert_policy(env, seed: int, action_repeat: int = 1, noise: float = 0.3) -> Policy:
     """Behind the object (as seen from the goal), then push it toward the goal; Gaussian action noise."""
     push_state(env)
@@ -112,7 +138,8 @@ def expert_policy(env, seed: int, action_repeat: int = 1, noise: float = 0.3) ->
     return policy
 
 
-POLICIES: dict[str, Callable] = {"random": random_policy, "push": weak_push_policy, "expert": expert_policy}
+POLICIES: dict[str, Callable] = {"random": random_policy, "near": near_policy, "push": weak_push_policy,
+                                  "expert": expert_policy}
 
 
 def parse_mix(spec: str) -> dict[str, float]:

@@ -63,6 +63,7 @@ class LatentWorld:
             raise UserError(f"--vlm-goal: {run.path} is a conditioning {run.config.conditioning!r} run, which reads no VLM features")
         self.run, self.cost_fn, self.chunk, self.vlm_goal = run, DISTANCES[cost.removesuffix("-all")], chunk, vlm_goal
         self.every_step = cost.endswith("-all")
+        self.reads_vlm = uses_vlm(run.config)  # a run that reads no VLM features plans without running the VLM
         self.pipe = run.data.header.pipeline
         check_encodable(self.pipe, run.path)
         lay = run.data.layout
@@ -97,7 +98,7 @@ class LatentWorld:
         """Items of clips encoded in memory as the run's store was built (build/in_memory.py), read back by
         the training reader; `vlm_from[k]`: the clip whose VLM features item k reads."""
         task = self.task_text + (GOAL_PROMPT if self.vlm_goal else "")
-        loc = encode_clips(self.pipe, self.models, clips, actions, self.fps, task)
+        loc = encode_clips(self.pipe, self.models, clips, actions, self.fps, task, vlm=self.reads_vlm)
         try:
             cfg = copy.copy(self.run.config)
             cfg.store = loc
@@ -113,7 +114,6 @@ class LatentWorld:
     def observe(self, frames: list[np.ndarray], actions: list[np.ndarray], goal_image: np.ndarray) -> None:
         """frames: every observation so far (the last is the current one); actions: those executed so far."""
         if self.models is None:  # loaded once, outside the encode timing
-
             self.models = recorded_models(self.run.data.header, self.model_choice, str(self.run.device))
         t0 = time.perf_counter()
         need = self.pipe.sampling.past_frames
