@@ -40,3 +40,24 @@ def test_eval_and_rollout_show_the_model_beats_persistence_and_uses_its_actions(
     assert code == 0, err
     assert json.loads((run / "rollout-test.json").read_text())["actions"] == d  # the same diagnostics, one definition
     assert "permuted actions" in out
+
+
+def test_fit_standardises_actions_with_the_train_splits_statistics(action_store, tmp_path, capsys):
+    """fit --standardise-actions: the checkpoint holds the train split's action mean and std, per latent
+    step's action as the predictor reads it."""
+    import numpy as np
+
+    from thinkjepa_cache.store import Store
+    from thinkjepa_train.api import load_run
+    from thinkjepa_train.cli import main
+
+    run = tmp_path / "run"
+    code, _, err = run_main(main, ["fit", "--store", action_store, "--out", str(run), "--epochs", "1",
+                                   "--standardise-actions", *SMALL], capsys)
+    assert code == 0, err
+    loaded = load_run(run)
+    idx = loaded.data.indices("train")
+    rows = Store.open(action_store).read("targets/actions", slice(None))[idx]  # [N, frames, A]
+    per_step = rows.reshape(-1, loaded.data.layout.action_dim)
+    assert np.allclose(loaded.model.predictor.action_mean.numpy(), per_step.mean(0), atol=1e-5)
+    assert np.allclose(loaded.model.predictor.action_std.numpy(), per_step.std(0, ddof=1), atol=1e-4)

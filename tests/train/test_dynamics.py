@@ -77,3 +77,44 @@ def test_the_rollout_loss_trains_through_the_models_own_blocks():
     assert "future_rollout" not in same(batch)
     with pytest.raises(Exception, match="--rollout-weight"):
         build_model(TrainConfig(**SMALL, rollout_weight=1.0).validate(), layout(), "contact", torch.device("cpu"))
+
+
+def learned(lay, standardise: bool, scale: float, offset: float) -> tuple[float, float]:
+    """(error / persistence, permuted / own) after 40 steps on action_world with its actions recorded at
+    another scale and offset (as an env's raw actions are, PushT's pixel targets in [0, 512])."""
+    torch.manual_seed(0)
+    cfg = TrainConfig(**{**SMALL, "dim": 32}, conditioning="none", predict_change=True, lr=3e-3, task="rollout",
+                      standardise_actions=standardise).validate()
+    model = build_model(cfg, lay, "rollout", torch.device("cpu"))
+    opt = make_optimizer(model, cfg)
+    train, test = action_world(256, lay, 0), action_world(64, lay, 1)
+    for d in (train, test):
+        d["actions"] = d["actions"] * scale + offset
+    if standardise:
+        model.predictor.set_action_stats(train["actions"].reshape(-1, lay.action_dim))
+    for step in range(40):
+        rows = torch.arange(step * 32, step * 32 + 32) % 256
+        train_step(model, opt, {k: v[rows] for k, v in train.items()}, cfg, torch.device("cpu"))
+    model.eval()
+    own = latent_error(model, test)
+    persistence = float((test["past"][:, -1:] - test["future"]).norm(dim=-1).mean())
+    return own / persistence, latent_error(model, {**test, "actions": test["actions"].roll(1, 0)}) / own
+
+
+def test_standardised_actions_learn_where_raw_scaled_ones_do_not():
+    """--standardise-actions: the predictor sees (a - mean) / std with the train split's statistics, kept in
+    its state dict (so in checkpoints, and a planner's candidates pass through them); on actions at PushT's
+    scale it learns the dynamics that the same model fed the raw actions does not in as many steps."""
+    lay = layout(past_steps=2, future_steps=1, stored_future_steps=2, patches=4, dim=16, action_dim=3)
+    std_ratio, std_permuted = learned(lay, True, 100.0, 256.0)
+    raw_ratio, _ = learned(lay, False, 100.0, 256.0)
+    assert std_ratio < 0.3 and std_permuted > 3.0, (std_ratio, std_permuted)
+    assert raw_ratio > 2 * std_ratio, (raw_ratio, std_ratio)
+    cfg = TrainConfig(**SMALL, conditioning="none", task="rollout", standardise_actions=True).validate()
+    model = build_model(cfg, lay, "rollout", torch.device("cpu"))
+    model.predictor.set_action_stats(torch.tensor([[0.0, 1.0, 5.0], [2.0, 3.0, 5.0]]))
+    state = model.state_dict()
+    assert torch.equal(state["predictor.action_mean"], torch.tensor([1.0, 2.0, 5.0]))
+    assert torch.equal(state["predictor.action_std"][2], torch.tensor(1.0))  # a constant dimension: std 1, not 0
+    with pytest.raises(Exception, match="--standardise-actions"):  # no actions to standardise
+        build_model(TrainConfig(**SMALL, standardise_actions=True).validate(), layout(), "contact", torch.device("cpu"))

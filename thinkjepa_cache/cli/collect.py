@@ -20,11 +20,11 @@ def collect(
     out: Path = typer.Option(..., "--out", help="Folder of the dataset (new, or a collection to resume or extend)."),
     env: str = typer.Option(DEFAULT.env, help="Gymnasium environment id with image observations (or render_mode rgb_array)."),
     episodes: int = typer.Option(DEFAULT.episodes, help="Episodes to record; episode e is reset with seed + e."),
-    policy: str = typer.Option(DEFAULT.policy, help="random | push (random pushes kept within reach of the object) | expert "
-                               "(a noisy scripted push to the goal) | mix:expert=0.5,push=0.5 (per episode) | module:callable, "
-                               "a factory (env, seed) -> policy(obs, info) -> action. push and expert need the env's "
-                               "push_state() (docs/planning.md)."),
-    action_repeat: int = typer.Option(DEFAULT.action_repeat, help="random and push: hold each drawn action this many steps."),
+    policy: str = typer.Option(DEFAULT.policy, help="random | near (uniform actions, the agent kept near the object) | push (random "
+                               "pushes) | expert (a noisy scripted push to the goal) | mix:near=0.5,push=0.5 (per episode) | "
+                               "module:callable, a factory (env, seed) -> policy(obs, info) -> action. near, push and expert "
+                               "need the env's push_state() (docs/planning.md)."),
+    action_repeat: int = typer.Option(DEFAULT.action_repeat, help="random, near and push: hold each drawn action this many steps."),
     max_steps: int = typer.Option(DEFAULT.max_steps, help="Steps per episode at most (0: the env's own time limit)."),
     seed: int = typer.Option(DEFAULT.seed, help="Seed of the resets and the policy: the same seed gives the same dataset."),
     env_kwargs: str = typer.Option("{}", help="JSON object of keyword arguments for gymnasium.make."),

@@ -28,7 +28,7 @@ SECTIONS = {  # every TrainConfig field in exactly one section (tests/train/test
     "data": ("store", "task", "sources", "layers", "enc_tokens", "drop_tokens", "traj_frame", "past_steps",
              "future_steps", "latent_view"),
     "model": ("model", "dim", "depth", "heads", "mlp_ratio", "attention", "rope", "rope_positions", "norm_eps",
-              "drop_path", "dropout", "init", "predict_change"),
+              "drop_path", "dropout", "init", "predict_change", "standardise_actions"),
     "guidance": ("conditioning", "cond_hidden", "guidance_init", "adapters", "signature", "layer_map", "shared_gate",
                  "guidance_batch_mean"),
     "head": ("contact_head", "head", "head_input", "head_detach"),
@@ -89,6 +89,9 @@ class TrainConfig:
     predict_change: bool = opt(False, "Predict the change from the last context latent: each predicted step is that latent "
                                       "plus the predictor's output, whose last layer starts at zero, so the untrained model "
                                       "is persistence (not the paper's; docs/planning.md).")
+    standardise_actions: bool = opt(False, "Standardise the actions with the train split's per-dimension mean and std "
+                                           "before the predictor embeds them (DINO-WM's); the statistics are kept in "
+                                           "the checkpoint, so a planner's candidates are standardised alike.")
     cond_hidden: int = opt(0, "Hidden width of the per-block FiLM/adaLN MLP (0 = auto: 512 at dim 384, else 2 dim).")
     guidance_init: str = opt("zero", "zero (zero-initialised output layers) | tanh-gate (the release's tanh(g), g = 0).")
     adapters: str = opt("shared", "VLM projections: shared (one for both streams) | separate (one per stream, the release's).")

@@ -330,7 +330,7 @@ class Predictor(nn.Module):
     def __init__(self, in_dim: int, dim: int, depth: int, heads: int, grid: tuple[int, int], mlp_ratio: float = 4.0,
                  dropout: float = 0.0, xattn: bool = False, action_dim: int = 0, xattn_zero: bool = False,
                  attention: str = "causal", rope: str = "axial", rope_positions: str = "grid", norm_eps: float = 1e-5,
-                 drop_path: float = 0.0, init: str = "torch"):
+                 drop_path: float = 0.0, init: str = "torch", standardise_actions: bool = False):
         super().__init__()
         if dim % heads or (dim // heads) % 2:
             raise UserError(f"--dim {dim} must split into --heads {heads} heads of even width (e.g. --dim {heads * 16})")
@@ -342,6 +342,9 @@ class Predictor(nn.Module):
         if init != "release":
             nn.init.trunc_normal_(self.mask_token, std=0.02)
         self.action_proj = nn.Linear(action_dim, dim) if action_dim else None
+        if action_dim and standardise_actions:  # set from the train split by fit (set_action_stats), saved with the weights
+            self.register_buffer("action_mean", torch.zeros(action_dim))
+            self.register_buffer("action_std", torch.ones(action_dim))
         rates = torch.linspace(0, drop_path, depth).tolist() if depth > 1 else [drop_path] * depth
         self.blocks = nn.ModuleList(Block(dim, heads, mlp_ratio, dropout, xattn, xattn_zero, norm_eps, rates[i])
                                     for i in range(depth))
@@ -368,6 +371,14 @@ class Predictor(nn.Module):
                 blk.attn.proj.weight.div_((2.0 * (i + 1)) ** 0.5)
                 blk.mlp[3].weight.div_((2.0 * (i + 1)) ** 0.5)
 
+    @torch.no_grad()
+    def set_action_stats(self, actions: torch.Tensor) -> None:
+        """The standardisation's statistics from actions [N, action_dim] (the train split's); a dimension
+        that never varies keeps std 1."""
+        std = actions.std(0)
+        self.action_mean.copy_(actions.mean(0))
+        self.action_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+
     def forward(self, past: torch.Tensor, future_steps: int, guidance=None, actions: torch.Tensor | None = None
                 ) -> torch.Tensor:
         b, tp, p, _ = past.shape
@@ -378,6 +389,8 @@ class Predictor(nn.Module):
         if self.action_proj is not None:
             if actions is None or actions.shape[1] != steps:
                 raise ValueError(f"action-conditioned predictor needs actions for {steps} steps")
+            if hasattr(self, "action_mean"):
+                actions = (actions - self.action_mean) / self.action_std
             a = self.action_proj(actions)  # [B, steps, dim]
             x = x + a.repeat_interleave(p, dim=1)  # [B, steps*P, dim]
         cos, sin = rope_tables(steps, self.grid, self.dim // self.heads, self.rope, self.rope_positions)

@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from thinkjepa_cache.infra.devices import pick_device
@@ -64,6 +65,14 @@ def build_model(cfg: TrainConfig, layout: Layout, task: Task | str, device: torc
     if cfg.compile and model.predictor is not None:
         model.predictor.compile()  # in place: parameter names (and checkpoints) unchanged
     return model
+
+
+def set_action_stats(model: WorldModel, train_ds) -> None:
+    """--standardise-actions: the predictor's action statistics from every latent step of the train split's
+    windows ([N, steps, f*A] as the predictor reads them)."""
+    rows = train_ds.store.read("targets/actions", slice(None))[train_ds.indices]  # [N, frames, A]
+    per_step = rows.reshape(len(rows), -1, model.layout.action_dim).reshape(-1, model.layout.action_dim)
+    model.predictor.set_action_stats(torch.from_numpy(np.asarray(per_step, np.float32)))
 
 
 def make_optimizer(model: WorldModel, cfg: TrainConfig) -> torch.optim.Optimizer | None:
@@ -295,6 +304,8 @@ class FitRecipe:
         self.state = restore_run(out, model, self.opt, cfg, point) if resume else Progress()
         if resume and rank == 0:
             self.echo(f"resumed at step {self.state.step} (epoch {self.state.epoch}, batch {self.state.batch_in_epoch})")
+        if not resume and cfg.standardise_actions:  # a resume restores them from its checkpoint
+            set_action_stats(model, train_ds)
         if not resume and rank == 0:
             self.folder.write_config(cfg.to_dict(), data.layout.to_dict(), task.name, model.dims)
         self.log = self.folder.log(self.mirror.log_row)
