@@ -39,7 +39,34 @@ def test_a_minimum_outside_the_bounds_is_met_at_the_bound(name):
     assert (best <= 1.0).all() and (best > 1.0 - TOLERANCE).all(), (name, best)
 
 
+def test_colored_noise_is_smooth_along_the_horizon_with_unit_variance():
+    """--noise-beta (iCEM's colored noise): beta 0 is white (successive steps uncorrelated), beta 2.5 smooth
+    (successive steps strongly correlated); every step keeps unit variance, and it is seeded."""
+    def lag_one(beta):
+        noise = get_solver("cem", SolverOptions(horizon=16, noise_beta=beta)).noise((4096, 16, 2), torch.Generator().manual_seed(0),
+                                                                                     torch.float32)
+        assert noise.shape == (4096, 16, 2)
+        assert torch.allclose(noise.std(dim=(0, 2)), torch.ones(16), atol=0.1), beta
+        return float(((noise[:, 1:] * noise[:, :-1]).mean() / noise.var()))
+
+    assert abs(lag_one(0.0)) < 0.05
+    assert lag_one(2.5) > 0.8
+    make = lambda: get_solver("cem", SolverOptions(noise_beta=2.0)).noise((3, 8, 2), torch.Generator().manual_seed(5), torch.float32)  # noqa: E731
+    assert torch.equal(make(), make())
+
+
+@pytest.mark.parametrize("name", sorted(SOLVERS))
+def test_each_solver_with_colored_noise_still_finds_a_smooth_minimum(name):
+    target = torch.linspace(-0.6, 0.6, 6)[:, None].expand(6, 2)  # [H, A]: a slow ramp
+    opts = SolverOptions(horizon=6, samples=256, iterations=60 if name == "gd" else 12, elites=16, lr=0.1, noise_beta=2.0)
+    best = get_solver(name, opts).minimise(lambda a: ((a - target) ** 2).sum((1, 2)), -torch.ones(2), torch.ones(2),
+                                           torch.Generator().manual_seed(0))
+    assert (best - target).abs().max() < 2 * TOLERANCE, (name, best)
+
+
 def test_bad_solver_options_are_one_line():
+    with pytest.raises(UserError, match="--noise-beta must be in 0..5"):
+        get_solver("cem", SolverOptions(noise_beta=-1.0))
     with pytest.raises(UserError, match="--solver must be one of cem, mppi, gd, got 'adam'"):
         get_solver("adam", SolverOptions())
     with pytest.raises(UserError, match=r"--elites \(9\) must be <= --samples \(4\)"):

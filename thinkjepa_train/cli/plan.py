@@ -29,6 +29,8 @@ def plan(
     samples: int = typer.Option(DEFAULT.samples, help="Candidate sequences per iteration (gd: sequences optimised)."),
     iterations: int = typer.Option(DEFAULT.iterations, help="Solver iterations per control step."),
     elites: int = typer.Option(DEFAULT.elites, help="cem: candidates kept to refit the distribution."),
+    noise_beta: float = typer.Option(DEFAULT.noise_beta, help="The candidates' noise along the horizon: 0 white (an "
+                                     "independent draw per step), 2-3 smooth (iCEM's colored noise, power ~ 1/f^beta)."),
     execute: int = typer.Option(1, help="Actions executed per plan before replanning."),
     cost: str = typer.Option("l1", help="Latent cost: l1 (V-JEPA 2-AC's) or l2 between the last predicted latent and "
                              "the goal's; l1-all or l2-all: the mean over every predicted step."),
@@ -50,7 +52,7 @@ def plan(
     from ..planning.options import check_loop
     from ..planning.solvers import get_solver
 
-    opts = SolverOptions(horizon=horizon, samples=samples, iterations=iterations, elites=elites)
+    opts = SolverOptions(horizon=horizon, samples=samples, iterations=iterations, elites=elites, noise_beta=noise_beta)
     get_solver(solver, opts)  # bad solver options: one line, before anything is loaded
     check_loop(episodes, max_steps, execute, horizon, seed)
     if run is not None and baseline:

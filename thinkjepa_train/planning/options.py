@@ -17,6 +17,7 @@ class SolverOptions:
     temperature: float = 0.05  # mppi: the softmax's temperature over costs
     lr: float = 0.1  # gd: Adam's step size
     momentum: float = 0.25  # cem / mppi: share of the old mean (and std) kept at each refit
+    noise_beta: float = 0.0  # the candidates' noise along the horizon: power ~ 1/f^beta (0 white; iCEM's colored noise)
 
 
 # What a planning grid may report, `<metric>@<solver>` (docs/planning.md#a-planning-grid): lower is better?
@@ -39,13 +40,15 @@ class PlanSpec:
     samples: int = 64
     iterations: int = 4
     elites: int = 8
+    noise_beta: float = 0.0
     execute: int = 1
     cost: str = "l1"
     models: str = ""
     vlm_goal: bool = False  # for the rows whose runs read VLM features
 
     def solver_options(self) -> SolverOptions:
-        return SolverOptions(horizon=self.horizon, samples=self.samples, iterations=self.iterations, elites=self.elites)
+        return SolverOptions(horizon=self.horizon, samples=self.samples, iterations=self.iterations, elites=self.elites,
+                             noise_beta=self.noise_beta)
 
 
 def check_loop(episodes: int, max_steps: int, execute: int, horizon: int, seed: int) -> None:

@@ -21,6 +21,8 @@ def get_solver(name: str, opts: SolverOptions) -> Solver:
     for key in ("horizon", "samples", "iterations", "elites"):
         if getattr(opts, key) < 1:
             raise UserError(f"--{key} must be >= 1, got {getattr(opts, key)}")
+    if not 0 <= opts.noise_beta <= 5:
+        raise UserError(f"--noise-beta must be in 0..5 (0: white noise; iCEM uses 2-3), got {opts.noise_beta}")
     if opts.elites > opts.samples:
         raise UserError(f"--elites ({opts.elites}) must be <= --samples ({opts.samples})")
     return SOLVERS[name](opts)

@@ -16,7 +16,7 @@ class CEM(Solver):
         mean, std = self.start(low, high, init)  # [H, A] each
         best, best_cost = mean.clone(), float("inf")
         for _ in range(o.iterations):
-            noise = torch.randn((o.samples, *mean.shape), generator=generator, dtype=mean.dtype)
+            noise = self.noise((o.samples, *mean.shape), generator, mean.dtype)
             cand = torch.clamp(mean + std * noise, low, high)  # [N, H, A]
             cand[0] = torch.clamp(mean, low, high)  # the current mean is always a candidate
             c = cost(cand)  # [N]

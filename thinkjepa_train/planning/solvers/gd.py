@@ -14,8 +14,7 @@ class GradientDescent(Solver):
         o = self.opts
         mean, std = self.start(low, high, init)
         mid, half = (low + high) / 2, (high - low) / 2
-        start = torch.clamp(mean + std * torch.randn((o.samples, *mean.shape), generator=generator, dtype=mean.dtype),
-                            low, high)
+        start = torch.clamp(mean + std * self.noise((o.samples, *mean.shape), generator, mean.dtype), low, high)
         start[0] = torch.clamp(mean, low, high)
         z = torch.atanh(((start - mid) / half).clamp(-0.999, 0.999)).requires_grad_(True)  # [N, H, A]
         opt = torch.optim.Adam([z], lr=o.lr)
