@@ -119,6 +119,11 @@ def test_the_python_planner_acts_within_the_bounds(pusher_run):
     actions = planner.act([obs], [], info["goal_image"])
     env.close()
     assert actions.shape == (2, 2) and np.abs(actions).max() <= 1.0
+    # the cost is computed chunk by chunk (memory bounded by the chunk): a chunk of 3 gives the same costs
+    cand = torch.rand((8, 8, 2), generator=torch.Generator().manual_seed(0)) * 2 - 1
+    whole = planner.world.cost(cand)
+    planner.world.chunk = 3
+    assert torch.allclose(planner.world.cost(cand), whole, atol=1e-6)
     # the VLM and the context see only the observations given: a different history changes the plan's input
     first = planner.world.context["past"].clone()
     planner.act([obs, np.zeros_like(obs)], [actions[0]], info["goal_image"])

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from ..planning.options import SolverOptions
+from ..planning.options import COST, SolverOptions
 from .app import app
 from .run_options import Trackers
 
@@ -32,8 +32,8 @@ def plan(
     noise_beta: float = typer.Option(DEFAULT.noise_beta, help="The candidates' noise along the horizon: 0 white (an "
                                      "independent draw per step), 2-3 smooth (iCEM's colored noise, power ~ 1/f^beta)."),
     execute: int = typer.Option(1, help="Actions executed per plan before replanning."),
-    cost: str = typer.Option("l1", help="Latent cost: l1 (V-JEPA 2-AC's) or l2 between the last predicted latent and "
-                             "the goal's; l1-all or l2-all: the mean over every predicted step."),
+    cost: str = typer.Option(COST, help="Latent cost: l1-all or l2-all, the mean over every predicted step of its "
+                             "distance to the goal's latent (eb_jepa's); l1 (V-JEPA 2-AC's) or l2, the last step's only."),
     models: Optional[str] = typer.Option(None, help="paper | tiny | DIR: the encoders that built the run's store."),
     checkpoint: Optional[str] = typer.Option(None, help="best | last (default: the run's --select)."),
     store: Optional[str] = typer.Option(None, help="The run's store where it is now (default: the path the run recorded)."),

@@ -17,7 +17,7 @@ from thinkjepa_cache.infra.jsonio import atomic_write
 
 from ..models.kinds import uses_vlm
 from ..planning.mpc import EpisodeRecord, Planner, predicted_for, run_episode, summary
-from ..planning.options import BASELINES, PLAN_METRICS, PlanSpec, SolverOptions, check_loop
+from ..planning.options import BASELINES, COST, PLAN_METRICS, PlanSpec, SolverOptions, check_loop
 from ..planning.solvers import get_solver
 from ..planning.worlds import LatentWorld, OracleWorld
 from ..run.trained import Run
@@ -26,7 +26,7 @@ from ..viz.drawing import pca_rgb
 from ..viz.plots import pyplot, save_figure
 
 
-def make_world(env, run=None, baseline: str = "", models: str | None = None, cost: str = "l1", vlm_goal: bool = False):
+def make_world(env, run=None, baseline: str = "", models: str | None = None, cost: str = COST, vlm_goal: bool = False):
     """The world to search with: the run's predictor, the env's simulator (oracle), or none (random)."""
     if baseline and baseline not in BASELINES:
         raise UserError(f"--baseline must be one of {', '.join(BASELINES)}, got {baseline!r}")

@@ -8,10 +8,16 @@ from dataclasses import dataclass, field
 from thinkjepa_cache.infra.errors import UserError
 
 
+# The search's defaults, chosen by measurement (docs/planning.md, "What the planner's own actions need": on
+# the pusher, 24 seeded episodes, the mean cost over every step 18/24 against the last step's 10/24; 32
+# candidates 17/24 at half the search time of 64's 18/24)
+COST = "l1-all"
+
+
 @dataclass
 class SolverOptions:
     horizon: int = 8  # steps of each candidate sequence
-    samples: int = 64  # candidates per iteration
+    samples: int = 32  # candidates per iteration
     iterations: int = 4
     elites: int = 8  # cem: the best kept to refit the distribution
     temperature: float = 0.05  # mppi: the softmax's temperature over costs
@@ -37,12 +43,12 @@ class PlanSpec:
     seed: int = 100  # the first episode's seed: the same episodes for every row and training seed
     max_steps: int = 30
     horizon: int = 8
-    samples: int = 64
+    samples: int = SolverOptions.samples
     iterations: int = 4
     elites: int = 8
     noise_beta: float = 0.0
     execute: int = 1
-    cost: str = "l1"
+    cost: str = COST
     models: str = ""
     vlm_goal: bool = False  # for the rows whose runs read VLM features
 

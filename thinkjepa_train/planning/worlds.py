@@ -19,6 +19,7 @@ from thinkjepa_cache.store import Store
 
 from ..data.samples import SampleDataset, StoreData
 from ..models.kinds import uses_vlm
+from .options import COST
 from ..training.compute import autocast
 
 CHUNK = 256  # candidates per predictor call: memory grows with this, not with --samples
@@ -53,7 +54,7 @@ class LatentWorld:
 
     latent = True
 
-    def __init__(self, run, models: str | None = None, cost: str = "l1", chunk: int = CHUNK, vlm_goal: bool = False):
+    def __init__(self, run, models: str | None = None, cost: str = COST, chunk: int = CHUNK, vlm_goal: bool = False):
         if not (run.data.task.blockwise and run.data.layout.action_dim):  # predicts latents from actions, block by block
             raise UserError(f"{run.path}: a {run.data.task.name} run; planning needs an action-conditioned rollout run "
                             "(fit --task rollout on a store with targets/actions)")
@@ -151,27 +152,26 @@ class LatentWorld:
         return {**{k: v.to(dev) for k, v in b.items()}, "actions": acts.to(dev)}
 
     def predict(self, cand: torch.Tensor) -> torch.Tensor:
-        """The predicted latents [N, H/f, P, D] of candidate sequences [N, H, A]."""
+        """The predicted latents [N, H/f, P, D] of candidate sequences [N, H, A] (at most one chunk's worth)."""
         model = self.run.model
         blocks = cand.shape[1] // (self.tf * self.f)
-        out = []
-        for lo in range(0, cand.shape[0], self.chunk):
-            batch = self._batch(cand[lo:lo + self.chunk])
-            with autocast(self.run.device, self.run.config):
-                out.append(type(model).rollout.__wrapped__(model, batch, blocks)["future_hat"].float())  # grad for gd
-        return torch.cat(out)
+        with autocast(self.run.device, self.run.config):
+            return type(model).rollout.__wrapped__(model, self._batch(cand), blocks)["future_hat"].float()  # grad for gd
 
     def cost(self, cand: torch.Tensor) -> torch.Tensor:
+        """Each candidate's distance to the goal [N], chunk by chunk: only one chunk's latents are ever held."""
         t0 = time.perf_counter()
-        pred = self.predict(cand)  # [N, S, P, D]
-        goal = self.goal.to(pred.device)
-        if self.every_step:  # the mean over the predicted steps of each one's distance to the goal
-            n, s = pred.shape[:2]
-            c = self.cost_fn(pred.reshape(n * s, *pred.shape[2:]), goal).reshape(n, s).mean(1).cpu()
-        else:
-            c = self.cost_fn(pred[:, -1], goal).cpu()
+        goal = self.goal.to(self.run.device)
+        out = []
+        for lo in range(0, cand.shape[0], self.chunk):
+            pred = self.predict(cand[lo:lo + self.chunk])  # [n, S, P, D]
+            if self.every_step:  # the mean over the predicted steps of each one's distance to the goal
+                n, s = pred.shape[:2]
+                out.append(self.cost_fn(pred.reshape(n * s, *pred.shape[2:]), goal).reshape(n, s).mean(1).cpu())
+            else:
+                out.append(self.cost_fn(pred[:, -1], goal).cpu())
         self.timings["predictor"] = self.timings.get("predictor", 0.0) + time.perf_counter() - t0
-        return c
+        return torch.cat(out)
 
     def chose(self, plan: torch.Tensor) -> None:
         """Record the chosen plan's predicted latents [S, P, D] beside this control step's observed one."""

@@ -23,7 +23,7 @@ from thinkjepa_cache.store import is_url
 from ..config.settings import TrainConfig
 from ..data.samples import StoreData, make_loader
 from ..planning.mpc import Planner
-from ..planning.options import SolverOptions
+from ..planning.options import COST, SolverOptions
 from ..planning.solvers import get_solver
 from ..planning.worlds import LatentWorld
 from ..tasks import Task
@@ -175,7 +175,7 @@ class Run:
         """The chosen samples drawn on their own frames into `out` (render.py): mp4 (+ GIF) each, render.json."""
         return render_run(self, split, samples, worst, best, Path(out), root, manifest, width, fps, gif, camera, echo)
 
-    def planner(self, low, high, solver: str = "cem", models: str | None = None, cost: str = "l1", execute: int = 1,
+    def planner(self, low, high, solver: str = "cem", models: str | None = None, cost: str = COST, execute: int = 1,
                 seed: int = 0, task: str = "", vlm_goal: bool = False, **solver_options) -> Planner:
         """A closed-loop planner over this rollout run (docs/planning.md): `act(frames, actions, goal_image)`
         takes the observations so far ([H, W, 3] uint8 each, the last the current one), the actions executed
