@@ -126,7 +126,7 @@ def test_the_cost_over_every_predicted_step_is_the_mean_of_each_steps_distance()
     costs = {}
     for cost in ("l1", "l1-all"):
         world = LatentWorld.__new__(LatentWorld)  # the scoring alone: no run, no encoders
-        world.cost_fn, world.every_step, world.goal, world.timings = abs_l1, cost.endswith("-all"), goal, {}
+        world.cost_fn, world.every_step, world.goal, world.timings, world.chunk = abs_l1, cost.endswith("-all"), goal, {}, 256
         world.predict = lambda cand: torch.stack([early, late])  # [N, S, P, D]
         costs[cost] = world.cost(torch.zeros(2, 3, 2)).tolist()
     assert costs["l1"] == [0.0, 0.0]

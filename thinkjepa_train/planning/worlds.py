@@ -161,10 +161,10 @@ class LatentWorld:
     def cost(self, cand: torch.Tensor) -> torch.Tensor:
         """Each candidate's distance to the goal [N], chunk by chunk: only one chunk's latents are ever held."""
         t0 = time.perf_counter()
-        goal = self.goal.to(self.run.device)
         out = []
         for lo in range(0, cand.shape[0], self.chunk):
             pred = self.predict(cand[lo:lo + self.chunk])  # [n, S, P, D]
+            goal = self.goal.to(pred.device)
             if self.every_step:  # the mean over the predicted steps of each one's distance to the goal
                 n, s = pred.shape[:2]
                 out.append(self.cost_fn(pred.reshape(n * s, *pred.shape[2:]), goal).reshape(n, s).mean(1).cpu())
