@@ -19,8 +19,8 @@ from thinkjepa_cache.store import Store
 
 from ..data.samples import SampleDataset, StoreData
 from ..models.kinds import uses_vlm
-from .options import COST
 from ..training.compute import autocast
+from .options import COST
 
 CHUNK = 256  # candidates per predictor call: memory grows with this, not with --samples
 GOAL_PROMPT = " The last two frames show the goal."  # --vlm-goal: what the VLM is told about them
