@@ -35,21 +35,10 @@ def latent_error(model, batch: dict) -> float:
 
 
 def test_a_predictor_learns_what_its_actions_do_and_other_actions_undo_it():
-    torch.manual_seed(0)
     lay = layout(past_steps=2, future_steps=1, stored_future_steps=2, patches=4, dim=16, action_dim=3)
-    cfg = TrainConfig(**{**SMALL, "dim": 32}, conditioning="none", predict_change=True, lr=3e-3, task="rollout").validate()
-    model = build_model(cfg, lay, "rollout", torch.device("cpu"))
-    opt = make_optimizer(model, cfg)
-    train, test = action_world(256, lay, 0), action_world(64, lay, 1)
-    for step in range(40):
-        rows = torch.arange(step * 32, step * 32 + 32) % 256
-        train_step(model, opt, {k: v[rows] for k, v in train.items()}, cfg, torch.device("cpu"))
-    model.eval()
-    own = latent_error(model, test)
-    persistence = float((test["past"][:, -1:] - test["future"]).norm(dim=-1).mean())
-    permuted = latent_error(model, {**test, "actions": test["actions"].roll(1, 0)})
-    assert own < 0.5 * persistence, (own, persistence)
-    assert permuted > 1.5 * own, (permuted, own)
+    ratio, permuted = learned(lay, False, 1.0, 0.0)  # the actions as drawn
+    assert ratio < 0.5, ratio  # own error below half persistence's
+    assert permuted > 1.5, permuted  # another sample's actions: 1.5x the own error
 
 
 def test_the_rollout_loss_trains_through_the_models_own_blocks():

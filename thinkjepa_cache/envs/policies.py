@@ -49,19 +49,25 @@ def _toward(delta: np.ndarray, space, step: float) -> np.ndarray:
     return a
 
 
-def random_policy(env, seed: int, action_repeat: int = 1) -> Policy:
+def held_uniform(space, seed: int, action_repeat: int) -> Callable[[], np.ndarray]:
+    """A draw uniform over the action space (float64), each held `action_repeat` calls, seeded."""
     rng = np.random.default_rng(seed)
-    space = env.action_space
     held = {"action": None, "left": 0}
 
-    def policy(obs, info):
+    def draw():
         if held["left"] == 0:
-            held["action"] = rng.uniform(space.low, space.high).astype(space.dtype)
+            held["action"] = rng.uniform(space.low, space.high)
             held["left"] = action_repeat
         held["left"] -= 1
         return held["action"]
 
-    return policy
+    return draw
+
+
+def random_policy(env, seed: int, action_repeat: int = 1) -> Policy:
+    space = env.action_space
+    draw = held_uniform(space, seed, action_repeat)
+    return lambda obs, info: draw().astype(space.dtype)
 
 
 def steer(s: dict, goal: np.ndarray, space) -> np.ndarray:
@@ -106,17 +112,12 @@ def near_policy(env, seed: int, action_repeat: int = 1, radius: float = 1.5) -> 
     of the object; beyond it, a full step back toward the object plus a random one, halved: the data
     show what arbitrary actions do next to the object (pushes, glancing touches and misses alike)."""
     push_state(env)
-    rng = np.random.default_rng(seed)
     space = env.action_space
-    held = {"action": None, "left": 0}
+    draw = held_uniform(space, seed, action_repeat)
 
     def policy(obs, info):
         s = push_state(env)
-        if held["left"] == 0:
-            held["action"] = rng.uniform(space.low, space.high)
-            held["left"] = action_repeat
-        held["left"] -= 1
-        a = held["action"]
+        a = draw()
         if np.linalg.norm(s["object"] - s["agent"]) > radius * s["reach"]:
             a = 0.5 * (_toward(s["object"] - s["agent"], space, s["step"]) + a)
         return np.clip(a, space.low, space.high).astype(space.dtype)
