@@ -43,3 +43,33 @@ def test_an_env_without_snapshots_or_a_goal_is_one_line():
     env = GoalImage(gym.make("thinkjepa-test/SnapshotDotEnv-v0"), goal_snapshot=lambda env, info: None)
     with pytest.raises(UserError, match="goal_snapshot"):
         env.reset(seed=0)
+
+
+def test_a_goal_some_data_policy_steps_ahead_is_rendered_reachable_and_its_own_success():
+    """GoalAhead (plan --goal-steps): the goal is the state N random steps ahead of the reset state, the episode
+    starts at the reset state itself, and success is the true distance to that goal below the tolerance."""
+    from thinkjepa_cache.envs.collect import make_env
+    from thinkjepa_cache.envs.goal_image import GoalAhead
+
+    plain = make_env("thinkjepa/Pusher-v0")
+    obs0, info0 = plain.reset(seed=5)
+    ahead = GoalAhead(make_env("thinkjepa/Pusher-v0"), steps=6)
+    obs, info = ahead.reset(seed=5)
+    assert np.array_equal(obs, obs0)  # the episode starts where reset put it
+    assert not np.array_equal(info["goal_image"], info0["goal_image"])  # not the env's own goal
+    u = ahead.unwrapped
+    here = u.get_state()
+    u.set_state(ahead.goal)
+    assert np.array_equal(u.render(), info["goal_image"])  # the goal image is the goal snapshot drawn
+    assert ahead.distance_now() == 0.0
+    u.set_state(here)
+    assert info["distance"] == pytest.approx(u.distance_to(ahead.goal)) and info["is_success"] == (info["distance"] < u.tolerance)
+    u.set_state(ahead.goal)
+    *_, terminated, _, info = ahead.step(np.zeros(2, np.float32))
+    assert info["is_success"] and terminated and info["distance"] < u.tolerance  # its own success, not the env's goal's
+    again = GoalAhead(make_env("thinkjepa/Pusher-v0"), steps=6)
+    assert np.array_equal(again.reset(seed=5)[1]["goal_image"], ahead.reset(seed=5)[1]["goal_image"])  # seeded
+    with pytest.raises(UserError, match="distance_to"):
+        GoalAhead(gym.make("thinkjepa-test/SnapshotDotEnv-v0"), steps=3)
+    with pytest.raises(UserError, match="goal-steps must be >= 1 "):
+        GoalAhead(make_env("thinkjepa/Pusher-v0"), steps=0)

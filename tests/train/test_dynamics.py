@@ -34,9 +34,11 @@ def latent_error(model, batch: dict) -> float:
         return float((model.rollout(batch, 2)["future_hat"] - batch["future"]).norm(dim=-1).mean())
 
 
-def test_a_predictor_learns_what_its_actions_do_and_other_actions_undo_it():
+@pytest.mark.parametrize("form", ["add", "token", "adaln"])
+def test_a_predictor_learns_what_its_actions_do_and_other_actions_undo_it(form):
+    """Each action form (--action-form) learns the actions' effect, and permuted actions undo it."""
     lay = layout(past_steps=2, future_steps=1, stored_future_steps=2, patches=4, dim=16, action_dim=3)
-    ratio, permuted = learned(lay, False, 1.0, 0.0)  # the actions as drawn
+    ratio, permuted = learned(lay, False, 1.0, 0.0, form)  # the actions as drawn
     assert ratio < 0.5, ratio  # own error below half persistence's
     assert permuted > 1.5, permuted  # another sample's actions: 1.5x the own error
 
@@ -68,12 +70,12 @@ def test_the_rollout_loss_trains_through_the_models_own_blocks():
         build_model(TrainConfig(**SMALL, rollout_weight=1.0).validate(), layout(), "contact", torch.device("cpu"))
 
 
-def learned(lay, standardise: bool, scale: float, offset: float) -> tuple[float, float]:
+def learned(lay, standardise: bool, scale: float, offset: float, form: str = "add") -> tuple[float, float]:
     """(error / persistence, permuted / own) after 40 steps on action_world with its actions recorded at
     another scale and offset (as an env's raw actions are, PushT's pixel targets in [0, 512])."""
     torch.manual_seed(0)
     cfg = TrainConfig(**{**SMALL, "dim": 32}, conditioning="none", predict_change=True, lr=3e-3, task="rollout",
-                      standardise_actions=standardise).validate()
+                      standardise_actions=standardise, action_form=form).validate()
     model = build_model(cfg, lay, "rollout", torch.device("cpu"))
     opt = make_optimizer(model, cfg)
     train, test = action_world(256, lay, 0), action_world(64, lay, 1)

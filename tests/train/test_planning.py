@@ -4,6 +4,7 @@ plans through the CLI and the Python API with each solver; what cannot be planne
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import sys
 
@@ -184,6 +185,48 @@ def test_what_cannot_be_planned_is_one_line_before_any_work(pusher_run, tmp_path
     assert code == 2 and "--horizon 6: the run predicts blocks of 4 frames" in err, err
     code, _, err = train("plan", "--baseline", "random", "--vlm-goal", "--out", tmp_path / "v")
     assert code == 2 and "--vlm-goal is an input of a run's VLM; give --run" in err, err
+
+
+def test_toward_a_goal_some_random_steps_ahead_the_oracle_reaches_it(tmp_path):
+    """plan --goal-steps: the goal is where the data policy takes the env (GoalAhead), and the oracle plans
+    toward that goal, not the env's own: it reaches it, and plan.json says which goal it was."""
+    out = tmp_path / "plan"
+    code, _, err = train("plan", "--baseline", "oracle", "--goal-steps", 8, "--goal-policy", "push", "--episodes", 2,
+                         "--seed", 100, "--max-steps", 20, "--horizon", 5, "--samples", 24, "--iterations", 2,
+                         "--elites", 4, "--out", out, "--no-video")
+    assert code == 0, err
+    res = json.loads((out / "plan.json").read_text())
+    assert res["goal"] == {"steps": 8, "policy": "push"}
+    assert all(e["success"] and e["final_distance"] < 0.03 for e in res["episodes"]), res["episodes"]
+    assert all(e["true"][0] > 0.03 for e in res["episodes"])  # the goal was not where the episode began
+    code, _, err = train("plan", "--baseline", "random", "--goal-steps", 4, "--goal-policy", "pushh", "--out", tmp_path / "x")
+    assert code == 2 and "pushh" in err and err.strip().count("\n") == 0, err
+
+
+@pytest.mark.skipif(importlib.util.find_spec("gym_pusht") is None, reason="the test extra installs gym-pusht")
+def test_a_second_env_of_another_kind_collects_builds_fits_and_plans_through_the_cli(tmp_path, tiny_models):
+    """PushT (gym-pusht through envs/pusht.py: 96x96 frames, absolute positions in [0, 512]^2 as actions):
+    collect -> build -> fit -> plan, each from the CLI, the env's own goal and one --goal-steps ahead."""
+    from thinkjepa_cache.cli import main as cache_main
+
+    code, _, err = cli(cache_main, "collect", "--env", "thinkjepa/PushT-v0", "--episodes", 3, "--max-steps", 16,
+                       "--action-repeat", 2, "--out", tmp_path / "data")
+    assert code == 0, err
+    code, out, err = cli(cache_main, "build", "--dataset", small_pipeline(tmp_path, "pusht", {}), "--root", tmp_path / "data",
+                         "--store", tmp_path / "s.zarr", "--no-progress", "--decode-workers", "0")
+    assert code == 0, out + err
+    code, _, err = train("fit", "--store", tmp_path / "s.zarr", "--out", tmp_path / "run", "--epochs", 1, "--dim", 32,
+                         "--depth", 1, "--heads", 2, "--conditioning", "none", "--standardise-actions", "--no-progress")
+    assert code == 0, err
+    for goal in ([], ["--goal-steps", "4"]):
+        out = tmp_path / f"plan{len(goal)}"
+        code, _, err = train("plan", "--run", tmp_path / "run", "--env", "thinkjepa/PushT-v0", "--models", "tiny",
+                             "--episodes", 1, "--max-steps", 2, "--samples", 8, "--iterations", 1, "--elites", 2,
+                             "--out", out, "--no-video", *goal)
+        assert code == 0, err
+        ep = json.loads((out / "plan.json").read_text())["episodes"][0]
+        assert ep["steps"] == 2 and len(ep["true"]) == 3 and np.isfinite(ep["true"]).all()  # the T's pose error, px
+        assert ep["prediction_error"] > 0
 
 
 PLAN_GRID = """

@@ -74,11 +74,15 @@ def open_guidance(m: WorldModel) -> None:
                 torch.nn.init.normal_(prm, std=0.1)
 
 
-def test_causality_prediction_at_step_t_ignores_later_steps():
+@pytest.mark.parametrize("form", ["add", "token", "adaln"])
+def test_causality_prediction_at_step_t_ignores_later_steps(form):
     """The prediction for step t is a function of steps <= t: later actions (the only inputs after the
-    context) change only the predictions from their own step on."""
+    context) change only the predictions from their own step on, whichever way actions enter."""
     torch.manual_seed(0)
-    p = Predictor(in_dim=16, dim=32, depth=2, heads=2, grid=(2, 2), action_dim=3).eval()
+    p = Predictor(in_dim=16, dim=32, depth=2, heads=2, grid=(2, 2), action_dim=3, action_form=form).eval()
+    with torch.no_grad():
+        for prm in p.action_form.parameters():  # adaLN-Zero starts ignoring the actions: give it some weights
+            prm.normal_(0, 0.1)
     past = torch.randn(2, 2, 4, 16)  # 2 context steps, then 4 predicted ones (absolute steps 2-5)
     actions = torch.randn(2, 6, 3)
     with torch.no_grad():

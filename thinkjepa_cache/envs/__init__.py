@@ -1,6 +1,7 @@
 """Gymnasium environments of our own, registered under `thinkjepa/` when this package is imported.
 
 `thinkjepa/Pusher-v0` (envs/pusher.py) is the default of `collect` and `plan`: no download needed.
+`thinkjepa/PushT-v0` (envs/pusht.py) is gym-pusht's PushT, given a goal image from outside (GoalImage).
 Any other Gymnasium environment with image observations works the same way (docs/planning.md).
 """
 
@@ -9,6 +10,9 @@ from __future__ import annotations
 import gymnasium as gym
 
 PUSHER = "thinkjepa/Pusher-v0"
+PUSHT = "thinkjepa/PushT-v0"  # gym-pusht's PushT made plannable (envs/pusht.py; pip install gym-pusht)
 
 if PUSHER not in gym.registry:
     gym.register(id=PUSHER, entry_point="thinkjepa_cache.envs.pusher:PusherEnv", max_episode_steps=40)
+if PUSHT not in gym.registry:
+    gym.register(id=PUSHT, entry_point="thinkjepa_cache.envs.pusht:make_pusht", max_episode_steps=40)

@@ -124,6 +124,13 @@ class PusherEnv(gym.Env):
         s = self.state()
         return float(np.hypot(s[2] - self.goal[0], s[3] - self.goal[1]))
 
+    def distance_to(self, snap: dict) -> float:
+        """The box's distance (m) to where it is in snapshot `snap`: the true distance to a goal given as a
+        snapshot (envs/goal_image.py's GoalAhead)."""
+        s = self.state()
+        (gx, gy, _), _, _, _ = snap["bodies"]["box"]
+        return float(np.hypot(s[2] - gx, s[3] - gy))
+
     # -- Gymnasium API ---------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

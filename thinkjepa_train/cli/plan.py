@@ -39,6 +39,10 @@ def plan(
     store: Optional[str] = typer.Option(None, help="The run's store where it is now (default: the path the run recorded)."),
     device: str = typer.Option("auto", help="auto | cpu | cuda[:N] | mps."),
     no_video: bool = typer.Option(False, "--no-video", help="No mp4 per episode."),
+    goal_steps: int = typer.Option(0, help="0: the env's own goal. N: the state N steps of --goal-policy ahead of "
+                                   "the reset state (DINO-WM's evaluation: a goal within reach); success is "
+                                   "the env's distance_to() it below its tolerance."),
+    goal_policy: str = typer.Option("random", help="--goal-steps' data policy: one of collect's built-in ones."),
     vlm_goal: bool = typer.Option(False, "--vlm-goal", help="The VLM also sees the goal image (as its last two "
                                   "sampled frames); by default it sees only what has been observed."),
     trackers: Trackers = True,
@@ -48,7 +52,7 @@ def plan(
     from thinkjepa_cache.envs.collect import make_env, parse_env_kwargs
     from thinkjepa_cache.infra.errors import UserError
 
-    from ..experiments.planning import check_plan_out, check_plannable, make_world, mirror, plan_episodes
+    from ..experiments.planning import check_plan_out, check_plannable, make_world, mirror, plan_episodes, with_goal
     from ..planning.options import check_loop
     from ..planning.solvers import get_solver
 
@@ -65,6 +69,7 @@ def plan(
     kwargs = parse_env_kwargs(env_kwargs)
     environment = make_env(env, kwargs)
     try:
+        environment = with_goal(environment, goal_steps, goal_policy)
         check_plannable(environment, env, seed)  # Box actions, pixels, a goal image: before the run is loaded
         opened = None
         if run is not None:

@@ -28,7 +28,7 @@ SECTIONS = {  # every TrainConfig field in exactly one section (tests/train/test
     "data": ("store", "task", "sources", "layers", "enc_tokens", "drop_tokens", "traj_frame", "past_steps",
              "future_steps", "latent_view"),
     "model": ("model", "dim", "depth", "heads", "mlp_ratio", "attention", "rope", "rope_positions", "norm_eps",
-              "drop_path", "dropout", "init", "predict_change", "standardise_actions"),
+              "drop_path", "dropout", "init", "predict_change", "standardise_actions", "action_form"),
     "guidance": ("conditioning", "cond_hidden", "guidance_init", "adapters", "signature", "layer_map", "shared_gate",
                  "guidance_batch_mean"),
     "head": ("contact_head", "head", "head_input", "head_detach"),
@@ -92,6 +92,9 @@ class TrainConfig:
     standardise_actions: bool = opt(False, "Standardise the actions with the train split's per-dimension mean and std "
                                            "before the predictor embeds them (DINO-WM's); the statistics are kept in "
                                            "the checkpoint, so a planner's candidates are standardised alike.")
+    action_form: str = opt("add", "How a step's action enters the predictor (models/actions.py): add (to each of its "
+                                  "tokens) | token (one action token per step, V-JEPA 2-AC's) | adaln (per-step "
+                                  "adaLN-Zero modulation of every block, DiT's).")
     cond_hidden: int = opt(0, "Hidden width of the per-block FiLM/adaLN MLP (0 = auto: 512 at dim 384, else 2 dim).")
     guidance_init: str = opt("zero", "zero (zero-initialised output layers) | tanh-gate (the release's tanh(g), g = 0).")
     adapters: str = opt("shared", "VLM projections: shared (one for both streams) | separate (one per stream, the release's).")
@@ -152,6 +155,9 @@ class TrainConfig:
         need(self.traj_frame in ("camera", "world"), f"--traj-frame must be camera or world, got {self.traj_frame!r}")
         need(self.attention in ("causal", "full", "causal-mask"),
              f"--attention must be causal, full or causal-mask, got {self.attention!r}")
+        from ..models.actions import ACTION_FORMS
+
+        need(self.action_form in ACTION_FORMS, f"--action-form must be one of {', '.join(ACTION_FORMS)}, got {self.action_form!r}")
         for name, allowed in (("rope", ("axial", "vjepa2")), ("rope_positions", ("grid", "flat-v1", "flat-v2")),
                               ("latent_view", ("tubelet", "frames")), ("init", ("torch", "release")),
                               ("adapters", ("shared", "separate")), ("signature", ("streams", "four")),

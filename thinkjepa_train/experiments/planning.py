@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from thinkjepa_cache.envs.collect import box_actions, first_reset, image_of, make_env, parse_env_kwargs
+from thinkjepa_cache.envs.goal_image import GoalAhead
 from thinkjepa_cache.formats.video import write_mp4
 from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.infra.jsonio import atomic_write
@@ -37,6 +38,18 @@ def make_world(env, run=None, baseline: str = "", models: str | None = None, cos
     if run is None:
         raise UserError("plan needs --run RUN (a trained rollout run) or --baseline oracle|random")
     return LatentWorld(run, models=models, cost=cost, vlm_goal=vlm_goal)
+
+
+def with_goal(env, goal_steps: int = 0, goal_policy: str = "random"):
+    """`env` planned toward its own goal (goal_steps 0) or toward where `goal_steps` steps of a data policy
+    take it (GoalAhead): a refused env is closed before the one line."""
+    if not goal_steps:
+        return env
+    try:
+        return GoalAhead(env, goal_steps, goal_policy)
+    except UserError:
+        env.close()
+        raise
 
 
 def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: int, seed: int, max_steps: int,
@@ -67,8 +80,9 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
             drawn = episode_frames(frames, getattr(world, "trace", []), execute, world)
             out.mkdir(parents=True, exist_ok=True)
             write_mp4(out / f"episode-{k:03d}.mp4", drawn, int(env.metadata.get("render_fps") or 10))
+    ahead = {"steps": env.steps, "policy": env.policy} if isinstance(env, GoalAhead) else None  # None: the env's own
     result = {"solver": solver_name if world is not None else None, "options": asdict(opts), "execute": execute,
-              "max_steps": max_steps, "seed": seed, "summary": summary(records),
+              "max_steps": max_steps, "seed": seed, "goal": ahead, "summary": summary(records),
               "episodes": [r.to_dict() for r in records]}
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -133,7 +147,7 @@ def plan_cell(spec: PlanSpec, run_dir: Path, device: str) -> dict[str, float]:
     metrics: dict[str, float] = {}
     for solver in spec.solvers:
         baseline = solver if solver in BASELINES else ""
-        env = make_env(spec.env, parse_env_kwargs(spec.env_kwargs))
+        env = with_goal(make_env(spec.env, parse_env_kwargs(spec.env_kwargs)), spec.goal_steps, spec.goal_policy)
         try:
             world = make_world(env, None if baseline else run, baseline, spec.models or None, spec.cost,
                                spec.vlm_goal and not baseline and uses_vlm(run.config))
@@ -190,7 +204,7 @@ def check_plan_env(spec: PlanSpec, where: str) -> None:
     """A grid's [plan] env made once, before any cell: it builds with its kwargs, acts in a Box, gives pixels
     and a goal image at reset (each one line naming the grid)."""
     try:
-        env = make_env(spec.env, parse_env_kwargs(spec.env_kwargs))
+        env = with_goal(make_env(spec.env, parse_env_kwargs(spec.env_kwargs)), spec.goal_steps, spec.goal_policy)
         try:
             check_plannable(env, spec.env, spec.seed)
         finally:

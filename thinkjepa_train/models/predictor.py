@@ -20,6 +20,8 @@ from torch import nn
 
 from thinkjepa_cache.infra.errors import UserError
 
+from .actions import action_form as make_action_form
+
 from .guidance import zero_linear
 
 
@@ -279,7 +281,7 @@ class Block(nn.Module):
             x = x + delta
         h = self.norm1(x)
         if ada is not None:
-            sh1, sc1, g1, sh2, sc2, g2 = (a[:, None] for a in ada)  # [B, 1, D] each
+            sh1, sc1, g1, sh2, sc2, g2 = (a if a.dim() == 3 else a[:, None] for a in ada)  # [B, 1 or N, D] each
             mod1 = h * (1 + sc1) + sh1
             if stats is not None:
                 stats.update(scale=(sc1.abs().mean() + sc2.abs().mean()) / 2, shift=(sh1.abs().mean() + sh2.abs().mean()) / 2,
@@ -330,7 +332,8 @@ class Predictor(nn.Module):
     def __init__(self, in_dim: int, dim: int, depth: int, heads: int, grid: tuple[int, int], mlp_ratio: float = 4.0,
                  dropout: float = 0.0, xattn: bool = False, action_dim: int = 0, xattn_zero: bool = False,
                  attention: str = "causal", rope: str = "axial", rope_positions: str = "grid", norm_eps: float = 1e-5,
-                 drop_path: float = 0.0, init: str = "torch", standardise_actions: bool = False):
+                 drop_path: float = 0.0, init: str = "torch", standardise_actions: bool = False,
+                 action_form: str = "add"):
         super().__init__()
         if dim % heads or (dim // heads) % 2:
             raise UserError(f"--dim {dim} must split into --heads {heads} heads of even width (e.g. --dim {heads * 16})")
@@ -342,6 +345,7 @@ class Predictor(nn.Module):
         if init != "release":
             nn.init.trunc_normal_(self.mask_token, std=0.02)
         self.action_proj = nn.Linear(action_dim, dim) if action_dim else None
+        self.action_form = make_action_form(action_form, dim, depth) if action_dim else None  # models/actions.py
         if action_dim and standardise_actions:  # set from the train split by fit (set_action_stats), saved with the weights
             self.register_buffer("action_mean", torch.zeros(action_dim))
             self.register_buffer("action_std", torch.ones(action_dim))
@@ -371,6 +375,19 @@ class Predictor(nn.Module):
                 blk.attn.proj.weight.div_((2.0 * (i + 1)) ** 0.5)
                 blk.mlp[3].weight.div_((2.0 * (i + 1)) ** 0.5)
 
+    def rotary(self, steps: int, p: int, extra: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """cos/sin for the tokens in order; with `extra` action tokens first in each step, those at (t, 0, 0)."""
+        hd = self.dim // self.heads
+        cos, sin = rope_tables(steps, self.grid, hd, self.rope, self.rope_positions)  # [steps*P, hd]
+        if not extra:
+            return cos, sin
+        acos, asin = rope_tables(steps, (1, 1), hd, self.rope, "grid")  # [steps, hd]: (t, 0, 0)
+
+        def interleave(act, patch):
+            return torch.cat([act[:, None].expand(steps, extra, hd), patch.reshape(steps, p, hd)], 1).reshape(-1, hd)
+
+        return interleave(acos, cos), interleave(asin, sin)
+
     @torch.no_grad()
     def set_action_stats(self, actions: torch.Tensor) -> None:
         """The standardisation's statistics from actions [N, action_dim] (the train split's); a dimension
@@ -392,16 +409,24 @@ class Predictor(nn.Module):
             if hasattr(self, "action_mean"):
                 actions = (actions - self.action_mean) / self.action_std
             a = self.action_proj(actions)  # [B, steps, dim]
-            x = x + a.repeat_interleave(p, dim=1)  # [B, steps*P, dim]
-        cos, sin = rope_tables(steps, self.grid, self.dim // self.heads, self.rope, self.rope_positions)
+            x = self.action_form.inject(x, a, p)  # [B, steps*(P + extra), dim]
+        form = self.action_form if self.action_proj is not None else None
+        per_step = p + (form.extra_tokens if form is not None else 0)  # tokens a step
+        cos, sin = self.rotary(steps, p, per_step - p)
         cos, sin = cos.to(x.device, x.dtype), sin.to(x.device, x.dtype)
-        pattern = p if self.attention == "causal" else frame_causal_mask(steps, p, x.device) \
+        pattern = per_step if self.attention == "causal" else frame_causal_mask(steps, per_step, x.device) \
             if self.attention == "causal-mask" else None  # the dense mask only for the reference form
         for i, blk in enumerate(self.blocks):
             g = guidance.for_block(i) if guidance is not None else {}
+            m = form.modulation(i, a, p) if form is not None else None
+            if m is not None:  # the actions' per-token modulation beside the guidance's per-sample one
+                g = {**g, "ada": tuple(mi + (gi[:, None] if gi.dim() == 2 else gi) for mi, gi in zip(m, g["ada"]))
+                     if "ada" in g else m}
             stats = {} if self.probe is not None and g else None
             x = blk(x, cos, sin, pattern, stats=stats, **g)
             if stats:
                 self.probe.add(i, stats)
+        if form is not None:
+            x = form.strip(x, steps, p)  # [B, steps*P, dim]
         out = self.out_proj(self.norm(x)).reshape(b, steps, p, -1)  # [B, steps, P, D]
         return out[:, tp:]  # [B, tf, P, D]

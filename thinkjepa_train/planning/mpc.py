@@ -99,7 +99,11 @@ def run_episode(env, planner: Planner | None, seed: int, max_steps: int, rng: np
     latent, true = [], []
     env_time, steps, controls, success, ended = 0.0, 0, 0, False, False
     in_latent = planner is not None and world.latent  # the oracle's distance is the true one: not recorded as latent
-    distance = getattr(env.unwrapped, "goal_distance_now", lambda: float("nan"))
+    own = getattr(env.unwrapped, "goal_distance_now", lambda: float("nan"))
+
+    def distance() -> float:  # the env's info["distance"] (a wrapper's goal: GoalAhead), else its goal_distance_now()
+        return float(info["distance"]) if "distance" in info else own()
+
     while not ended:
         if planner is not None:
             chunk = planner.act(frames, actions, goal_image)

@@ -51,6 +51,8 @@ class PlanSpec:
     cost: str = COST
     models: str = ""
     vlm_goal: bool = False  # for the rows whose runs read VLM features
+    goal_steps: int = 0  # 0: the env's own goal; N: N steps of goal_policy ahead (plan --goal-steps)
+    goal_policy: str = "random"
 
     def solver_options(self) -> SolverOptions:
         return SolverOptions(horizon=self.horizon, samples=self.samples, iterations=self.iterations, elites=self.elites,

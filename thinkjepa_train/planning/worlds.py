@@ -198,6 +198,10 @@ class OracleWorld:
             if not hasattr(u, need):
                 raise UserError(f"--model oracle needs an env with {need}() (our thinkjepa/Pusher-v0 has it)")
         self.env, self.timings, self.trace = u, {}, []
+        try:  # a goal of a wrapper's (GoalAhead: --goal-steps) is measured by the wrapper, not the env's own goal
+            self.goal_distance = env.get_wrapper_attr("distance_now")
+        except AttributeError:
+            self.goal_distance = u.goal_distance_now
 
     def begin(self) -> None:
         self.timings = {}
@@ -222,10 +226,10 @@ class OracleWorld:
             for a in seq:
                 self.env.advance(a)
             s = self.env.state()
-            out.append(self.env.goal_distance_now() + 0.1 * float(np.hypot(*(s[:2] - s[2:4]))))
+            out.append(self.goal_distance() + 0.1 * float(np.hypot(*(s[:2] - s[2:4]))))
         self.env.set_state(self.snapshot)
         self.timings["predictor"] = self.timings.get("predictor", 0.0) + time.perf_counter() - t0
         return torch.tensor(out)
 
     def distance(self) -> float:
-        return self.env.goal_distance_now()
+        return self.goal_distance()

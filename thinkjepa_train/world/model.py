@@ -76,6 +76,9 @@ class WorldModel(nn.Module):
         if cfg.standardise_actions and not layout.action_dim:
             raise UserError("--standardise-actions: this store holds no actions (targets/actions); it is for an "
                             "action-conditioned rollout run")
+        if cfg.action_form != "add" and not layout.action_dim:
+            raise UserError(f"--action-form {cfg.action_form}: this store holds no actions (targets/actions); it is for an "
+                            "action-conditioned rollout run")
         if cfg.rollout_weight and not task.blockwise:
             raise UserError(f"--rollout-weight trains on a recursive rollout of blocks: the rollout task's, not {task.name}'s")
         self.cfg, self.task, self.data_layout, self.kind = cfg, task, layout, model_kind(cfg)
@@ -90,7 +93,8 @@ class WorldModel(nn.Module):
                                        cfg.dropout, xattn=form is not None and form.cross_attention, action_dim=layout.action_dim,
                                        xattn_zero=cfg.guidance_init == "zero", attention=cfg.attention, rope=cfg.rope,
                                        rope_positions=cfg.rope_positions, norm_eps=cfg.norm_eps, drop_path=cfg.drop_path,
-                                       init=cfg.init, standardise_actions=cfg.standardise_actions)
+                                       init=cfg.init, standardise_actions=cfg.standardise_actions,
+                                       action_form=cfg.action_form)
             if cfg.predict_change:  # the change starts at zero: the untrained model is persistence
                 nn.init.zeros_(self.predictor.out_proj.weight)
                 nn.init.zeros_(self.predictor.out_proj.bias)
