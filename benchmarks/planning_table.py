@@ -1,10 +1,12 @@
 """The planning table (docs/planning.md): learned runs, random actions and the oracle on the same seeded
 episodes, through `thinkjepa-train plan` as a user runs it, one row each: success, final true distance,
-steps, the closed-loop prediction error beside persistence's, latent-vs-true r, and seconds per control
+steps, the distance the episodes started at (where a planner that moved nothing ends), the closed-loop
+prediction error beside persistence's, latent-vs-true r, and seconds per control
 step split into encode, search and env.
 
-usage: python benchmarks/planning_table.py --run NAME=RUN [--run NAME=RUN ...] [--vlm-goal NAME]
-           [--episodes 24] [--seed 100] [--max-steps 30] [--oracle "PLAN OPTIONS"] [--out DIR] [-- PLAN OPTIONS...]
+usage: python benchmarks/planning_table.py --run NAME=RUN [--run NAME=RUN ...] [--vlm-goal NAME] [--env ID]
+           [--episodes 24] [--seed 100] [--max-steps 30] [--goal-steps N [--goal-policy P]]
+           [--oracle "PLAN OPTIONS" | --no-oracle] [--out DIR] [-- PLAN OPTIONS...]
 Each RUN is a rollout run trained on a LeRobot store of the env; `--vlm-goal NAME` adds a row for that run
 planned with --vlm-goal. Options after `--` go to every learned row's `plan` (--samples, --horizon, ...).
 plan.json of each row is kept under --out (default: a temporary folder).
@@ -44,7 +46,9 @@ def row_line(name: str, res: dict) -> str:
     closed = "" if pred is None else f"{pred:.4f} / {still:.4f} ({pred / still:.2f}x)"
     r = "" if s["latent_true_r"] is None else f"{s['latent_true_r']:+.2f}"
     step = " / ".join(f"{sec[k]:.3f}" for k in ("encode", "search", "env"))
-    return f"| {name} | {wins}/{len(eps)} | {pm('final_distance')} | {pm('steps', '{:.1f}')} | {closed} | {r} | {step} |"
+    start = [e["true"][0] for e in eps]  # where the episodes began: a planner that moved nothing ends there
+    return (f"| {name} | {wins}/{len(eps)} | {sum(start) / len(start):.3f} | {pm('final_distance')} | {pm('steps', '{:.1f}')} "
+            f"| {closed} | {r} | {step} |")
 
 
 def main() -> None:
@@ -61,22 +65,29 @@ def main() -> None:
     ap.add_argument("--models", default="tiny")
     ap.add_argument("--oracle", default="--samples 48 --horizon 6 --iterations 3",
                     help="the oracle row's plan options (it steps the simulator for every candidate)")
+    ap.add_argument("--no-oracle", action="store_true", help="no oracle row (an env without our pusher's simulator API)")
+    ap.add_argument("--goal-steps", type=int, default=0, help="every row's plan --goal-steps (0: the env's own goal)")
+    ap.add_argument("--goal-policy", default="random")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     runs = dict(item.split("=", 1) for item in args.run)
     if any(name not in runs for name in args.vlm_goal):
         ap.error(f"--vlm-goal names a row that no --run gives: {args.vlm_goal}")
-    common = ["--env", args.env, "--episodes", str(args.episodes), "--seed", str(args.seed), "--max-steps", str(args.max_steps)]
+    common = ["--env", args.env, "--episodes", str(args.episodes), "--seed", str(args.seed), "--max-steps", str(args.max_steps),
+              "--goal-steps", str(args.goal_steps), "--goal-policy", args.goal_policy]
     rows = [(name, ["--run", path, "--models", args.models, *extra]) for name, path in runs.items()]
     rows += [(f"{name} --vlm-goal", ["--run", runs[name], "--models", args.models, "--vlm-goal", *extra]) for name in args.vlm_goal]
-    rows += [("random", ["--baseline", "random"]), ("oracle", ["--baseline", "oracle", *args.oracle.split()])]
+    rows += [("random", ["--baseline", "random"])]
+    if not args.no_oracle:
+        rows += [("oracle", ["--baseline", "oracle", *args.oracle.split()])]
     with tempfile.TemporaryDirectory(prefix="thinkjepa-plan-table-") as tmp:
         out = args.out or Path(tmp)
-        print(f"{args.env}, episodes seeded {args.seed}..{args.seed + args.episodes - 1}, at most {args.max_steps} steps; "
+        goal = f"goal {args.goal_steps} {args.goal_policy} steps ahead" if args.goal_steps else "the env's own goal"
+        print(f"{args.env}, {goal}, episodes seeded {args.seed}..{args.seed + args.episodes - 1}, at most {args.max_steps} steps; "
               f"learned rows' extra plan options: {' '.join(extra) or '(plan defaults)'}")
-        print("| planner | success | final distance | steps | prediction error / persistence (closed loop) | "
+        print("| planner | success | start distance | final distance | steps | prediction error / persistence (closed loop) | "
               "latent-true r | s per control step: encode / search / env |")
-        print("|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|")
         for name, row in rows:
             res = plan_row(out / name.replace(" ", "").replace("-", "_"), common + row)
             print(row_line(name, res), flush=True)
