@@ -47,9 +47,9 @@ def videos_pipeline(header: StoreHeader):
                                          simulate_if_missing=False))
 
 
-def recorded_models(header: StoreHeader, models: str | None, device: str):
+def recorded_models(header: StoreHeader, models: str | None, device: str, command: str = "--videos"):
     """The frozen encoders that built `header`'s store, loaded once (models paper | tiny | DIR); other
-    weights than the recorded ones are one line."""
+    weights than the recorded ones are one line, starting with `command` (what asked for them)."""
     import torch
 
     from .builder import Models, pick_dtype  # lazy: brings av, torch
@@ -65,7 +65,7 @@ def recorded_models(header: StoreHeader, models: str | None, device: str):
     now = loaded.identity()
     for role in ("vjepa", "vlm"):
         if now[role] != recorded.get(role):
-            raise UserError(f"--videos: the run's store was built with {role} {recorded.get(role)}, --models gives "
+            raise UserError(f"{command}: the run's store was built with {role} {recorded.get(role)}, --models gives "
                             f"{now[role]}; pass the models that built it (--models paper, tiny or DIR)")
     return loaded
 

@@ -26,6 +26,7 @@ import gymnasium as gym
 
 from ..infra.errors import UserError
 from .collect import image_of
+from .policies import POLICIES, builtin_policy, is_builtin
 
 
 def _name(env) -> str:
@@ -122,16 +123,12 @@ class GoalAhead(GoalImage):
         self.tolerance = float(tolerance)
         if not self.tolerance > 0:
             raise UserError(f"--goal-steps: {_name(env)} has no tolerance attribute; give GoalAhead(tolerance=...)")
-        from .policies import POLICIES, builtin_policy, is_builtin
-
         if not is_builtin(policy):
             raise UserError(f"--goal-policy {policy!r}: give one of {', '.join(POLICIES)} or mix:NAME=WEIGHT,...")
         builtin_policy(policy, env, 0, action_repeat)  # a policy the env cannot run (push_state): refused here
         self.steps, self.policy, self.action_repeat = steps, policy, action_repeat
 
     def goal_of(self, info: dict, seed: int | None):
-        from .policies import builtin_policy
-
         here = self.get_state()
         act = builtin_policy(self.policy, self.env, 10_000 + (seed or 0), self.action_repeat)  # not the episode's draws
         u, obs = self.env.unwrapped, None

@@ -155,7 +155,7 @@ class TrainConfig:
         need(self.traj_frame in ("camera", "world"), f"--traj-frame must be camera or world, got {self.traj_frame!r}")
         need(self.attention in ("causal", "full", "causal-mask"),
              f"--attention must be causal, full or causal-mask, got {self.attention!r}")
-        from ..models.actions import ACTION_FORMS
+        from ..models.actions import ACTION_FORMS  # lazy: brings torch, which reading a config does not need
 
         need(self.action_form in ACTION_FORMS, f"--action-form must be one of {', '.join(ACTION_FORMS)}, got {self.action_form!r}")
         for name, allowed in (("rope", ("axial", "vjepa2")), ("rope_positions", ("grid", "flat-v1", "flat-v2")),

@@ -115,7 +115,7 @@ class LatentWorld:
     def observe(self, frames: list[np.ndarray], actions: list[np.ndarray], goal_image: np.ndarray) -> None:
         """frames: every observation so far (the last is the current one); actions: those executed so far."""
         if self.models is None:  # loaded once, outside the encode timing
-            self.models = recorded_models(self.run.data.header, self.model_choice, str(self.run.device))
+            self.models = recorded_models(self.run.data.header, self.model_choice, str(self.run.device), "plan")
         t0 = time.perf_counter()
         need = self.pipe.sampling.past_frames
         seen = list(frames[-need:])
