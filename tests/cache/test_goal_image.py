@@ -55,6 +55,7 @@ def test_a_goal_some_data_policy_steps_ahead_is_rendered_reachable_and_its_own_s
     obs0, info0 = plain.reset(seed=5)
     ahead = GoalAhead(make_env("thinkjepa/Pusher-v0"), steps=6)
     obs, info = ahead.reset(seed=5)
+    assert info["distance"] >= ahead.tolerance and not info["is_success"]  # never a goal the episode starts in
     assert np.array_equal(obs, obs0)  # the episode starts where reset put it
     assert not np.array_equal(info["goal_image"], info0["goal_image"])  # not the env's own goal
     u = ahead.unwrapped

@@ -102,10 +102,14 @@ class GoalImage(gym.Wrapper):
         return {**info, "distance": self.distance_now()} if self._distance is not None else info
 
 
+DRAWS = 10  # GoalAhead: tries at a goal the episode does not start in
+
+
 class GoalAhead(GoalImage):
     """The goal is where `steps` steps of a data policy (collect's built-in `policy`, seeded by the reset's
     seed) take the env from its reset state; the episode then starts from the reset state itself.
-    Success: the true distance to that goal below `tolerance` (default: the env's own `tolerance`)."""
+    Success: the true distance to that goal below `tolerance` (default: the env's own `tolerance`); a goal
+    within it of the start is drawn again (an episode that starts at its goal measures nothing)."""
 
     def __init__(self, env: gym.Env, steps: int, policy: str = "random", action_repeat: int = 1,
                  tolerance: float | None = None, **snapshot):
@@ -129,15 +133,27 @@ class GoalAhead(GoalImage):
         self.steps, self.policy, self.action_repeat = steps, policy, action_repeat
 
     def goal_of(self, info: dict, seed: int | None):
+        """The policy's state after `steps` steps; a goal already reached at the start (the policy moved
+        nothing that the distance measures) is drawn again, with the next seed, up to DRAWS times (then
+        the farthest of them)."""
         here = self.get_state()
-        act = builtin_policy(self.policy, self.env, 10_000 + (seed or 0), self.action_repeat)  # not the episode's draws
-        u, obs = self.env.unwrapped, None
+        u = self.env.unwrapped
         try:
-            for _ in range(self.steps):
-                obs, _, terminated, truncated, info = u.step(act(obs, info))
-                if terminated or truncated:
-                    break
-            return self.get_state()
+            for draw in range(DRAWS):
+                act = builtin_policy(self.policy, self.env, 10_000 + 1_000 * draw + (seed or 0), self.action_repeat)
+                obs, step_info = None, info  # the policy's draws are not the episode's own
+                for _ in range(self.steps):
+                    obs, _, terminated, truncated, step_info = u.step(act(obs, step_info))
+                    if terminated or truncated:
+                        break
+                goal = self.get_state()
+                self.set_state(here)
+                far = self.distance_to(goal)
+                if far >= self.tolerance:
+                    return goal
+                best = goal if draw == 0 or far > best_far else best
+                best_far = far if best is goal else best_far
+            return best  # none as far as the tolerance: the farthest
         finally:
             self.set_state(here)
 
