@@ -138,6 +138,7 @@ class GoalAhead(GoalImage):
         the farthest of them)."""
         here = self.get_state()
         u = self.env.unwrapped
+        drawn = []  # (distance from the start, goal)
         try:
             for draw in range(DRAWS):
                 act = builtin_policy(self.policy, self.env, 10_000 + 1_000 * draw + (seed or 0), self.action_repeat)
@@ -148,12 +149,10 @@ class GoalAhead(GoalImage):
                         break
                 goal = self.get_state()
                 self.set_state(here)
-                far = self.distance_to(goal)
-                if far >= self.tolerance:
-                    return goal
-                best = goal if draw == 0 or far > best_far else best
-                best_far = far if best is goal else best_far
-            return best  # none as far as the tolerance: the farthest
+                drawn.append((self.distance_to(goal), goal))
+                if drawn[-1][0] >= self.tolerance:
+                    break
+            return max(drawn, key=lambda d: d[0])[1]  # the first far enough, else the farthest
         finally:
             self.set_state(here)
 
