@@ -109,3 +109,29 @@ def test_standardised_actions_learn_where_raw_scaled_ones_do_not():
     assert torch.equal(state["predictor.action_std"][2], torch.tensor(1.0))  # a constant dimension: std 1, not 0
     with pytest.raises(Exception, match="--standardise-actions"):  # no actions to standardise
         build_model(TrainConfig(**SMALL, standardise_actions=True).validate(), layout(), "contact", torch.device("cpu"))
+
+
+@pytest.mark.parametrize("form", ["token", "adaln"])
+@pytest.mark.parametrize("conditioning", ["film", "adaln"])
+def test_each_action_form_composes_with_the_guidance_and_keeps_the_shapes(form, conditioning):
+    """An action form beside a guidance form (adaLN's per-token action modulation added to adaLN guidance's
+    per-sample one): predictions of the data's shape, and they depend on the VLM features and the actions."""
+    from trainutil import batch_for
+
+    torch.manual_seed(0)
+    lay = layout(action_dim=3)
+    cfg = TrainConfig(**SMALL, conditioning=conditioning, task="rollout", action_form=form).validate()
+    model = build_model(cfg, lay, "rollout", torch.device("cpu")).eval()
+    with torch.no_grad():
+        for prm in model.parameters():  # zero-initialised modulations and gates would hide a dependence
+            if not prm.abs().sum():
+                prm.normal_(0, 0.1)
+        batch = batch_for(lay)
+        out = model(batch)["future_hat"]
+        assert out.shape == batch["future"][:, :lay.future_steps].shape
+        other = {k: (v.roll(1, 0) if k.startswith(("enc", "ar")) else v) for k, v in batch.items()}
+        assert not torch.allclose(model(other)["future_hat"], out)  # the guidance reaches the predictions
+        moved = {**batch, "actions": batch["actions"].roll(1, 0)}
+        assert not torch.allclose(model(moved)["future_hat"], out)  # so do the actions
+    with pytest.raises(Exception, match="--action-form"):
+        build_model(TrainConfig(**SMALL, action_form=form).validate(), layout(), "contact", torch.device("cpu"))

@@ -418,11 +418,11 @@ class Predictor(nn.Module):
             if self.attention == "causal-mask" else None  # the dense mask only for the reference form
         for i, blk in enumerate(self.blocks):
             g = guidance.for_block(i) if guidance is not None else {}
+            stats = {} if self.probe is not None and g else None  # the guidance's statistics, not the actions'
             m = form.modulation(i, a, p) if form is not None else None
             if m is not None:  # the actions' per-token modulation beside the guidance's per-sample one
                 g = {**g, "ada": tuple(mi + (gi[:, None] if gi.dim() == 2 else gi) for mi, gi in zip(m, g["ada"]))
                      if "ada" in g else m}
-            stats = {} if self.probe is not None and g else None
             x = blk(x, cos, sin, pattern, stats=stats, **g)
             if stats:
                 self.probe.add(i, stats)
