@@ -410,9 +410,10 @@ class Predictor(nn.Module):
                 actions = (actions - self.action_mean) / self.action_std
             a = self.action_proj(actions)  # [B, steps, dim]
             x = self.action_form.inject(x, a, p)  # [B, steps*(P + extra), dim]
-        form = self.action_form if self.action_proj is not None else None
-        per_step = p + (form.extra_tokens if form is not None else 0)  # tokens a step
-        cos, sin = self.rotary(steps, p, per_step - p)
+        form = self.action_form  # None exactly when the predictor takes no actions
+        extra = form.extra_tokens if form is not None else 0
+        per_step = p + extra  # tokens a step
+        cos, sin = self.rotary(steps, p, extra)
         cos, sin = cos.to(x.device, x.dtype), sin.to(x.device, x.dtype)
         pattern = per_step if self.attention == "causal" else frame_causal_mask(steps, per_step, x.device) \
             if self.attention == "causal-mask" else None  # the dense mask only for the reference form
