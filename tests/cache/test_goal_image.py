@@ -62,7 +62,9 @@ def test_a_goal_some_data_policy_steps_ahead_is_rendered_reachable_and_its_own_s
     here = u.get_state()
     u.set_state(ahead.goal)
     assert np.array_equal(u.render(), info["goal_image"])  # the goal image is the goal snapshot drawn
-    assert ahead.distance_now() == 0.0
+    # a micrometre: pybullet restores a pose through the body's inertial frame, exact only to float round-off
+    # (1.9e-9 m on pybullet 3.2.6 with numpy 1.26, the lowest versions CI runs)
+    assert ahead.distance_now() == pytest.approx(0.0, abs=1e-6)
     u.set_state(here)
     assert info["distance"] == pytest.approx(u.distance_to(ahead.goal)) and info["is_success"] == (info["distance"] < u.tolerance)
     u.set_state(ahead.goal)
