@@ -87,3 +87,29 @@ def test_mistakes_are_one_line():
     other = gym.make("CartPole-v1")
     with pytest.raises(UserError, match="push_state"):
         builtin_policy("push", other, 0)
+
+
+def test_a_wrappers_push_state_and_position_actions():
+    """push_state() may come from a wrapper; `actions: position` turns a move into the agent's position plus
+    that many steps (clipped to the space); an unknown kind is one line."""
+    import gymnasium as gym
+
+    from thinkjepa_cache.envs.policies import as_action, push_state
+
+    class Declared(gym.Wrapper):
+        kind = "position"
+
+        def push_state(self):
+            return {"agent": (0.5, 0.5), "object": (0.8, 0.5), "goal": (0.0, 0.0), "reach": 0.1, "step": 0.2,
+                    "actions": self.kind}
+
+    space = gym.spaces.Box(0.0, 1.0, (2,))
+    wrapped = Declared(gym.make("CartPole-v1"))
+    s = push_state(wrapped)
+    assert s["actions"] == "position" and s["agent"].dtype == np.float64
+    assert np.allclose(as_action(s, np.array([1.0, -0.5]), space), [0.7, 0.4])
+    assert np.allclose(as_action(s, np.array([4.0, 0.0]), space), [1.0, 0.5])  # clipped to the space
+    assert np.allclose(as_action(s | {"actions": "velocity"}, np.array([0.3, -0.2]), space), [0.3, 0.0])
+    Declared.kind = "teleport"
+    with pytest.raises(UserError, match="'teleport'"):
+        push_state(wrapped)

@@ -40,3 +40,28 @@ def test_pusht_snapshots_replay_and_its_goal_is_the_envs_success():
     assert np.array_equal(env.unwrapped.get_obs(), info["goal_image"])
     put(snap)
     assert env.get_wrapper_attr("distance_now")() > 10  # board pixels
+
+
+def test_the_builtin_policies_drive_pusht_by_target_positions():
+    """push_state() with position actions (envs/pusht.py): the built-in policies' moves become targets near
+    the agent, inside the board; random pushes move the T further than uniform random targets, and `near`
+    keeps the agent closer to it."""
+    from thinkjepa_cache.envs.collect import record_episode
+    from thinkjepa_cache.envs.policies import builtin_policy
+
+    env = make_env("thinkjepa/PushT-v0")
+
+    def recorded(policy):
+        moved, apart, reach = [], [], []
+        for seed in range(300, 306):
+            ep = record_episode(env, builtin_policy(policy, env, seed), seed, 40, "t", policy)
+            moved.append(np.linalg.norm(np.diff(ep.state[:, 2:4], axis=0), axis=1).sum())  # the T's path, board px
+            apart.append(np.linalg.norm(ep.state[:, :2] - ep.state[:, 2:4], axis=1).mean())
+            reach.append(np.linalg.norm(ep.action - ep.state[:len(ep.action), :2], axis=1).max())  # target - agent
+            assert env.action_space.contains(ep.action[0]) and (ep.action >= 0).all() and (ep.action <= 512).all()
+        return np.mean(moved), np.mean(apart), max(reach)
+
+    random, push, near = recorded("random"), recorded("push"), recorded("near")
+    assert push[0] > 1.5 * random[0], (push, random)
+    assert near[1] < 0.7 * random[1], (near, random)
+    assert push[2] < 2 * 60 and near[2] < 2 * 60 < random[2]  # moves of a step or so (STEP = 60 px), not board-wide jumps

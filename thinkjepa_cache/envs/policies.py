@@ -11,17 +11,20 @@ policy" keeps random actions within reach of it; DINO-WM's PushT data are noisy 
   expert          a noisy scripted expert: go behind the object, push it toward the goal; Gaussian noise
   mix:A=p,B=q     each episode draws one of the named policies with those weights (seeded per episode)
 
-`near`, `push` and `expert` need the positions an env knows: `env.unwrapped.push_state()` returning a dict with
-`agent`, `object` and `goal` (x, y in the frame the actions move the agent in, where action (1, 0) moves
-the agent along +x), `reach` (the distance at which the agent touches the object) and `step` (how far one
-full action moves the agent). Our
-pusher has it; any env with velocity-like actions in two dimensions can add it (docs/planning.md).
+`near`, `push` and `expert` need the positions an env knows: `push_state()` on the env or one of its wrappers,
+returning a dict with `agent`, `object` and `goal` (x, y in the frame the actions move the agent in),
+`reach` (the distance at which the agent touches the object), `step` and, optionally, `actions`:
+"velocity" (the default: action (1, 0) moves the agent one `step` along +x; our pusher) or "position"
+(the action is where the agent is driven to, as PushT's are: a full move puts that target `step` from
+the agent). The policies plan in moves (a full step is length 1) and turn them into either kind of action
+(docs/planning.md).
 """
 
 from __future__ import annotations
 
 from typing import Callable
 
+import gymnasium as gym
 import numpy as np
 
 from ..infra.errors import UserError
@@ -29,24 +32,44 @@ from ..infra.errors import UserError
 Policy = Callable[[object, dict], np.ndarray]  # policy(obs, info) -> action
 
 
+ACTION_KINDS = ("velocity", "position")
+
+
 def push_state(env) -> dict:
-    """The positions `push` and `expert` steer by (the env's push_state()), as float arrays."""
-    fn = getattr(env.unwrapped, "push_state", None)
+    """The positions `near`, `push` and `expert` steer by (the env's or a wrapper's push_state()), as float
+    arrays, and the kind of its actions."""
+    try:
+        fn = env.get_wrapper_attr("push_state")
+    except AttributeError:
+        fn = None
     if not callable(fn):
-        raise UserError(f"{env.spec.id if env.spec else env}: the push and expert policies need "
-                        "env.unwrapped.push_state() -> {agent, object, goal, reach} (docs/planning.md); "
-                        "use --policy random or a policy of your own")
+        raise UserError(f"{env.spec.id if env.spec else env}: the near, push and expert policies need "
+                        "push_state() -> {agent, object, goal, reach, step} on the env or a wrapper "
+                        "(docs/planning.md); use --policy random or a policy of your own")
     s = fn()
-    return {k: np.asarray(s[k], np.float64) for k in ("agent", "object", "goal")} | {k: float(s[k]) for k in ("reach", "step")}
+    kind = s.get("actions", "velocity")
+    if kind not in ACTION_KINDS:
+        raise UserError(f"push_state()['actions'] is {kind!r}: give one of {', '.join(ACTION_KINDS)}")
+    return ({k: np.asarray(s[k], np.float64) for k in ("agent", "object", "goal")}
+            | {k: float(s[k]) for k in ("reach", "step")} | {"actions": kind})
 
 
 def _toward(delta: np.ndarray, space, step: float) -> np.ndarray:
-    """The action that moves the agent along `delta`: full speed, or less for a gap under one step."""
+    """The move along `delta`: a full step, or less for a gap under one step."""
     n = float(np.linalg.norm(delta))
     a = np.zeros(space.shape, np.float64)
     if n > 1e-9:
         a[:2] = delta / n * min(1.0, n / step)
     return a
+
+
+def as_action(s: dict, move: np.ndarray, space) -> np.ndarray:
+    """The env's action for `move` (in steps): the move itself for velocity actions, the agent's position
+    plus `move` steps for position actions; clipped to the action space."""
+    a = np.array(move, np.float64)
+    if s["actions"] == "position":
+        a[:2] = s["agent"] + a[:2] * s["step"]
+    return np.clip(a, space.low, space.high).astype(space.dtype)
 
 
 def held_uniform(space, seed: int, action_repeat: int) -> Callable[[], np.ndarray]:
@@ -101,8 +124,7 @@ def weak_push_policy(env, seed: int, action_repeat: int = 1, noise: float = 0.3,
             aim["goal"] = s["object"] + 4.0 * s["reach"] * np.array([np.cos(angle), np.sin(angle)])
             aim["left"] = hold * action_repeat
         aim["left"] -= 1
-        a = steer(s, aim["goal"], space) + rng.normal(0.0, noise, space.shape)
-        return np.clip(a, space.low, space.high).astype(space.dtype)
+        return as_action(s, steer(s, aim["goal"], space) + rng.normal(0.0, noise, space.shape), space)
 
     return policy
 
@@ -111,16 +133,17 @@ def near_policy(env, seed: int, action_repeat: int = 1, radius: float = 1.5) -> 
     """Uniform random actions, each held --action-repeat steps, while the agent is within `radius` x reach
     of the object; beyond it, a full step back toward the object plus a random one, halved: the data
     show what arbitrary actions do next to the object (pushes, glancing touches and misses alike)."""
-    push_state(env)
     space = env.action_space
-    draw = held_uniform(space, seed, action_repeat)
+    # uniform over the action space's moves: the space itself for velocity actions, a step each way for position ones
+    moves = space if push_state(env)["actions"] == "velocity" else gym.spaces.Box(-1.0, 1.0, space.shape)
+    draw = held_uniform(moves, seed, action_repeat)
 
     def policy(obs, info):
         s = push_state(env)
         a = draw()
         if np.linalg.norm(s["object"] - s["agent"]) > radius * s["reach"]:
             a = 0.5 * (_toward(s["object"] - s["agent"], space, s["step"]) + a)
-        return np.clip(a, space.low, space.high).astype(space.dtype)
+        return as_action(s, a, space)
 
     return policy
 
@@ -133,8 +156,7 @@ def expert_policy(env, seed: int, action_repeat: int = 1, noise: float = 0.3) ->
 
     def policy(obs, info):
         s = push_state(env)
-        a = steer(s, s["goal"], space) + rng.normal(0.0, noise, space.shape)
-        return np.clip(a, space.low, space.high).astype(space.dtype)
+        return as_action(s, steer(s, s["goal"], space) + rng.normal(0.0, noise, space.shape), space)
 
     return policy
 

@@ -60,9 +60,20 @@ def distance(env, goal: dict) -> float:
     return float(np.linalg.norm(now - there, axis=1).mean())
 
 
+REACH = 60.0  # board px from the T's centre of gravity at which the agent (radius 15) touches it: the bar is 120 long
+STEP = 60.0  # board px from the agent at which a full move of the built-in policies puts its target (the PD
+#             controller covers about a quarter of that gap in one control step from rest)
+
+
 class WithState(gym.Wrapper):
     """info["state"] = [agent x, y, block x, y, angle] (board pixels, radians): what collect records as
-    observation.state (the probes' true state)."""
+    observation.state (the probes' true state); push_state() for the built-in near, push and expert
+    policies (envs/policies.py), whose moves become target positions here."""
+
+    def push_state(self) -> dict:
+        u = self.env.unwrapped
+        return {"agent": tuple(u.agent.position), "object": tuple(u.block.local_to_world(u.block.center_of_gravity)),
+                "goal": tuple(u.goal_pose[:2]), "reach": REACH, "step": STEP, "actions": "position"}
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
