@@ -8,6 +8,7 @@ import importlib.util
 import json
 import sys
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -15,6 +16,7 @@ import torch
 from conftest import TESTS, run_captured
 from datautil import small_pipeline
 from thinkjepa_cache.envs.collect import CollectOptions, collect, make_env
+from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_train.experiments.planning import plan_episodes
 from thinkjepa_train.planning.options import SolverOptions
 from thinkjepa_train.planning.worlds import OracleWorld
@@ -45,6 +47,23 @@ def test_with_the_simulator_as_the_model_mpc_reaches_the_goal_and_random_does_no
     assert oracle["summary"]["final_distance"]["mean"] < rand["summary"]["final_distance"]["mean"]
     for e in oracle["episodes"]:
         assert e["seconds_per_step"]["search"] > 0 and len(e["true"]) >= 2
+
+
+def test_the_oracle_plans_in_an_env_made_plannable_from_outside():
+    """OracleWorld needs only get_state / set_state and a true distance, from the env or a wrapper: PushT
+    (gym-pusht, none of them its own; envs/pusht.py) reaches goals 10 random steps ahead, stepped by its own
+    step(); an env without snapshots is one line."""
+    pytest.importorskip("gym_pusht", reason="the test extra installs gym-pusht")
+    from thinkjepa_cache.envs.goal_image import GoalAhead
+
+    env = GoalAhead(make_env("thinkjepa/PushT-v0"), steps=10)
+    opts = SolverOptions(horizon=5, samples=24, iterations=2, elites=4)
+    got = plan_episodes(env, OracleWorld(env), "cem", opts, 2, seed=100, max_steps=12, execute=1)
+    env.close()
+    assert any(e["success"] for e in got["episodes"]), got["summary"]  # both, in 6 and 12 steps, when written
+    assert all(e["true"][-1] < 0.5 * e["true"][0] for e in got["episodes"])  # from 36 and 54 board px
+    with pytest.raises(UserError, match="get_state\\(\\) and set_state\\(\\)"):
+        OracleWorld(gym.make("CartPole-v1"))
 
 
 @pytest.fixture(scope="module")

@@ -186,22 +186,35 @@ class LatentWorld:
 
 
 class OracleWorld:
-    """The environment's own simulator as the model (snapshots from `get_state` / `set_state`): checks the
-    MPC loop apart from learning. Cost: the box's distance to the goal after the sequence, plus a small
-    pull of the pusher toward the box, so sequences that do not touch it still rank."""
+    """The environment's own simulator as the model: checks the MPC loop apart from learning. Any env with
+    `get_state` / `set_state` (on it or a wrapper: envs/goal_image.py gives them to one from outside) and a
+    true distance to its goal; each candidate is replayed from the snapshot with the env's `advance(a)`
+    (a step without rendering) where it has one, else its own `step`. Cost: the distance to the goal after
+    the sequence, plus a small pull of the agent toward the object (`push_state()`, where the env has it),
+    so sequences that do not touch it still rank."""
 
     latent = False
 
     def __init__(self, env):
         u = env.unwrapped
-        for need in ("get_state", "set_state", "advance", "goal_distance_now"):
-            if not hasattr(u, need):
-                raise UserError(f"--model oracle needs an env with {need}() (our thinkjepa/Pusher-v0 has it)")
-        self.env, self.timings, self.trace = u, {}, []
-        try:  # a goal of a wrapper's (GoalAhead: --goal-steps) is measured by the wrapper, not the env's own goal
+        try:
+            self.get_state, self.set_state = env.get_wrapper_attr("get_state"), env.get_wrapper_attr("set_state")
+        except AttributeError:
+            raise UserError("--baseline oracle needs an env with get_state() and set_state(), on it or a wrapper "
+                            "(envs/goal_image.py; docs/planning.md, \"An env to plan in\")") from None
+        try:  # a goal of a wrapper's (GoalImage, GoalAhead: --goal-steps) is measured by the wrapper, not the env's own goal
             self.goal_distance = env.get_wrapper_attr("distance_now")
         except AttributeError:
+            if not hasattr(u, "goal_distance_now"):
+                raise UserError("--baseline oracle needs the true distance to the goal: goal_distance_now() on the "
+                                "env, or a GoalImage wrapper with a distance (envs/goal_image.py)") from None
             self.goal_distance = u.goal_distance_now
+        self.advance = u.advance if hasattr(u, "advance") else u.step
+        try:
+            self.push_state = env.get_wrapper_attr("push_state")
+        except AttributeError:
+            self.push_state = None
+        self.timings, self.trace = {}, []
 
     def begin(self) -> None:
         self.timings = {}
@@ -216,18 +229,23 @@ class OracleWorld:
         return None
 
     def observe(self, frames, actions, goal_image) -> None:
-        self.snapshot = self.env.get_state()
+        self.snapshot = self.get_state()
+
+    def pull(self) -> float:
+        if self.push_state is None:
+            return 0.0
+        s = self.push_state()
+        return 0.1 * float(np.hypot(*(np.asarray(s["agent"]) - np.asarray(s["object"]))))
 
     def cost(self, cand: torch.Tensor) -> torch.Tensor:
         t0 = time.perf_counter()
         out = []
         for seq in cand.detach().cpu().numpy():
-            self.env.set_state(self.snapshot)
+            self.set_state(self.snapshot)
             for a in seq:
-                self.env.advance(a)
-            s = self.env.state()
-            out.append(self.goal_distance() + 0.1 * float(np.hypot(*(s[:2] - s[2:4]))))
-        self.env.set_state(self.snapshot)
+                self.advance(a)
+            out.append(self.goal_distance() + self.pull())
+        self.set_state(self.snapshot)
         self.timings["predictor"] = self.timings.get("predictor", 0.0) + time.perf_counter() - t0
         return torch.tensor(out)
 
