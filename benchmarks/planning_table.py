@@ -65,7 +65,7 @@ def main() -> None:
     ap.add_argument("--models", default="tiny")
     ap.add_argument("--oracle", default="--samples 48 --horizon 6 --iterations 3",
                     help="the oracle row's plan options (it steps the simulator for every candidate)")
-    ap.add_argument("--no-oracle", action="store_true", help="no oracle row (an env without our pusher's simulator API)")
+    ap.add_argument("--no-oracle", action="store_true", help="no oracle row (an env without snapshots and a true distance, or to save its time)")
     ap.add_argument("--goal-steps", type=int, default=0, help="every row's plan --goal-steps (0: the env's own goal)")
     ap.add_argument("--goal-policy", default="random")
     ap.add_argument("--out", type=Path)
