@@ -23,7 +23,7 @@ def collect(
     policy: str = typer.Option(DEFAULT.policy, help="random | near (uniform actions, the agent kept near the object) | push (random "
                                "pushes) | expert (a noisy scripted push to the goal) | mix:near=0.5,push=0.5 (per episode) | "
                                "module:callable, a factory (env, seed) -> policy(obs, info) -> action. near, push and expert "
-                               "need the env's push_state() (docs/planning.md)."),
+                               "need push_state() on the env or a wrapper (docs/datasets.md)."),
     action_repeat: int = typer.Option(DEFAULT.action_repeat, help="random, near and push: hold each drawn action this many steps."),
     max_steps: int = typer.Option(DEFAULT.max_steps, help="Steps per episode at most (0: the env's own time limit)."),
     seed: int = typer.Option(DEFAULT.seed, help="Seed of the resets and the policy: the same seed gives the same dataset."),
