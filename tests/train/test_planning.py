@@ -58,10 +58,9 @@ def test_the_oracle_plans_in_an_env_made_plannable_from_outside():
 
     env = GoalAhead(make_env("thinkjepa/PushT-v0"), steps=10)
     opts = SolverOptions(horizon=5, samples=24, iterations=2, elites=4)
-    got = plan_episodes(env, OracleWorld(env), "cem", opts, 2, seed=100, max_steps=12, execute=1)
+    (got,) = plan_episodes(env, OracleWorld(env), "cem", opts, 1, seed=100, max_steps=10, execute=1)["episodes"]
     env.close()
-    assert any(e["success"] for e in got["episodes"]), got["summary"]  # both, in 6 and 12 steps, when written
-    assert all(e["true"][-1] < 0.5 * e["true"][0] for e in got["episodes"])  # from 36 and 54 board px
+    assert got["success"] and got["true"][-1] < 0.5 * got["true"][0], got["true"]  # 36 -> 7.5 board px in 6 steps when written
     with pytest.raises(UserError, match="get_state\\(\\) and set_state\\(\\)"):
         OracleWorld(gym.make("CartPole-v1"))
 
