@@ -17,7 +17,7 @@ returning a dict with `agent`, `object` and `goal` (x, y in the frame the action
 "velocity" (the default: action (1, 0) moves the agent one `step` along +x; our pusher) or "position"
 (the action is where the agent is driven to, as PushT's are: a full move puts that target `step` from
 the agent). The policies plan in moves (a full step is length 1) and turn them into either kind of action
-(docs/planning.md).
+(docs/datasets.md, "Recording episodes: `collect`").
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def push_state(env) -> dict:
     if not callable(fn):
         raise UserError(f"{env.spec.id if env.spec else env}: the near, push and expert policies need "
                         "push_state() -> {agent, object, goal, reach, step} on the env or a wrapper "
-                        "(docs/planning.md); use --policy random or a policy of your own")
+                        "(docs/datasets.md); use --policy random or a policy of your own")
     s = fn()
     kind = s.get("actions", "velocity")
     if kind not in ACTION_KINDS:
