@@ -61,6 +61,15 @@ def test_the_in_memory_encode_equals_the_store_round_trip(tmp_path):
         drop(loc)
     with pytest.raises(Exception):
         Store.open(loc)
+    # again, the clips swapped: the blank store made by the first encode is copied, and nothing of the first
+    # encode's samples is left in the second's
+    again = encode_clips(pipe, models, [c.frames for c in clips[::-1]], [c.action for c in clips[::-1]], 10, clips[0].task)
+    mem = Store.open(again)
+    try:
+        for name in names:
+            assert np.array_equal(mem.read(name, slice(0, 2)), disk.read(name, slice(0, 2))[::-1]), name
+    finally:
+        drop(again)
 
 
 def test_an_encode_without_the_vlm_never_runs_it_and_stores_the_same_latents(tmp_path, monkeypatch):

@@ -65,3 +65,22 @@ def test_the_builtin_policies_drive_pusht_by_target_positions():
     assert push[0] > 1.5 * random[0], (push, random)
     assert near[1] < 0.7 * random[1], (near, random)
     assert push[2] < 2 * 60 and near[2] < 2 * 60 < random[2]  # moves of a step or so (STEP = 60 px), not board-wide jumps
+
+
+def test_a_frame_skip_step_is_k_control_steps_with_the_target_held():
+    """thinkjepa/PushT-v0's frame_skip (DINO-WM's PushT frameskip): one step is k of gym-pusht's steps with
+    the same target, bit for bit (the physics runs k times as many substeps; one frame drawn), so the oracle's
+    replays and the planner's steps see the same motion; a bad value is one line."""
+    from thinkjepa_cache.infra.errors import UserError
+
+    skip, plain = make_env("thinkjepa/PushT-v0", {"frame_skip": 5}), make_env("thinkjepa/PushT-v0")
+    a, b = skip.reset(seed=3)[0], plain.reset(seed=3)[0]
+    draw = held_uniform(skip.action_space, 3, 1)
+    for _ in range(4):
+        act = draw().astype(np.float32)
+        a, *_, ia = skip.step(act)
+        for _ in range(5):
+            b, *_, ib = plain.step(act)
+        assert np.array_equal(ia["state"], ib["state"]) and np.array_equal(a, b)
+    with pytest.raises(UserError, match="frame_skip must be an integer from 1 to 50"):
+        make_env("thinkjepa/PushT-v0", {"frame_skip": 0})

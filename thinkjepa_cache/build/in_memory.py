@@ -17,11 +17,12 @@ from ..datasets.sampling import sample_clip
 from ..formats.pipeline import Pipeline
 from ..formats.video import as_stored
 from ..infra.errors import UserError
-from ..store import delete
-from .builder import Models, build_shards, open_or_create
+from ..store import Store, copy, delete, fingerprint
+from .builder import Models, build_config, build_shards, open_or_create
 from .decode import PreparedSample, sample_prompt
 
 _COUNTER = itertools.count()
+_BLANKS: dict[str, str] = {}  # a build config's fingerprint -> the blank in-memory store made for it
 
 
 class Prepared:
@@ -78,7 +79,7 @@ def encode_clips(pipe: Pipeline, models: Models, clips: list[np.ndarray], action
     rows = [{"sample_id": f"clip_{i:03d}", "split": "test", "video": "", "label": -1, "annotation": ""}
             for i in range(len(samples))]
     loc = f"memory://thinkjepa-observations/{next(_COUNTER)}.zarr"
-    store = open_or_create(loc, pipe, models, rows, overwrite=True)
+    store = blank_store(loc, pipe, models, rows)
     build_shards(store, pipe, rows, None, models, list(range(store.num_shards)), 0, lambda n=1: None, lambda: None,
                  feeder=Prepared(samples), vlm=vlm)
     failed = store.failures()
@@ -86,6 +87,18 @@ def encode_clips(pipe: Pipeline, models: Models, clips: list[np.ndarray], action
         drop(loc)
         raise UserError(f"encoding the observations failed: {next(iter(failed.values()))}")
     return loc
+
+
+def blank_store(loc: str, pipe: Pipeline, models: Models, rows: list[dict]) -> Store:
+    """A new store at `loc` with no sample written: a copy of the blank one made for the same build config at
+    its first encode (creating allocates every array one by one: a third of a planner's encode otherwise)."""
+    key = fingerprint(build_config(pipe, models, rows))
+    if key not in _BLANKS:
+        blank = f"memory://thinkjepa-observations/blank-{next(_COUNTER)}.zarr"
+        open_or_create(blank, pipe, models, rows, overwrite=True)
+        _BLANKS[key] = blank
+    copy(_BLANKS[key], loc)
+    return Store.open(loc, mode="r+")
 
 
 def drop(loc: str) -> None:

@@ -88,15 +88,25 @@ class WithState(gym.Wrapper):
         return {**info, "state": np.concatenate([info["pos_agent"], info["block_pose"]]).astype(np.float32)}
 
 
-def make_pusht(**kwargs) -> GoalImage:
-    """gym-pusht's PushT with pixel observations, in GoalImage (registered as thinkjepa/PushT-v0)."""
+def make_pusht(frame_skip: int = 1, **kwargs) -> GoalImage:
+    """gym-pusht's PushT with pixel observations, in GoalImage (registered as thinkjepa/PushT-v0).
+
+    `frame_skip` k: one step holds its target position for k of gym-pusht's control steps (0.1 s each) and
+    draws the last frame only, so that a step shows visible motion (DINO-WM's PushT frameskip is 5); the
+    oracle's replays and the planner's steps go through the same step."""
     try:
         import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0)
     except ModuleNotFoundError:
         raise UserError("thinkjepa/PushT-v0 needs gym-pusht: pip install gym-pusht") from None
+    if not (isinstance(frame_skip, int) and 1 <= frame_skip <= 50):
+        raise UserError(f"thinkjepa/PushT-v0: frame_skip must be an integer from 1 to 50, got {frame_skip!r}")
     kwargs.setdefault("obs_type", "pixels")
     env = WithState(gym.make("gym_pusht/PushT-v0", **kwargs).env)  # its TimeLimit (300 steps) dropped: ours is outside
-    env.unwrapped.task = TASK
+    u = env.unwrapped
+    substeps = round(1 / (u.dt * u.control_hz)) * frame_skip  # physics steps of dt in one step (10 per 0.1 s)
+    u.control_hz = 1 / (u.dt * substeps)
+    assert int(1 / (u.dt * u.control_hz)) == substeps, "gym-pusht's step would round its substeps otherwise"
+    u.task = TASK
     wrapped = GoalImage(env, goal_snapshot, get_state=get_state, set_state=set_state, distance=distance,
                         render=lambda e: e.unwrapped.get_obs())  # its render() is a 680 px view with the action drawn
     wrapped.tolerance = TOLERANCE

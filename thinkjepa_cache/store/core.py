@@ -131,6 +131,14 @@ def exists(loc) -> bool:
         return False
 
 
+def copy(src: str, dst: str) -> None:
+    """Every key of the store at `src` written at `dst` (the in-memory encode's blank store, copied instead
+    of created again: creating allocates every array's metadata one by one)."""
+    a, b = kv_store(location(src), read_only=True), kv_store(location(dst), read_only=False)
+    for key in keys(a):
+        put_bytes(b, key, get_bytes(a, key))
+
+
 def delete(loc: str) -> None:
     """Remove everything at a location (--overwrite, or a half-made store before it is recreated)."""
     loc = location(loc)
