@@ -36,6 +36,28 @@ def make_demo_run(folder: Path, device: str = "cpu") -> Path:
     return folder / "run"
 
 
+def timed_observe(world, obs, info, reps: int = 5) -> float:
+    """Seconds per observation encoded (the goal encoded already), the median of `reps`."""
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        world.observe([obs], [], info["goal_image"])
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def time_creating_each_store(world, obs, info) -> float:
+    """timed_observe with the observation store created for every encode (as before blank_store)."""
+    from thinkjepa_cache.build import in_memory
+
+    copied = in_memory.blank_store
+    in_memory.blank_store = lambda loc, pipe, models, rows: in_memory.open_or_create(loc, pipe, models, rows, overwrite=True)
+    try:
+        return timed_observe(world, obs, info)
+    finally:
+        in_memory.blank_store = copied
+
+
 def measure(run_dir: Path, models: str | None, device: str, echo=print) -> dict:
     from thinkjepa_cache.envs.collect import make_env
     from thinkjepa_train.api import load_run
@@ -49,13 +71,13 @@ def measure(run_dir: Path, models: str | None, device: str, echo=print) -> dict:
     env = make_env("thinkjepa/Pusher-v0")
     world.check_env(env)
     obs, info = env.reset(seed=0)
-    world.observe([obs], [], info["goal_image"])  # loads the encoders: not part of a control step
-    t0 = time.perf_counter()
-    world.observe([obs], [], info["goal_image"])
-    encode = time.perf_counter() - t0
+    world.observe([obs], [], info["goal_image"])  # loads the encoders and encodes the goal: not part of a control step
+    encode = timed_observe(world, obs, info)
+    created = time_creating_each_store(world, obs, info)
     block = world.tf * world.f
     low, high = torch.as_tensor(env.action_space.low), torch.as_tensor(env.action_space.high)
-    echo(f"device {run.device}; encode (observation + goal through stage one): {encode:.3f} s per control step")
+    echo(f"device {run.device}; encode (the observation through stage one): {encode:.3f} s per control step; "
+         f"{created:.3f} s creating the in-memory store each time instead of copying a blank one ({created / encode:.2f}x)")
     echo(f"{'samples':>8} {'horizon':>8} {'search s':>9} {'predictor s':>12} {'share':>6} {'latent steps/s':>15}")
     rates, cells = [], []
     for samples in (16, 64, 256, 1024):

@@ -4,7 +4,7 @@ steps, the distance the episodes started at (where a planner that moved nothing 
 prediction error beside persistence's, latent-vs-true r, and seconds per control
 step split into encode, search and env.
 
-usage: python benchmarks/planning_table.py --run NAME=RUN [--run NAME=RUN ...] [--vlm-goal NAME] [--env ID]
+usage: python benchmarks/planning_table.py --run NAME=RUN [--run NAME=RUN ...] [--vlm-goal NAME] [--env ID [--env-kwargs JSON]]
            [--episodes 24] [--seed 100] [--max-steps 30] [--goal-steps N [--goal-policy P]]
            [--oracle "PLAN OPTIONS" | --no-oracle] [--out DIR] [-- PLAN OPTIONS...]
 Each RUN is a rollout run trained on a LeRobot store of the env; `--vlm-goal NAME` adds a row for that run
@@ -62,6 +62,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=100)
     ap.add_argument("--max-steps", type=int, default=30)
     ap.add_argument("--env", default="thinkjepa/Pusher-v0")
+    ap.add_argument("--env-kwargs", default="{}", help="every row's plan --env-kwargs (the collection's: its collect.json)")
     ap.add_argument("--models", default="tiny")
     ap.add_argument("--oracle", default="--samples 48 --horizon 6 --iterations 3",
                     help="the oracle row's plan options (it steps the simulator for every candidate)")
@@ -73,7 +74,7 @@ def main() -> None:
     runs = dict(item.split("=", 1) for item in args.run)
     if any(name not in runs for name in args.vlm_goal):
         ap.error(f"--vlm-goal names a row that no --run gives: {args.vlm_goal}")
-    common = ["--env", args.env, "--episodes", str(args.episodes), "--seed", str(args.seed), "--max-steps", str(args.max_steps),
+    common = ["--env", args.env, "--env-kwargs", args.env_kwargs, "--episodes", str(args.episodes), "--seed", str(args.seed), "--max-steps", str(args.max_steps),
               "--goal-steps", str(args.goal_steps), "--goal-policy", args.goal_policy]
     rows = [(name, ["--run", path, "--models", args.models, *extra]) for name, path in runs.items()]
     rows += [(f"{name} --vlm-goal", ["--run", runs[name], "--models", args.models, "--vlm-goal", *extra]) for name in args.vlm_goal]
@@ -83,7 +84,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="thinkjepa-plan-table-") as tmp:
         out = args.out or Path(tmp)
         goal = f"goal {args.goal_steps} {args.goal_policy} steps ahead" if args.goal_steps else "the env's own goal"
-        print(f"{args.env}, {goal}, episodes seeded {args.seed}..{args.seed + args.episodes - 1}, at most {args.max_steps} steps; "
+        print(f"{args.env} {args.env_kwargs}, {goal}, episodes seeded {args.seed}..{args.seed + args.episodes - 1}, at most {args.max_steps} steps; "
               f"learned rows' extra plan options: {' '.join(extra) or '(plan defaults)'}")
         print("| planner | success | start distance | final distance | steps | prediction error / persistence (closed loop) | "
               "latent-true r | s per control step: encode / search / env |")

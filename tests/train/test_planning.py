@@ -215,6 +215,7 @@ def test_toward_a_goal_some_random_steps_ahead_the_oracle_reaches_it(tmp_path):
     assert code == 0, err
     res = json.loads((out / "plan.json").read_text())
     assert res["goal"] == {"steps": 8, "policy": "push"}
+    assert res["env"] == {"id": "thinkjepa/Pusher-v0", "kwargs": {}}  # where it planned: plan --env, --env-kwargs
     assert all(e["success"] and e["final_distance"] < 0.03 for e in res["episodes"]), res["episodes"]
     assert all(e["true"][0] > 0.03 for e in res["episodes"])  # the goal was not where the episode began
     code, _, err = train("plan", "--baseline", "random", "--goal-steps", 4, "--goal-policy", "pushh", "--out", tmp_path / "x")
