@@ -91,7 +91,8 @@ def encode_clips(pipe: Pipeline, models: Models, clips: list[np.ndarray], action
 
 def blank_store(loc: str, pipe: Pipeline, models: Models, rows: list[dict]) -> Store:
     """A new store at `loc` with no sample written: a copy of the blank one made for the same build config at
-    its first encode (creating allocates every array one by one: a third of a planner's encode otherwise)."""
+    its first encode (creating allocates every array one by one: copying makes the planner's encode 1.2-1.3x
+    faster, benchmarks/planning.py)."""
     key = fingerprint(build_config(pipe, models, rows))
     if key not in _BLANKS:
         blank = f"memory://thinkjepa-observations/blank-{next(_COUNTER)}.zarr"

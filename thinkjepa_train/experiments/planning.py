@@ -82,7 +82,8 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
             write_mp4(out / f"episode-{k:03d}.mp4", drawn, int(env.metadata.get("render_fps") or 10))
     ahead = {"steps": env.steps, "policy": env.policy} if isinstance(env, GoalAhead) else None  # None: the env's own
     spec = env.spec  # the make call's id and keyword arguments (a frame skip changes what one step is)
-    made = {"id": spec.id, "kwargs": {k: v for k, v in spec.kwargs.items() if k != "render_mode"}} if spec else None
+    made = {"id": spec.id, "kwargs": json.loads(json.dumps({k: v for k, v in spec.kwargs.items() if k != "render_mode"},
+                                                          default=repr))} if spec else None  # a registered object: its repr
     result = {"env": made, "solver": solver_name if world is not None else None, "options": asdict(opts), "execute": execute,
               "max_steps": max_steps, "seed": seed, "goal": ahead, "summary": summary(records),
               "episodes": [r.to_dict() for r in records]}
