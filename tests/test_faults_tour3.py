@@ -224,7 +224,7 @@ def test_a_user_mistake_at_plan_is_exit_2_and_writes_nothing(argv, tmp_path):
 
 
 def test_import_release_refuses_a_text_file_a_bad_heads_no_args_and_a_mistyped_ignore_arg(tmp_path):
-    from test_release import release_checkpoint
+    from trainutil import release_checkpoint
     from thinkjepa_train.data.synthetic import write_synthetic_store
 
     store = write_synthetic_store(tmp_path / "t.zarr", task="trajectory", n=16)

@@ -137,6 +137,26 @@ def test_a_memory_url_store_builds_and_reads(sim_root, pipe, tiny_models, sim_st
     zarr.open_group(url, mode="r", zarr_format=3, use_consolidated=False)
 
 
+def test_a_process_store_builds_reads_and_is_freed(sim_root, pipe, tiny_models, sim_store, cache_cli):
+    """process://: held in this process (zarr's MemoryStore), the same arrays; deleted, it is gone; never
+    written, it is no store."""
+    import fsspec
+    from conftest import sim_rows
+    from thinkjepa_cache.build.builder import run_build
+    from thinkjepa_cache.store import delete, exists
+
+    url = "process://thinkjepa-test/in-process.zarr"
+    res = run_build(pipe, sim_rows(sim_root, pipe), sim_root, url, tiny_models, decode_workers=0, limit=8)
+    assert res.committed == 8 and Store.open(url).done_mask().sum() == 8
+    a, b = contents(url), contents(sim_store)
+    assert np.array_equal(a["vjepa/past"][:8], b["vjepa/past"][:8]) and a.keys() == b.keys()
+    assert not fsspec.filesystem("memory").exists("/thinkjepa-test/in-process.zarr")  # not fsspec's memory://
+    delete(url)
+    assert not exists(url)
+    code, _, err = cache_cli("info", "process://nothing.zarr")
+    assert code == 2 and "not a thinkjepa store" in err
+
+
 def _walk_quietly(path) -> dict:
     """A full zarr-python traversal with every warning an error; returns the members by path."""
     with warnings.catch_warnings():

@@ -49,7 +49,7 @@ def test_the_in_memory_encode_equals_the_store_round_trip(tmp_path):
     assert ref.committed == 2 and not ref.failed
     before = set(os.listdir(tmp_path))
     loc = encode_clips(pipe, models, [c.frames for c in clips], [c.action for c in clips], 10, clips[0].task)
-    assert loc.startswith("memory://") and set(os.listdir(tmp_path)) == before  # no file written
+    assert loc.startswith("process://") and set(os.listdir(tmp_path)) == before  # no file written
     mem, disk = Store.open(loc), Store.open(str(tmp_path / "ref.zarr"))
     try:
         names = [n for n in disk.schema() if n not in ("targets/state",)]  # the planner knows no true state

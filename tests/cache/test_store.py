@@ -229,3 +229,28 @@ def test_in_memory_refuses_a_split_that_does_not_fit(tmp_path, monkeypatch):
     monkeypatch.setattr(os, "sysconf", lambda name: 1 if name == "SC_AVPHYS_PAGES" else 4096)
     with pytest.raises(UserError, match="--in-memory: the training split takes .* GB, more than 80%"):
         fit(TrainConfig(store=syn, in_memory=True, **SMALL), tmp_path / "r", progress=False, echo=lambda *a: None)
+
+
+def test_a_store_records_the_env_collected_episodes_came_from_and_an_older_store_resumes_without_it(
+        sim_root, pipe, tiny_models, tmp_path):
+    """build keeps collect.json's env and kwargs in the build config (plan checks them); a resume with other
+    ones is refused; a store made before stores recorded them resumes; a damaged collect.json is one line."""
+    from thinkjepa_cache.build.builder import collected, open_or_create
+    from thinkjepa_cache.formats.lerobot_writer import COLLECTION_FILE
+
+    rows = sim_rows(sim_root, pipe)
+    assert collected(sim_root) is None and collected(None) is None  # Physion-style data: no collection
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / COLLECTION_FILE).write_text(json.dumps({"env": "thinkjepa/PushT-v0", "episodes": 3, "env_kwargs": {"frame_skip": 5}}))
+    rec = collected(data)
+    assert rec == {"env": "thinkjepa/PushT-v0", "env_kwargs": {"frame_skip": 5}}
+    open_or_create(str(tmp_path / "a.zarr"), pipe, tiny_models, rows, False, rec)
+    assert Store.open(tmp_path / "a.zarr").header.build["collection"] == rec
+    with pytest.raises(UserError, match="collection.env_kwargs.frame_skip: store has 5, this build has 1"):
+        open_or_create(str(tmp_path / "a.zarr"), pipe, tiny_models, rows, False, {**rec, "env_kwargs": {"frame_skip": 1}})
+    open_or_create(str(tmp_path / "old.zarr"), pipe, tiny_models, rows, False, None)  # as before the record
+    assert "collection" not in open_or_create(str(tmp_path / "old.zarr"), pipe, tiny_models, rows, False, rec).header.build
+    (data / COLLECTION_FILE).write_text("{not json")
+    with pytest.raises(UserError, match="collect.json: not the options file `collect` writes"):
+        collected(data)

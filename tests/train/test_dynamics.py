@@ -111,6 +111,19 @@ def test_standardised_actions_learn_where_raw_scaled_ones_do_not():
         build_model(TrainConfig(**SMALL, standardise_actions=True).validate(), layout(), "contact", torch.device("cpu"))
 
 
+def awake_model(lay, form: str, conditioning: str):
+    """A rollout model in eval mode whose zero-initialised parameters (modulations, gates), which would hide a
+    dependence, are drawn small instead."""
+    torch.manual_seed(0)
+    cfg = TrainConfig(**SMALL, conditioning=conditioning, task="rollout", action_form=form).validate()
+    model = build_model(cfg, lay, "rollout", torch.device("cpu")).eval()
+    with torch.no_grad():
+        for prm in model.parameters():
+            if not prm.abs().sum():
+                prm.normal_(0, 0.1)
+    return model
+
+
 @pytest.mark.parametrize("form", ["token", "adaln"])
 @pytest.mark.parametrize("conditioning", ["film", "adaln"])
 def test_each_action_form_composes_with_the_guidance_and_keeps_the_shapes(form, conditioning):
@@ -118,14 +131,9 @@ def test_each_action_form_composes_with_the_guidance_and_keeps_the_shapes(form, 
     per-sample one): predictions of the data's shape, and they depend on the VLM features and the actions."""
     from trainutil import batch_for
 
-    torch.manual_seed(0)
     lay = layout(action_dim=3)
-    cfg = TrainConfig(**SMALL, conditioning=conditioning, task="rollout", action_form=form).validate()
-    model = build_model(cfg, lay, "rollout", torch.device("cpu")).eval()
+    model = awake_model(lay, form, conditioning)
     with torch.no_grad():
-        for prm in model.parameters():  # zero-initialised modulations and gates would hide a dependence
-            if not prm.abs().sum():
-                prm.normal_(0, 0.1)
         batch = batch_for(lay)
         out = model(batch)["future_hat"]
         assert out.shape == batch["future"][:, :lay.future_steps].shape
@@ -135,3 +143,27 @@ def test_each_action_form_composes_with_the_guidance_and_keeps_the_shapes(form, 
         assert not torch.allclose(model(moved)["future_hat"], out)  # so do the actions
     with pytest.raises(Exception, match="--action-form"):
         build_model(TrainConfig(**SMALL, action_form=form).validate(), layout(), "contact", torch.device("cpu"))
+
+
+@pytest.mark.parametrize("form,conditioning", [("add", "none"), ("token", "film"), ("adaln", "adaln"), ("add", "xattn")])
+def test_a_shared_prefix_predicts_what_the_whole_context_predicts(form, conditioning):
+    """The planner's candidates share their first context steps (observed latents, executed actions):
+    computed once (WorldModel.shared_prefix) and attended to by the rest, the rollout is the one of the
+    whole context, for every action form and guidance; per-sample steps after it still tell samples apart."""
+    from trainutil import batch_for
+
+    lay = layout(action_dim=3, past_steps=3, stored_future_steps=4, frames_per_step=1)
+    model = awake_model(lay, form, conditioning)
+    with torch.no_grad():
+        one = batch_for(lay, b=1)
+        many = {k: v.expand(5, *v.shape[1:]).clone() for k, v in one.items()}  # 5 samples, one context ...
+        many["actions"][:, lay.past_steps - 1:] = torch.randn(5, *many["actions"][:, lay.past_steps - 1:].shape[1:])
+        prefix = model.shared_prefix(one, lay.past_steps - 1)  # ... whose actions differ from step tp - 1 on
+        assert prefix is not None and prefix.steps == lay.past_steps - 1
+        whole = model.recursive(many, 2)["future_hat"]
+        shared = model.recursive(many, 2, prefix)["future_hat"]
+        assert torch.allclose(shared, whole, atol=1e-5), (shared - whole).abs().max()
+        assert not torch.allclose(whole[0], whole[1])  # the candidates' own actions still count
+    release = build_model(TrainConfig(**SMALL, conditioning="none", task="rollout", attention="full").validate(),
+                          lay, "rollout", torch.device("cpu"))
+    assert release.shared_prefix(one, 1) is None  # full attention: early steps see later ones, nothing to share

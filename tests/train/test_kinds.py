@@ -62,3 +62,24 @@ def test_nothing_outside_the_kinds_module_branches_on_a_kinds_name():
              if f.name != "kinds.py" for k, line in enumerate(f.read_text().splitlines(), 1)
              if pattern.search(line) and "from_dict" not in line]
     assert found == [], "branches on the model kind outside models/kinds.py:\n" + "\n".join(found)
+
+
+class OldJEPA(kinds.JEPA):
+    """A kind of one's own written before predict_block took the planner's shared `prefix`."""
+
+    name = "old-jepa"
+
+    def predict_block(self, world, past, steps, guidance, actions=None):
+        return world.predictor(past, steps, guidance, actions)
+
+
+def test_a_kind_whose_predict_block_takes_no_prefix_is_given_none_and_still_rolls_out(monkeypatch):
+    monkeypatch.setattr(kinds, "_KINDS", dict(kinds._KINDS))
+    kinds.register(OldJEPA)
+    lay = layout(stored_future_steps=4, action_dim=3, frames_per_step=1)
+    b = batch_for(lay)
+    old = WorldModel(TrainConfig(model="old-jepa", conditioning="none", **SMALL).validate(), lay, "rollout")
+    assert old.shared_prefix(b, 1) is None  # the planner predicts its candidates' whole contexts
+    assert old.recursive(b, 2, old.shared_prefix(b, 1))["future_hat"].shape == b["future"].shape
+    new = WorldModel(TrainConfig(model="jepa", conditioning="none", **SMALL).validate(), lay, "rollout")
+    assert new.shared_prefix({k: v[:1] for k, v in b.items()}, 1).steps == 1

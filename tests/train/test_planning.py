@@ -203,6 +203,16 @@ def test_what_cannot_be_planned_is_one_line_before_any_work(pusher_run, tmp_path
     assert code == 2 and "--horizon 6: the run predicts blocks of 4 frames" in err, err
     code, _, err = train("plan", "--baseline", "random", "--vlm-goal", "--out", tmp_path / "v")
     assert code == 2 and "--vlm-goal is an input of a run's VLM; give --run" in err, err
+    # the store records the env its episodes were recorded in (collect.json): another env's kwargs are refused
+    from thinkjepa_cache.store import Store
+
+    store = json.loads((pusher_run / "config.json").read_text())["config"]["store"]
+    assert Store.open(store).header.build["collection"] == {"env": "thinkjepa/Pusher-v0", "env_kwargs": {}}
+    code, _, err = train("plan", "--run", pusher_run, "--models", "tiny", "--env-kwargs", '{"tolerance": 0.05}',
+                         "--out", tmp_path / "w", "--episodes", 1)
+    assert code == 2 and err.strip().count("\n") == 0, err
+    assert "recorded with tolerance left at its default, this env has tolerance=0.05; plan with --env thinkjepa/Pusher-v0 --env-kwargs '{}'" in err
+    assert not (tmp_path / "w").exists()
 
 
 def test_toward_a_goal_some_random_steps_ahead_the_oracle_reaches_it(tmp_path):

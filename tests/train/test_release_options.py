@@ -203,7 +203,7 @@ def test_predict_change_starts_from_persistence():
     for change in (False, True):
         m = WorldModel(TrainConfig(dim=32, depth=1, heads=2, conditioning="none", predict_change=change).validate(),
                        lay, "contact").eval()
-        m.predictor.forward = lambda past, steps, guidance, actions=None: torch.zeros(
+        m.predictor.forward = lambda past, steps, guidance, actions=None, prefix=None: torch.zeros(
             past.shape[0], steps, *past.shape[2:])
         with torch.no_grad():
             hat = m(batch)["future_hat"]  # [B, tf, P, D]

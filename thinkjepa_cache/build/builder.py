@@ -22,6 +22,7 @@ from ..datasets import get_adapter
 from ..encoders.qwen import QwenThinker
 from ..encoders.resolve import ModelChoice
 from ..encoders.vjepa import VJEPAEncoder
+from ..formats.lerobot_writer import recorded_env
 from ..formats.pipeline import Pipeline
 from ..infra.errors import CorruptData, SampleError, UserError
 from ..infra.lease import store_lease
@@ -92,10 +93,12 @@ def array_specs(pipe: Pipeline, models: Models) -> list[ArraySpec]:
     return store_schema(store_dims(pipe, models))
 
 
-def build_config(pipe: Pipeline, models: Models, rows: list[dict]) -> dict:
-    """What must match for a rerun to resume into an existing store."""
-    return {"pipeline": pipe.to_dict(), "models": models.identity(),
-            "manifest": fingerprint([[r["sample_id"], r["split"], r["video"], r["label"], r["annotation"]] for r in rows])}
+def build_config(pipe: Pipeline, models: Models, rows: list[dict], collection: dict | None = None) -> dict:
+    """What must match for a rerun to resume into an existing store; `collection`: the env collected
+    episodes were recorded in (formats.lerobot_writer.recorded_env), where `collect` recorded them."""
+    config = {"pipeline": pipe.to_dict(), "models": models.identity(),
+              "manifest": fingerprint([[r["sample_id"], r["split"], r["video"], r["label"], r["annotation"]] for r in rows])}
+    return config if collection is None else {**config, "collection": collection}
 
 
 # which pipeline key sets the size of each kind of array (for the memory check's message)
@@ -142,8 +145,9 @@ def available_memory() -> int:
     return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
 
 
-def open_or_create(loc: str, pipe: Pipeline, models: Models, rows: list[dict], overwrite: bool) -> Store:
-    config = build_config(pipe, models, rows)
+def open_or_create(loc: str, pipe: Pipeline, models: Models, rows: list[dict], overwrite: bool,
+                   collection: dict | None = None) -> Store:
+    config = build_config(pipe, models, rows, collection)
     if exists(loc) and not Store.is_ours(loc):  # never delete or write into what a build did not make
         raise UserError(f"{loc} holds files that are not a thinkjepa store; nothing was changed there: choose a new or "
                         "empty --store (--overwrite replaces only a thinkjepa store)")
@@ -151,7 +155,10 @@ def open_or_create(loc: str, pipe: Pipeline, models: Models, rows: list[dict], o
         delete(loc)
     if exists(loc):
         store = Store.open(loc, mode="r+")
-        diff = config_difference(store.attrs.get("build", {}), config)
+        stored = store.attrs.get("build", {})
+        if "collection" not in stored:  # made before stores recorded it: resumes as it was made
+            config.pop("collection", None)
+        diff = config_difference(stored, config)
         if diff:
             raise UserError(f"{loc} was built with a different config ({diff[0]}"
                             f"{f'; and {len(diff) - 1} more' if len(diff) > 1 else ''}); pass --overwrite or use another --store")
@@ -334,13 +341,18 @@ def run_build(pipe: Pipeline, rows: list[dict], root: Path, store_path, models: 
             return run_build(pipe, rows, root, store_path, models, overwrite=overwrite, retry_failed=retry_failed,
                              limit=limit, decode_workers=decode_workers, progress=progress, shards=shards,
                              fence=lease.check)
-    store = open_or_create(location(store_path), pipe, models, rows, overwrite)
+    store = open_or_create(location(store_path), pipe, models, rows, overwrite, collected(root))
     todo, skipped = pending_shards(store, rows, limit, retry_failed, shards)
     progress(skipped)
     result = BuildResult(location(store_path), 0, skipped=skipped)
     result.committed = build_shards(store, pipe, rows, root, models, todo, decode_workers, progress, fence)
     result.failed = store.failures()  # this run's and earlier ones: the exit code reports them all
     return result
+
+
+def collected(root) -> dict | None:
+    """The env the dataset at `root` was recorded in by `collect`, or None (another dataset, or no root)."""
+    return None if root is None else recorded_env(root)
 
 
 def build_shards(store: Store, pipe: Pipeline, rows, root: Path | None, models: Models, todo: list[int], decode_workers: int,

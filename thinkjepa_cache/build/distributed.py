@@ -22,7 +22,8 @@ from ..formats.pipeline import Pipeline
 from ..infra.devices import pick_device
 from ..infra.lease import fence, store_lease, store_lease_folder
 from ..store import Store, fingerprint, location
-from .builder import BuildResult, Models, build_shards, check_shard_memory, open_or_create, pending_shards, pick_dtype
+from .builder import (BuildResult, Models, build_shards, check_shard_memory, collected, open_or_create, pending_shards,
+                      pick_dtype)
 
 PLUGIN = "thinkjepa-models"
 
@@ -48,9 +49,9 @@ def _models() -> Models:
     return get_worker().plugins[PLUGIN].models
 
 
-def _create(pipe: Pipeline, rows: list[dict], store_path: str, overwrite: bool) -> None:
+def _create(pipe: Pipeline, rows: list[dict], store_path: str, overwrite: bool, collection: dict | None) -> None:
     check_shard_memory(pipe, _models(), len(rows))
-    open_or_create(store_path, pipe, _models(), rows, overwrite)
+    open_or_create(store_path, pipe, _models(), rows, overwrite, collection)
 
 
 def build_one_shard(pipe: Pipeline, rows: dict[int, dict], root: str, store_path: str, shard: int, retry_failed: bool,
@@ -85,7 +86,7 @@ def run_distributed_build(pipe: Pipeline, rows: list[dict], root: Path, store_pa
     logs = Path(slurm.log_dir) if slurm is not None and slurm.log_dir else Path("slurm-logs")
     with store_lease(store_path) as lease, dask_client(workers, scheduler, slurm, logs, echo) as client:
         client.register_plugin(ModelsPlugin(choice, pipe, device, dtype))
-        client.submit(_create, pipe, rows, store_path, overwrite, pure=False).result()  # the one full check
+        client.submit(_create, pipe, rows, store_path, overwrite, collected(root), pure=False).result()  # the one full check
         store = Store.open(store_path)
         todo, skipped = pending_shards(store, rows, limit, retry_failed)
         progress(skipped)

@@ -1,6 +1,7 @@
 """Stage one on frames in memory (the planner's observations): the latents and VLM features `build` would
 store for them, with a store's recorded protocol (sampling, preprocessing, models, layers, prompt), written
-into an in-memory store (fsspec `memory://`), so no file is written and the reader is the training one.
+into a store held in this process (`process://`, zarr's MemoryStore), so no file is written and the reader
+is the training one.
 
 A clip is one window of frames as a LeRobot dataset recorded by `collect` holds them: each frame is given
 back as the dataset's lossless yuv420p video gives it (`video.as_stored`), then sampled, repeated and
@@ -21,6 +22,7 @@ from ..store import Store, copy, delete, fingerprint
 from .builder import Models, build_config, build_shards, open_or_create
 from .decode import PreparedSample, sample_prompt
 
+ROOT = "process://thinkjepa-observations"  # where observation stores live (benchmarks/planning.py tries memory://)
 _COUNTER = itertools.count()
 _BLANKS: dict[str, str] = {}  # a build config's fingerprint -> the blank in-memory store made for it
 
@@ -78,7 +80,7 @@ def encode_clips(pipe: Pipeline, models: Models, clips: list[np.ndarray], action
     samples = [clip_sample(i, c, a, fps, pipe, task, pipe.dataset.state_dim) for i, (c, a) in enumerate(zip(clips, actions))]
     rows = [{"sample_id": f"clip_{i:03d}", "split": "test", "video": "", "label": -1, "annotation": ""}
             for i in range(len(samples))]
-    loc = f"memory://thinkjepa-observations/{next(_COUNTER)}.zarr"
+    loc = f"{ROOT}/{next(_COUNTER)}.zarr"
     store = blank_store(loc, pipe, models, rows)
     build_shards(store, pipe, rows, None, models, list(range(store.num_shards)), 0, lambda n=1: None, lambda: None,
                  feeder=Prepared(samples), vlm=vlm)
@@ -95,7 +97,7 @@ def blank_store(loc: str, pipe: Pipeline, models: Models, rows: list[dict]) -> S
     faster, benchmarks/planning.py)."""
     key = fingerprint(build_config(pipe, models, rows))
     if key not in _BLANKS:
-        blank = f"memory://thinkjepa-observations/blank-{next(_COUNTER)}.zarr"
+        blank = f"{ROOT}/blank-{next(_COUNTER)}.zarr"
         open_or_create(blank, pipe, models, rows, overwrite=True)
         _BLANKS[key] = blank
     copy(_BLANKS[key], loc)

@@ -16,13 +16,13 @@ from typing import Callable
 
 import numpy as np
 
-from ..formats.lerobot_writer import Episode, write_dataset
+from ..formats.lerobot_writer import COLLECTION_FILE, Episode, write_dataset
 from ..infra.errors import UserError
 from ..infra.jsonio import atomic_write
 from ..infra.quiet import quiet_fds
 from .policies import POLICIES, builtin_policy, is_builtin, parse_mix
 
-OPTIONS_FILE = "collect.json"
+OPTIONS_FILE = COLLECTION_FILE
 STAGING = ".episodes"
 
 

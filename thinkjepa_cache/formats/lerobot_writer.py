@@ -17,9 +17,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..infra.errors import UserError
 from ..infra.jsonio import atomic_path, atomic_write
 from .video import write_mp4
 
+COLLECTION_FILE = "collect.json"  # beside a dataset `collect` recorded: its options (envs/collect.py)
 EPISODES_PER_FILE = 100
 CHUNKS_SIZE = 1000
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -54,6 +56,21 @@ class Episode:
             return cls(frames=z["frames"], action=z["action"], state=z["state"] if "state" in z else None,
                        reward=z["reward"], success=z["success"], done=z["done"], task=str(z["task"]),
                        clipped=int(z["clipped"]) if "clipped" in z else 0)
+
+
+def recorded_env(root) -> dict | None:
+    """The env the episodes of the dataset at `root` were recorded in, {"env": id, "env_kwargs": {...}}, from
+    the collect.json `collect` writes beside them; None for a dataset collect did not record. A store keeps
+    it (its build config's "collection"), so `plan` can check it plans in that env."""
+    path = Path(root) / COLLECTION_FILE
+    if not path.is_file():
+        return None
+    try:
+        saved = json.loads(path.read_text())
+        return {"env": str(saved["env"]), "env_kwargs": dict(saved.get("env_kwargs") or {})}
+    except (ValueError, KeyError, TypeError) as e:
+        raise UserError(f"{path}: not the options file `collect` writes ({type(e).__name__}: {e}); restore it or "
+                        "delete it (the store then records no collection)") from None
 
 
 def _features(ep: Episode, camera: str, fps: int) -> dict:

@@ -84,6 +84,8 @@ class _Folder:
     """The few operations a lease needs, on a local folder or any fsspec URL."""
 
     def __init__(self, loc: str):
+        if loc.startswith("process://"):  # a store held in this process (store/core.py): its lease in fsspec's memory
+            loc = "memory://thinkjepa-process-leases/" + loc.removeprefix("process://")
         self.url = "://" in loc and not loc.startswith("file://")
         self.loc = loc.removeprefix("file://").rstrip("/")
         if self.url:

@@ -1,5 +1,6 @@
-"""The feature store: one Zarr v3 group per build, at a local path or any fsspec URL (s3://, gs://,
-memory://). The only module that knows Zarr; both stages use it, and readers get numpy or torch.
+"""The feature store: one Zarr v3 group per build, at a local path, any fsspec URL (s3://, gs://,
+memory://) or `process://NAME` (held in this process, zarr's own MemoryStore). The only module that
+knows Zarr; both stages use it, and readers get numpy or torch.
 
 Per-sample arrays have the sample on axis 0 with one chunk per sample, grouped into shards of
 `shard_samples` samples; a shard is always written whole by one writer (two writers of one shard lose
@@ -31,6 +32,11 @@ from .schema import FORMAT, FORMAT_VERSION, SAMPLE_COLUMNS, SMALL_BYTES, STRING_
 from .v1 import v1_header
 
 CREATING = "thinkjepa_creating"
+# process://NAME: a store held in this process's memory (zarr's MemoryStore over one dict per location),
+# gone when the process ends. fsspec's memory:// is shared with other fsspec readers but runs every key
+# through a worker thread; this is what the planner's in-memory encode uses (build/in_memory.py).
+PROCESS = "process://"
+_PROCESS_STORES: dict[str, dict] = {}
 # Zarr skips chunks equal to the fill value; a committed shard must exist as an object (a missing one is
 # how verify and the trainer find a lost shard), so every chunk is written, zeros included.
 WRITE_EVERY_CHUNK = {"array.write_empty_chunks": True}
@@ -79,8 +85,11 @@ def absolute(loc: str) -> str:
 
 
 def kv_store(loc: str, read_only: bool):
-    """The Zarr key-value store at a location: fsspec for URLs (credentials from that filesystem's usual
-    environment and config files), the local filesystem otherwise."""
+    """The Zarr key-value store at a location: this process's memory for process://, fsspec for other URLs
+    (credentials from that filesystem's usual environment and config files), the local filesystem otherwise."""
+    if loc.startswith(PROCESS):  # reading a location never written finds an empty store (not a store)
+        held = _PROCESS_STORES.get(loc, {}) if read_only else _PROCESS_STORES.setdefault(loc, {})
+        return zarr.storage.MemoryStore(held, read_only=read_only)
     if is_url(loc):
         try:
             return zarr.storage.FsspecStore.from_url(loc, read_only=read_only)
@@ -142,7 +151,9 @@ def copy(src: str, dst: str) -> None:
 def delete(loc: str) -> None:
     """Remove everything at a location (--overwrite, or a half-made store before it is recreated)."""
     loc = location(loc)
-    if is_url(loc):
+    if loc.startswith(PROCESS):
+        _PROCESS_STORES.pop(loc, None)
+    elif is_url(loc):
         kv = kv_store(loc, read_only=False)
         sync(kv.delete_dir(""))
     else:
@@ -208,7 +219,7 @@ class Store:
         except UserError:
             raise
         except (FileNotFoundError, zarr.errors.GroupNotFoundError, KeyError):
-            if is_url(loc) and not bucket_exists(loc):
+            if is_url(loc) and not loc.startswith(PROCESS) and not bucket_exists(loc):
                 raise RuntimeFailure(f"{loc}: object storage: the bucket does not exist; create it or fix the URL") from None
             raise UserError(f"{loc}: not a thinkjepa store (no zarr.json); build one with `thinkjepa-cache build`") from None
         except Exception as e:  # unreachable storage, or a corrupt zarr.json

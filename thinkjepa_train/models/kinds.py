@@ -43,9 +43,10 @@ class ModelKind:
             raise UserError(f"--predict-change needs --model jepa (a latent predictor over the V-JEPA latents), "
                             f"got {cfg.model!r}")
 
-    def predict_block(self, world, past: torch.Tensor, steps: int, guidance, actions=None) -> torch.Tensor:
-        """Next `steps` latents [B, steps, P, D] from the context [B, tp, P, D] (in the model's view)."""
-        out = world.predictor(past, steps, guidance, actions)  # [B, steps, P, D]
+    def predict_block(self, world, past: torch.Tensor, steps: int, guidance, actions=None, prefix=None) -> torch.Tensor:
+        """Next `steps` latents [B, steps, P, D] from the context [B, tp, P, D] (in the model's view);
+        `prefix`: the predictor's Prefix of the context's first steps, shared by the batch."""
+        out = world.predictor(past, steps, guidance, actions, prefix)  # [B, steps, P, D]
         return out + past[:, -1:] if world.cfg.predict_change else out
 
     def run_name(self, cfg: TrainConfig) -> str:
@@ -76,7 +77,7 @@ class VLMMLP(ModelKind):
 class Persistence(ModelKind):
     name, predicts = "persistence", True
 
-    def predict_block(self, world, past, steps, guidance, actions=None):
+    def predict_block(self, world, past, steps, guidance, actions=None, prefix=None):
         if world.task.blockwise and past.shape[1] >= steps:
             return past[:, -steps:]  # BAIR's persistence: copy the last observed block
         return past[:, -1:].expand(-1, steps, -1, -1)  # copy the last observed step

@@ -8,11 +8,17 @@ on CUDA through FlexAttention with a block mask (compiled once per shape), elsew
 dropout, by key prefixes (`frame_causal_attention`; FlexAttention has no CPU backward in torch 2.13), on
 CPU through the flash kernel's forward and backward directly (`PrefixFlashAttention`).
 `attention="causal-mask"` is the same pattern through a dense boolean mask, the reference both are
-tested against and benchmarked beside."""
+tested against and benchmarked beside.
+
+Under causal attention the first steps of a context do not depend on what follows them, so a batch
+whose contexts all begin with the same steps (the planner's candidates: the observed latents and the
+executed actions) computes those once: `Predictor.prefix` keeps their keys and values per block, and
+`forward(..., prefix=)` runs only the steps after them."""
 
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -173,9 +179,27 @@ def frame_causal_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, to
         if torch.is_autocast_enabled("cpu"):  # what SDPA would run under autocast
             q, k, v = (t.to(torch.get_autocast_dtype("cpu")) for t in (q, k, v))
         return PrefixFlashAttention.apply(q, k, v, p)
-    outs = [F.scaled_dot_product_attention(q[:, :, lo:lo + p], k[:, :, :lo + p], v[:, :, :lo + p], dropout_p=dropout)
+    return sdpa_by_key_prefixes(q, k, v, p, dropout)
+
+
+def sdpa_by_key_prefixes(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, tokens_per_step: int,
+                         dropout: float = 0.0) -> torch.Tensor:
+    """Frame-causal attention of q [B, H, n, hd] over keys k, v [B, H, m + n, hd], one SDPA per query step
+    on its key prefix: the first m keys belong to earlier steps (0 but for a Prefix's), seen by every query;
+    the queries of step j also see the keys of steps <= j."""
+    p, m = tokens_per_step, k.shape[2] - q.shape[2]
+    outs = [F.scaled_dot_product_attention(q[:, :, lo:lo + p], k[:, :, :m + lo + p], v[:, :, :m + lo + p], dropout_p=dropout)
             for lo in range(0, q.shape[2], p)]  # each [B, H, p, hd]
-    return torch.cat(outs, dim=2)  # [B, H, N, hd]
+    return torch.cat(outs, dim=2)  # [B, H, n, hd]
+
+
+@dataclass
+class Prefix:
+    """The keys and values [1, H, steps * tokens_per_step, hd] of a context's first `steps` steps, per block
+    (`Predictor.prefix`): what every later token of a batch sharing those steps attends to."""
+
+    steps: int
+    kv: list[tuple[torch.Tensor, torch.Tensor]]
 
 
 class Attention(nn.Module):
@@ -190,14 +214,22 @@ class Attention(nn.Module):
         self.drop = nn.Dropout(dropout)
         self.flex: bool | None = None  # None: FlexAttention where it trains (CUDA); False: key prefixes (benchmarks)
 
-    def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, pattern) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, pattern, prefix=None,
+                keep: list | None = None) -> torch.Tensor:
         """`pattern`: None (full), an int (frame-causal with that many tokens per step, by key prefixes)
-        or a bool mask [N, N] (the dense reference)."""
+        or a bool mask [N, N] (the dense reference). `prefix`: the keys and values (a Prefix's, one block's)
+        of earlier steps, frame-causal only; `keep`: a list this call's keys and values are appended to."""
         b, n, d = x.shape
         q, k, v = (t.transpose(1, 2) for t in self.qkv(x).reshape(b, n, 3, self.heads, d // self.heads).unbind(2))  # [B, H, N, hd]
         q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)  # (unbind's backward stacks; indexing zero-fills 3x)
+        if keep is not None:
+            keep.append((k, v))
         dropout = self.dropout if self.training else 0.0
-        if isinstance(pattern, int):
+        if prefix is not None:
+            pk, pv = prefix  # [1, H, m, hd]
+            k, v = torch.cat([pk.expand(b, -1, -1, -1), k], dim=2), torch.cat([pv.expand(b, -1, -1, -1), v], dim=2)
+            out = sdpa_by_key_prefixes(q, k, v, pattern, dropout)
+        elif isinstance(pattern, int):
             out = frame_causal_attention(q, k, v, pattern, dropout, self.flex)
         else:
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=pattern, dropout_p=dropout)
@@ -270,7 +302,8 @@ class Block(nn.Module):
         self.drop_path = DropPath(drop_path)
         self.xattn = CrossAttention(dim, heads, zero_out=xattn_zero) if xattn else None
 
-    def forward(self, x, cos, sin, pattern, film=None, ada=None, ctx=None, stats: dict | None = None):
+    def forward(self, x, cos, sin, pattern, film=None, ada=None, ctx=None, stats: dict | None = None, prefix=None,
+                keep: list | None = None):
         if film is not None:
             gamma, beta, gate = film  # [B, D], [B, D] (gated already), and tanh(g) [2] or None
             delta = x * gamma[:, None] + beta[:, None]  # [B, N, D]: x (1 + gamma) + beta - x
@@ -286,9 +319,9 @@ class Block(nn.Module):
             if stats is not None:
                 stats.update(scale=(sc1.abs().mean() + sc2.abs().mean()) / 2, shift=(sh1.abs().mean() + sh2.abs().mean()) / 2,
                              gate=(g1.abs().mean() + g2.abs().mean()) / 2, ratio=relative_change(mod1 - h, h))
-            x = x + self.drop_path((1 + g1) * self.attn(mod1, cos, sin, pattern))
+            x = x + self.drop_path((1 + g1) * self.attn(mod1, cos, sin, pattern, prefix, keep))
         else:
-            x = x + self.drop_path(self.attn(h, cos, sin, pattern))
+            x = x + self.drop_path(self.attn(h, cos, sin, pattern, prefix, keep))
         if self.xattn is not None and ctx is not None:
             tokens, tmask, gate = ctx  # gate: tanh(g_i), or None when ungated
             branch = self.xattn(x, tokens, tmask)  # [B, N, D]
@@ -396,16 +429,42 @@ class Predictor(nn.Module):
         self.action_mean.copy_(actions.mean(0))
         self.action_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
 
-    def forward(self, past: torch.Tensor, future_steps: int, guidance=None, actions: torch.Tensor | None = None
-                ) -> torch.Tensor:
+    def forward(self, past: torch.Tensor, future_steps: int, guidance=None, actions: torch.Tensor | None = None,
+                prefix: Prefix | None = None) -> torch.Tensor:
+        """Past latents [B, tp, P, D] and actions [B, tp + future_steps, A] -> the next future_steps latents
+        [B, tf, P, D]. With `prefix` (the first prefix.steps steps of every sample's context and actions,
+        `self.prefix`) those steps of past and actions are not read: only the steps after them run."""
+        s = prefix.steps if prefix is not None else 0
+        tp = past.shape[1]
+        out = self._run(past[:, s:], future_steps, guidance, actions, s, prefix.kv if prefix is not None else None)
+        return out[:, tp - s:]  # [B, tf, P, D]
+
+    @torch.no_grad()
+    def prefix(self, past: torch.Tensor, guidance=None, actions: torch.Tensor | None = None) -> Prefix:
+        """The keys and values of a context's steps past [1, s, P, D] (with actions [1, s, A]), computed once
+        for every sample of a batch whose contexts begin with them: frame-causal attention only (under
+        full attention early steps attend to later ones)."""
+        if self.attention != "causal":
+            raise ValueError(f"a shared prefix needs attention 'causal', not {self.attention!r}")
+        kept: list = []
+        self._run(past, 0, guidance, actions, 0, None, kept)
+        return Prefix(past.shape[1], kept)
+
+    def _run(self, past: torch.Tensor, future_steps: int, guidance, actions, start: int, prefix: list | None,
+             keep: list | None = None) -> torch.Tensor:
+        """The blocks over steps start.. of a window: past [B, tp', P, D] (the context's steps from `start`),
+        then future_steps mask-token steps; actions [B, start + tp' + future_steps, A] (from step 0).
+        Returns the output latents of those steps [B, tp' + future_steps, P, D]."""
         b, tp, p, _ = past.shape
-        steps = tp + future_steps
+        steps = tp + future_steps  # the steps that run here
         x = self.in_proj(past).reshape(b, tp * p, self.dim)  # [B, tp*P, dim]
         q = self.mask_token.expand(b, future_steps * p, self.dim)  # [B, tf*P, dim]
         x = torch.cat([x, q], dim=1)  # [B, (tp+tf)*P, dim]
+        a = None
         if self.action_proj is not None:
-            if actions is None or actions.shape[1] != steps:
-                raise ValueError(f"action-conditioned predictor needs actions for {steps} steps")
+            if actions is None or actions.shape[1] != start + steps:
+                raise ValueError(f"action-conditioned predictor needs actions for {start + steps} steps")
+            actions = actions[:, start:]
             if hasattr(self, "action_mean"):
                 actions = (actions - self.action_mean) / self.action_std
             a = self.action_proj(actions)  # [B, steps, dim]
@@ -413,8 +472,8 @@ class Predictor(nn.Module):
         form = self.action_form  # None exactly when the predictor takes no actions
         extra = form.extra_tokens if form is not None else 0
         per_step = p + extra  # tokens a step
-        cos, sin = self.rotary(steps, p, extra)
-        cos, sin = cos.to(x.device, x.dtype), sin.to(x.device, x.dtype)
+        cos, sin = self.rotary(start + steps, p, extra)
+        cos, sin = cos[start * per_step:].to(x.device, x.dtype), sin[start * per_step:].to(x.device, x.dtype)
         pattern = per_step if self.attention == "causal" else frame_causal_mask(steps, per_step, x.device) \
             if self.attention == "causal-mask" else None  # the dense mask only for the reference form
         for i, blk in enumerate(self.blocks):
@@ -424,10 +483,9 @@ class Predictor(nn.Module):
             if m is not None:  # the actions' per-token modulation beside the guidance's per-sample one
                 g = {**g, "ada": tuple(mi + (gi[:, None] if gi.dim() == 2 else gi) for mi, gi in zip(m, g["ada"]))
                      if "ada" in g else m}
-            x = blk(x, cos, sin, pattern, stats=stats, **g)
+            x = blk(x, cos, sin, pattern, stats=stats, prefix=None if prefix is None else prefix[i], keep=keep, **g)
             if stats:
                 self.probe.add(i, stats)
         if form is not None:
             x = form.strip(x, steps, p)  # [B, steps*P, dim]
-        out = self.out_proj(self.norm(x)).reshape(b, steps, p, -1)  # [B, steps, P, D]
-        return out[:, tp:]  # [B, tf, P, D]
+        return self.out_proj(self.norm(x)).reshape(b, steps, p, -1)  # [B, steps, P, D]

@@ -6,6 +6,7 @@ Both take the observation history and the goal (`observe`), then score candidate
 from __future__ import annotations
 
 import copy
+import json
 import time
 
 import numpy as np
@@ -48,6 +49,31 @@ def check_horizon(horizon: int, layout, flag: str = "--horizon") -> None:
         raise UserError(f"{flag} {horizon}: the run predicts blocks of {block} frames; give a multiple of it")
 
 
+def check_recorded_env(env, recorded: dict | None, where) -> None:
+    """The env planned in is the one the run's episodes were recorded in: the same id and keyword arguments
+    (render_mode aside; a kwarg left out counts as its registered default), where the run's store records
+    them (built from a `collect`ed dataset); a frame-skip-5 run planned at 10 Hz would otherwise run."""
+    spec = env.spec  # the made env's id and kwargs, through wrappers
+    if recorded is None or spec is None:
+        return
+    import gymnasium as gym  # lazy: only a run whose store records its env checks against gymnasium's registry
+
+    flags = f"--env {recorded['env']} --env-kwargs '{json.dumps(recorded['env_kwargs'])}'"
+    if spec.id != recorded["env"].split(":")[-1]:  # "module:id" (gymnasium imports the module first) is that id
+        raise UserError(f"{where}: its episodes were recorded in {recorded['env']}, not {spec.id}; plan with {flags}")
+    def given(kwargs: dict) -> dict:  # render_mode is how frames are drawn, not what a step is
+        return {k: v for k, v in (kwargs or {}).items() if k != "render_mode"}
+
+    defaults = given(gym.spec(spec.id).kwargs)
+    want, have = {**defaults, **given(recorded["env_kwargs"])}, {**defaults, **given(spec.kwargs)}
+    diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+    if diff:
+        def said(d: dict) -> str:
+            return ", ".join(f"{k}={d[k]!r}" if k in d else f"{k} left at its default" for k in diff)
+
+        raise UserError(f"{where}: its episodes were recorded with {said(want)}, this env has {said(have)}; plan with {flags}")
+
+
 class LatentWorld:
     """A trained rollout run: the observed block and the goal encoded by stage one's encoders (the run's
     store's protocol), candidates rolled out by the predictor, scored by latent distance to the goal."""
@@ -76,6 +102,7 @@ class LatentWorld:
         self.fps = int(round(float(Store.open(run.data.path).read("meta/fps", 0))))  # the dataset's frame rate
         self.task_text = ""  # the episode's task string for the VLM prompt (the env's, set by check_env)
         self.context: dict | None = None
+        self.prefix = None  # the predictor's Prefix of the candidates' shared context steps (observe)
         self.goal, self.goal_key = None, None  # the goal's latent at its last context step [P, D], and its image's key
         self.timings: dict[str, float] = {}
         self.record = False  # keep `trace` (plan's episodes do; a user's endless loop does not)
@@ -91,6 +118,7 @@ class LatentWorld:
         if len(shape) != 1 or shape[0] != self.action_dim:
             raise UserError(f"the env's actions are {tuple(shape)}, the run's {self.action_dim} per frame "
                             f"({self.run.path}); plan in the env the run's data came from")
+        check_recorded_env(env, self.run.data.header.build.get("collection"), self.run.path)
 
     def check_horizon(self, horizon: int) -> None:
         check_horizon(horizon, self.run.data.layout)
@@ -138,6 +166,8 @@ class LatentWorld:
         self.context = {k: v.float() if v.is_floating_point() else v  # stored bf16 -> float32, as to_device does
                         for k, v in obs_item.items() if k not in ("future", "actions", "index")}
         self.executed = torch.from_numpy(np.stack(done)) if done else torch.zeros(0, self.action_dim)  # [tp*f - 1, A]
+        with torch.no_grad(), autocast(self.run.device, self.run.config):  # every candidate's first tp - 1 steps:
+            self.prefix = self.run.model.shared_prefix(self._batch(torch.zeros(1, self.f, self.action_dim)), self.tp - 1)
         if self.record:
             self.trace.append({"observed": self.context["past"][-1].numpy()})  # [P, D]
         self.timings["encode"] = self.timings.get("encode", 0.0) + time.perf_counter() - t0
@@ -156,7 +186,7 @@ class LatentWorld:
         model = self.run.model
         blocks = cand.shape[1] // (self.tf * self.f)
         with autocast(self.run.device, self.run.config):
-            return type(model).rollout.__wrapped__(model, self._batch(cand), blocks)["future_hat"].float()  # grad for gd
+            return model.recursive(self._batch(cand), blocks, self.prefix)["future_hat"].float()  # grad for gd
 
     def cost(self, cand: torch.Tensor) -> torch.Tensor:
         """Each candidate's distance to the goal [N], chunk by chunk: only one chunk's latents are ever held."""

@@ -3,6 +3,7 @@ of and how it predicts is its kind's (models/kinds.py)."""
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import replace
 
 import torch
@@ -140,9 +141,12 @@ class WorldModel(nn.Module):
         guided = {id(p) for p in self.guidance_parameters()}
         return [p for p in self.predictor.parameters() if id(p) not in guided] if self.predictor is not None else []
 
-    def predict_block(self, past: torch.Tensor, steps: int, guidance, actions=None) -> torch.Tensor:
-        """Next `steps` latents [B, steps, P, D] from the context [B, tp, P, D]."""
-        return self.kind.predict_block(self, past, steps, guidance, actions)
+    def predict_block(self, past: torch.Tensor, steps: int, guidance, actions=None, prefix=None) -> torch.Tensor:
+        """Next `steps` latents [B, steps, P, D] from the context [B, tp, P, D] (`prefix`: Predictor.prefix's
+        keys and values of the context's first steps, the same for every sample)."""
+        if prefix is None:  # a kind of a plug-in's may predate `prefix` (shared_prefix gives it none)
+            return self.kind.predict_block(self, past, steps, guidance, actions)
+        return self.kind.predict_block(self, past, steps, guidance, actions, prefix=prefix)
 
     def guidance(self, batch: dict):
         if self.conditioner is None:
@@ -183,18 +187,32 @@ class WorldModel(nn.Module):
             out["future_rollout"] = self.recursive(batch, n)["future_hat"]
         return out
 
+    def shared_prefix(self, batch: dict, steps: int):
+        """The predictor's Prefix of the first `steps` context steps of a one-sample batch (its latents,
+        actions and guidance): a rollout of many samples that share them passes it to `recursive`. None
+        where nothing can be shared: a kind without a predictor or whose predict_block takes no `prefix`, the
+        frames view, attention that is not causal."""
+        if (self.predictor is None or self.layout is not self.data_layout or steps < 1 or self.predictor.attention != "causal"
+                or "prefix" not in inspect.signature(self.kind.predict_block).parameters):
+            return None
+        actions = self._actions(batch, 0, self.layout.past_steps, self.layout.future_steps)
+        return self.predictor.prefix(self.visual(batch["past"])[:, :steps], self.guidance(batch),
+                                     None if actions is None else actions[:, :steps])
+
     @torch.no_grad()
     def rollout(self, batch: dict, blocks: int) -> dict[str, torch.Tensor]:
         """Recursive rollout (paper Eqs. 3-4): each predicted block becomes the next block's context."""
         return self.recursive(batch, blocks)
 
-    def recursive(self, batch: dict, blocks: int) -> dict[str, torch.Tensor]:
-        """rollout, with gradients where they are on (the rollout loss trains through it)."""
+    def recursive(self, batch: dict, blocks: int, prefix=None) -> dict[str, torch.Tensor]:
+        """rollout, with gradients where they are on (the rollout loss trains through it); `prefix`: the
+        first block's shared context steps (`shared_prefix`)."""
         tp, tf = self.layout.past_steps, self.layout.future_steps
         ctx, guidance = self.visual(batch["past"]), self.guidance(batch)
         preds, per_block = [], []
         for k in range(blocks):
-            block = self.predict_block(ctx, tf, guidance, self._actions(batch, k, tp, tf))  # [B, tf, P, D]
+            block = self.predict_block(ctx, tf, guidance, self._actions(batch, k, tp, tf),
+                                       prefix if k == 0 else None)  # [B, tf, P, D]
             per_block.append(self.task.block_outputs(self, batch, ctx, block))
             preds.append(block)
             ctx = torch.cat([ctx, block], dim=1)[:, -tp:]
