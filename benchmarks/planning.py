@@ -46,16 +46,61 @@ def timed_observe(world, obs, info, reps: int = 5) -> float:
     return float(np.median(times))
 
 
-def time_creating_each_store(world, obs, info) -> float:
-    """timed_observe with the observation store created for every encode (as before blank_store)."""
+def creating_each_store():
+    """The observation store created for every encode (as before blank_store), not copied."""
     from thinkjepa_cache.build import in_memory
 
     copied = in_memory.blank_store
     in_memory.blank_store = lambda loc, pipe, models, rows: in_memory.open_or_create(loc, pipe, models, rows, overwrite=True)
-    try:
-        return timed_observe(world, obs, info)
-    finally:
-        in_memory.blank_store = copied
+    return lambda: setattr(in_memory, "blank_store", copied)
+
+
+def through_fsspec_memory():
+    """The observation stores in fsspec's memory:// (as before process://): every key through a thread."""
+    from thinkjepa_cache.build import in_memory
+
+    root = in_memory.ROOT
+    in_memory.ROOT = "memory://thinkjepa-observations"
+    return lambda: setattr(in_memory, "ROOT", root)
+
+
+def alternated(today, variant, rounds: int = 5) -> tuple[float, float]:
+    """Medians of the seconds `today()` and `variant()` return over `rounds` alternating pairs: the two see
+    the same machine load."""
+    pairs = np.array([(today(), variant()) for _ in range(rounds)])  # [rounds, 2]
+    return float(np.median(pairs[:, 0])), float(np.median(pairs[:, 1]))
+
+
+def paired_observe(world, obs, info, change) -> tuple[float, float]:
+    """(today's, with `change`) seconds per encode; `change()` applies the variant and returns its undo."""
+    def variant() -> float:
+        undo = change()
+        try:
+            world.observe([obs], [], info["goal_image"])  # the variant's first encode makes its blank store
+            return timed_observe(world, obs, info, reps=1)
+        finally:
+            undo()
+
+    return alternated(lambda: timed_observe(world, obs, info, reps=1), variant)
+
+
+def paired_search(world, obs, info, low, high) -> tuple[float, float]:
+    """(today's, without the shared prefix) seconds of one CEM search at plan's defaults on the same
+    observation."""
+    from thinkjepa_train.planning.options import SolverOptions
+    from thinkjepa_train.planning.solvers import get_solver
+
+    solver = get_solver("cem", SolverOptions())
+
+    def timed(shared: bool) -> float:
+        world.observe([obs], [], info["goal_image"])
+        if not shared:  # as before Predictor.prefix: every candidate's context rolled out whole
+            world.prefix = None
+        t0 = time.perf_counter()
+        solver.minimise(world.cost, low, high, torch.Generator().manual_seed(0))
+        return time.perf_counter() - t0
+
+    return alternated(lambda: timed(True), lambda: timed(False))
 
 
 def measure(run_dir: Path, models: str | None, device: str, echo=print) -> dict:
@@ -73,11 +118,18 @@ def measure(run_dir: Path, models: str | None, device: str, echo=print) -> dict:
     obs, info = env.reset(seed=0)
     world.observe([obs], [], info["goal_image"])  # loads the encoders and encodes the goal: not part of a control step
     encode = timed_observe(world, obs, info)
-    created = time_creating_each_store(world, obs, info)
+    pairs = {what: paired_observe(world, obs, info, change) for what, change in
+             (("creating the store each time instead of copying a blank one", creating_each_store),
+              ("in fsspec's memory:// instead of process://", through_fsspec_memory))}
     block = world.tf * world.f
     low, high = torch.as_tensor(env.action_space.low), torch.as_tensor(env.action_space.high)
-    echo(f"device {run.device}; encode (the observation through stage one): {encode:.3f} s per control step; "
-         f"{created:.3f} s creating the in-memory store each time instead of copying a blank one ({created / encode:.2f}x)")
+    echo(f"device {run.device}; encode (the observation through stage one): {encode:.3f} s per control step")
+    for what, (mine, theirs) in pairs.items():
+        echo(f"  paired: {mine:.3f} s against {theirs:.3f} s {what} ({theirs / mine:.2f}x)")
+    search, whole = paired_search(world, obs, info, low, high)
+    echo(f"search at plan's defaults: {search:.3f} s per control step; control step {encode + search:.3f} s")
+    echo(f"  paired: {search:.3f} s against {whole:.3f} s rolling out every candidate's whole context instead of "
+         f"sharing its observed steps ({whole / search:.2f}x)")
     echo(f"{'samples':>8} {'horizon':>8} {'search s':>9} {'predictor s':>12} {'share':>6} {'latent steps/s':>15}")
     rates, cells = [], []
     for samples in (16, 64, 256, 1024):
