@@ -6,7 +6,12 @@ frame, 8 per window), and fits dynamics_probe.py's per-patch probe on the first 
 z[t+1] - z[t] from z[t], the patch's position and the true state change (or the actions), scored on the
 rest against persistence and against the same probe with its input shuffled across windows.
 
-    python benchmarks/encoder_motion.py [--episodes 200] [--epochs 100] [--sigma 0 4]
+    python benchmarks/encoder_motion.py [--episodes 200] [--epochs 100] [--models 64/16/0 64/16/4]
+    python benchmarks/encoder_motion.py --env pusht --frame-skip 5 --steps 40 --models 64/16/4 96/16/4 64/8/2
+
+`--env pusht`: gym-pusht's PushT (thinkjepa/PushT-v0, 96x96 frames, target-position actions) under the
+`mix:push=0.5,random=0.5` data policy. Each model is CROP/PATCH/SIGMA: the tiny V-JEPA 2 at that crop and
+patch size with its patch filters low-passed by SIGMA pixels (64/16/4 is the shipped one).
 
 Prints one row per (filter smoothing, input): probe / persistence (below 1: predictable) and shuffled /
 own (above 1: the input's information, not the latents' alone), and the probe's train-split ratio (close
@@ -26,16 +31,24 @@ sys.path.insert(0, str(Path(__file__).parent))
 from dynamics_probe import error, fit_probe, shuffled
 
 
-def record(episodes: int, steps: int = 64):
-    """[E, steps, 64, 64, 3] frames, [E, steps, 5] states, [E, steps, 2] actions of push-policy episodes."""
-    from thinkjepa_cache.envs.policies import weak_push_policy
-    from thinkjepa_cache.envs.pusher import PusherEnv
+def record(episodes: int, steps: int = 64, env_name: str = "pusher", frame_skip: int = 1):
+    """[E, steps, H, W, 3] frames, [E, steps, 5] states, [E, steps, 2] actions of data-policy episodes."""
+    from thinkjepa_cache.envs.policies import builtin_policy, weak_push_policy
 
-    env = PusherEnv(size=64)
+    if env_name == "pusht":
+        from thinkjepa_cache.envs.pusht import make_pusht
+
+        env = make_pusht(frame_skip=frame_skip)
+        make_policy = lambda seed: builtin_policy("mix:push=0.5,random=0.5", env, seed)  # noqa: E731
+    else:
+        from thinkjepa_cache.envs.pusher import PusherEnv
+
+        env = PusherEnv(size=64)
+        make_policy = lambda seed: weak_push_policy(env, seed)  # noqa: E731
     frames, states, actions = [], [], []
     for seed in range(episodes):
         obs, info = env.reset(seed=seed)
-        policy = weak_push_policy(env, seed)
+        policy = make_policy(seed)
         f, s, a = [obs], [info["state"]], []
         for _ in range(steps):
             act = policy(obs, info)
@@ -51,19 +64,20 @@ def record(episodes: int, steps: int = 64):
 
 
 @torch.inference_mode()
-def encode(frames: np.ndarray, sigma: float) -> np.ndarray:
-    """[E, T, 64, 64, 3] -> [E, T/8, 8, P, D]: windows of 8 frames, each fed twice (the pusher pipeline's
-    repeat_frames = 2), through encoders/tiny.py's tiny V-JEPA 2 with patch filters low-passed by `sigma` (0: i.i.d.)."""
+def encode(frames: np.ndarray, crop: int, patch: int, sigma: float) -> np.ndarray:
+    """[E, T, H, W, 3] -> [E, T/8, 8, P, D]: windows of 8 frames, each fed twice (the pusher pipeline's
+    repeat_frames = 2), through encoders/tiny.py's tiny V-JEPA 2 at that crop and patch size with patch filters
+    low-passed by `sigma` (0: i.i.d.)."""
     from thinkjepa_cache.encoders.tiny import tiny_vjepa
     from thinkjepa_cache.formats.preprocess import vjepa_pixels
 
-    model = tiny_vjepa(sigma).eval()
+    model = tiny_vjepa(sigma, crop, patch).eval()
     t = frames.shape[1]
     windows = t // 8
     out = []
     for ep in frames:
         x = torch.from_numpy(ep[: windows * 8]).reshape(windows, 8, *ep.shape[1:]).repeat_interleave(2, 1)
-        z = model(pixel_values_videos=vjepa_pixels(x, 64), skip_predictor=True).last_hidden_state
+        z = model(pixel_values_videos=vjepa_pixels(x, crop), skip_predictor=True).last_hidden_state
         out.append(z.reshape(windows, 8, -1, z.shape[-1]).numpy())  # [windows, 8, P, D]
     return np.stack(out)
 
@@ -85,14 +99,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--epochs", type=int, default=100)
-    ap.add_argument("--sigma", type=float, nargs="+", default=[0.0, 4.0], help="patch filter smoothing, pixels")
+    ap.add_argument("--steps", type=int, default=64, help="steps per episode")
+    ap.add_argument("--env", choices=["pusher", "pusht"], default="pusher")
+    ap.add_argument("--frame-skip", type=int, default=1, help="PushT's frame_skip")
+    ap.add_argument("--models", nargs="+", default=["64/16/0", "64/16/4"], help="CROP/PATCH/SIGMA per tiny V-JEPA")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    frames, states, actions = record(args.episodes)
+    frames, states, actions = record(args.episodes, args.steps, args.env, args.frame_skip)
     train, test = slice(0, int(0.8 * args.episodes)), slice(int(0.8 * args.episodes), args.episodes)
-    print(f"{'sigma':>5} {'input':<7} {'n train':>8} {'persistence':>12} {'probe/pers':>10} {'shuf/own':>9} {'train':>6}")
-    for sigma in args.sigma:
-        z = encode(frames, sigma)
+    print(f"{'model':>9} {'input':<7} {'n train':>8} {'persistence':>12} {'probe/pers':>10} {'shuf/own':>9} {'train':>6}")
+    for spec in args.models:
+        crop, patch, sigma = (float(v) for v in spec.split("/"))
+        z = encode(frames, int(crop), int(patch), sigma)
         ztr, dztr, xtr, ntr = transitions(z, states, actions, train)
         zte, dzte, xte, nte = transitions(z, states, actions, test)
         persistence = float(np.linalg.norm(dzte, axis=-1).mean())
@@ -101,7 +119,7 @@ def main() -> None:
             own = error(probe, zte, dzte, xte[name])
             on_train = error(probe, ztr, dztr, xtr[name]) / float(np.linalg.norm(dztr, axis=-1).mean())
             shuf = error(fit_probe(ztr, dztr, shuffled(xtr[name], ntr), args.epochs), zte, dzte, shuffled(xte[name], nte))
-            print(f"{sigma:>5.1f} {name:<7} {len(ztr):>8} {persistence:>12.4f} {own / persistence:>10.3f} "
+            print(f"{spec:>9} {name:<7} {len(ztr):>8} {persistence:>12.4f} {own / persistence:>10.3f} "
                   f"{shuf / own:>9.3f} {on_train:>6.3f}", flush=True)
 
 

@@ -1,7 +1,7 @@
 """The planning table (docs/planning.md): learned runs, random actions and the oracle on the same seeded
 episodes, through `thinkjepa-train plan` as a user runs it, one row each: success, final true distance,
 steps, the distance the episodes started at (where a planner that moved nothing ends), the closed-loop
-prediction error beside persistence's, latent-vs-true r, and seconds per control
+prediction error beside persistence's (mean L1, and eval's latent FD), latent-vs-true r, and seconds per control
 step split into encode, search and env.
 
 usage: python benchmarks/planning_table.py --run NAME=RUN [--run NAME=RUN ...] [--vlm-goal NAME] [--env ID [--env-kwargs JSON]]
@@ -42,8 +42,11 @@ def row_line(name: str, res: dict) -> str:
         m = s[key]
         return "" if m["mean"] is None else f"{fmt.format(m['mean'])} ± {fmt.format(m['std'])}"
 
-    pred, still = s["prediction_error"]["mean"], s["persistence_error"]["mean"]
-    closed = "" if pred is None else f"{pred:.4f} / {still:.4f} ({pred / still:.2f}x)"
+    def pair(model, persistence):
+        pred, still = s[model]["mean"], s[persistence]["mean"]
+        return "" if pred is None else f"{pred:.4f} / {still:.4f} ({pred / still:.2f}x)"
+
+    closed = f"{pair('prediction_error', 'persistence_error')} | {pair('prediction_fd', 'persistence_fd')}"
     r = "" if s["latent_true_r"] is None else f"{s['latent_true_r']:+.2f}"
     step = " / ".join(f"{sec[k]:.3f}" for k in ("encode", "search", "env"))
     start = [e["true"][0] for e in eps]  # where the episodes began: a planner that moved nothing ends there
@@ -86,9 +89,9 @@ def main() -> None:
         goal = f"goal {args.goal_steps} {args.goal_policy} steps ahead" if args.goal_steps else "the env's own goal"
         print(f"{args.env} {args.env_kwargs}, {goal}, episodes seeded {args.seed}..{args.seed + args.episodes - 1}, at most {args.max_steps} steps; "
               f"learned rows' extra plan options: {' '.join(extra) or '(plan defaults)'}")
-        print("| planner | success | start distance | final distance | steps | prediction error / persistence (closed loop) | "
-              "latent-true r | s per control step: encode / search / env |")
-        print("|---|---|---|---|---|---|---|---|")
+        print("| planner | success | start distance | final distance | steps | closed loop, L1: model / persistence | "
+              "closed loop, FD | latent-true r | s per control step: encode / search / env |")
+        print("|---|---|---|---|---|---|---|---|---|")
         for name, row in rows:
             res = plan_row(out / name.replace(" ", "").replace("-", "_"), common + row)
             print(row_line(name, res), flush=True)

@@ -109,6 +109,8 @@ def test_a_trained_run_plans_in_closed_loop(pusher_run, tmp_path):
     # previous plan's first predicted step
     assert ep["prediction_error"] > 0 and res["summary"]["prediction_error"]["mean"] == ep["prediction_error"]
     assert ep["persistence_error"] > 0  # the pusher moved between control steps
+    assert ep["prediction_fd"] > ep["prediction_error"] and ep["persistence_fd"] > 0  # an L2 over D, not a mean
+    assert res["summary"]["prediction_fd"]["mean"] == ep["prediction_fd"]
     # the video: observation | goal | observed latent | the latent the previous plan predicted for that moment
     from thinkjepa_cache.formats.video import probe, read_frames
 

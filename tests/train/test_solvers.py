@@ -92,6 +92,17 @@ def test_each_observed_latent_is_matched_to_the_plan_that_predicted_it():
     assert prediction_error([{"observed": observed[0]}], execute=1, frames_per_step=2) is None
 
 
+def test_the_closed_loop_pair_in_eval_s_fd_is_the_l2_along_d_averaged_over_patches():
+    from thinkjepa_train.planning.mpc import fd, l1, prediction_error
+
+    observed = [np.zeros((2, 4)), np.array([[3.0, 4.0, 0, 0], [0, 0, 0, 0]])]  # patch 0 moved by (3, 4): |.| = 5
+    trace = [{"observed": observed[0], "predicted": observed[1][None] * 0.5}, {"observed": observed[1]}]
+    assert fd(observed[1], observed[0]) == 2.5 and l1(observed[1], observed[0]) == 7 / 8
+    # the plan predicted half the move: FD 2.5 / 2 against persistence's 2.5; in L1 7/16 against 7/8
+    assert prediction_error(trace, execute=1, frames_per_step=1, metric=fd) == (1.25, 2.5)
+    assert prediction_error(trace, execute=1, frames_per_step=1) == (7 / 16, 7 / 8)
+
+
 def test_a_planning_grid_checks_its_plan_table_before_anything_runs(tmp_path):
     from thinkjepa_train.experiments.grid import load_grid, lower_is_better
 

@@ -71,10 +71,10 @@ def build_tokenizer(out: Path):
     return hf
 
 
-def tiny_vjepa_config(crop_size: int = 64):
+def tiny_vjepa_config(crop_size: int = 64, patch_size: int = 16):
     from transformers import VJEPA2Config
 
-    return VJEPA2Config(crop_size=crop_size, frames_per_clip=16, patch_size=16, tubelet_size=2, hidden_size=96,
+    return VJEPA2Config(crop_size=crop_size, frames_per_clip=16, patch_size=patch_size, tubelet_size=2, hidden_size=96,
                         num_attention_heads=4, num_hidden_layers=2, mlp_ratio=2.0, pred_hidden_size=32,
                         pred_num_attention_heads=2, pred_num_hidden_layers=1, pred_num_mask_tokens=2)
 
@@ -121,13 +121,13 @@ def _recipe(marker: Path):
     return doc.get("recipe") if isinstance(doc, dict) else None
 
 
-def tiny_vjepa(sigma: float = PATCH_FILTER_SIGMA):
+def tiny_vjepa(sigma: float = PATCH_FILTER_SIGMA, crop_size: int = 64, patch_size: int = 16):
     """The tiny V-JEPA 2 as make_tiny_models saves it (seed 0, patch filters low-passed by `sigma` pixels;
-    0: the i.i.d. filters of a plain initialisation, for comparison)."""
+    0: the i.i.d. filters of a plain initialisation, for comparison); another crop or patch size for a probe."""
     from transformers import VJEPA2Model
 
     torch.manual_seed(0)
-    model = VJEPA2Model(tiny_vjepa_config())
+    model = VJEPA2Model(tiny_vjepa_config(crop_size, patch_size))
     if sigma > 0:
         smooth_patch_filters(model, sigma)
     return model

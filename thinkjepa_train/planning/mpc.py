@@ -22,6 +22,8 @@ class EpisodeRecord:
     seconds_per_step: dict[str, float]  # encode, search, env
     prediction_error: float | None = None  # mean L1 between the latents plans predicted and those then observed
     persistence_error: float | None = None  # the same for "nothing changes": the baseline prediction_error must beat
+    prediction_fd: float | None = None  # the same pair in eval's latent FD (L2 along D, averaged over patches)
+    persistence_fd: float | None = None
     latent: list[float] = field(default_factory=list)  # the latent distance to the goal at each control step, and at the end
     true: list[float] = field(default_factory=list)  # the env's distance at each control step
 
@@ -42,18 +44,27 @@ def predicted_for(control: int, execute: int, frames_per_step: int, steps: int) 
     return None
 
 
-def prediction_error(trace: list[dict], execute: int, frames_per_step: int) -> tuple[float, float] | None:
-    """Mean absolute difference between each observed latent and the one a plan predicted for it, and the
-    same for persistence (the latent observed when that plan was made): a predictor whose error is not
-    below persistence's has learned nothing the planner can use about what its actions do."""
+def l1(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.abs(a - b).mean())
+
+
+def fd(a: np.ndarray, b: np.ndarray) -> float:
+    """Eval's latent FD between two [P, D] latents: the L2 distance along D, averaged over patches."""
+    return float(np.linalg.norm(a - b, axis=-1).mean())
+
+
+def prediction_error(trace: list[dict], execute: int, frames_per_step: int, metric=l1) -> tuple[float, float] | None:
+    """The `metric` (mean absolute difference, or eval's FD) between each observed latent and the one a plan
+    predicted for it, and the same for persistence (the latent observed when that plan was made): a predictor
+    whose error is not below persistence's has learned nothing the planner can use about what its actions do."""
     if not trace or "predicted" not in trace[0]:
         return None
     errors, still = [], []
     for c, step in enumerate(trace):
         hit = predicted_for(c, execute, frames_per_step, len(trace[0]["predicted"]))
         if hit is not None and "predicted" in trace[hit[0]]:
-            errors.append(float(np.abs(trace[hit[0]]["predicted"][hit[1]] - step["observed"]).mean()))
-            still.append(float(np.abs(trace[hit[0]]["observed"] - step["observed"]).mean()))
+            errors.append(metric(trace[hit[0]]["predicted"][hit[1]], step["observed"]))
+            still.append(metric(trace[hit[0]]["observed"], step["observed"]))
     return (float(np.mean(errors)), float(np.mean(still))) if errors else None
 
 
@@ -139,9 +150,10 @@ def run_episode(env, planner: Planner | None, seed: int, max_steps: int, rng: np
     per_step["env"] = env_time / max(1, steps)
     trace = getattr(world, "trace", None)
     errors = prediction_error(trace, planner.execute, world.f) if trace else None
+    fds = prediction_error(trace, planner.execute, world.f, fd) if trace else None
     return EpisodeRecord(seed=seed, success=success, steps=steps, final_distance=true[-1], final_latent_distance=final_latent,
                          seconds_per_step=per_step, prediction_error=errors and errors[0], persistence_error=errors and errors[1],
-                         latent=latent, true=true)
+                         prediction_fd=fds and fds[0], persistence_fd=fds and fds[1], latent=latent, true=true)
 
 
 def summary(records: list[EpisodeRecord]) -> dict:
@@ -156,7 +168,9 @@ def summary(records: list[EpisodeRecord]) -> dict:
             "final_distance": ms([r.final_distance for r in records]),
             "final_latent_distance": ms([r.final_latent_distance for r in records]),
             "prediction_error": ms([r.prediction_error for r in records]),
-            "persistence_error": ms([r.persistence_error for r in records]), "latent_true_r": latent_true_r(records),
+            "persistence_error": ms([r.persistence_error for r in records]),
+            "prediction_fd": ms([r.prediction_fd for r in records]), "persistence_fd": ms([r.persistence_fd for r in records]),
+            "latent_true_r": latent_true_r(records),
             "seconds_per_step": {k: ms([r.seconds_per_step.get(k) for r in records])["mean"]
                                  for k in ("encode", "search", "predictor", "env")}}
 

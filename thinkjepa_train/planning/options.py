@@ -28,7 +28,7 @@ class SolverOptions:
 
 # What a planning grid may report, `<metric>@<solver>` (docs/planning.md#a-planning-grid): lower is better?
 PLAN_METRICS = {"success": False, "final_distance": True, "steps": True, "final_latent_distance": True,
-                "prediction_error": True, "persistence_error": True}
+                "prediction_error": True, "persistence_error": True, "prediction_fd": True, "persistence_fd": True}
 BASELINES = ("oracle", "random")  # plan's --baseline: a "solver" of a grid's [plan] without the run's predictor
 
 
