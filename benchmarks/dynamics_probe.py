@@ -7,7 +7,9 @@ train split to predict the latent change z[t+1] - z[t] from z[t], the patch's po
   action  the actions that moved it (a model's only input about what happens)
 and scored on the test split against persistence (no change: the error is |z[t+1] - z[t]|) and against the
 same probe with its input shuffled across windows (so any gain over that is the input's, not the latents').
-Prints, per input: the test error over persistence's, and shuffled over own.
+Prints, per input: the test error (latent FD) over persistence's, shuffled over own, and the probe's mean
+squared error over persistence's (what it is fitted on: below 1 where the FD ratio is not, the change is
+learnt in part but sparse and uncertain, and the L2 distance favours "nothing changes").
 
     python benchmarks/dynamics_probe.py STORE [STORE ...] [--epochs 200]
 
@@ -85,11 +87,14 @@ def fit_probe(z, dz, x, epochs: int, seed: int = 0) -> Probe:
     return probe
 
 
-def error(probe: Probe, z, dz, x) -> float:
+def error(probe: Probe, z, dz, x, squared: bool = False) -> float:
+    """The probe's latent FD on (z, dz, x): the L2 distance along D averaged over patches, as eval's; `squared`:
+    its mean squared error instead, what it was fitted on."""
     mu, sd = probe.norm
     with torch.no_grad():
         pred = probe(torch.from_numpy(z), torch.from_numpy((x - mu) / sd).float())
-    return float((pred - torch.from_numpy(dz)).norm(dim=-1).mean())
+    diff = pred - torch.from_numpy(dz)
+    return float(diff.pow(2).mean() if squared else diff.norm(dim=-1).mean())
 
 
 def shuffled(x: np.ndarray, windows: int, seed: int = 1) -> np.ndarray:
@@ -105,17 +110,19 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     print(f"{'store':<28} {'input':<7} {'n train':>8} {'persistence':>12} {'probe':>8} {'probe/pers':>10} "
-          f"{'shuffled':>9} {'shuf/own':>9}")
+          f"{'shuffled':>9} {'shuf/own':>9} {'mse':>6}")
     for store in args.stores:
         data = transitions(store)
         ztr, dztr, xtr, wtr = data["train"]
         zte, dzte, xte, wte = data["test"]
         persistence = float(np.linalg.norm(dzte, axis=-1).mean())
         for name in xtr:
-            own = error(fit_probe(ztr, dztr, xtr[name], args.epochs), zte, dzte, xte[name])
+            probe = fit_probe(ztr, dztr, xtr[name], args.epochs)
+            own = error(probe, zte, dzte, xte[name])
+            mse = error(probe, zte, dzte, xte[name], squared=True) / float(np.square(dzte).mean())
             shuf = error(fit_probe(ztr, dztr, shuffled(xtr[name], wtr.max() + 1), args.epochs), zte, dzte, shuffled(xte[name], wte.max() + 1))
             print(f"{store[-28:]:<28} {name:<7} {len(ztr):>8} {persistence:>12.4f} {own:>8.4f} {own / persistence:>10.3f} "
-                  f"{shuf:>9.4f} {shuf / own:>9.3f}")
+                  f"{shuf:>9.4f} {shuf / own:>9.3f} {mse:>6.3f}")
 
 
 if __name__ == "__main__":

@@ -13,9 +13,11 @@ rest against persistence and against the same probe with its input shuffled acro
 `mix:push=0.5,random=0.5` data policy. Each model is CROP/PATCH/SIGMA: the tiny V-JEPA 2 at that crop and
 patch size with its patch filters low-passed by SIGMA pixels (64/16/4 is the shipped one).
 
-Prints one row per (filter smoothing, input): probe / persistence (below 1: predictable) and shuffled /
-own (above 1: the input's information, not the latents' alone), and the probe's train-split ratio (close
-to the test's: the probe underfits and more epochs would lower both).
+Prints one row per (model, input): probe / persistence in latent FD (below 1: predictable) and shuffled /
+own (above 1: the input's information, not the latents' alone), the probe's train-split ratio (close
+to the test's: the probe underfits and more epochs would lower both), and probe / persistence in mean
+squared error, what the probe is fitted on (below 1 where the FD is not: the probe learns something of
+the change, but the change is sparse and uncertain, and the L2 distance favours "nothing changes").
 """
 
 from __future__ import annotations
@@ -107,7 +109,7 @@ def main() -> None:
     torch.set_num_threads(1)
     frames, states, actions = record(args.episodes, args.steps, args.env, args.frame_skip)
     train, test = slice(0, int(0.8 * args.episodes)), slice(int(0.8 * args.episodes), args.episodes)
-    print(f"{'model':>9} {'input':<7} {'n train':>8} {'persistence':>12} {'probe/pers':>10} {'shuf/own':>9} {'train':>6}")
+    print(f"{'model':>9} {'input':<7} {'n train':>8} {'persistence':>12} {'probe/pers':>10} {'shuf/own':>9} {'train':>6} {'mse':>6}")
     for spec in args.models:
         crop, patch, sigma = (float(v) for v in spec.split("/"))
         z = encode(frames, int(crop), int(patch), sigma)
@@ -119,8 +121,9 @@ def main() -> None:
             own = error(probe, zte, dzte, xte[name])
             on_train = error(probe, ztr, dztr, xtr[name]) / float(np.linalg.norm(dztr, axis=-1).mean())
             shuf = error(fit_probe(ztr, dztr, shuffled(xtr[name], ntr), args.epochs), zte, dzte, shuffled(xte[name], nte))
+            mse = error(probe, zte, dzte, xte[name], squared=True) / float(np.square(dzte).mean())
             print(f"{spec:>9} {name:<7} {len(ztr):>8} {persistence:>12.4f} {own / persistence:>10.3f} "
-                  f"{shuf / own:>9.3f} {on_train:>6.3f}", flush=True)
+                  f"{shuf / own:>9.3f} {on_train:>6.3f} {mse:>6.3f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -19,8 +19,8 @@ def test_smooth_patch_filters_make_the_latent_change_predictable_from_the_state(
                           "--epochs", "30"], capture_output=True, text=True, timeout=1800, check=True).stdout
     rows = {}
     for line in out.splitlines()[1:]:
-        sigma, name, _, _, ratio, shuffled, _ = line.split()
-        rows[float(sigma), name] = float(ratio), float(shuffled)
-    smooth, raw = rows[4.0, "state"], rows[0.0, "state"]
+        model, name, _, _, ratio, shuffled, _, _ = line.split()
+        rows[model, name] = float(ratio), float(shuffled)
+    smooth, raw = rows["64/16/4", "state"], rows["64/16/0", "state"]
     assert smooth[0] < 0.9 and smooth[1] > 1.1, out  # below persistence; shuffling the states costs
     assert smooth[0] < raw[0], out

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import subprocess
 import sys
 
 import gymnasium as gym
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import TESTS, run_captured
+from conftest import REPO, TESTS, run_captured
 from datautil import small_pipeline
 from thinkjepa_cache.envs.collect import CollectOptions, collect, make_env
 from thinkjepa_cache.infra.errors import UserError
@@ -79,6 +80,17 @@ def pusher_run(tmp_path_factory, tiny_models):
                          "--heads", 2, "--no-progress", "--tracker", "tensorboard")
     assert code == 0, err
     return tmp / "run"
+
+
+def test_the_dynamics_probe_reads_a_rollout_store_and_scores_state_and_actions(pusher_run):
+    """benchmarks/dynamics_probe.py as a user runs it on a collected store: a row per input, FD and MSE ratios."""
+    out = subprocess.run([sys.executable, str(REPO / "benchmarks" / "dynamics_probe.py"), str(pusher_run.parent / "s.zarr"),
+                          "--epochs", "2"], capture_output=True, text=True, timeout=300, check=True).stdout
+    rows = {line.split()[1]: line.split() for line in out.splitlines()[1:]}
+    assert set(rows) == {"action", "state"}, out  # the pusher records its state: both probes run
+    for cols in rows.values():
+        persistence, fd_ratio, mse_ratio = float(cols[3]), float(cols[5]), float(cols[8])
+        assert persistence > 0 and fd_ratio > 0 and mse_ratio > 0, out
 
 
 @pytest.mark.parametrize("solver", ["mppi", "gd"])
