@@ -276,7 +276,7 @@ PLAN_GRID = """
 [grid]
 title = "planning test grid"
 seeds = [0]
-metrics = ["success@cem", "final_distance@cem", "final_distance@random", "prediction_error@cem"]
+metrics = ["success@cem", "final_distance@cem", "final_distance@random", "prediction_error@cem", "prediction_fd@cem"]
 
 [base]
 epochs = 1
@@ -315,12 +315,13 @@ def test_a_planning_grid_runs_fit_then_plan_per_cell_and_tables_it(pusher_run, t
         plan = json.loads((tmp_path / "g" / "runs" / row / "seed0" / "plan-cem" / "plan.json").read_text())
         assert rec["metrics"]["final_distance@cem"] == plan["summary"]["final_distance"]["mean"]
         assert rec["metrics"]["prediction_error@cem"] > 0 and rec["plan"]["solvers"] == ["cem", "random"]
+        assert rec["metrics"]["prediction_fd@cem"] == plan["summary"]["prediction_fd"]["mean"]
     # the random baseline acts on the same seeded episodes for every row: the same distance
     assert records["none"]["metrics"]["final_distance@random"] == records["film"]["metrics"]["final_distance@random"]
     code, out, err = train("grid", "table", tmp_path / "g")
     assert code == 0, err
     table = (tmp_path / "g" / "table.md").read_text()
-    assert "success@cem ↑" in table and "final_distance@cem ↓" in table and "film" in table
+    assert "success@cem ↑" in table and "final_distance@cem ↓" in table and "prediction_fd@cem ↓" in table and "film" in table
     grid.write_text(PLAN_GRID.replace("episodes = 1", "episodes = 2"))
     code, _, err = train("grid", "run", grid, "--store", store, "--out", tmp_path / "g")
     assert code == 2 and "was planned with another [plan] than the grid's now" in err, err
