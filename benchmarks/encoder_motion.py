@@ -35,22 +35,20 @@ from dynamics_probe import error, fit_probe, shuffled
 
 def record(episodes: int, steps: int = 64, env_name: str = "pusher", frame_skip: int = 1):
     """[E, steps, H, W, 3] frames, [E, steps, 5] states, [E, steps, 2] actions of data-policy episodes."""
-    from thinkjepa_cache.envs.policies import builtin_policy, weak_push_policy
+    from thinkjepa_cache.envs.policies import builtin_policy
 
     if env_name == "pusht":
         from thinkjepa_cache.envs.pusht import make_pusht
 
-        env = make_pusht(frame_skip=frame_skip)
-        make_policy = lambda seed: builtin_policy("mix:push=0.5,random=0.5", env, seed)  # noqa: E731
+        env, spec = make_pusht(frame_skip=frame_skip), "mix:push=0.5,random=0.5"
     else:
         from thinkjepa_cache.envs.pusher import PusherEnv
 
-        env = PusherEnv(size=64)
-        make_policy = lambda seed: weak_push_policy(env, seed)  # noqa: E731
+        env, spec = PusherEnv(size=64), "push"
     frames, states, actions = [], [], []
     for seed in range(episodes):
         obs, info = env.reset(seed=seed)
-        policy = make_policy(seed)
+        policy = builtin_policy(spec, env, seed)
         f, s, a = [obs], [info["state"]], []
         for _ in range(steps):
             act = policy(obs, info)

@@ -22,7 +22,6 @@ from ..infra.jsonio import atomic_write
 from ..infra.quiet import quiet_fds
 from .policies import POLICIES, builtin_policy, is_builtin, parse_mix
 
-OPTIONS_FILE = COLLECTION_FILE
 STAGING = ".episodes"
 
 
@@ -208,7 +207,7 @@ def record_episode(env, policy: Callable, seed: int, max_steps: int, task: str, 
 def check_out(out: Path, opts: CollectOptions) -> None:
     """A new folder, or a collection with the same options and at least as many episodes (more may be
     asked for); never a folder we did not make, and never one shrunk."""
-    mine = out / OPTIONS_FILE
+    mine = out / COLLECTION_FILE
     if mine.is_file():
         saved = json.loads(mine.read_text())
         now, default = asdict(opts), asdict(CollectOptions())
@@ -222,7 +221,7 @@ def check_out(out: Path, opts: CollectOptions) -> None:
                             f"(pass --episodes {had} or more to resume or extend, or collect into a new folder)")
         return
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise UserError(f"{out}: not empty and not a collection (no {OPTIONS_FILE}); collect into a new folder")
+        raise UserError(f"{out}: not empty and not a collection (no {COLLECTION_FILE}); collect into a new folder")
 
 
 def check_options(opts: CollectOptions) -> None:
@@ -246,7 +245,7 @@ def collect(out: Path, opts: CollectOptions, progress: Callable[[int], None] = l
         image_of(first_reset(env, opts.env, opts.seed)[0], env)  # an env without pixels stops here, before anything is written
         load_policy(opts.policy, env, opts.seed, opts.action_repeat, factory)  # a factory that fails does too
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write(out / OPTIONS_FILE, json.dumps(asdict(opts), indent=2))
+        atomic_write(out / COLLECTION_FILE, json.dumps(asdict(opts), indent=2))
         staging = out / STAGING
         staging.mkdir(exist_ok=True)
         task = opts.task or getattr(env.unwrapped, "task", "") or f"reach the goal of {opts.env}"
