@@ -117,3 +117,41 @@ def test_another_env_with_images_works_the_same_way_and_one_without_is_refused(t
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
     r = run_collect(tmp_path / "x", "--env", "NoSuchEnv-v9", "--episodes", "1")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--env NoSuchEnv-v9" in r.stderr, r.stderr
+
+
+def test_collections_of_one_env_merge_into_one_dataset_and_others_are_refused(tmp_path):
+    """merge: the sources' episodes in order, as collect would have written them, itself a collection
+    (merged again); another env, an unfinished collection or a used --out is one line, nothing written."""
+    from thinkjepa_cache.envs.merge import merge
+    from thinkjepa_cache.formats.lerobot_writer import recorded_env
+    from thinkjepa_cache.infra.errors import UserError
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    collect(a, CollectOptions(episodes=2, max_steps=5, seed=0))
+    collect(b, CollectOptions(episodes=1, max_steps=7, policy="push", seed=3))
+    lengths = [int(e["length"]) for src in (a, b) for e in LeRobotMeta(src).episodes]
+    assert merge(tmp_path / "ab", [a, b]) == {"episodes": 3, "frames": sum(lengths)}
+    meta = LeRobotMeta(tmp_path / "ab")
+    assert [int(e["length"]) for e in meta.episodes] == lengths
+    joined = dataset_files(tmp_path / "ab")
+    video = "videos/observation.image/chunk-000/file-000.mp4"
+    parts = [dataset_files(a)[video], dataset_files(b)[video]]
+    assert np.array_equal(joined[video], np.concatenate(parts))  # the frames, in order, as each source holds them
+    data = pq.read_table(tmp_path / "ab" / meta.data_file(meta.episodes[2])).to_pydict()
+    own = pq.read_table(b / LeRobotMeta(b).data_file(LeRobotMeta(b).episodes[0])).to_pydict()
+    assert data["action"][10:] == own["action"] and data["episode_index"][10:] == [2] * lengths[2]
+    assert recorded_env(tmp_path / "ab") == recorded_env(a) == {"env": "thinkjepa/Pusher-v0", "env_kwargs": {}}
+    assert merge(tmp_path / "aba", [tmp_path / "ab", a])["episodes"] == 5  # a merged dataset merges again
+
+    other = tmp_path / "dot"
+    assert run_collect(other, "--env", DOT, "--episodes", "1", "--max-steps", "4").returncode == 0
+    with pytest.raises(UserError, match="recorded in .*DotEnv.*merge joins episodes of one env"):
+        merge(tmp_path / "x", [a, other])
+    (b / ".episodes" / "episode_000000.npz").unlink()
+    with pytest.raises(UserError, match="an unfinished collection \\(0 of 1 episodes staged\\)"):
+        merge(tmp_path / "x", [a, b])
+    with pytest.raises(UserError, match="not a collection"):
+        merge(tmp_path / "x", [a, tmp_path])
+    with pytest.raises(UserError, match="--out .*ab: not a new or empty folder"):
+        merge(tmp_path / "ab", [a, a])
+    assert not (tmp_path / "x").exists()

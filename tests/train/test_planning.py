@@ -141,6 +141,46 @@ def test_a_trained_run_plans_in_closed_loop(pusher_run, tmp_path):
     assert acc.Scalars(f"plan-{solver}/final_distance")[-1].value == pytest.approx(ep["final_distance"], rel=1e-6)
 
 
+def test_the_planners_own_episodes_are_recorded_as_a_collection_and_merge_with_its_data(pusher_run, tmp_path):
+    """plan --record: each planned episode as collect records one (replaying its actions from its seed gives
+    its states and frames), a collection merge joins with the run's own data, and the store built from the
+    join records the env the planner ran in (a DAgger round's data, docs/planning.md)."""
+    from thinkjepa_cache.cli import main as cache_main
+    from thinkjepa_cache.datasets.lerobot import LeRobotMeta
+    from thinkjepa_cache.envs.collect import image_of
+    from thinkjepa_cache.formats.lerobot_writer import STAGING, Episode, recorded_env
+    from thinkjepa_cache.store import Store
+
+    rec, out = tmp_path / "rec", tmp_path / "plan"
+    code, _, err = train("plan", "--run", pusher_run, "--episodes", 2, "--max-steps", 5, "--horizon", 8, "--samples", 8,
+                         "--iterations", 2, "--elites", 2, "--models", "tiny", "--out", out, "--no-video", "--seed", 7,
+                         "--record", rec)
+    assert code == 0, err
+    planned = json.loads((out / "plan.json").read_text())["episodes"]
+    meta = LeRobotMeta(rec)
+    assert [int(e["length"]) for e in meta.episodes] == [ep["steps"] for ep in planned]
+    assert recorded_env(rec) == {"env": "thinkjepa/Pusher-v0", "env_kwargs": {}}
+    env = make_env("thinkjepa/Pusher-v0")
+    for k, ep in enumerate(planned):
+        taped = Episode.load(rec / STAGING / f"episode_{k:06d}.npz")
+        obs, info = env.reset(seed=7 + k)
+        assert np.array_equal(taped.frames[0], image_of(obs, env)) and np.array_equal(taped.state[0], info["state"])
+        for t, a in enumerate(taped.action[:-1]):  # the recorded actions replayed: the recorded observations
+            obs, _, _, _, info = env.step(a)
+            assert np.array_equal(taped.frames[t + 1], image_of(obs, env)) and np.array_equal(taped.state[t + 1], info["state"])
+        assert bool(taped.success.any()) == ep["success"] and taped.done[-1] and not taped.done[:-1].any()
+    env.close()
+    code, _, err = train("plan", "--baseline", "random", "--episodes", 1, "--out", tmp_path / "p2", "--record", rec)
+    assert code == 2 and "--record" in err and "not a new or empty folder" in err, err
+    code, stdout, err = cli(cache_main, "merge", pusher_run.parent / "data", rec, "--out", tmp_path / "joined")
+    assert code == 0, err
+    assert LeRobotMeta(tmp_path / "joined").info["total_episodes"] == 8 + 2
+    code, out_, err = cli(cache_main, "build", "--dataset", small_pipeline(tmp_path, "pusher", {"max_enc_tokens = 512": "max_enc_tokens = 256"}),
+                          "--root", tmp_path / "joined", "--store", tmp_path / "j.zarr", "--no-progress", "--decode-workers", "0")
+    assert code == 0, out_ + err
+    assert Store.open(str(tmp_path / "j.zarr")).header.build["collection"] == {"env": "thinkjepa/Pusher-v0", "env_kwargs": {}}
+
+
 def test_the_python_planner_acts_within_the_bounds(pusher_run):
     from thinkjepa_train.api import load_run
 

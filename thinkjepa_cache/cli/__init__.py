@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from ..infra.errors import run_cli
 
-from . import build, collect, import_release, manifest, prompt_baseline, simulate, store_tools  # noqa: F401  (each command attaches itself to `app`)
+from . import build, collect, import_release, manifest, merge, prompt_baseline, simulate, store_tools  # noqa: F401  (each command attaches itself to `app`)
 from .app import app
 
 

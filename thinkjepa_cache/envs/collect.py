@@ -16,13 +16,11 @@ from typing import Callable
 
 import numpy as np
 
-from ..formats.lerobot_writer import COLLECTION_FILE, Episode, write_dataset
+from ..formats.lerobot_writer import COLLECTION_FILE, STAGING, Episode, write_dataset
 from ..infra.errors import UserError
 from ..infra.jsonio import atomic_write
 from ..infra.quiet import quiet_fds
 from .policies import POLICIES, builtin_policy, is_builtin, parse_mix
-
-STAGING = ".episodes"
 
 
 @dataclass

@@ -22,6 +22,7 @@ from ..infra.jsonio import atomic_path, atomic_write
 from .video import write_mp4
 
 COLLECTION_FILE = "collect.json"  # beside a dataset `collect` recorded: its options (envs/collect.py)
+STAGING = ".episodes"  # beside it, each recorded episode as one file (Episode.save): resumes and merges read them
 EPISODES_PER_FILE = 100
 CHUNKS_SIZE = 1000
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"

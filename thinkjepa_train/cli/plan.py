@@ -45,12 +45,17 @@ def plan(
     goal_policy: str = typer.Option("random", help="--goal-steps' data policy: one of collect's built-in ones."),
     vlm_goal: bool = typer.Option(False, "--vlm-goal", help="The VLM also sees the goal image (as its last two "
                                   "sampled frames); by default it sees only what has been observed."),
+    record: Optional[Path] = typer.Option(None, help="Also write the episodes into this new folder as a collection "
+                                          "(a LeRobot dataset, as collect writes one): the planner's own data, "
+                                          "for `thinkjepa-cache merge` and another fit (a DAgger round)."),
     trackers: Trackers = True,
 ) -> None:
     """Model-predictive control: encode the observed block and the goal, search actions with the predictor
     in latent space, execute, repeat -> plan.json (per episode and mean ± std), latent-cost.png, mp4s."""
     from thinkjepa_cache.envs.collect import make_env, parse_env_kwargs
     from thinkjepa_cache.infra.errors import UserError
+
+    from thinkjepa_cache.envs.merge import check_new
 
     from ..experiments.planning import check_plan_out, check_plannable, make_world, mirror, plan_episodes, with_goal
     from ..planning.options import check_loop
@@ -67,6 +72,8 @@ def plan(
         raise UserError("--store is the store a --run was trained on; give --run")
     check_plan_out(out)
     kwargs = parse_env_kwargs(env_kwargs)
+    if record is not None:
+        check_new(record, "--record")
     environment = make_env(env, kwargs)
     try:
         environment = with_goal(environment, goal_steps, goal_policy)
@@ -78,7 +85,8 @@ def plan(
             opened = Run.open(run, checkpoint, store=store, device=device)
         world = make_world(environment, opened, baseline, models, cost, vlm_goal)
         res = plan_episodes(environment, world, solver, opts, episodes, seed, max_steps, execute, out,
-                            video=not no_video, echo=typer.echo)
+                            video=not no_video, echo=typer.echo, record=record,
+                            recorded={"env": env, "env_kwargs": kwargs, "policy": f"plan --run {run}" if run else f"plan --baseline {baseline}"})
     finally:
         environment.close()
     if run is not None:

@@ -12,6 +12,7 @@ import numpy as np
 
 from thinkjepa_cache.envs.collect import box_actions, first_reset, image_of, make_env, parse_env_kwargs
 from thinkjepa_cache.envs.goal_image import GoalAhead
+from thinkjepa_cache.envs.merge import check_new, save_collection
 from thinkjepa_cache.formats.video import write_mp4
 from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.infra.jsonio import atomic_write
@@ -53,12 +54,18 @@ def with_goal(env, goal_steps: int = 0, goal_policy: str = "random"):
 
 
 def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: int, seed: int, max_steps: int,
-                  execute: int, out: Path | None = None, video: bool = True, echo=lambda *a: None) -> dict:
+                  execute: int, out: Path | None = None, video: bool = True, echo=lambda *a: None,
+                  record: Path | None = None, recorded: dict | None = None) -> dict:
     """Seeded episodes (seed, seed+1, ...) in closed loop; writes plan.json, latent-cost.png and one mp4
     per episode (the observation beside the goal, and the observed latent beside the predicted one) under
-    `out` when given."""
+    `out` when given. `record`: a new folder where the episodes are also written as a collection (a LeRobot
+    dataset, as collect writes one; `recorded`: its collect.json, at least the env and env_kwargs)."""
     if out is not None:
         check_plan_out(out)  # its old videos are removed below: only in a folder plan wrote
+    if record is not None:
+        if not recorded or "env" not in recorded:
+            raise ValueError("plan_episodes(record=...) needs recorded={'env': ..., 'env_kwargs': ...}")
+        check_new(record, "--record")
     check_plannable(env, env.spec.id if env.spec else str(env), seed)  # Box actions, pixels, a goal image
     planner = None
     if world is not None:
@@ -69,10 +76,11 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
     if getattr(world, "latent", False):
         world.record = True  # the latent trace: the closed-loop prediction error and the videos' latent panels
     records: list[EpisodeRecord] = []
+    tape = [] if record is not None else None
     for k in range(episodes):
         frames: list[tuple[np.ndarray, np.ndarray]] = []  # (observation, goal) after each env step
         rec = run_episode(env, planner, seed + k, max_steps, on_frame=(lambda f, g: frames.append((f, g)))
-                          if video and out is not None else None)
+                          if video and out is not None else None, tape=tape)
         records.append(rec)
         echo(f"episode {k} (seed {seed + k}): {'success' if rec.success else 'no success'} in {rec.steps} steps, "
              f"final distance {rec.final_distance:.3f}")
@@ -94,6 +102,10 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
                 old.unlink()
         atomic_write(out / "plan.json", json.dumps(result, indent=1))
         cost_plot(records, out / "latent-cost.png")
+    if record is not None:
+        save_collection(record, tape, {**recorded, "seed": seed, "max_steps": max_steps, "goal": ahead,
+                                       "solver": result["solver"], "options": result["options"], "execute": execute},
+                        fps=int(env.metadata.get("render_fps") or 10))
     return result
 
 

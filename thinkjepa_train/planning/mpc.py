@@ -95,13 +95,19 @@ class Planner:
 
 
 def run_episode(env, planner: Planner | None, seed: int, max_steps: int, rng: np.random.Generator | None = None,
-                on_frame=None) -> EpisodeRecord:
-    """One seeded episode; `planner` None acts uniformly at random (the baseline)."""
+                on_frame=None, tape: list | None = None) -> EpisodeRecord:
+    """One seeded episode; `planner` None acts uniformly at random (the baseline). `tape`: the episode is
+    appended to it as collect records one (lerobot_writer.Episode: each observation before its action), so
+    the planner's own episodes can become training data (plan --record)."""
     from thinkjepa_cache.envs.collect import image_of  # lazy: brings av, pyarrow
 
     obs, info = env.reset(seed=seed)
     goal_image = info["goal_image"]
     frames, actions = [image_of(obs, env)], []
+    kept = {"state": [], "reward": [], "success": [], "done": []}  # per env step, for `tape`
+    states_ok = "state" in info
+    if states_ok:
+        kept["state"].append(np.asarray(info["state"], np.float32))
     world = planner.world if planner is not None else None
     if planner is not None:
         planner.reset(seed)
@@ -126,7 +132,7 @@ def run_episode(env, planner: Planner | None, seed: int, max_steps: int, rng: np
         true.append(distance())
         for a in chunk:
             t0 = time.perf_counter()
-            obs, _, terminated, truncated, info = env.step(a.astype(env.action_space.dtype))
+            obs, reward, terminated, truncated, info = env.step(a.astype(env.action_space.dtype))
             env_time += time.perf_counter() - t0
             frames.append(image_of(obs, env))
             actions.append(np.asarray(a, np.float32))
@@ -135,8 +141,16 @@ def run_episode(env, planner: Planner | None, seed: int, max_steps: int, rng: np
             steps += 1
             success = bool(info.get("is_success", False))
             ended = success or terminated or truncated or steps >= max_steps
+            kept["reward"].append(float(reward))
+            kept["success"].append(success)
+            kept["done"].append(ended)
+            states_ok = states_ok and "state" in info
+            if states_ok and not ended:
+                kept["state"].append(np.asarray(info["state"], np.float32))
             if ended:
                 break
+    if tape is not None:
+        tape.append(taped(env, frames, actions, kept, states_ok))
     final_latent = None
     if in_latent:
         world.observe(frames, actions, goal_image)
@@ -154,6 +168,17 @@ def run_episode(env, planner: Planner | None, seed: int, max_steps: int, rng: np
     return EpisodeRecord(seed=seed, success=success, steps=steps, final_distance=true[-1], final_latent_distance=final_latent,
                          seconds_per_step=per_step, prediction_error=errors and errors[0], persistence_error=errors and errors[1],
                          prediction_fd=fds and fds[0], persistence_fd=fds and fds[1], latent=latent, true=true)
+
+
+def taped(env, frames: list, actions: list, kept: dict, states_ok: bool):
+    """The episode as collect records one: T observations, each before its action (the last, after the final
+    action, is not kept, as in collect's), with the state, reward, success and end after each action."""
+    from thinkjepa_cache.formats.lerobot_writer import Episode
+
+    task = getattr(env.unwrapped, "task", "") or f"reach the goal of {env.spec.id if env.spec else env}"
+    return Episode(frames=np.stack(frames[:-1]), action=np.stack(actions).reshape(len(actions), -1),
+                   state=np.stack(kept["state"]) if states_ok else None, reward=np.asarray(kept["reward"], np.float32),
+                   success=np.asarray(kept["success"]), done=np.asarray(kept["done"]), task=task)
 
 
 def summary(records: list[EpisodeRecord]) -> dict:
