@@ -73,6 +73,16 @@ def _first_line(e: BaseException) -> str:
     return text.splitlines()[0][:200] if text else "(no message)"
 
 
+def env_task(env) -> str:
+    """The episodes' task string (LeRobot's language instruction): a `task` string on the env or one of its
+    wrappers (the outermost), else one naming the env."""
+    try:
+        task = env.get_wrapper_attr("task")
+    except AttributeError:
+        task = None
+    return task if isinstance(task, str) and task else f"reach the goal of {env.spec.id if env.spec else env}"
+
+
 def first_reset(env, env_id: str, seed: int) -> tuple:
     """env.reset(seed=seed) as the first call after make_env: a renderer's start-up output kept off the
     terminal, and whatever the env's reset raises one line naming it."""
@@ -246,7 +256,7 @@ def collect(out: Path, opts: CollectOptions, progress: Callable[[int], None] = l
         atomic_write(out / COLLECTION_FILE, json.dumps(asdict(opts), indent=2))
         staging = out / STAGING
         staging.mkdir(exist_ok=True)
-        task = opts.task or getattr(env.unwrapped, "task", "") or f"reach the goal of {opts.env}"
+        task = opts.task or env_task(env)
         fps = int(env.metadata.get("render_fps") or 10)
         resumed = 0
         for e in range(opts.episodes):

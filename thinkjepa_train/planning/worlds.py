@@ -113,7 +113,9 @@ class LatentWorld:
         self.timings, self.trace = {}, []
 
     def check_env(self, env) -> None:
-        self.task_text = getattr(env.unwrapped, "task", "")
+        from thinkjepa_cache.envs.collect import env_task  # lazy: brings av, pyarrow
+
+        self.task_text = env_task(env)  # the instruction collect recorded with the episodes (the VLM's prompt)
         shape = env.action_space.shape
         if len(shape) != 1 or shape[0] != self.action_dim:
             raise UserError(f"the env's actions are {tuple(shape)}, the run's {self.action_dim} per frame "
