@@ -61,3 +61,4 @@ def test_panda_collects_with_its_instruction(tmp_path):
     meta = LeRobotMeta(tmp_path / "panda")
     assert meta.tasks == {0: "move the gripper to the green target"} and meta.fps == 25
     assert meta.features["observation.image"]["shape"] == [96, 96, 3] and meta.features["action"]["shape"] == [3]
+

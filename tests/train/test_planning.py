@@ -66,6 +66,15 @@ def test_the_oracle_plans_in_an_env_made_plannable_from_outside():
         OracleWorld(gym.make("CartPole-v1"))
 
 
+@pytest.mark.skipif(importlib.util.find_spec("panda_gym") is None, reason="the test extra installs panda-gym")
+def test_the_oracle_reaches_pandas_own_goal_through_the_snapshots():
+    """envs/panda.py's snapshots are what the oracle plans with: on PandaReach's own goal (the target) it reaches it."""
+    env = make_env("thinkjepa/PandaReach-v0")
+    opts = SolverOptions(horizon=4, samples=16, iterations=2, elites=4)
+    (got,) = plan_episodes(env, OracleWorld(env), "cem", opts, 1, seed=101, max_steps=12, execute=1)["episodes"]
+    env.close()
+    assert got["success"] and got["true"][-1] < 0.05 < got["true"][0], got["true"]
+
 @pytest.fixture(scope="module")
 def pusher_run(tmp_path_factory, tiny_models):
     """A rollout run (tiny models, a small predictor) on 8 collected pusher episodes."""
