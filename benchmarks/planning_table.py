@@ -1,6 +1,7 @@
 """The planning table (docs/planning.md): learned runs, random actions and the oracle on the same seeded
 episodes, through `thinkjepa-train plan` as a user runs it, one row each: success, final true distance,
-steps, the distance the episodes started at (where a planner that moved nothing ends), the closed-loop
+steps, the distance the episodes started at (where a planner that moved nothing ends), in how many of the
+same episodes it ended nearer than random actions did, the closed-loop
 prediction error beside persistence's (mean L1, and eval's latent FD), latent-vs-true r, and seconds per control
 step split into encode, search and env.
 
@@ -33,7 +34,17 @@ def plan_row(out: Path, args: list[str]) -> dict:
     return res
 
 
-def row_line(name: str, res: dict) -> str:
+def nearer(res: dict, random: dict | None) -> str:
+    """In how many of the same seeded episodes the row ended nearer the goal than random actions did: a
+    paired count, which a mean over episodes whose spread is as large as the gap does not give."""
+    if random is None or res is random:
+        return ""
+    pairs = [(e["final_distance"], r["final_distance"]) for e, r in zip(res["episodes"], random["episodes"])
+             if e["seed"] == r["seed"]]
+    return f"{sum(a < b for a, b in pairs)}/{len(pairs)}"
+
+
+def row_line(name: str, res: dict, random: dict | None = None) -> str:
     s, eps = res["summary"], res["episodes"]
     wins = sum(e["success"] for e in eps)
     sec = s["seconds_per_step"]
@@ -51,7 +62,7 @@ def row_line(name: str, res: dict) -> str:
     step = " / ".join(f"{sec[k]:.3f}" for k in ("encode", "search", "env"))
     start = [e["true"][0] for e in eps]  # where the episodes began: a planner that moved nothing ends there
     return (f"| {name} | {wins}/{len(eps)} | {sum(start) / len(start):.3f} | {pm('final_distance')} | {pm('steps', '{:.1f}')} "
-            f"| {closed} | {r} | {step} |")
+            f"| {nearer(res, random)} | {closed} | {r} | {step} |")
 
 
 def main() -> None:
@@ -81,7 +92,7 @@ def main() -> None:
               "--goal-steps", str(args.goal_steps), "--goal-policy", args.goal_policy]
     rows = [(name, ["--run", path, "--models", args.models, *extra]) for name, path in runs.items()]
     rows += [(f"{name} --vlm-goal", ["--run", runs[name], "--models", args.models, "--vlm-goal", *extra]) for name in args.vlm_goal]
-    rows += [("random", ["--baseline", "random"])]
+    rows.insert(0, ("random", ["--baseline", "random"]))  # first: the other rows are counted against it, episode by episode
     if not args.no_oracle:
         rows += [("oracle", ["--baseline", "oracle", *args.oracle.split()])]
     with tempfile.TemporaryDirectory(prefix="thinkjepa-plan-table-") as tmp:
@@ -89,12 +100,14 @@ def main() -> None:
         goal = f"goal {args.goal_steps} {args.goal_policy} steps ahead" if args.goal_steps else "the env's own goal"
         print(f"{args.env} {args.env_kwargs}, {goal}, episodes seeded {args.seed}..{args.seed + args.episodes - 1}, at most {args.max_steps} steps; "
               f"learned rows' extra plan options: {' '.join(extra) or '(plan defaults)'}")
-        print("| planner | success | start distance | final distance | steps | closed loop, L1: model / persistence | "
-              "closed loop, FD | latent-true r | s per control step: encode / search / env |")
-        print("|---|---|---|---|---|---|---|---|---|")
+        print("| planner | success | start distance | final distance | steps | nearer than random (same episodes) | "
+              "closed loop, L1: model / persistence | closed loop, FD | latent-true r | s per control step: encode / search / env |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        random = None
         for name, row in rows:
             res = plan_row(out / name.replace(" ", "").replace("-", "_"), common + row)
-            print(row_line(name, res), flush=True)
+            random = random or res
+            print(row_line(name, res, random), flush=True)
 
 
 if __name__ == "__main__":
