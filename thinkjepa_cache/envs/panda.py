@@ -21,7 +21,7 @@ TASK = "move the gripper to the green target"
 TOLERANCE = 0.05  # m: panda-gym's own success threshold
 DOWN = np.array([1.0, 0.0, 0.0, 0.0])  # the end effector pointing down, as panda-gym's own IK keeps it
 IK_ROUNDS = 30
-CAMERA = {"render_distance": 0.5, "render_yaw": 50.0, "render_pitch": -25.0, "render_target_position": (0.0, 0.0, 0.18)}  # the gripper large, the targets below it
+CAMERA = {"render_distance": 0.9, "render_yaw": 50.0, "render_pitch": -30.0, "render_target_position": (-0.05, 0.0, 0.2)}  # the whole arm in view
 
 
 def get_state(env) -> dict:
