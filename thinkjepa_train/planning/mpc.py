@@ -173,8 +173,8 @@ def run_episode(env, planner: Planner | None, seed: int, max_steps: int, rng: np
 def taped(env, frames: list, actions: list, kept: dict, states_ok: bool):
     """The episode as collect records one: T observations, each before its action (the last, after the final
     action, is not kept, as in collect's), with the state, reward, success and end after each action."""
-    from thinkjepa_cache.envs.collect import env_task
-    from thinkjepa_cache.formats.lerobot_writer import Episode
+    from thinkjepa_cache.envs.collect import env_task  # lazy: brings av, pyarrow
+    from thinkjepa_cache.formats.lerobot_writer import Episode  # lazy: the same
 
     return Episode(frames=np.stack(frames[:-1]), action=np.stack(actions).reshape(len(actions), -1),
                    state=np.stack(kept["state"]) if states_ok else None, reward=np.asarray(kept["reward"], np.float32),
