@@ -16,6 +16,7 @@ import numpy as np
 
 from ..infra.errors import UserError
 from .goal_image import GoalImage
+from .info import WithInfo
 
 TASK = "move the gripper to the green target"
 TOLERANCE = 0.05  # m: panda-gym's own success threshold
@@ -80,20 +81,11 @@ def distance(env, goal: dict) -> float:
     return float(np.linalg.norm(env.unwrapped.robot.get_ee_position() - np.asarray(goal["ee"])))
 
 
-class WithState(gym.Wrapper):
+class WithState(WithInfo):
     """info["state"] = [end effector x, y, z, its velocity, the target x, y, z] (m, m/s): what collect records
     as observation.state (the probes' true state)."""
 
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        return obs, self._state(obs, info)
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return obs, reward, terminated, truncated, self._state(obs, info)
-
-    @staticmethod
-    def _state(obs: dict, info: dict) -> dict:
+    def completed(self, obs: dict, info: dict) -> dict:
         return {**info, "is_success": bool(info.get("is_success", False)),
                 "state": np.concatenate([obs["observation"], obs["desired_goal"]]).astype(np.float32)}
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..infra.errors import UserError
 from .goal_image import GoalImage
+from .info import WithInfo
 
 TASK = "push the grey T block onto the green T"
 TOLERANCE = 10.0  # board pixels of mean corner error: success toward a goal of GoalAhead's (the env's own is coverage > 0.95)
@@ -65,7 +66,7 @@ STEP = 60.0  # board px from the agent at which a full move of the built-in poli
 #             controller covers about a quarter of that gap in one control step from rest)
 
 
-class WithState(gym.Wrapper):
+class WithState(WithInfo):
     """info["state"] = [agent x, y, block x, y, angle] (board pixels, radians): what collect records as
     observation.state (the probes' true state); push_state() for the built-in near, push and expert
     policies (envs/policies.py), whose moves become target positions here."""
@@ -75,16 +76,7 @@ class WithState(gym.Wrapper):
         return {"agent": tuple(u.agent.position), "object": tuple(u.block.local_to_world(u.block.center_of_gravity)),
                 "goal": tuple(u.goal_pose[:2]), "reach": REACH, "step": STEP, "actions": "position"}
 
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        return obs, self._state(info)
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return obs, reward, terminated, truncated, self._state(info)
-
-    @staticmethod
-    def _state(info: dict) -> dict:
+    def completed(self, obs, info: dict) -> dict:
         return {**info, "state": np.concatenate([info["pos_agent"], info["block_pose"]]).astype(np.float32)}
 
 
