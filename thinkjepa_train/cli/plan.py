@@ -53,9 +53,8 @@ def plan(
     """Model-predictive control: encode the observed block and the goal, search actions with the predictor
     in latent space, execute, repeat -> plan.json (per episode and mean ± std), latent-cost.png, mp4s."""
     from thinkjepa_cache.envs.collect import make_env, parse_env_kwargs
-    from thinkjepa_cache.infra.errors import UserError
-
     from thinkjepa_cache.envs.merge import check_new
+    from thinkjepa_cache.infra.errors import UserError
 
     from ..experiments.planning import check_plan_out, check_plannable, make_world, mirror, plan_episodes, with_goal
     from ..planning.options import check_loop
