@@ -157,7 +157,7 @@ def test_the_planners_own_episodes_are_recorded_as_a_collection_and_merge_with_i
     from thinkjepa_cache.cli import main as cache_main
     from thinkjepa_cache.datasets.lerobot import LeRobotMeta
     from thinkjepa_cache.envs.collect import image_of
-    from thinkjepa_cache.formats.lerobot_writer import STAGING, Episode, recorded_env
+    from thinkjepa_cache.formats.lerobot_writer import Episode, recorded_env, staged_file
     from thinkjepa_cache.store import Store
 
     rec, out = tmp_path / "rec", tmp_path / "plan"
@@ -171,7 +171,7 @@ def test_the_planners_own_episodes_are_recorded_as_a_collection_and_merge_with_i
     assert recorded_env(rec) == {"env": "thinkjepa/Pusher-v0", "env_kwargs": {}}
     env = make_env("thinkjepa/Pusher-v0")
     for k, ep in enumerate(planned):
-        taped = Episode.load(rec / STAGING / f"episode_{k:06d}.npz")
+        taped = Episode.load(staged_file(rec, k))
         obs, info = env.reset(seed=7 + k)
         assert np.array_equal(taped.frames[0], image_of(obs, env)) and np.array_equal(taped.state[0], info["state"])
         for t, a in enumerate(taped.action[:-1]):  # the recorded actions replayed: the recorded observations

@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..formats.lerobot_writer import COLLECTION_FILE, STAGING, Episode, write_dataset
+from ..formats.lerobot_writer import COLLECTION_FILE, STAGING, Episode, staged_file, write_dataset
 from ..infra.errors import UserError
 from ..infra.jsonio import atomic_write
 from ..infra.quiet import quiet_fds
@@ -254,20 +254,19 @@ def collect(out: Path, opts: CollectOptions, progress: Callable[[int], None] = l
         load_policy(opts.policy, env, opts.seed, opts.action_repeat, factory)  # a factory that fails does too
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(out / COLLECTION_FILE, json.dumps(asdict(opts), indent=2))
-        staging = out / STAGING
-        staging.mkdir(exist_ok=True)
+        (out / STAGING).mkdir(exist_ok=True)
         task = opts.task or env_task(env)
         fps = int(env.metadata.get("render_fps") or 10)
         resumed = 0
         for e in range(opts.episodes):
-            path = staging / f"episode_{e:06d}.npz"
+            path = staged_file(out, e)
             if path.is_file():
                 resumed += 1
             else:
                 policy = load_policy(opts.policy, env, opts.seed + e, opts.action_repeat, factory)
                 record_episode(env, policy, opts.seed + e, opts.max_steps, task, opts.policy, opts.clip_actions).save(path)
             progress(1)
-        episodes = [Episode.load(staging / f"episode_{e:06d}.npz") for e in range(opts.episodes)]
+        episodes = [Episode.load(staged_file(out, e)) for e in range(opts.episodes)]
         write_dataset(out, episodes, fps=fps)
     finally:
         env.close()

@@ -14,9 +14,9 @@ import os
 import shutil
 from pathlib import Path
 
-from ..formats.lerobot_writer import COLLECTION_FILE, STAGING, Episode, recorded_env, write_dataset
+from ..formats.lerobot_writer import COLLECTION_FILE, STAGING, Episode, recorded_env, staged_file, write_dataset
 from ..infra.errors import UserError
-from ..infra.jsonio import atomic_write
+from ..infra.jsonio import atomic_path, atomic_write
 
 
 def check_new(out: Path, flag: str = "--out") -> None:
@@ -27,17 +27,22 @@ def check_new(out: Path, flag: str = "--out") -> None:
 
 
 def staged(root: Path) -> list[Path]:
-    """The staged episode files of the collection at `root`, in episode order; one line if it is not one."""
+    """The staged episode files of the collection at `root`, in episode order (as collect reads them back);
+    one line if it is not one, or not finished."""
     root = Path(root)
     if not (root / COLLECTION_FILE).is_file():
         raise UserError(f"{root}: not a collection (no {COLLECTION_FILE}); merge joins what collect or plan --record wrote")
-    saved = json.loads((root / COLLECTION_FILE).read_text())
-    files = sorted((root / STAGING).glob("episode_*.npz"))
-    want = int(saved.get("episodes", len(files)))
-    if len(files) < want or not (root / "meta" / "info.json").is_file():
-        raise UserError(f"{root}: an unfinished collection ({len(files)} of {want} episodes staged); finish it "
+    try:
+        want = int(json.loads((root / COLLECTION_FILE).read_text())["episodes"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise UserError(f"{root / COLLECTION_FILE}: not the file collect or plan --record writes "
+                        f"({type(e).__name__}: {e}); merge reads its episode count") from None
+    files = [staged_file(root, e) for e in range(want)]
+    have = sum(f.is_file() for f in files)
+    if have < want or not (root / "meta" / "info.json").is_file():
+        raise UserError(f"{root}: an unfinished collection ({have} of {want} episodes staged); finish it "
                         "(rerun its collect) before merging it")
-    return files[:want]
+    return files
 
 
 def fps_of(root: Path) -> int:
@@ -50,7 +55,7 @@ def save_collection(out: Path, episodes: list[Episode], record: dict, fps: int) 
     out = Path(out)
     (out / STAGING).mkdir(parents=True, exist_ok=True)
     for e, ep in enumerate(episodes):
-        ep.save(out / STAGING / f"episode_{e:06d}.npz")
+        ep.save(staged_file(out, e))
     write_dataset(out, episodes, fps=fps)
     atomic_write(out / COLLECTION_FILE, json.dumps({**record, "episodes": len(episodes)}, indent=2))
 
@@ -58,8 +63,9 @@ def save_collection(out: Path, episodes: list[Episode], record: dict, fps: int) 
 def _link(src: Path, dst: Path) -> None:
     try:
         os.link(src, dst)  # the staged file is written once and never changed: a hard link is a copy
-    except OSError:
-        shutil.copyfile(src, dst)
+    except OSError:  # another file system: a copy, by rename like every other write
+        with atomic_path(dst) as tmp:
+            shutil.copyfile(src, tmp)
 
 
 def merge(out: Path, sources: list[Path]) -> dict:
@@ -74,22 +80,22 @@ def merge(out: Path, sources: list[Path]) -> dict:
     if any(s.resolve() == out.resolve() for s in sources):
         raise UserError(f"--out {out} is one of the sources; give a new folder")
     files = [staged(s) for s in sources]
-    env, fps = recorded_env(sources[0]), fps_of(sources[0])
-    first = Episode.load(files[0][0])
-    shape = _shapes(first)
-    for s, fs in zip(sources[1:], files[1:]):
-        if recorded_env(s) != env:
-            raise UserError(f"{s}: recorded in {recorded_env(s)}, {sources[0]} in {env}; merge joins episodes of one env")
-        if fps_of(s) != fps:
-            raise UserError(f"{s}: {fps_of(s)} fps, {sources[0]} {fps}; merge joins episodes of one frame rate")
-        if _shapes(Episode.load(fs[0])) != shape:
-            raise UserError(f"{s}: frames, actions and states of shapes {_shapes(Episode.load(fs[0]))}, "
-                            f"{sources[0]}'s {shape}; merge joins episodes of one env")
+    episodes = [[Episode.load(f) for f in fs] for fs in files]  # [source][episode], each file read once
+    kinds = [(recorded_env(s), fps_of(s), _shapes(eps[0])) for s, eps in zip(sources, episodes)]
+    (env, fps, shape) = kinds[0]
+    for s, (s_env, s_fps, s_shape) in zip(sources[1:], kinds[1:]):
+        if s_env != env:
+            raise UserError(f"{s}: recorded in {s_env}, {sources[0]} in {env}; merge joins episodes of one env")
+        if s_fps != fps:
+            raise UserError(f"{s}: {s_fps} fps, {sources[0]} {fps}; merge joins episodes of one frame rate")
+        if s_shape != shape:
+            raise UserError(f"{s}: frames, actions and states of shapes {s_shape}, {sources[0]}'s {shape}; "
+                            "merge joins episodes of one env")
     (out / STAGING).mkdir(parents=True)
     order = [f for fs in files for f in fs]
     for e, f in enumerate(order):
-        _link(f, out / STAGING / f"episode_{e:06d}.npz")
-    episodes = [Episode.load(f) for f in order]
+        _link(f, staged_file(out, e))
+    episodes = [ep for eps in episodes for ep in eps]
     write_dataset(out, episodes, fps=fps)
     atomic_write(out / COLLECTION_FILE, json.dumps({**env, "policy": "merge", "episodes": len(order),
                                                    "merged": [{"from": str(s), "episodes": len(fs)}

@@ -59,6 +59,11 @@ class Episode:
                        clipped=int(z["clipped"]) if "clipped" in z else 0)
 
 
+def staged_file(root, e: int) -> Path:
+    """Where a collection at `root` keeps its episode `e` (Episode.save / Episode.load)."""
+    return Path(root) / STAGING / f"episode_{e:06d}.npz"
+
+
 def recorded_env(root) -> dict | None:
     """The env the episodes of the dataset at `root` were recorded in, {"env": id, "env_kwargs": {...}}, from
     the collect.json `collect` writes beside them; None for a dataset collect did not record. A store keeps
