@@ -150,6 +150,59 @@ def test_a_trained_run_plans_in_closed_loop(pusher_run, tmp_path):
     assert acc.Scalars(f"plan-{solver}/final_distance")[-1].value == pytest.approx(ep["final_distance"], rel=1e-6)
 
 
+def test_a_killed_plan_record_resumes_to_the_collection_an_uninterrupted_one_writes(tmp_path, monkeypatch):
+    """plan --record stages each episode as it ends: killed after two of three episodes it leaves no
+    collection (merge refuses it), a rerun with other options is one line, and the rerun with the same ones
+    plans only the third and writes the dataset and plan.json of a run that was never killed."""
+    import pyarrow.parquet as pq
+
+    from thinkjepa_cache.datasets.lerobot import LeRobotMeta
+    from thinkjepa_cache.envs.merge import merge
+    from thinkjepa_cache.formats.lerobot_writer import Episode, staged_file
+    from thinkjepa_train.experiments import planning
+
+    env, opts = make_env("thinkjepa/Pusher-v0"), SolverOptions(horizon=4, samples=8, iterations=1, elites=2)
+    recorded = {"env": "thinkjepa/Pusher-v0", "env_kwargs": {}, "policy": "plan --baseline random"}
+
+    def plan(name, seed=5):
+        return plan_episodes(env, None, "cem", opts, 3, seed=seed, max_steps=6, execute=1, out=tmp_path / f"out-{name}",
+                             video=False, record=tmp_path / name, recorded=recorded)
+
+    whole = plan("whole")
+    real, planned = planning.run_episode, []
+
+    def killed_at_the_third(*args, **kwargs):
+        if len(planned) == 2:
+            raise KeyboardInterrupt
+        planned.append(args[2])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(planning, "run_episode", killed_at_the_third)
+    with pytest.raises(KeyboardInterrupt):
+        plan("killed")
+    assert planned == [5, 6] and not (tmp_path / "killed" / "collect.json").exists()
+    with pytest.raises(UserError, match="not a collection"):
+        merge(tmp_path / "m", [tmp_path / "whole", tmp_path / "killed"])
+    with pytest.raises(UserError, match=r"--record .*killed: an unfinished recording made with other options \(seed=5\)"):
+        plan("killed", seed=6)
+    planned.clear()
+    monkeypatch.setattr(planning, "run_episode", lambda *a, **k: planned.append(a[2]) or real(*a, **k))
+    resumed = plan("killed")
+    assert planned == [7]  # only the episode the kill left unplanned
+    mine = lambda res: [{k: v for k, v in e.items() if k != "seconds_per_step"} for e in res["episodes"]]
+    assert mine(resumed) == mine(whole) and json.loads((tmp_path / "out-killed" / "plan.json").read_text())["summary"]["episodes"] == 3
+    assert LeRobotMeta(tmp_path / "killed").episodes == LeRobotMeta(tmp_path / "whole").episodes
+    for a, b in zip(sorted((tmp_path / "whole" / "data").rglob("*.parquet")), sorted((tmp_path / "killed" / "data").rglob("*.parquet"))):
+        assert pq.read_table(a).equals(pq.read_table(b))
+    for e in range(3):
+        x, y = Episode.load(staged_file(tmp_path / "whole", e)), Episode.load(staged_file(tmp_path / "killed", e))
+        assert np.array_equal(x.frames, y.frames) and np.array_equal(x.action, y.action)
+    assert json.loads((tmp_path / "killed" / "collect.json").read_text()) == json.loads((tmp_path / "whole" / "collect.json").read_text())
+    with pytest.raises(UserError, match="holds a finished collection"):
+        plan("killed")
+    env.close()
+
+
 def test_the_planners_own_episodes_are_recorded_as_a_collection_and_merge_with_its_data(pusher_run, tmp_path):
     """plan --record: each planned episode as collect records one (replaying its actions from its seed gives
     its states and frames), a collection merge joins with the run's own data, and the store built from the
@@ -180,7 +233,7 @@ def test_the_planners_own_episodes_are_recorded_as_a_collection_and_merge_with_i
         assert bool(taped.success.any()) == ep["success"] and taped.done[-1] and not taped.done[:-1].any()
     env.close()
     code, _, err = train("plan", "--baseline", "random", "--episodes", 1, "--out", tmp_path / "p2", "--record", rec)
-    assert code == 2 and "--record" in err and "not a new or empty folder" in err, err
+    assert code == 2 and "--record" in err and "holds a finished collection" in err, err
     code, stdout, err = cli(cache_main, "merge", pusher_run.parent / "data", rec, "--out", tmp_path / "joined")
     assert code == 0, err
     assert LeRobotMeta(tmp_path / "joined").info["total_episodes"] == 8 + 2

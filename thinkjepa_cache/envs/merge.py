@@ -3,7 +3,7 @@
 episodes are added to the data its model was trained on (docs/datasets.md, "Joining collections").
 
 A collection is a folder holding a LeRobot dataset, its `collect.json` (the env it was recorded in, and
-how) and each episode staged under `.episodes/` (collect.py); merging reads the staged episodes, so the
+how) and each episode staged under `.episodes/` (collect.py, recording.py); merging reads the staged episodes, so the
 dataset it writes is made exactly as `collect` makes one, and is itself a collection that can be merged.
 """
 
@@ -17,13 +17,7 @@ from pathlib import Path
 from ..formats.lerobot_writer import COLLECTION_FILE, STAGING, Episode, recorded_env, staged_file, write_dataset
 from ..infra.errors import UserError
 from ..infra.jsonio import atomic_path, atomic_write
-
-
-def check_new(out: Path, flag: str = "--out") -> None:
-    """`out` is a new or empty folder: a collection is never written over another's files."""
-    out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise UserError(f"{flag} {out}: not a new or empty folder; give a new one")
+from .recording import check_new
 
 
 def staged(root: Path) -> list[Path]:
@@ -47,17 +41,6 @@ def staged(root: Path) -> list[Path]:
 
 def fps_of(root: Path) -> int:
     return int(json.loads((Path(root) / "meta" / "info.json").read_text())["fps"])
-
-
-def save_collection(out: Path, episodes: list[Episode], record: dict, fps: int) -> None:
-    """Episodes recorded elsewhere (plan --record) written as a collection: staged, then the dataset, then
-    `collect.json` (`record`: at least env and env_kwargs), last, so a half-written folder is no collection."""
-    out = Path(out)
-    (out / STAGING).mkdir(parents=True, exist_ok=True)
-    for e, ep in enumerate(episodes):
-        ep.save(staged_file(out, e))
-    write_dataset(out, episodes, fps=fps)
-    atomic_write(out / COLLECTION_FILE, json.dumps({**record, "episodes": len(episodes)}, indent=2))
 
 
 def _link(src: Path, dst: Path) -> None:

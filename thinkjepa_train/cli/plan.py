@@ -45,15 +45,16 @@ def plan(
     goal_policy: str = typer.Option("random", help="--goal-steps' data policy: one of collect's built-in ones."),
     vlm_goal: bool = typer.Option(False, "--vlm-goal", help="The VLM also sees the goal image (as its last two "
                                   "sampled frames); by default it sees only what has been observed."),
-    record: Optional[Path] = typer.Option(None, help="Also write the episodes into this new folder as a collection "
+    record: Optional[Path] = typer.Option(None, help="Also write the episodes into this folder as a collection "
                                           "(a LeRobot dataset, as collect writes one): the planner's own data, "
-                                          "for `thinkjepa-cache merge` and another fit (a DAgger round)."),
+                                          "for `thinkjepa-cache merge` and another fit (a DAgger round). "
+                                          "Staged per episode: a killed plan resumes when rerun with the same options."),
     trackers: Trackers = True,
 ) -> None:
     """Model-predictive control: encode the observed block and the goal, search actions with the predictor
     in latent space, execute, repeat -> plan.json (per episode and mean ± std), latent-cost.png, mp4s."""
     from thinkjepa_cache.envs.collect import make_env, parse_env_kwargs
-    from thinkjepa_cache.envs.merge import check_new
+    from thinkjepa_cache.envs.recording import check_recording
     from thinkjepa_cache.infra.errors import UserError
 
     from ..experiments.planning import check_plan_out, check_plannable, make_world, mirror, plan_episodes, with_goal
@@ -72,7 +73,7 @@ def plan(
     check_plan_out(out)
     kwargs = parse_env_kwargs(env_kwargs)
     if record is not None:
-        check_new(record, "--record")
+        check_recording(record)
     environment = make_env(env, kwargs)
     try:
         environment = with_goal(environment, goal_steps, goal_policy)

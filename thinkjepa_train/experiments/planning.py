@@ -12,7 +12,7 @@ import numpy as np
 
 from thinkjepa_cache.envs.collect import box_actions, first_reset, image_of, make_env, parse_env_kwargs
 from thinkjepa_cache.envs.goal_image import GoalAhead
-from thinkjepa_cache.envs.merge import check_new, save_collection
+from thinkjepa_cache.envs.recording import Recording, check_recording
 from thinkjepa_cache.formats.video import write_mp4
 from thinkjepa_cache.infra.errors import UserError
 from thinkjepa_cache.infra.jsonio import atomic_write
@@ -58,14 +58,16 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
                   record: Path | None = None, recorded: dict | None = None) -> dict:
     """Seeded episodes (seed, seed+1, ...) in closed loop; writes plan.json, latent-cost.png and one mp4
     per episode (the observation beside the goal, and the observed latent beside the predicted one) under
-    `out` when given. `record`: a new folder where the episodes are also written as a collection (a LeRobot
-    dataset, as collect writes one; `recorded`: its collect.json, at least the env and env_kwargs)."""
+    `out` when given. `record`: a folder where the episodes are also written as a collection (a LeRobot
+    dataset, as collect writes one; `recorded`: its collect.json, at least the env and env_kwargs), each
+    episode staged as it ends: a rerun with the same options resumes it (recording.py), the episodes
+    already recorded are not planned again (their videos are those the first run wrote)."""
     if out is not None:
         check_plan_out(out)  # its old videos are removed below: only in a folder plan wrote
     if record is not None:
         if not recorded or "env" not in recorded:
             raise ValueError("plan_episodes(record=...) needs recorded={'env': ..., 'env_kwargs': ...}")
-        check_new(record, "--record")
+        check_recording(record)
     check_plannable(env, env.spec.id if env.spec else str(env), seed)  # Box actions, pixels, a goal image
     planner = None
     if world is not None:
@@ -75,20 +77,31 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
                           execute=execute, seed=seed)
     if getattr(world, "latent", False):
         world.record = True  # the latent trace: the closed-loop prediction error and the videos' latent panels
+    ahead = {"steps": env.steps, "policy": env.policy} if isinstance(env, GoalAhead) else None  # None: the env's own
+    fps = int(env.metadata.get("render_fps") or 10)
     records: list[EpisodeRecord] = []
-    tape = [] if record is not None else None
-    for k in range(episodes):
+    recording = None
+    if record is not None:
+        recording = Recording(record, {**recorded, "seed": seed, "max_steps": max_steps, "goal": ahead,
+                                       "solver": solver_name if world is not None else None, "options": asdict(opts),
+                                       "execute": execute})
+        records = [EpisodeRecord(**kept) for kept in recording.open(episodes)]
+        if records:
+            echo(f"{record}: resuming after {len(records)} recorded episodes")
+    for k in range(len(records), episodes):
         frames: list[tuple[np.ndarray, np.ndarray]] = []  # (observation, goal) after each env step
+        tape = [] if recording is not None else None
         rec = run_episode(env, planner, seed + k, max_steps, on_frame=(lambda f, g: frames.append((f, g)))
                           if video and out is not None else None, tape=tape)
+        if recording is not None:
+            recording.add(k, tape[0], rec.to_dict())
         records.append(rec)
         echo(f"episode {k} (seed {seed + k}): {'success' if rec.success else 'no success'} in {rec.steps} steps, "
              f"final distance {rec.final_distance:.3f}")
         if frames and out is not None:
             drawn = episode_frames(frames, getattr(world, "trace", []), execute, world)
             out.mkdir(parents=True, exist_ok=True)
-            write_mp4(out / f"episode-{k:03d}.mp4", drawn, int(env.metadata.get("render_fps") or 10))
-    ahead = {"steps": env.steps, "policy": env.policy} if isinstance(env, GoalAhead) else None  # None: the env's own
+            write_mp4(out / f"episode-{k:03d}.mp4", drawn, fps)
     spec = env.spec  # the make call's id and keyword arguments (a frame skip changes what one step is)
     made = {"id": spec.id, "kwargs": json.loads(json.dumps({k: v for k, v in spec.kwargs.items() if k != "render_mode"},
                                                           default=repr))} if spec else None  # a registered object: its repr
@@ -102,10 +115,8 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
                 old.unlink()
         atomic_write(out / "plan.json", json.dumps(result, indent=1))
         cost_plot(records, out / "latent-cost.png")
-    if record is not None:
-        save_collection(record, tape, {**recorded, "seed": seed, "max_steps": max_steps, "goal": ahead,
-                                       "solver": result["solver"], "options": result["options"], "execute": execute},
-                        fps=int(env.metadata.get("render_fps") or 10))
+    if recording is not None:
+        recording.finish(episodes, fps)
     return result
 
 
@@ -113,16 +124,16 @@ PLAN_FILES = re.compile(r"plan\.json|latent-cost\.png|episode-\d{3,}\.mp4")  # a
 
 
 def check_plan_out(out: Path) -> None:
-    """--out is a new folder, or one an earlier `plan` wrote (plan.json and only plan's files), which is
-    replaced; a file, or a folder holding anything else, is refused before any work."""
+    """--out is a new folder, or one an earlier `plan` wrote (only plan's files; a killed plan's have no
+    plan.json yet), which is replaced; a file, or a folder holding anything else, is refused before any work."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: a file, not a folder; plan writes plan.json, latent-cost.png and mp4s into a folder")
     if out.is_dir():
         names = [p.name for p in out.iterdir()]
         foreign = [n for n in names if not PLAN_FILES.fullmatch(n)]
-        if names and ("plan.json" not in names or foreign):
-            raise UserError(f"--out {out}: not empty and not a plan folder (it holds {', '.join(sorted(foreign or names)[:3])}); "
+        if foreign:
+            raise UserError(f"--out {out}: not empty and not a plan folder (it holds {', '.join(sorted(foreign)[:3])}); "
                             "plan replaces only a folder an earlier plan wrote: give a new --out")
 
 
