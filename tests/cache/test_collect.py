@@ -100,6 +100,23 @@ def test_the_collected_dataset_holds_the_episodes(tmp_path):
     assert again["resumed"] == 3
 
 
+def test_a_collection_is_not_extended_once_the_env_renders_differently(tmp_path, monkeypatch):
+    """Same options, other pictures (the env's camera or renderer changed in code): extending is one line,
+    before anything is written; the collection as it was still resumes."""
+    import thinkjepa_cache.envs.collect as collecting
+
+    out, opts = tmp_path / "pusher", CollectOptions(episodes=2, max_steps=4, seed=3)
+    collect(out, opts)
+    before = sorted(p.name for p in (out / ".episodes").iterdir())
+    real = collecting.image_of
+    monkeypatch.setattr(collecting, "image_of", lambda obs, env: real(obs, env)[:, ::-1].copy())  # the camera mirrored
+    with pytest.raises(collecting.UserError, match=r"renders episode 0's first frame \(seed 3\) differently"):
+        collect(out, CollectOptions(episodes=4, max_steps=4, seed=3))
+    assert sorted(p.name for p in (out / ".episodes").iterdir()) == before
+    monkeypatch.setattr(collecting, "image_of", real)
+    assert collect(out, CollectOptions(episodes=4, max_steps=4, seed=3))["resumed"] == 2
+
+
 def test_another_env_with_images_works_the_same_way_and_one_without_is_refused(tmp_path):
     r = run_collect(tmp_path / "dot", "--env", DOT, "--episodes", "2", "--max-steps", "6")
     assert r.returncode == 0, r.stderr
