@@ -62,3 +62,13 @@ def test_panda_collects_with_its_instruction(tmp_path):
     assert meta.tasks == {0: "move the gripper to the green target"} and meta.fps == 25
     assert meta.features["observation.image"]["shape"] == [96, 96, 3] and meta.features["action"]["shape"] == [3]
 
+
+
+def test_a_wrapped_env_without_its_package_or_with_a_bad_size_is_one_line():
+    from thinkjepa_cache.envs.info import need
+    from thinkjepa_cache.infra.errors import UserError
+
+    with pytest.raises(UserError, match=r"^thinkjepa/X-v0 needs no-such-sim: pip install no-such-sim$"):
+        need("no_such_sim_module", "thinkjepa/X-v0", "no-such-sim")
+    with pytest.raises(UserError, match="thinkjepa/PandaReach-v0: size must be an integer from 16 to 512, got 8"):
+        make_env("thinkjepa/PandaReach-v0", {"size": 8})

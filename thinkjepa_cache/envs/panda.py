@@ -14,9 +14,8 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from ..infra.errors import UserError
 from .goal_image import GoalImage
-from .info import WithInfo
+from .info import WithInfo, int_option, need
 
 TASK = "move the gripper to the green target"
 TOLERANCE = 0.05  # m: panda-gym's own success threshold
@@ -93,12 +92,8 @@ class WithState(WithInfo):
 def make_panda_reach(size: int = 96, **kwargs) -> GoalImage:
     """panda-gym's PandaReach-v3, rendered at `size` x `size` from CAMERA, in GoalImage (registered as
     thinkjepa/PandaReach-v0); its TimeLimit (50 steps) is dropped: ours (40) is outside."""
-    try:
-        import panda_gym  # noqa: F401  (registers PandaReach-v3)
-    except ModuleNotFoundError:
-        raise UserError("thinkjepa/PandaReach-v0 needs panda-gym: pip install panda-gym") from None
-    if not (isinstance(size, int) and 16 <= size <= 512):
-        raise UserError(f"thinkjepa/PandaReach-v0: size must be an integer from 16 to 512, got {size!r}")
+    need("panda_gym", "thinkjepa/PandaReach-v0", "panda-gym")  # registers PandaReach-v3
+    int_option("thinkjepa/PandaReach-v0", "size", size, 16, 512)
     kwargs.setdefault("render_mode", "rgb_array")
     camera = {**CAMERA, "render_target_position": np.array(CAMERA["render_target_position"])}
     env = WithState(gym.make("PandaReach-v3", render_width=size, render_height=size, **camera, **kwargs).env)

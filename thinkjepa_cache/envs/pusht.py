@@ -12,9 +12,8 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from ..infra.errors import UserError
 from .goal_image import GoalImage
-from .info import WithInfo
+from .info import WithInfo, int_option, need
 
 TASK = "push the grey T block onto the green T"
 TOLERANCE = 10.0  # board pixels of mean corner error: success toward a goal of GoalAhead's (the env's own is coverage > 0.95)
@@ -86,12 +85,8 @@ def make_pusht(frame_skip: int = 1, **kwargs) -> GoalImage:
     `frame_skip` k: one step holds its target position for k of gym-pusht's control steps (0.1 s each) and
     draws the last frame only, so that a step shows visible motion (DINO-WM's PushT frameskip is 5); the
     oracle's replays and the planner's steps go through the same step."""
-    try:
-        import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0)
-    except ModuleNotFoundError:
-        raise UserError("thinkjepa/PushT-v0 needs gym-pusht: pip install gym-pusht") from None
-    if not (isinstance(frame_skip, int) and 1 <= frame_skip <= 50):
-        raise UserError(f"thinkjepa/PushT-v0: frame_skip must be an integer from 1 to 50, got {frame_skip!r}")
+    need("gym_pusht", "thinkjepa/PushT-v0", "gym-pusht")  # registers gym_pusht/PushT-v0
+    int_option("thinkjepa/PushT-v0", "frame_skip", frame_skip, 1, 50)
     kwargs.setdefault("obs_type", "pixels")
     env = WithState(gym.make("gym_pusht/PushT-v0", **kwargs).env)  # its TimeLimit (300 steps) dropped: ours is outside
     u = env.unwrapped
