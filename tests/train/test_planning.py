@@ -152,7 +152,7 @@ def test_a_trained_run_plans_in_closed_loop(pusher_run, tmp_path):
 
 def test_a_killed_plan_record_resumes_to_the_collection_an_uninterrupted_one_writes(tmp_path, monkeypatch):
     """plan --record stages each episode as it ends: killed after two of three episodes it leaves no
-    collection (merge refuses it), a rerun with other options is one line, and the rerun with the same ones
+    collection (merge refuses it), a rerun with other options or another rendering is one line, and the rerun with the same ones
     plans only the third and writes the dataset and plan.json of a run that was never killed."""
     import pyarrow.parquet as pq
 
@@ -185,6 +185,11 @@ def test_a_killed_plan_record_resumes_to_the_collection_an_uninterrupted_one_wri
         merge(tmp_path / "m", [tmp_path / "whole", tmp_path / "killed"])
     with pytest.raises(UserError, match=r"--record .*killed: an unfinished recording made with other options \(seed=5\)"):
         plan("killed", seed=6)
+    real_image = planning.image_of  # the same options, the env's camera mirrored in code: not resumed
+    monkeypatch.setattr(planning, "image_of", lambda obs, e: real_image(obs, e)[:, ::-1].copy())
+    with pytest.raises(UserError, match=r"killed: --env thinkjepa/Pusher-v0 renders episode 0's first frame \(seed 5\) differently"):
+        plan("killed")
+    monkeypatch.setattr(planning, "image_of", real_image)
     planned.clear()
     monkeypatch.setattr(planning, "run_episode", lambda *a, **k: planned.append(a[2]) or real(*a, **k))
     resumed = plan("killed")

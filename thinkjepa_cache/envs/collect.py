@@ -21,6 +21,7 @@ from ..infra.errors import UserError
 from ..infra.jsonio import atomic_write
 from ..infra.quiet import quiet_fds
 from .policies import POLICIES, builtin_policy, is_builtin, parse_mix
+from .recording import check_renders_alike
 
 
 @dataclass
@@ -232,16 +233,6 @@ def check_out(out: Path, opts: CollectOptions) -> None:
         raise UserError(f"{out}: not empty and not a collection (no {COLLECTION_FILE}); collect into a new folder")
 
 
-def check_renders_alike(out: Path, first: np.ndarray, opts: CollectOptions) -> None:
-    """A collection resumed or extended is rendered as it was recorded: its first staged frame (episode 0's
-    reset) is the one the env renders now. Options cannot catch a change of the env's code (a camera moved,
-    another renderer version), which would mix two pictures of one env under one collect.json."""
-    path = staged_file(out, 0)
-    if path.is_file() and not np.array_equal(Episode.load(path).frames[0], first):
-        raise UserError(f"{out}: --env {opts.env} renders episode 0's first frame (seed {opts.seed}) differently from "
-                        "when this collection was recorded (its code or its renderer changed); collect into a new folder")
-
-
 def check_options(opts: CollectOptions) -> None:
     if opts.episodes < 1 or opts.action_repeat < 1 or opts.max_steps < 0:
         raise UserError("--episodes and --action-repeat must be >= 1, --max-steps >= 0")
@@ -261,7 +252,7 @@ def collect(out: Path, opts: CollectOptions, progress: Callable[[int], None] = l
     try:
         box_actions(env, opts.env)
         first = image_of(first_reset(env, opts.env, opts.seed)[0], env)  # an env without pixels stops here, before anything is written
-        check_renders_alike(out, first, opts)
+        check_renders_alike(out, first, opts.env, opts.seed)
         load_policy(opts.policy, env, opts.seed, opts.action_repeat, factory)  # a factory that fails does too
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(out / COLLECTION_FILE, json.dumps(asdict(opts), indent=2))

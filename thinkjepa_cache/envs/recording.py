@@ -8,6 +8,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 from ..formats.lerobot_writer import COLLECTION_FILE, STAGING, Episode, staged_file, write_dataset
 from ..infra.errors import UserError
 from ..infra.jsonio import atomic_write
@@ -32,6 +34,16 @@ def check_recording(out: Path, flag: str = "--record") -> None:
         check_new(out, flag)
 
 
+def check_renders_alike(root: Path, first: np.ndarray, env_id: str, seed: int) -> None:
+    """A collection resumed or extended is rendered as it was recorded: its first staged frame (episode 0's
+    reset) is the one the env renders now. Options cannot catch a change of the env's code (a camera moved,
+    another renderer version), which would mix two pictures of one env under one collect.json."""
+    path = staged_file(root, 0)
+    if path.is_file() and not np.array_equal(Episode.load(path).frames[0], first):
+        raise UserError(f"{root}: --env {env_id} renders episode 0's first frame (seed {seed}) differently from "
+                        "when this collection was recorded (its code or its renderer changed); record into a new folder")
+
+
 def extra_file(root: Path, e: int) -> Path:
     """Beside staged episode e, what the recording loop kept about it (JSON), written after the episode."""
     return staged_file(root, e).with_suffix(".json")
@@ -45,9 +57,10 @@ class Recording:
         self.options = json.loads(json.dumps(options))  # as it reads back from the file
         check_recording(self.root, flag)
 
-    def open(self, episodes: int) -> list[dict]:
-        """Start the recording, or resume it: the kept dicts of the episodes already staged, in order. A
-        recording made with other options, or holding more episodes than `episodes`, is one line."""
+    def open(self, episodes: int, first: np.ndarray) -> list[dict]:
+        """Start the recording, or resume it: the kept dicts of the episodes already staged, in order.
+        `first`: the env's frame at episode 0's reset now. A recording made with other options, rendered
+        otherwise, or holding more episodes than `episodes`, is one line."""
         path = self.root / STAGING / RECORDING
         if path.is_file():
             saved = json.loads(path.read_text())
@@ -59,6 +72,7 @@ class Recording:
         else:
             (self.root / STAGING).mkdir(parents=True, exist_ok=True)
             atomic_write(path, json.dumps(self.options, indent=2))
+        check_renders_alike(self.root, first, self.options["env"], self.options["seed"])
         kept = []
         while extra_file(self.root, len(kept)).is_file():
             kept.append(json.loads(extra_file(self.root, len(kept)).read_text()))

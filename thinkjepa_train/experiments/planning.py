@@ -68,7 +68,7 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
         if not recorded or "env" not in recorded:
             raise ValueError("plan_episodes(record=...) needs recorded={'env': ..., 'env_kwargs': ...}")
         check_recording(record)
-    check_plannable(env, env.spec.id if env.spec else str(env), seed)  # Box actions, pixels, a goal image
+    first = check_plannable(env, env.spec.id if env.spec else str(env), seed)  # Box actions, pixels, a goal image
     planner = None
     if world is not None:
         world.check_env(env)
@@ -85,7 +85,7 @@ def plan_episodes(env, world, solver_name: str, opts: SolverOptions, episodes: i
         recording = Recording(record, {**recorded, "seed": seed, "max_steps": max_steps, "goal": ahead,
                                        "solver": solver_name if world is not None else None, "options": asdict(opts),
                                        "execute": execute})
-        records = [EpisodeRecord(**kept) for kept in recording.open(episodes)]
+        records = [EpisodeRecord(**kept) for kept in recording.open(episodes, first)]
         if records:
             echo(f"{record}: resuming after {len(records)} recorded episodes")
     for k in range(len(records), episodes):
@@ -239,11 +239,12 @@ def check_plan_env(spec: PlanSpec, where: str) -> None:
         raise UserError(f"{where}: {e}") from None
 
 
-def check_plannable(env, env_id: str, seed: int) -> None:
+def check_plannable(env, env_id: str, seed: int) -> np.ndarray:
     """What the loop needs of an env (docs/planning.md, "An env to plan in"): Box actions, pixels, and a
-    goal image in reset's info."""
+    goal image in reset's info; returns the observation's image at reset with `seed`."""
     box_actions(env, env_id)
     obs, info = first_reset(env, env_id, seed)
-    image_of(obs, env)
+    first = image_of(obs, env)
     if "goal_image" not in info:
         raise UserError(f"--env {env_id}: reset() gives no info['goal_image'] to plan toward")
+    return first
