@@ -28,7 +28,8 @@ def _source_files() -> set[str]:
 
 
 @pytest.fixture(scope="module")
-def wheel_names(tmp_path_factory) -> set[str]:
+def built(tmp_path_factory) -> tuple[set[str], list[str]]:
+    """The wheel's file names, and the first lines of setuptools' "package would be ignored" warnings."""
     setuptools_build = pytest.importorskip("setuptools.build_meta")
     src = tmp_path_factory.mktemp("checkout")
     for name in ("pyproject.toml", "setup.py", "README.md"):
@@ -37,13 +38,26 @@ def wheel_names(tmp_path_factory) -> set[str]:
     for name in (*PACKAGES, "pipelines"):
         shutil.copytree(REPO / name, src / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     out = tmp_path_factory.mktemp("dist")
-    with pytest.MonkeyPatch.context() as mp, warnings.catch_warnings():
-        # setuptools' own warnings (its classes do not unpickle in pytest-xdist's controller) are its business
-        warnings.simplefilter("ignore")
+    with pytest.MonkeyPatch.context() as mp, warnings.catch_warnings(record=True) as caught:
+        # recorded, not raised: setuptools' warning classes do not unpickle in pytest-xdist's controller
+        warnings.simplefilter("always")
         mp.chdir(src)
         name = setuptools_build.build_wheel(str(out))
+    ignored = [str(w.message).strip().splitlines()[0] for w in caught
+               if "absent from the `packages` configuration" in str(w.message)]
     with zipfile.ZipFile(out / name) as whl:
-        return set(whl.namelist())
+        return set(whl.namelist()), ignored
+
+
+@pytest.fixture(scope="module")
+def wheel_names(built) -> set[str]:
+    return built[0]
+
+
+def test_the_build_warns_of_no_folder_it_would_ignore(built):
+    """Every folder that ships (the pipelines' grids/ and profiles/ too) is a declared package: setuptools'
+    "Package would be ignored" box is what a user reads in `pip install .`'s output otherwise."""
+    assert not built[1], built[1]
 
 
 def test_every_module_and_pipeline_is_in_the_wheel(wheel_names):
